@@ -1,0 +1,536 @@
+"""Parameter files: the schema, its validation and the expansion of a grid into runs.
+
+A grid file is YAML with a ``grid`` section (the axes ``model``, ``augmentation``
+and ``subject``, each a list) and setting sections that every run shares::
+
+    name: demo
+    grid:
+      model: [cnn3d, capsnet3d]
+      augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
+      subject: [1]
+    data: {source: synthetic, synthetic: {n_gestures: 12, fs: 1024}}
+    train: {epochs: 8, batch_size: 16}
+
+Everything is checked before anything runs: an unknown key, a wrong type or an
+impossible value raises :class:`ConfigError` naming the file, the key and what
+was expected (with the valid keys listed for unknown ones).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "RunKey",
+    "Grid",
+    "SCHEMA",
+    "AUGMENTATIONS",
+    "MODEL_NAMES",
+    "default_config",
+    "validate_config",
+    "apply_overrides",
+    "config_hash",
+    "load_grid",
+    "load_run_config",
+]
+
+#: Model names accepted by the ``model`` grid axis (see :func:`robustemg.models.build_model`).
+MODEL_NAMES = ("cnn3d", "capsnet3d")
+#: Augmentation specs accepted by the ``augmentation`` grid axis, in table order.
+AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")
+
+PACKAGE_ROOT = Path(__file__).resolve().parent
+REPO_ROOT = PACKAGE_ROOT.parent.parent
+
+
+class ConfigError(ValueError):
+    """A parameter file or override is invalid; the message names file, key and expectation."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One setting: its accepted types, default, and an optional value check.
+
+    ``check`` returns an error string for a bad value, or None.
+    """
+
+    types: tuple[type, ...]
+    default: Any
+    doc: str
+    check: Callable[[Any], str | None] | None = None
+    nullable: bool = False
+
+
+def _positive(v: Any) -> str | None:
+    return None if v > 0 else "a value > 0"
+
+
+def _non_negative(v: Any) -> str | None:
+    return None if v >= 0 else "a value >= 0"
+
+
+def _one_of(*choices: Any) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        return None if v in choices else f"one of {list(choices)}"
+
+    return check
+
+
+def _repetitions(v: Any) -> str | None:
+    ok = isinstance(v, list) and v and all(isinstance(r, int) and 1 <= r <= 5 for r in v)
+    return None if ok else "a non-empty list of repetition numbers in 1..5"
+
+
+def _rates(v: Any) -> str | None:
+    ok = (
+        isinstance(v, list)
+        and v
+        and all(isinstance(r, int | float) and 0 <= r < 1 for r in v)
+        and 0 in v
+    )
+    return None if ok else "a non-empty list of dropout rates in [0, 1) that includes 0"
+
+
+def _offsets(v: Any) -> str | None:
+    return None if v in ("all", "center") else "'all' (the 9 shift patches) or 'center'"
+
+
+_NUM = (int, float)
+
+#: The schema: section -> key -> Field. ``data.synthetic`` and ``model_options.*``
+#: are free-form keyword dicts, checked against the functions they feed.
+SCHEMA: dict[str, dict[str, Field]] = {
+    "data": {
+        "source": Field((str,), "synthetic", "'synthetic' or 'database'", _one_of("synthetic", "database")),
+        "folder": Field(
+            (str,),
+            None,
+            "database folder with s1.mat..s20.mat (default: $ROBUSTEMG_DATA); for synthetic "
+            "data, where generated files are cached (default: data/synthetic)",
+            nullable=True,
+        ),
+        "duration_s": Field(_NUM, 1.2, "transient window per repetition, seconds", _positive),
+        "context_s": Field(
+            _NUM, 0.25, "context read on each side for zero-phase filtering, seconds", _non_negative
+        ),
+        "labels": Field((str,), "adjusted", "'adjusted' or 'cue' label vectors", _one_of("adjusted", "cue")),
+        "synthetic": Field((dict,), {}, "keyword arguments of simulate_recording"),
+    },
+    "preprocess": {
+        "low_hz": Field(_NUM, 10.0, "band-pass low edge, Hz", _positive),
+        "high_hz": Field(_NUM, 500.0, "band-pass high edge, Hz", _positive),
+        "order": Field((int,), 4, "Butterworth order", _positive),
+        "train_repetitions": Field((list,), [1, 3, 4], "training repetitions", _repetitions),
+        "test_repetitions": Field((list,), [2, 5], "test repetitions", _repetitions),
+    },
+    "windows": {
+        "window_s": Field(_NUM, 0.2, "window length, seconds", _positive),
+        "step_s": Field(_NUM, 0.01, "window step, seconds", _positive),
+    },
+    "augment": {
+        "n_train_masks": Field((int,), 6, "training masks per dropout rate", _positive),
+        "n_test_masks": Field((int,), 30, "test masks per dropout rate", _positive),
+        "mask_seed": Field((int,), 0, "seed of the mask banks (the same for every model)"),
+        "mask_grids": Field(
+            (str,), "shared", "'shared': one mask covers both grids; 'independent'",
+            _one_of("shared", "independent"),
+        ),
+        "train_offsets": Field((str,), "all", "shift patches used in training", _offsets),
+    },
+    "model_options": {
+        "cnn3d": Field((dict,), {}, "keyword arguments of CNN3D"),
+        "capsnet3d": Field((dict,), {}, "keyword arguments of CapsNet3D"),
+        "scale_time_with_fs": Field(
+            (bool,), True, "set time_scale = fs / 2048 unless model options give one"
+        ),
+    },
+    "train": {
+        "mode": Field((str,), "sequence", "'sequence' or 'windows'", _one_of("sequence", "windows")),
+        "epochs": Field((int,), 30, "maximum epochs", _positive),
+        "batch_size": Field((int,), 32, "segments (sequence mode) or windows per batch", _positive),
+        "max_batches_per_epoch": Field(
+            (int,), None, "cap on batches per epoch (the combined space is 25x larger)",
+            _positive, nullable=True,
+        ),
+        "lr": Field(_NUM, 1e-3, "Adam learning rate", _positive),
+        "lr_decay": Field(
+            _NUM, None, "multiplicative learning-rate decay per epoch", _positive, nullable=True
+        ),
+        "weight_decay": Field(_NUM, 0.0, "Adam weight decay", _non_negative),
+        "validation_repetitions": Field(
+            (list,), [], "training repetitions held out for early stopping (whole repetitions)"
+        ),
+        "patience": Field(
+            (int,), None, "early-stopping patience in epochs (needs validation_repetitions)",
+            _positive, nullable=True,
+        ),
+        "seed": Field((int,), 0, "seed of weights, batch order and online masks"),
+        "device": Field((str,), "auto", "'auto', 'cpu', 'cuda' or 'cuda:N'"),
+        "num_threads": Field((int,), None, "torch CPU threads (default: torch's)", _positive, nullable=True),
+    },
+    "evaluate": {
+        "rates": Field((list,), [0.0, 0.1, 0.25, 0.5, 0.75], "test dropout rates", _rates),
+        "offsets": Field((str,), "all", "shift patches used in testing", _offsets),
+        "batch_size": Field((int,), 16, "segments per forward pass", _positive),
+    },
+}
+
+_TOP_LEVEL = {
+    "name": "experiment name (default: the file's stem)",
+    "description": "free text",
+    "notebook": "run notebook, relative to the repository (default notebooks/train_evaluate.ipynb)",
+    "summary_notebook": "summary notebook (default notebooks/summary.ipynb)",
+    "tracking_uri": "MLflow tracking URI (default: the project's SQLite store)",
+    "grid": "axes: model, augmentation, subject (lists)",
+    **{section: f"settings section ({', '.join(fields)})" for section, fields in SCHEMA.items()},
+}
+_GRID_AXES = ("model", "augmentation", "subject")
+
+
+def default_config() -> dict[str, dict[str, Any]]:
+    """The defaults of every section, as a fresh nested dict."""
+    return {s: {k: copy.deepcopy(f.default) for k, f in fields.items()} for s, fields in SCHEMA.items()}
+
+
+def _where(source: str | os.PathLike | None) -> str:
+    return f"{source}: " if source else ""
+
+
+def validate_config(cfg: Mapping[str, Any], *, source: str | os.PathLike | None = None) -> None:
+    """Check a resolved run config against :data:`SCHEMA` and cross-field rules.
+
+    Raises
+    ------
+    ConfigError
+        Naming the source file, the dotted key and what was expected.
+    """
+    where = _where(source)
+    for section, fields in SCHEMA.items():
+        values = cfg.get(section, {})
+        for key, value in values.items():
+            if key not in fields:
+                raise ConfigError(
+                    f"{where}unknown key '{section}.{key}'; valid keys: {', '.join(fields)}"
+                )
+            field = fields[key]
+            if value is None and field.nullable:
+                continue
+            # bool is an int subclass: refuse True where a number is meant.
+            if isinstance(value, bool) and bool not in field.types:
+                raise ConfigError(f"{where}'{section}.{key}' = {value!r}: expected {field.doc}")
+            if not isinstance(value, field.types):
+                names = " or ".join(t.__name__ for t in field.types)
+                raise ConfigError(
+                    f"{where}'{section}.{key}' = {value!r}: expected {names} ({field.doc})"
+                )
+            if field.check is not None and (problem := field.check(value)) is not None:
+                raise ConfigError(f"{where}'{section}.{key}' = {value!r}: expected {problem}")
+    _check_cross_fields(cfg, where)
+
+
+def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
+    pre, train = cfg["preprocess"], cfg["train"]
+    if pre["low_hz"] >= pre["high_hz"]:
+        raise ConfigError(
+            f"{where}'preprocess.low_hz' = {pre['low_hz']} must be below 'preprocess.high_hz' = {pre['high_hz']}"
+        )
+    overlap = set(pre["train_repetitions"]) & set(pre["test_repetitions"])
+    if overlap:
+        raise ConfigError(
+            f"{where}repetitions {sorted(overlap)} are in both 'preprocess.train_repetitions' "
+            "and 'preprocess.test_repetitions'"
+        )
+    val = train["validation_repetitions"]
+    if not set(val) <= set(pre["train_repetitions"]):
+        raise ConfigError(
+            f"{where}'train.validation_repetitions' = {val}: expected a subset of the training "
+            f"repetitions {pre['train_repetitions']} (test data never validates)"
+        )
+    if val and set(val) == set(pre["train_repetitions"]):
+        raise ConfigError(f"{where}'train.validation_repetitions' = {val} leaves no training data")
+    if train["patience"] is not None and not val:
+        raise ConfigError(f"{where}'train.patience' needs 'train.validation_repetitions'")
+    data = cfg["data"]
+    if data["source"] == "database" and not (data["folder"] or os.environ.get("ROBUSTEMG_DATA")):
+        raise ConfigError(
+            f"{where}'data.source' is 'database' but neither 'data.folder' nor $ROBUSTEMG_DATA "
+            "names the folder with s1.mat..s20.mat"
+        )
+    if "model" in cfg and cfg["model"] not in MODEL_NAMES:
+        raise ConfigError(f"{where}model {cfg['model']!r}: expected one of {list(MODEL_NAMES)}")
+    if "augmentation" in cfg and cfg["augmentation"] not in AUGMENTATIONS:
+        raise ConfigError(
+            f"{where}augmentation {cfg['augmentation']!r}: expected one of {list(AUGMENTATIONS)}"
+        )
+
+
+def _merge(base: dict, update: Mapping, where: str, path: str = "") -> dict:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        dotted = f"{path}{key}"
+        if key not in out:
+            valid = ", ".join(out) if out else "(none)"
+            raise ConfigError(f"{where}unknown key '{dotted}'; valid keys: {valid}")
+        # Recurse into sections only: inside a section a dict value (data.synthetic,
+        # model_options.cnn3d) is a free-form keyword dict and replaces the default.
+        if path == "" and isinstance(value, Mapping) and isinstance(out[key], dict):
+            out[key] = _merge(out[key], value, where, f"{dotted}.")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _normalise(cfg: dict) -> dict:
+    """Canonical numeric types, so equal settings hash equally (1 and 1.0)."""
+    for section, fields in SCHEMA.items():
+        for key, field in fields.items():
+            v = cfg[section][key]
+            if field.types == _NUM and isinstance(v, int) and not isinstance(v, bool):
+                cfg[section][key] = float(v)
+    cfg["evaluate"]["rates"] = sorted(float(r) for r in cfg["evaluate"]["rates"])
+    return cfg
+
+
+def apply_overrides(
+    cfg: Mapping[str, Any], overrides: Mapping[str, Any] | None, *, source: str | None = None
+) -> dict:
+    """Apply ``{"train.epochs": 2, ...}`` style overrides and revalidate.
+
+    Values given as strings (from the command line) are parsed as YAML scalars.
+    """
+    out = copy.deepcopy(dict(cfg))
+    for dotted, value in (overrides or {}).items():
+        if isinstance(value, str):
+            value = yaml.safe_load(value)
+        parts = dotted.split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(node, dict) or part not in node:
+                valid = ", ".join(node) if isinstance(node, dict) else "(none)"
+                raise ConfigError(
+                    f"{_where(source)}override '{dotted}': unknown key '{'.'.join(parts[: i + 1])}'; "
+                    f"valid keys: {valid}"
+                )
+            node = node[part]
+        leaf = parts[-1]
+        free_form = len(parts) >= 3  # data.synthetic.X or model_options.cnn3d.X
+        if not isinstance(node, dict) or (leaf not in node and not free_form):
+            valid = ", ".join(node) if isinstance(node, dict) else "(none)"
+            raise ConfigError(
+                f"{_where(source)}override '{dotted}': unknown key; valid keys here: {valid}"
+            )
+        node[leaf] = value
+    _normalise(out)
+    validate_config(out, source=source)
+    return out
+
+
+def config_hash(cfg: Mapping[str, Any]) -> str:
+    """A stable 16-hex-digit hash of a resolved run config (key order does not matter)."""
+    blob = json.dumps(cfg, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True, order=True)
+class RunKey:
+    """One cell of the grid: (model, augmentation, subject)."""
+
+    model: str
+    augmentation: str
+    subject: int
+
+    @property
+    def name(self) -> str:
+        """A readable run name, e.g. ``capsnet3d-aug0.5-s1``."""
+        return f"{self.model}-aug{self.augmentation}-s{self.subject}"
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A validated grid file.
+
+    Attributes
+    ----------
+    name : str
+        Experiment name.
+    path : Path
+        Absolute path of the grid file.
+    runs : list of RunKey
+        The expanded grid (after ``only`` filters), model-major order.
+    settings : dict
+        The shared settings sections, defaults filled in.
+    """
+
+    name: str
+    path: Path
+    description: str
+    notebook: Path
+    summary_notebook: Path
+    tracking_uri: str | None
+    axes: dict[str, list]
+    runs: list[RunKey]
+    settings: dict[str, dict[str, Any]]
+
+    def run_config(self, key: RunKey) -> dict[str, Any]:
+        """The fully resolved, JSON-able config of one run."""
+        cfg = copy.deepcopy(self.settings)
+        cfg.update(model=key.model, augmentation=key.augmentation, subject=key.subject)
+        cfg["grid"] = self.name
+        return cfg
+
+    def __len__(self) -> int:
+        return len(self.runs)
+
+
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{path}: parameter file not found")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level, got {type(raw).__name__}")
+    return raw
+
+
+def _axis(raw_grid: Mapping, axis: str, path: Path) -> list:
+    values = raw_grid.get(axis)
+    if values is None:
+        raise ConfigError(f"{path}: 'grid.{axis}' is missing; the grid needs {', '.join(_GRID_AXES)}")
+    if not isinstance(values, list) or not values:
+        values = [values] if isinstance(values, str | int | float) else values
+    if not isinstance(values, list) or not values:
+        raise ConfigError(f"{path}: 'grid.{axis}' = {values!r}: expected a non-empty list")
+    if axis == "model":
+        bad = [v for v in values if v not in MODEL_NAMES]
+        if bad:
+            raise ConfigError(f"{path}: 'grid.model' has {bad}; valid models: {list(MODEL_NAMES)}")
+        return [str(v) for v in values]
+    if axis == "augmentation":
+        values = [_augmentation_name(v) for v in values]
+        bad = [v for v in values if v not in AUGMENTATIONS]
+        if bad:
+            raise ConfigError(
+                f"{path}: 'grid.augmentation' has {bad}; valid augmentations: {list(AUGMENTATIONS)}"
+            )
+        return values
+    bad = [v for v in values if not isinstance(v, int) or isinstance(v, bool) or v < 1]
+    if bad:
+        raise ConfigError(f"{path}: 'grid.subject' has {bad}; expected subject numbers >= 1")
+    return values
+
+
+def _augmentation_name(value: Any) -> str:
+    """YAML may give 0.5 as a float or 0 as an int: name them like the specs ("0.5", "0")."""
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, int | float):
+        return "0" if value == 0 else f"{float(value):g}"
+    return str(value)
+
+
+def _resolve_repo_path(value: str | None, default: str) -> Path:
+    p = Path(value or default)
+    return p if p.is_absolute() else (REPO_ROOT / p).resolve()
+
+
+def load_grid(
+    path: str | os.PathLike, *, only: Mapping[str, Sequence[Any]] | None = None
+) -> Grid:
+    """Read and validate a grid file and expand its runs.
+
+    Parameters
+    ----------
+    path : path-like
+        The YAML grid file.
+    only : mapping, optional
+        Restrict axes, e.g. ``{"model": ["cnn3d"], "subject": ["1"]}`` (values
+        may be strings, as from ``--only subject=1``).
+
+    Raises
+    ------
+    ConfigError
+        For a missing file, bad YAML, unknown keys, wrong types or values.
+    """
+    path = Path(path).resolve()
+    raw = _read_yaml(path)
+    unknown = set(raw) - set(_TOP_LEVEL)
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown top-level key(s) {sorted(unknown)}; valid keys: {', '.join(_TOP_LEVEL)}"
+        )
+    raw_grid = raw.get("grid")
+    if not isinstance(raw_grid, dict):
+        raise ConfigError(f"{path}: 'grid' section missing; it needs {', '.join(_GRID_AXES)} lists")
+    extra_axes = set(raw_grid) - set(_GRID_AXES)
+    if extra_axes:
+        raise ConfigError(f"{path}: unknown grid axis {sorted(extra_axes)}; valid axes: {', '.join(_GRID_AXES)}")
+    axes = {axis: _axis(raw_grid, axis, path) for axis in _GRID_AXES}
+
+    if only:
+        for axis, wanted in only.items():
+            if axis not in axes:
+                raise ConfigError(f"--only {axis}=...: unknown axis; valid axes: {', '.join(_GRID_AXES)}")
+            as_str = {_augmentation_name(w) if axis == "augmentation" else str(w) for w in wanted}
+            kept = [v for v in axes[axis] if str(v) in as_str]
+            if not kept:
+                raise ConfigError(
+                    f"--only {axis}={','.join(map(str, wanted))}: matches none of {axes[axis]} in {path}"
+                )
+            axes[axis] = kept
+
+    settings = default_config()
+    for section in SCHEMA:
+        if section in raw:
+            if not isinstance(raw[section], dict):
+                raise ConfigError(f"{path}: '{section}' must be a mapping of settings")
+            settings = _merge(settings, {section: raw[section]}, _where(path))
+    _normalise(settings)
+    probe = {**settings, "model": axes["model"][0], "augmentation": axes["augmentation"][0]}
+    validate_config(probe, source=path)
+
+    runs = [
+        RunKey(m, a, s) for m in axes["model"] for a in axes["augmentation"] for s in axes["subject"]
+    ]
+    return Grid(
+        name=str(raw.get("name") or path.stem),
+        path=path,
+        description=str(raw.get("description") or ""),
+        notebook=_resolve_repo_path(raw.get("notebook"), "notebooks/train_evaluate.ipynb"),
+        summary_notebook=_resolve_repo_path(raw.get("summary_notebook"), "notebooks/summary.ipynb"),
+        tracking_uri=raw.get("tracking_uri"),
+        axes=axes,
+        runs=runs,
+        settings=settings,
+    )
+
+
+def load_run_config(
+    params_file: str | os.PathLike,
+    *,
+    model: str,
+    augmentation: str,
+    subject: int,
+    overrides: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The resolved config of one run of a grid file, with overrides applied.
+
+    This is what the run notebook calls with its papermill parameters; the
+    run need not be one of the grid's cells (any model/augmentation/subject
+    is accepted and validated).
+    """
+    grid = load_grid(params_file)
+    key = RunKey(model, _augmentation_name(augmentation), int(subject))
+    cfg = grid.run_config(key)
+    return apply_overrides(cfg, overrides, source=str(grid.path))
