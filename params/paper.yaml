@@ -1,0 +1,26 @@
+# The paper's grid on the real database (Malesevic et al. 2021), for a GPU:
+# 19 subjects (subject 5 is corrupt) x 2 models x 6 augmentations = 228 runs.
+# Point data.folder (or $ROBUSTEMG_DATA) at the folder with s1.mat..s20.mat.
+# Settings the paper does not state (epochs, batch size, learning-rate schedule)
+# are our choices and are logged with every run.
+name: paper
+description: Tyacke et al. grid on the Malesevic et al. 2021 HD-sEMG database.
+grid:
+  model: [cnn3d, capsnet3d]
+  augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
+  subject: [1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20]
+data:
+  source: database
+  folder: null
+  duration_s: 1.2
+  context_s: 0.25
+  labels: adjusted
+preprocess: {low_hz: 10.0, high_hz: 500.0, order: 4, train_repetitions: [1, 3, 4], test_repetitions: [2, 5]}
+windows: {window_s: 0.2, step_s: 0.01}
+augment: {n_train_masks: 6, n_test_masks: 30, mask_seed: 0, mask_grids: shared, train_offsets: all}
+model_options:
+  cnn3d: {width: 1.0}
+  capsnet3d: {width: 1.0}
+  scale_time_with_fs: true
+train: {mode: sequence, epochs: 30, batch_size: 8, lr: 0.001, lr_decay: 0.95, device: auto}
+evaluate: {offsets: all, batch_size: 8}

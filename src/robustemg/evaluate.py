@@ -1,0 +1,260 @@
+"""The dropout test protocol of the paper's section IV.
+
+For each test dropout rate (0, 10, 25, 50, 75%) and each of the rate's test
+masks (30 by default, drawn once from the mask-bank seed and shared by every
+model), a trained model is scored on every window of every test segment at
+every shift offset with the mask's electrodes zeroed. The result is one
+accuracy per (rate, mask): the distribution the Mann-Whitney tests compare.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from .augment import TEST_RATES, MaskBanks, shift_offsets
+from .data import Segments
+from .windows import n_windows
+
+__all__ = ["ProtocolResult", "evaluate_dropout", "evaluate_dropout_reference", "resolve_offsets"]
+
+PATCH = 6
+
+
+@dataclass
+class ProtocolResult:
+    """Per-mask accuracies and per-rate confusion matrices of one model on one subject.
+
+    Attributes
+    ----------
+    per_mask : pandas.DataFrame
+        Columns ``subject, rate, mask, accuracy, n_windows``; one row per
+        (rate, mask). ``n_windows`` counts windows x offsets scored.
+    confusion : dict of float -> ndarray of int64, shape (n_outputs, n_outputs)
+        Rows true gesture, columns predicted, summed over the rate's masks.
+    """
+
+    per_mask: pd.DataFrame
+    confusion: dict[float, np.ndarray]
+
+    @property
+    def accuracy_by_rate(self) -> dict[float, float]:
+        """Mean over masks of the per-mask accuracy, per rate."""
+        means = self.per_mask.groupby("rate")["accuracy"].mean()
+        return {float(rate): float(acc) for rate, acc in means.items()}
+
+
+def resolve_offsets(offsets: str | Sequence[tuple[int, int]] = "all") -> list[tuple[int, int]]:
+    """``"all"`` = the 9 shift patches, ``"center"`` = the middle one, or an explicit list."""
+    every = shift_offsets(8, PATCH)
+    if isinstance(offsets, str):
+        if offsets == "all":
+            return every
+        if offsets == "center":
+            return [every[len(every) // 2]]
+        raise ValueError(f"offsets={offsets!r}: expected 'all', 'center' or a list of (row, col)")
+    return [tuple(map(int, o)) for o in offsets]
+
+
+def _check_inputs(model: nn.Module, test: Segments, window_samples: int) -> None:
+    if test.context_samples != 0:
+        raise ValueError(
+            f"test segments still carry {test.context_samples} context samples: "
+            "evaluate prepared data (robustemg.preprocess.prepare_subject)"
+        )
+    n_outputs = getattr(model, "n_outputs", None)
+    if n_outputs is not None and test.gesture.max() >= n_outputs:
+        raise ValueError(
+            f"test gesture index {int(test.gesture.max())} is outside the model's "
+            f"{n_outputs} outputs"
+        )
+    n_windows(test.n_samples, window_samples, 1)  # raises for segments shorter than a window
+
+
+def _model_device(model: nn.Module) -> torch.device:
+    try:
+        return next(model.parameters()).device
+    except StopIteration:
+        return torch.device("cpu")
+
+
+@torch.inference_mode()
+def evaluate_dropout(
+    model: nn.Module,
+    test: Segments,
+    banks: MaskBanks,
+    *,
+    window_samples: int,
+    step_samples: int,
+    rates: Sequence[float] = TEST_RATES,
+    offsets: str | Sequence[tuple[int, int]] = "all",
+    batch_size: int = 16,
+    progress: bool = False,
+) -> ProtocolResult:
+    """Score a trained model under the dropout protocol.
+
+    The trunk runs once per (mask, offset, segment) through
+    ``model.forward_windows``; masks are applied on the fly on the model's
+    device, so nothing of size masks x segments is ever stored.
+
+    At 0% every test mask is the empty mask, so the rate is evaluated once and
+    its accuracy repeated for each of the bank's masks (identical values: the
+    0% distribution is constant).
+
+    Parameters
+    ----------
+    model : nn.Module
+        Trained model with ``forward_windows``; put in eval mode here and
+        restored afterwards.
+    test : Segments
+        Prepared test segments, ``emg`` shape ``(n_segments, n_grids, n_samples, 8, 8)``.
+    banks : MaskBanks
+        ``banks.test[rate]`` of shape ``(n_masks, n_grids, 6, 6)``, True = dropped.
+    window_samples, step_samples : int
+        Window geometry.
+    rates : sequence of float
+        Test dropout rates; each must be in ``banks.test``.
+    offsets : "all", "center" or list of (row, col)
+        Shift patches scored for every mask.
+    batch_size : int
+        Segments per forward pass (several masks share a pass when it is larger
+        than the number of segments).
+    progress : bool
+        tqdm bar over (rate, mask).
+
+    Returns
+    -------
+    ProtocolResult
+    """
+    _check_inputs(model, test, window_samples)
+    device = _model_device(model)
+    was_training = model.training
+    model.eval()
+    offsets = resolve_offsets(offsets)
+    n_out = int(getattr(model, "n_outputs", int(test.gesture.max()) + 1))
+    n_win = n_windows(test.n_samples, window_samples, step_samples)
+    emg = torch.from_numpy(np.ascontiguousarray(test.emg)).to(device)  # (S, G, T, 8, 8)
+    gesture = torch.from_numpy(test.gesture).to(device)  # (S,)
+    n_seg = test.n_segments
+
+    plan: list[tuple[float, int, np.ndarray]] = []  # (rate, n_masks in bank, distinct masks to run)
+    for rate in rates:
+        rate = float(rate)
+        if rate not in banks.test:
+            raise ValueError(f"rate {rate} has no test masks in the bank (has {sorted(banks.test)})")
+        masks = np.asarray(banks.test[rate], dtype=bool)
+        plan.append((rate, len(masks), masks[:1] if rate == 0.0 else masks))
+
+    from tqdm.auto import tqdm
+
+    total = sum(len(m) for _, _, m in plan)
+    bar = tqdm(total=total, desc="dropout protocol", unit="mask", disable=not progress, mininterval=1.0)
+    rows = []
+    confusion: dict[float, np.ndarray] = {}
+    for rate, n_bank, masks in plan:
+        keep = torch.from_numpy(~masks).to(device=device, dtype=emg.dtype)  # (M, G, 6, 6)
+        cm = torch.zeros(n_out * n_out, dtype=torch.int64, device=device)
+        correct = torch.zeros(len(masks), dtype=torch.int64, device=device)
+        masks_per_pass = max(1, batch_size // n_seg)
+        for m0 in range(0, len(masks), masks_per_pass):
+            keep_chunk = keep[m0 : m0 + masks_per_pass]  # (m, G, 6, 6)
+            for r, c in offsets:
+                patch = emg[..., r : r + PATCH, c : c + PATCH]  # (S, G, T, 6, 6) view
+                for s0 in range(0, n_seg, max(1, batch_size)):
+                    seg = patch[s0 : s0 + batch_size]  # (s, G, T, 6, 6)
+                    # (m, s, G, T, 6, 6): every mask of the chunk on every segment of the chunk
+                    x = seg.unsqueeze(0) * keep_chunk[:, None, :, None]
+                    m, s = x.shape[:2]
+                    x = x.reshape(m * s, *seg.shape[1:])  # (m * s, G, T, 6, 6)
+                    pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
+                    pred = pred.reshape(m, s, n_win)  # (m, s, n_windows)
+                    truth = gesture[s0 : s0 + s].view(1, s, 1)
+                    correct[m0 : m0 + m] += (pred == truth).sum(dim=(1, 2))
+                    cm += torch.bincount(
+                        (truth.expand_as(pred) * n_out + pred).reshape(-1), minlength=n_out * n_out
+                    )
+            bar.update(len(keep_chunk))
+        n_scored = n_seg * n_win * len(offsets)
+        acc = (correct.double() / n_scored).cpu().numpy()
+        cm = cm.reshape(n_out, n_out).cpu().numpy()
+        if rate == 0.0:
+            # One evaluation stands for the n_bank identical empty masks.
+            acc = np.repeat(acc, n_bank)
+            cm = cm * n_bank
+        confusion[rate] = cm
+        rows.extend(
+            {
+                "subject": test.subject,
+                "rate": rate,
+                "mask": i,
+                "accuracy": float(a),
+                "n_windows": n_scored,
+            }
+            for i, a in enumerate(acc)
+        )
+    bar.close()
+    model.train(was_training)
+    return ProtocolResult(per_mask=pd.DataFrame(rows), confusion=confusion)
+
+
+@torch.inference_mode()
+def evaluate_dropout_reference(
+    model: nn.Module,
+    test: Segments,
+    banks: MaskBanks,
+    *,
+    window_samples: int,
+    step_samples: int,
+    rates: Sequence[float] = TEST_RATES,
+    offsets: str | Sequence[tuple[int, int]] = "all",
+) -> ProtocolResult:
+    """The protocol window by window through ``model.forward``: slow, the reference.
+
+    Every mask is evaluated, 0% included (no shortcut), masks are applied in
+    numpy on the 8x8 crop, and each window is a separate forward pass. Tests and
+    benchmarks compare :func:`evaluate_dropout` against it.
+    """
+    _check_inputs(model, test, window_samples)
+    device = _model_device(model)
+    was_training = model.training
+    model.eval()
+    offsets = resolve_offsets(offsets)
+    n_out = int(getattr(model, "n_outputs", int(test.gesture.max()) + 1))
+    n_win = n_windows(test.n_samples, window_samples, step_samples)
+    rows = []
+    confusion = {}
+    for rate in rates:
+        rate = float(rate)
+        cm = np.zeros((n_out, n_out), dtype=np.int64)
+        for i, mask in enumerate(np.asarray(banks.test[rate], dtype=bool)):
+            correct = 0
+            scored = 0
+            for r, c in offsets:
+                x_all = test.emg[..., r : r + PATCH, c : c + PATCH] * ~mask[:, None]  # (S, G, T, 6, 6)
+                for s in range(test.n_segments):
+                    for w in range(n_win):
+                        start = w * step_samples
+                        x = x_all[s : s + 1, :, start : start + window_samples]
+                        x = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(device)
+                        pred = int(model(x).argmax(-1))
+                        truth = int(test.gesture[s])
+                        correct += pred == truth
+                        cm[truth, pred] += 1
+                        scored += 1
+            rows.append(
+                {
+                    "subject": test.subject,
+                    "rate": rate,
+                    "mask": i,
+                    "accuracy": correct / scored,
+                    "n_windows": scored,
+                }
+            )
+        confusion[rate] = cm
+    model.train(was_training)
+    return ProtocolResult(per_mask=pd.DataFrame(rows), confusion=confusion)

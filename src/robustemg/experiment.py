@@ -1,0 +1,399 @@
+"""One run of the grid: load, prepare, augment, train, test under dropout, log.
+
+The run notebook calls these steps one by one (showing plots between them);
+:func:`run_experiment` chains them for the command line and the tests. Every
+step takes the resolved run config of :mod:`robustemg.config`.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from . import augment, datasets, models
+from .config import REPO_ROOT
+from .data import N_GESTURES, Segments, load_subject
+from .data.synthetic import ensure_subject_file
+from .evaluate import ProtocolResult, evaluate_dropout, resolve_offsets
+from .preprocess import PreparedSubject, prepare_subject
+from .train import EpochMetrics, TrainConfig, Trainer
+from .windows import window_params
+
+__all__ = [
+    "RunData",
+    "RunResult",
+    "subject_path",
+    "load_run_data",
+    "make_banks",
+    "build_model",
+    "build_loaders",
+    "train_model",
+    "test_model",
+    "run_experiment",
+    "log_run",
+]
+
+
+@dataclass
+class RunData:
+    """Everything a run derives from its data before training.
+
+    Attributes
+    ----------
+    segments : Segments
+        As loaded (with context), shape ``(n_segments, n_grids, n_samples, 8, 8)``.
+    prepared : PreparedSubject
+        Filtered, z-scored (train statistics), rectified train and test segments.
+    path : Path
+        The subject file that was read.
+    window_samples, step_samples : int
+    n_outputs : int
+        Classes the model predicts (65 for the database).
+    seconds : dict
+        Wall time of loading and preparing.
+    """
+
+    segments: Segments
+    prepared: PreparedSubject
+    path: Path
+    window_samples: int
+    step_samples: int
+    n_outputs: int
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    """What one run produced."""
+
+    config: dict[str, Any]
+    history: pd.DataFrame
+    protocol: ProtocolResult
+    model: torch.nn.Module
+    seconds: dict[str, float]
+
+    @property
+    def accuracy_by_rate(self) -> dict[float, float]:
+        return self.protocol.accuracy_by_rate
+
+    @property
+    def per_mask(self) -> pd.DataFrame:
+        return self.protocol.per_mask
+
+
+def subject_path(cfg: dict[str, Any]) -> Path:
+    """The file of the run's subject: ``<folder>/s<N>.mat``, generated first for synthetic data."""
+    data = cfg["data"]
+    subject = int(cfg["subject"])
+    if data["source"] == "synthetic":
+        folder = Path(data["folder"] or REPO_ROOT / "data" / "synthetic")
+        if not folder.is_absolute():
+            folder = REPO_ROOT / folder
+        return ensure_subject_file(folder, subject, **data["synthetic"])
+    folder = Path(data["folder"] or os.environ["ROBUSTEMG_DATA"]).expanduser()
+    return folder / f"s{subject}.mat"
+
+
+def load_run_data(cfg: dict[str, Any]) -> RunData:
+    """Load the subject and prepare it (filter, z-score fitted on training repetitions, rectify)."""
+    t0 = time.perf_counter()
+    path = subject_path(cfg)
+    data = cfg["data"]
+    segments = load_subject(
+        path, duration_s=data["duration_s"], context_s=data["context_s"], labels=data["labels"]
+    )
+    t1 = time.perf_counter()
+    pre = cfg["preprocess"]
+    prepared = prepare_subject(
+        segments,
+        train_repetitions=tuple(pre["train_repetitions"]),
+        test_repetitions=tuple(pre["test_repetitions"]),
+        low_hz=pre["low_hz"],
+        high_hz=pre["high_hz"],
+        order=pre["order"],
+    )
+    t2 = time.perf_counter()
+    window_samples, step_samples = window_params(
+        segments.fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"]
+    )
+    n_outputs = (
+        N_GESTURES if data["source"] == "database" else int(segments.gesture.max()) + 1
+    )
+    return RunData(
+        segments=segments,
+        prepared=prepared,
+        path=Path(path),
+        window_samples=window_samples,
+        step_samples=step_samples,
+        n_outputs=n_outputs,
+        seconds={"load": t1 - t0, "prepare": t2 - t1},
+    )
+
+
+def make_banks(cfg: dict[str, Any], n_grids: int) -> augment.MaskBanks:
+    """Training and test mask banks for every rate of the protocol, from the logged seed."""
+    aug = cfg["augment"]
+    rates = sorted(set(augment.TEST_RATES) | set(cfg["evaluate"]["rates"]))
+    return augment.make_mask_banks(
+        rates,
+        n_train=aug["n_train_masks"],
+        n_test=aug["n_test_masks"],
+        seed=aug["mask_seed"],
+        mask_grids=aug["mask_grids"],
+        n_grids=n_grids,
+    )
+
+
+def build_model(cfg: dict[str, Any], run: RunData) -> torch.nn.Module:
+    """The run's model, sized for its data; ``time_scale`` follows fs unless given."""
+    options = dict(cfg["model_options"][cfg["model"]])
+    if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
+        options["time_scale"] = models.time_scale_for(run.segments.fs)
+    options.setdefault("seed", cfg["train"]["seed"])
+    return models.build_model(
+        cfg["model"],
+        n_grids=run.segments.n_grids,
+        n_times=run.window_samples,
+        n_outputs=run.n_outputs,
+        **options,
+    )
+
+
+def _split_validation(cfg: dict[str, Any], train: Segments) -> tuple[Segments, Segments | None]:
+    val_reps = cfg["train"]["validation_repetitions"]
+    if not val_reps:
+        return train, None
+    fit_reps = [r for r in cfg["preprocess"]["train_repetitions"] if r not in val_reps]
+    return train.select_repetitions(fit_reps), train.select_repetitions(val_reps)
+
+
+def build_loaders(
+    cfg: dict[str, Any], run: RunData, banks: augment.MaskBanks
+) -> tuple[datasets.BatchLoader, datasets.BatchLoader | None]:
+    """Training loader over the augmented space and an optional clean validation loader.
+
+    Validation uses whole training repetitions (never test data), clean, at the
+    centre patch, so it measures fit, not robustness.
+    """
+    train_cfg = cfg["train"]
+    fit, val = _split_validation(cfg, run.prepared.train)
+    spec = augment.parse_augmentation(cfg["augmentation"])
+    if getattr(spec, "online", False):
+        masks = None
+        online = datasets.OnlineMasks(seed=train_cfg["seed"])
+    else:
+        masks = augment.training_masks(spec, banks)
+        online = None
+    offsets = cfg["augment"]["train_offsets"]
+    geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples}
+    if train_cfg["mode"] == "sequence":
+        train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
+    else:
+        train_ds = datasets.WindowDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
+    train_loader = datasets.BatchLoader(
+        train_ds,
+        train_cfg["batch_size"],
+        shuffle=True,
+        seed=train_cfg["seed"],
+        max_batches=train_cfg["max_batches_per_epoch"],
+    )
+    val_loader = None
+    if val is not None:
+        val_ds = datasets.SegmentDataset(val, masks=None, offsets="center", **geometry)
+        val_loader = datasets.BatchLoader(val_ds, cfg["evaluate"]["batch_size"], shuffle=False)
+    return train_loader, val_loader
+
+
+def train_model(
+    cfg: dict[str, Any],
+    run: RunData,
+    model: torch.nn.Module,
+    banks: augment.MaskBanks,
+    *,
+    logger: Any | None = None,
+    checkpoint_path: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Train ``model`` in place; per-epoch metrics go to ``logger`` as they come."""
+    if cfg["train"]["num_threads"]:
+        torch.set_num_threads(cfg["train"]["num_threads"])
+    train_loader, val_loader = build_loaders(cfg, run, banks)
+
+    def log_epoch(m: EpochMetrics) -> None:
+        if logger is None:
+            return
+        metrics = {
+            "train_loss": m.train_loss,
+            "train_acc": m.train_acc,
+            "lr": m.lr,
+            "epoch_seconds": m.seconds,
+        }
+        if m.val_acc is not None:
+            metrics["val_acc"] = m.val_acc
+        logger.log_metrics(metrics, step=m.epoch)
+
+    trainer = Trainer(
+        model,
+        TrainConfig.from_section(cfg["train"]),
+        window_samples=run.window_samples,
+        step_samples=run.step_samples,
+        checkpoint_path=checkpoint_path,
+        callbacks=[log_epoch],
+        progress=progress,
+    )
+    return trainer.fit(train_loader, val_loader)
+
+
+def test_model(
+    cfg: dict[str, Any],
+    run: RunData,
+    model: torch.nn.Module,
+    banks: augment.MaskBanks,
+    *,
+    progress: bool = True,
+) -> ProtocolResult:
+    """The dropout protocol on the run's test repetitions."""
+    return evaluate_dropout(
+        model,
+        run.prepared.test,
+        banks,
+        window_samples=run.window_samples,
+        step_samples=run.step_samples,
+        rates=cfg["evaluate"]["rates"],
+        offsets=cfg["evaluate"]["offsets"],
+        batch_size=cfg["evaluate"]["batch_size"],
+        progress=progress,
+    )
+
+
+def rate_metric_name(rate: float) -> str:
+    """``acc_0``, ``acc_10``, ``acc_25``... (percent, as MLflow metric keys)."""
+    return f"acc_{round(rate * 100):d}"
+
+
+def log_run(
+    logger: Any,
+    cfg: dict[str, Any],
+    run: RunData,
+    model: torch.nn.Module,
+    history: pd.DataFrame,
+    protocol: ProtocolResult,
+    *,
+    figures: bool = True,
+) -> None:
+    """Log a finished run's summaries, tables, plots and weights to MLflow.
+
+    Per-epoch metrics were logged during training; this adds ``acc_<rate>``,
+    ``results/per_mask.csv`` (columns model, augmentation, subject, rate, mask,
+    accuracy, n_windows), confusion matrices, the history, and the state_dict.
+    """
+    per_mask = protocol.per_mask.assign(model=cfg["model"], augmentation=cfg["augmentation"])
+    per_mask = per_mask[["model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows"]]
+    logger.log_metrics({rate_metric_name(r): a for r, a in protocol.accuracy_by_rate.items()})
+    logger.log_metrics(
+        {
+            "n_parameters": float(sum(p.numel() for p in model.parameters())),
+            "n_train_segments": float(run.prepared.train.n_segments),
+            "n_test_segments": float(run.prepared.test.n_segments),
+        }
+    )
+    logger.log_dataframe(per_mask, "results/per_mask.csv")
+    logger.log_dataframe(history, "results/history.csv")
+    for rate, cm in protocol.confusion.items():
+        logger.log_dataframe(pd.DataFrame(cm), f"results/confusion_{rate_metric_name(rate)}.csv")
+    logger.log_state_dict(model, "model/state_dict.pt")
+    if figures:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        from .report import plots
+
+        fig = plots.plot_training_curves(history)
+        logger.log_figure(fig, "plots/training_curves.png")
+        plt.close(fig)
+        for rate in (0.0, max(protocol.confusion)):
+            fig = plots.plot_confusion(protocol.confusion[rate])
+            logger.log_figure(fig, f"plots/confusion_{rate_metric_name(rate)}.png")
+            plt.close(fig)
+
+
+def run_tags(cfg: dict[str, Any], run: RunData) -> dict[str, str]:
+    """Tags that identify a run's inputs (data source and fingerprint)."""
+    from .data import fingerprint
+
+    return {
+        "model": cfg["model"],
+        "augmentation": cfg["augmentation"],
+        "subject": str(cfg["subject"]),
+        "data_source": cfg["data"]["source"],
+        "data_file": str(run.path),
+        "data_fingerprint": fingerprint(run.path),
+        "fs": f"{run.segments.fs:g}",
+    }
+
+
+def run_experiment(
+    cfg: dict[str, Any],
+    *,
+    logger: Any | None = None,
+    progress: bool = True,
+    output_dir: str | os.PathLike | None = None,
+) -> RunResult:
+    """Load, prepare, train and test one (model, augmentation, subject) run.
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved run config (:func:`robustemg.config.load_run_config`).
+    logger : robustemg.tracking.RunLogger, optional
+        Receives parameters, tags, per-epoch metrics and the results.
+    progress : bool
+        Progress bars for training and testing.
+    output_dir : path-like, optional
+        Where the training checkpoint is kept (a temporary folder by default).
+
+    Returns
+    -------
+    RunResult
+    """
+    t0 = time.perf_counter()
+    run = load_run_data(cfg)
+    banks = make_banks(cfg, run.segments.n_grids)
+    model = build_model(cfg, run)
+    if logger is not None:
+        logger.log_params(cfg)
+        logger.set_tags(run_tags(cfg, run))
+    with tempfile.TemporaryDirectory() as scratch:
+        ckpt = Path(output_dir or scratch) / "checkpoint.pt"
+        t1 = time.perf_counter()
+        history = train_model(
+            cfg, run, model, banks, logger=logger, checkpoint_path=ckpt, progress=progress
+        )
+    t2 = time.perf_counter()
+    protocol = test_model(cfg, run, model, banks, progress=progress)
+    t3 = time.perf_counter()
+    seconds = {**run.seconds, "setup": t1 - t0, "train": t2 - t1, "test": t3 - t2}
+    if logger is not None:
+        logger.log_metrics({f"seconds_{k}": v for k, v in seconds.items()})
+        log_run(logger, cfg, run, model, history, protocol)
+    return RunResult(config=cfg, history=history, protocol=protocol, model=model, seconds=seconds)
+
+
+def offsets_for(cfg: dict[str, Any]) -> list[tuple[int, int]]:
+    """The evaluation offsets of a config, resolved (for display)."""
+    return resolve_offsets(cfg["evaluate"]["offsets"])
+
+
+def masks_for_figure(banks: augment.MaskBanks) -> dict[float, np.ndarray]:
+    """The first test mask of each rate, grid 0: the paper's Figure 1."""
+    return {rate: np.asarray(banks.test[rate])[0, 0] for rate in sorted(banks.test)}
