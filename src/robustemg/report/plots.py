@@ -1,0 +1,494 @@
+"""The figures of the paper and of the notebooks, as functions of data.
+
+Every function returns a :class:`matplotlib.figure.Figure` and accepts ``ax`` (an
+Axes, or a sequence of Axes for multi-panel figures) to draw into an existing
+figure. Without ``ax`` the figure is a plain ``Figure`` not registered with pyplot:
+nothing accumulates in pyplot's figure list over a grid of runs, a notebook shows it
+once when it is the cell's value, and the code runs under any backend (Agg
+included). Nothing here reads or writes files; saving is the caller's job
+(``fig.savefig(path)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
+from matplotlib.ticker import MaxNLocator
+
+from robustemg.data import GRID_NAMES, Segments
+from robustemg.report.tables import (
+    augmentation_key,
+    augmentation_label,
+    bootstrap_ci_table,
+    rate_label,
+    rate_samples,
+)
+from robustemg.stats import compare_rates
+
+__all__ = [
+    "plot_accuracy_lines",
+    "plot_rate_boxes",
+    "plot_dropout_masks",
+    "plot_confusion",
+    "plot_training_curves",
+    "gesture_rms",
+    "plot_rms_heatmaps",
+    "plot_traces",
+    "plot_shift_patches",
+]
+
+DROPPED_COLOR = "tab:red"
+FUNCTIONAL_COLOR = "white"
+
+
+def _single_ax(ax: Axes | None, figsize: tuple[float, float]) -> tuple[Figure, Axes]:
+    if ax is None:
+        fig = Figure(figsize=figsize, layout="constrained")
+        return fig, fig.add_subplot()
+    return ax.figure, ax
+
+
+def _axes_grid(
+    ax: Sequence[Axes] | np.ndarray | None, n_rows: int, n_cols: int, figsize: tuple[float, float]
+) -> tuple[Figure, np.ndarray]:
+    """A (n_rows, n_cols) array of Axes: new ones, or the caller's, checked for count."""
+    if ax is None:
+        fig = Figure(figsize=figsize, layout="constrained")
+        axes = fig.subplots(n_rows, n_cols, squeeze=False)
+        return fig, axes
+    axes = np.asarray(ax, dtype=object)
+    if axes.size != n_rows * n_cols:
+        raise ValueError(f"ax must hold {n_rows * n_cols} Axes ({n_rows} x {n_cols}), got {axes.size}")
+    axes = axes.reshape(n_rows, n_cols)  # (n_rows, n_cols) whatever shape the caller passed
+    return axes[0, 0].figure, axes
+
+
+def _rate_from_label(label: str) -> float:
+    """Test dropout rate in percent from a column label such as "10%"."""
+    return float(str(label).rstrip("%"))
+
+
+# ---------------------------------------------------------------- results figures
+
+
+def plot_accuracy_lines(
+    per_mask: pd.DataFrame,
+    model: str,
+    *,
+    ax: Axes | None = None,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> Figure:
+    """Accuracy against test dropout rate, one line per augmentation (paper Figs. 3, 5).
+
+    Each point is the mean over test masks of the subject-averaged accuracy (the
+    accuracy table), the band its percentile bootstrap interval over masks
+    (:func:`robustemg.report.tables.bootstrap_ci_table`).
+
+    Parameters
+    ----------
+    per_mask : pandas.DataFrame
+        Per-mask results (see :mod:`robustemg.report.tables`).
+    model : str
+    ax : matplotlib Axes, optional
+    n_boot, seed, level
+        Passed to :func:`~robustemg.report.tables.bootstrap_ci_table`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One line (and one band) per augmentation, in table order.
+    """
+    ci = bootstrap_ci_table(per_mask, model, n_boot=n_boot, seed=seed, level=level)
+    fig, ax = _single_ax(ax, (6.0, 4.0))
+    rates = list(dict.fromkeys(ci.columns.get_level_values(0)))
+    x = np.array([_rate_from_label(r) for r in rates])  # (n_rates,) in percent
+    for row in ci.index:
+        mean = ci.loc[row, [(r, "mean") for r in rates]].to_numpy(dtype=float)
+        low = ci.loc[row, [(r, "low") for r in rates]].to_numpy(dtype=float)
+        high = ci.loc[row, [(r, "high") for r in rates]].to_numpy(dtype=float)
+        (line,) = ax.plot(x, mean, marker="o", label=row)
+        ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xticks(x, rates)
+    ax.set_xlabel("test dropout rate")
+    ax.set_ylabel(f"accuracy (mean over masks, {level:.0%} CI)")
+    ax.set_ylim(0.0, 1.0)
+    ax.set_title(model)
+    ax.grid(alpha=0.3)
+    ax.legend(title="training", fontsize="small")
+    return fig
+
+
+def plot_rate_boxes(
+    per_mask: pd.DataFrame,
+    model: str,
+    augmentation: object = "combined",
+    *,
+    ax: Axes | None = None,
+    baseline: float = 0.0,
+) -> Figure:
+    """Per-mask accuracy distribution at each test rate, with significance markers (Figs. 4, 6).
+
+    A box per rate holds the subject-averaged accuracies of the test masks; above
+    each non-baseline box is the marker of its Bonferroni-corrected Mann-Whitney test
+    against the baseline (:func:`robustemg.stats.compare_rates`).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One box (a patch) per rate and one marker text per compared rate.
+    """
+    samples = rate_samples(per_mask, model, augmentation)
+    comparisons = compare_rates(samples, baseline=baseline)
+    fig, ax = _single_ax(ax, (6.0, 4.0))
+    rates = list(samples)
+    positions = np.arange(len(rates))
+    ax.boxplot(
+        [samples[r] for r in rates],
+        positions=positions,
+        widths=0.6,
+        patch_artist=True,
+        boxprops={"facecolor": "tab:blue", "alpha": 0.5},
+        medianprops={"color": "black"},
+    )
+    for position, rate in zip(positions, rates, strict=True):
+        if rate in comparisons.index:
+            top = float(np.max(samples[rate]))
+            ax.text(position, top + 0.02, comparisons.loc[rate, "marker"], ha="center", va="bottom")
+    ax.set_xticks(positions, [rate_label(r) for r in rates])
+    ax.set_xlabel("test dropout rate")
+    ax.set_ylabel("accuracy per test mask (mean over subjects)")
+    ax.set_ylim(0.0, 1.08)
+    ax.set_title(f"{model}, {augmentation_label(augmentation_key(augmentation))}")
+    ax.grid(axis="y", alpha=0.3)
+    return fig
+
+
+def plot_dropout_masks(
+    masks_by_rate: Mapping[float, np.ndarray], *, ax: Sequence[Axes] | None = None
+) -> Figure:
+    """The electrode grid at each dropout rate (paper Fig. 1).
+
+    Parameters
+    ----------
+    masks_by_rate : mapping float -> bool ndarray, shape (size, size)
+        One mask per rate, True = dropped (e.g. ``banks.test[rate][0, 0]``).
+    ax : sequence of Axes, optional
+        One per rate, in the mapping's order.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One panel per rate; each electrode a circle patch, white = functional,
+        red = dropped; the title gives the rate and the number dropped.
+    """
+    if len(masks_by_rate) == 0:
+        raise ValueError("masks_by_rate is empty; expected at least one rate")
+    masks = {}
+    for rate, mask in masks_by_rate.items():
+        array = np.asarray(mask)
+        if array.ndim != 2 or array.shape[0] != array.shape[1] or array.dtype != np.bool_:
+            raise ValueError(
+                f"masks_by_rate[{rate}] must be a square 2-D bool array, got {array.dtype} {array.shape}"
+            )
+        masks[rate] = array
+    fig, axes = _axes_grid(ax, 1, len(masks), (2.2 * len(masks), 2.6))
+    for panel, (rate, mask) in zip(axes[0], masks.items(), strict=True):
+        size = mask.shape[0]
+        for r in range(size):
+            for c in range(size):
+                # Row 0 at the top, as the grid is printed.
+                panel.add_patch(
+                    Circle(
+                        (c, size - 1 - r),
+                        0.38,
+                        facecolor=DROPPED_COLOR if mask[r, c] else FUNCTIONAL_COLOR,
+                        edgecolor="black",
+                        linewidth=0.8,
+                    )
+                )
+        panel.set_xlim(-0.6, size - 0.4)
+        panel.set_ylim(-0.6, size - 0.4)
+        panel.set_aspect("equal")
+        panel.set_axis_off()
+        panel.set_title(f"{rate_label(rate)} ({int(mask.sum())} dropped)", fontsize="small")
+    return fig
+
+
+def plot_confusion(
+    cm: np.ndarray,
+    labels: Sequence[str] | None = None,
+    *,
+    ax: Axes | None = None,
+    normalize: bool = True,
+) -> Figure:
+    """A confusion matrix as an image, rows = true class, columns = predicted.
+
+    Parameters
+    ----------
+    cm : ndarray, shape (n_classes, n_classes)
+        Counts; row i, column j = windows of class i predicted as j.
+    labels : sequence of str, optional
+        Class names for the ticks (length n_classes).
+    normalize : bool, default True
+        Show each row as fractions of its total (the per-class recall on the
+        diagonal); a row without windows stays 0.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One image and its colour bar; the title gives the overall accuracy
+        (trace / total of the counts).
+    """
+    cm = np.asarray(cm, dtype=np.float64)
+    if cm.ndim != 2 or cm.shape[0] != cm.shape[1]:
+        raise ValueError(f"cm must be a square matrix (n_classes, n_classes), got shape {cm.shape}")
+    n_classes = cm.shape[0]
+    if labels is not None and len(labels) != n_classes:
+        raise ValueError(f"labels must have {n_classes} entries (one per class), got {len(labels)}")
+    total = cm.sum()
+    accuracy = np.trace(cm) / total if total > 0 else float("nan")
+    if normalize:
+        totals = cm.sum(axis=1, keepdims=True)  # (n_classes, 1)
+        cm = np.divide(cm, totals, out=np.zeros_like(cm), where=totals > 0)
+    fig, ax = _single_ax(ax, (5.5, 4.5))
+    image = ax.imshow(cm, cmap="viridis", vmin=0.0, vmax=1.0 if normalize else None)
+    fig.colorbar(image, ax=ax, label="fraction of true class" if normalize else "windows")
+    if labels is not None:
+        ax.set_xticks(np.arange(n_classes), labels, rotation=90, fontsize="x-small")
+        ax.set_yticks(np.arange(n_classes), labels, fontsize="x-small")
+    ax.set_xlabel("predicted gesture")
+    ax.set_ylabel("true gesture")
+    ax.set_title(f"accuracy {accuracy:.3f} ({int(total)} windows)")
+    return fig
+
+
+def plot_training_curves(history: pd.DataFrame, *, ax: Sequence[Axes] | None = None) -> Figure:
+    """Loss, accuracy and learning rate per epoch.
+
+    Parameters
+    ----------
+    history : pandas.DataFrame
+        Columns ``epoch``, ``train_loss``, ``train_acc``, ``lr``; optional
+        ``val_acc`` and ``val_loss`` (drawn when they have a value).
+    ax : sequence of 3 Axes, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Three panels: loss, accuracy, learning rate (log scale when positive).
+    """
+    required = ["epoch", "train_loss", "train_acc", "lr"]
+    missing = [c for c in required if c not in history.columns]
+    if missing:
+        raise ValueError(f"history lacks columns {missing}; expected {required}, got {list(history.columns)}")
+    # val_acc is None when there is no validation set: coerce to NaN.
+    numeric = history.apply(lambda column: pd.to_numeric(column, errors="coerce"))
+    fig, axes = _axes_grid(ax, 1, 3, (11.0, 3.2))
+    loss_ax, acc_ax, lr_ax = axes[0]
+    epoch = numeric["epoch"].to_numpy()
+    loss_ax.plot(epoch, numeric["train_loss"], marker=".", label="train")
+    acc_ax.plot(epoch, numeric["train_acc"], marker=".", label="train")
+    for name, panel in (("val_loss", loss_ax), ("val_acc", acc_ax)):
+        if name in numeric.columns and numeric[name].notna().any():
+            panel.plot(epoch, numeric[name], marker=".", label="validation")
+    lr_ax.plot(epoch, numeric["lr"], marker=".")
+    if (numeric["lr"] > 0).all():
+        lr_ax.set_yscale("log")
+    for panel, title in ((loss_ax, "loss"), (acc_ax, "accuracy"), (lr_ax, "learning rate")):
+        panel.set_xlabel("epoch")
+        panel.xaxis.set_major_locator(MaxNLocator(integer=True))
+        panel.set_title(title)
+        panel.grid(alpha=0.3)
+    loss_ax.legend(fontsize="small")
+    acc_ax.legend(fontsize="small")
+    return fig
+
+
+# ------------------------------------------------------------------- data figures
+
+
+def gesture_rms(segments: Segments) -> np.ndarray:
+    """Root mean square of each electrode per gesture, over the labelled samples.
+
+    Parameters
+    ----------
+    segments : robustemg.data.Segments
+        ``emg`` of shape (n_segments, n_grids, n_samples, 8, 8); context samples are
+        left out.
+
+    Returns
+    -------
+    ndarray of float64, shape (max gesture + 1, n_grids, 8, 8)
+        Over all segments of a gesture and their samples; NaN for a gesture with no
+        segment.
+    """
+    context = segments.context_samples
+    n_gestures = int(segments.gesture.max()) + 1
+    rms = np.full((n_gestures, segments.n_grids) + segments.emg.shape[3:], np.nan)
+    for g in range(n_gestures):
+        index = np.flatnonzero(segments.gesture == g)
+        if index.size == 0:
+            continue
+        # One gesture at a time: squaring the whole subject would double its memory.
+        labelled = segments.emg[index, :, context : segments.n_samples - context]
+        rms[g] = np.sqrt(np.mean(np.square(labelled, dtype=np.float64), axis=(0, 2)))
+    return rms
+
+
+def plot_rms_heatmaps(
+    rms: np.ndarray,
+    gestures: Sequence[int] | None = None,
+    *,
+    grid_names: Sequence[str] = GRID_NAMES,
+    ax: np.ndarray | Sequence[Axes] | None = None,
+) -> Figure:
+    """RMS of every electrode as a heat map, one row per gesture, one column per grid.
+
+    Parameters
+    ----------
+    rms : ndarray, shape (n_gestures, n_grids, rows, cols)
+        E.g. :func:`gesture_rms`.
+    gestures : sequence of int, optional
+        0-based gesture indices to show (titled 1-based, as in the database);
+        default the first min(4, n_gestures).
+    grid_names : sequence of str
+        One per grid (default extensors, flexors).
+    ax : array of Axes, shape (n_shown, n_grids), optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        n_shown x n_grids images on one shared colour scale, and one colour bar.
+    """
+    rms = np.asarray(rms, dtype=np.float64)
+    if rms.ndim != 4:
+        raise ValueError(f"rms must have shape (n_gestures, n_grids, rows, cols), got {rms.shape}")
+    n_gestures, n_grids = rms.shape[:2]
+    if len(grid_names) != n_grids:
+        raise ValueError(f"grid_names must have {n_grids} entries (one per grid), got {list(grid_names)}")
+    shown = list(range(min(4, n_gestures))) if gestures is None else [int(g) for g in gestures]
+    bad = [g for g in shown if not 0 <= g < n_gestures]
+    if bad or not shown:
+        raise ValueError(f"gestures must be non-empty indices in [0, {n_gestures}), got {shown}")
+    selected = rms[shown]  # (n_shown, n_grids, rows, cols)
+    vmin, vmax = np.nanmin(selected), np.nanmax(selected)
+    fig, axes = _axes_grid(ax, len(shown), n_grids, (2.6 * n_grids + 1.0, 2.4 * len(shown)))
+    image = None
+    for i, g in enumerate(shown):
+        for k in range(n_grids):
+            panel = axes[i, k]
+            image = panel.imshow(selected[i, k], cmap="magma", vmin=vmin, vmax=vmax)
+            panel.set_title(f"gesture {g + 1}, {grid_names[k]}", fontsize="small")
+            panel.set_xticks([])
+            panel.set_yticks([])
+    fig.colorbar(image, ax=list(axes.ravel()), label="RMS", shrink=0.8)
+    return fig
+
+
+def plot_traces(
+    raw: np.ndarray,
+    filtered: np.ndarray | None = None,
+    *,
+    fs: float,
+    channel_labels: Sequence[str] | None = None,
+    ax: Sequence[Axes] | None = None,
+) -> Figure:
+    """A few channels before and after preprocessing, stacked with a vertical offset.
+
+    Parameters
+    ----------
+    raw : ndarray, shape (n_samples,) or (n_samples, n_channels)
+    filtered : ndarray, shape (n_filtered_samples,) or (n_filtered_samples, n_channels), optional
+        Same channels after filtering (it may be shorter, e.g. context cropped).
+    fs : float
+        Sampling rate in Hz (time axis in seconds).
+    channel_labels : sequence of str, optional
+        One per channel, e.g. ``"ext r3 c4"``.
+    ax : sequence of Axes, optional
+        One per panel (1 without ``filtered``, 2 with).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        A "raw" and a "filtered" panel with one line per channel each.
+    """
+    if fs <= 0:
+        raise ValueError(f"fs must be > 0 Hz, got {fs}")
+    panels = [("raw", np.asarray(raw, dtype=np.float64))]
+    if filtered is not None:
+        panels.append(("filtered", np.asarray(filtered, dtype=np.float64)))
+    for name, data in panels:
+        if data.ndim not in (1, 2) or data.shape[0] == 0:
+            raise ValueError(f"{name} must have shape (n_samples,) or (n_samples, n_channels), got {data.shape}")
+    panels = [(name, data.reshape(data.shape[0], -1)) for name, data in panels]  # (n_samples, n_channels)
+    n_channels = panels[0][1].shape[1]
+    if any(data.shape[1] != n_channels for _, data in panels):
+        raise ValueError(f"raw and filtered must have the same channels, got {[d.shape for _, d in panels]}")
+    if channel_labels is not None and len(channel_labels) != n_channels:
+        raise ValueError(f"channel_labels must have {n_channels} entries, got {len(channel_labels)}")
+    fig, axes = _axes_grid(ax, len(panels), 1, (8.0, 1.0 + 0.6 * n_channels * len(panels)))
+    for panel, (name, data) in zip(axes[:, 0], panels, strict=True):
+        # Offset by four standard deviations of the widest channel so that the channels do not overlap.
+        spacing = 4.0 * float(np.max(np.std(data, axis=0))) or 1.0
+        time_s = np.arange(data.shape[0]) / fs
+        for ch in range(n_channels):
+            panel.plot(time_s, data[:, ch] - ch * spacing, linewidth=0.6)
+        panel.set_yticks(
+            -spacing * np.arange(n_channels),
+            list(channel_labels) if channel_labels is not None else [str(ch) for ch in range(n_channels)],
+        )
+        panel.set_title(name)
+        panel.set_xlabel("time (s)")
+    return fig
+
+
+def plot_shift_patches(
+    grid_size: int = 8, patch_size: int = 6, *, ax: np.ndarray | Sequence[Axes] | None = None
+) -> Figure:
+    """The electrode-shift patches: each ``patch_size`` square cut from the grid (9 for 6 of 8).
+
+    Offsets come from :func:`robustemg.augment.shift_offsets` (the one owner of that
+    decision); panel (r, c) shows the patch at row offset r, column offset c.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One panel per offset: the grid's electrodes as dots, the patch's filled, and
+        one rectangle around the patch.
+    """
+    from robustemg.augment import shift_offsets
+
+    offsets = shift_offsets(grid_size, patch_size)
+    span = grid_size - patch_size + 1
+    fig, axes = _axes_grid(ax, span, span, (2.0 * span, 2.0 * span))
+    rows, cols = np.meshgrid(np.arange(grid_size), np.arange(grid_size), indexing="ij")  # (grid, grid)
+    for r0, c0 in offsets:
+        panel = axes[r0, c0]
+        inside = (rows >= r0) & (rows < r0 + patch_size) & (cols >= c0) & (cols < c0 + patch_size)
+        # y = -row so that row 0 is at the top.
+        panel.scatter(cols[~inside], -rows[~inside], s=12, color="lightgray")
+        panel.scatter(cols[inside], -rows[inside], s=12, color="tab:blue")
+        panel.add_patch(
+            Rectangle(
+                (c0 - 0.5, -(r0 + patch_size - 0.5)),
+                patch_size,
+                patch_size,
+                fill=False,
+                edgecolor="tab:blue",
+                linewidth=1.5,
+            )
+        )
+        panel.set_xlim(-0.8, grid_size - 0.2)
+        panel.set_ylim(-grid_size + 0.2, 0.8)
+        panel.set_aspect("equal")
+        panel.set_xticks([])
+        panel.set_yticks([])
+        panel.set_title(f"offset ({r0}, {c0})", fontsize="small")
+    return fig
