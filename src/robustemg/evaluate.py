@@ -17,11 +17,11 @@ import pandas as pd
 import torch
 from torch import nn
 
-from .augment import TEST_RATES, MaskBanks, shift_offsets
+from .augment import TEST_RATES, MaskBanks, resolve_offsets
 from .data import Segments
 from .windows import n_windows
 
-__all__ = ["ProtocolResult", "evaluate_dropout", "evaluate_dropout_reference", "resolve_offsets"]
+__all__ = ["ProtocolResult", "evaluate_dropout", "evaluate_dropout_reference"]
 
 PATCH = 6
 
@@ -47,18 +47,6 @@ class ProtocolResult:
         """Mean over masks of the per-mask accuracy, per rate."""
         means = self.per_mask.groupby("rate")["accuracy"].mean()
         return {float(rate): float(acc) for rate, acc in means.items()}
-
-
-def resolve_offsets(offsets: str | Sequence[tuple[int, int]] = "all") -> list[tuple[int, int]]:
-    """``"all"`` = the 9 shift patches, ``"center"`` = the middle one, or an explicit list."""
-    every = shift_offsets(8, PATCH)
-    if isinstance(offsets, str):
-        if offsets == "all":
-            return every
-        if offsets == "center":
-            return [every[len(every) // 2]]
-        raise ValueError(f"offsets={offsets!r}: expected 'all', 'center' or a list of (row, col)")
-    return [tuple(map(int, o)) for o in offsets]
 
 
 def _check_inputs(model: nn.Module, test: Segments, window_samples: int) -> None:

@@ -22,7 +22,7 @@ from . import augment, datasets, models
 from .config import REPO_ROOT
 from .data import N_GESTURES, Segments, load_subject
 from .data.synthetic import ensure_subject_file
-from .evaluate import ProtocolResult, evaluate_dropout, resolve_offsets
+from .evaluate import ProtocolResult, evaluate_dropout
 from .preprocess import PreparedSubject, prepare_subject
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
@@ -186,9 +186,11 @@ def build_loaders(
     train_cfg = cfg["train"]
     fit, val = _split_validation(cfg, run.prepared.train)
     spec = augment.parse_augmentation(cfg["augmentation"])
-    if getattr(spec, "online", False):
+    if spec.online:
         masks = None
-        online = datasets.OnlineMasks(seed=train_cfg["seed"])
+        online = augment.OnlineMasks(
+            rates=spec.online_rates, seed=train_cfg["seed"], mask_grids=cfg["augment"]["mask_grids"]
+        )
     else:
         masks = augment.training_masks(spec, banks)
         online = None
@@ -391,7 +393,7 @@ def run_experiment(
 
 def offsets_for(cfg: dict[str, Any]) -> list[tuple[int, int]]:
     """The evaluation offsets of a config, resolved (for display)."""
-    return resolve_offsets(cfg["evaluate"]["offsets"])
+    return augment.resolve_offsets(cfg["evaluate"]["offsets"])
 
 
 def masks_for_figure(banks: augment.MaskBanks) -> dict[float, np.ndarray]:
