@@ -1,0 +1,310 @@
+"""The command line: ``python -m robustemg COMMAND ...``.
+
+Each subcommand is a small ``add_<name>(subparsers)`` function registered with
+:func:`subcommand`; it adds its parser and sets ``func`` to the function that
+runs it and returns the exit status. ``server`` (issue 7) and ``stream``
+(issue 8) are added the same way.
+
+Exit statuses: 0 success, 1 some run failed, 2 bad input (a missing grid file,
+a bad ``--only`` key, a notebook without its parameters), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "build_parser", "subcommand", "parse_assignments", "parse_only", "UsageError"]
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+_REGISTRARS: list[Callable[[Any], None]] = []
+
+
+class UsageError(ValueError):
+    """A command-line value that cannot be parsed; the message names the option."""
+
+
+def subcommand(register: Callable[[Any], None]) -> Callable[[Any], None]:
+    """Register ``register(subparsers)``, which adds one subcommand's parser."""
+    _REGISTRARS.append(register)
+    return register
+
+
+def parse_assignments(items: Sequence[str] | None, *, option: str) -> dict[str, str]:
+    """``["a.b=1", "c=x"]`` -> ``{"a.b": "1", "c": "x"}`` (later items win).
+
+    Raises
+    ------
+    UsageError
+        For an item without ``=`` or with an empty key, naming ``option``.
+    """
+    out: dict[str, str] = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"{option} {item!r}: expected KEY=VALUE")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def parse_only(items: Sequence[str] | None) -> dict[str, list[str]] | None:
+    """``--only`` items to load_grid's ``only``: ``["subject=1,2", "model=cnn3d"]``.
+
+    Values are split at commas; repeating a key adds values.
+    """
+    if not items:
+        return None
+    only: dict[str, list[str]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        values = [v.strip() for v in value.split(",") if v.strip()]
+        if not sep or not key.strip() or not values:
+            raise UsageError(f"--only {item!r}: expected KEY=VALUE[,VALUE...], e.g. subject=1,2")
+        only.setdefault(key.strip(), []).extend(values)
+    return only
+
+
+def _error(command: str, message: str) -> None:
+    print(f"robustemg {command}: error: {message}", file=sys.stderr)
+
+
+def _load_grid(path: str, only: dict[str, list[str]] | None = None):
+    from .config import load_grid
+
+    return load_grid(path, only=only)
+
+
+def _store_lines(tracking_uri: str) -> list[str]:
+    from .tracking import artifact_root, ui_command
+
+    lines = [f"  MLflow store: {tracking_uri}"]
+    root = artifact_root(tracking_uri)
+    if root is not None:
+        lines.append(f"  artifacts:    {root}")
+    lines.append(f"  look:         {ui_command(tracking_uri)}; make lab (JupyterLab on notebooks/)")
+    return lines
+
+
+# --------------------------------------------------------------------------- grid
+
+
+@subcommand
+def add_grid(subparsers: Any) -> None:
+    """``grid FILE [--only KEY=VALUE ...] [--tracking-uri URI] [--force] [--dry-run]``."""
+    p = subparsers.add_parser(
+        "grid",
+        help="run the train/evaluate notebook once per (model, augmentation, subject) of a grid file",
+        description="Execute notebooks/train_evaluate.ipynb with papermill for every run of the grid "
+        "file, tracking each as a child run in MLflow. Runs already FINISHED with the same "
+        "parameters are skipped (use --force to rerun them).",
+    )
+    p.add_argument("file", help="grid file, e.g. params/demo.yaml")
+    p.add_argument(
+        "--only", action="append", metavar="KEY=VALUE",
+        help="restrict an axis (model, augmentation, subject); values comma-separated; repeatable",
+    )
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, the "
+                   "grid file's tracking_uri, then sqlite:///<repo>/mlruns/mlflow.db)")
+    p.add_argument("--force", action="store_true", help="rerun runs that already finished")
+    p.add_argument("--dry-run", action="store_true", help="print the plan, run nothing")
+    p.add_argument("--output-dir", help="scratch root for executed notebooks (default <repo>/outputs)")
+    p.add_argument("--cell-timeout-s", type=float, help="per-cell time limit in seconds (default none)")
+    p.add_argument("--log-output", action="store_true", help="echo the notebooks' output")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_grid)
+
+
+def cmd_grid(args: argparse.Namespace) -> int:
+    """Run a grid; print the outcome table; 1 if any run failed."""
+    from .grid import format_outcomes, run_grid
+
+    grid = _load_grid(args.file, parse_only(args.only))
+    report = run_grid(
+        grid,
+        tracking_uri=args.tracking_uri,
+        force=args.force,
+        dry_run=args.dry_run,
+        output_root=args.output_dir,
+        progress=not args.no_progress,
+        cell_timeout_s=args.cell_timeout_s,
+        log_output=args.log_output,
+    )
+    if args.dry_run:
+        n_run = sum(p.action == "run" for p in report.plan)
+        print(f"grid '{grid.name}' ({grid.path}): {len(report.plan)} runs, {n_run} to run (dry run)")
+        for planned in report.plan:
+            print(f"  {planned.action:4}  {planned.key.name:28}  {planned.reason}")
+        print("\n".join(_store_lines(report.tracking_uri)))
+        return EXIT_OK
+    print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status})")
+    print(format_outcomes(report.outcomes))
+    print("\n".join(_store_lines(report.tracking_uri)))
+    if report.interrupted:
+        _error("grid", "interrupted; the running child is marked KILLED, rerun the same command to resume")
+        return EXIT_INTERRUPTED
+    if report.failed:
+        _error("grid", f"{len(report.failed)} run(s) failed:")
+        for outcome in report.failed:
+            last = (outcome.error or "").strip().splitlines()
+            print(f"  {outcome.key.name}  run {outcome.run_id}  {last[-1] if last else ''}", file=sys.stderr)
+            if outcome.notebook_path:
+                print(f"    notebook: {outcome.notebook_path}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- summary
+
+
+@subcommand
+def add_summary(subparsers: Any) -> None:
+    """``summary FILE [--tracking-uri URI]``."""
+    p = subparsers.add_parser(
+        "summary",
+        help="execute the summary notebook (tables and plots of a grid) into a summary run",
+    )
+    p.add_argument("file", help="grid file, e.g. params/demo.yaml")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (same precedence as for grid)")
+    p.add_argument("--output-dir", help="scratch root (default <repo>/outputs)")
+    p.add_argument("--cell-timeout-s", type=float, help="per-cell time limit in seconds (default none)")
+    p.add_argument("--log-output", action="store_true", help="echo the notebook's output")
+    p.set_defaults(func=cmd_summary)
+
+
+def cmd_summary(args: argparse.Namespace) -> int:
+    """Execute the summary notebook; print where its outputs are."""
+    from .grid import run_summary
+
+    grid = _load_grid(args.file)
+    outcome = run_summary(
+        grid,
+        tracking_uri=args.tracking_uri,
+        output_root=args.output_dir,
+        cell_timeout_s=args.cell_timeout_s,
+        log_output=args.log_output,
+    )
+    print(f"summary of grid '{grid.name}': {outcome.status} in {outcome.duration_s / 60:.2f} min")
+    print(f"  notebook:     {outcome.notebook_path}")
+    print(f"  outputs:      {outcome.output_dir}")
+    print(f"  MLflow run:   {outcome.run_id} (experiment '{grid.name}')")
+    print("\n".join(_store_lines(outcome.tracking_uri)))
+    if outcome.status != "FINISHED":
+        last = (outcome.error or "").strip().splitlines()
+        _error("summary", f"the summary notebook failed: {last[-1] if last else outcome.status}")
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- run
+
+
+@subcommand
+def add_run(subparsers: Any) -> None:
+    """``run --model M --augmentation A --subject N [--params FILE] [--synthetic | --data DIR] [--set K=V ...]``."""
+    p = subparsers.add_parser("run", help="train and evaluate one (model, augmentation, subject) in-process")
+    p.add_argument("--model", required=True, help="cnn3d or capsnet3d")
+    p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
+    p.add_argument("--subject", required=True, type=int, help="subject number (1-based)")
+    p.add_argument("--params", help="grid file whose settings to use (default params/demo.yaml)")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--synthetic", action="store_true", help="use synthetic data")
+    source.add_argument("--data", metavar="DIR", help="database folder with s1.mat..s20.mat")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
+                   help="override a setting, e.g. train.epochs=2; repeatable")
+    p.add_argument("--track", action="store_true", help="log the run to MLflow (a new run)")
+    p.add_argument("--experiment", default="interactive", help="experiment of a tracked run")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI of a tracked run")
+    p.set_defaults(func=cmd_run)
+
+
+def _run_config(args: argparse.Namespace) -> dict:
+    from .config import REPO_ROOT, load_run_config
+
+    overrides: dict[str, Any] = {}
+    if args.synthetic:
+        overrides["data.source"] = "synthetic"
+    if args.data:
+        overrides.update({"data.source": "database", "data.folder": str(Path(args.data).resolve())})
+    overrides.update(parse_assignments(args.overrides, option="--set"))
+    params = args.params or str(REPO_ROOT / "params" / "demo.yaml")
+    return load_run_config(
+        params, model=args.model, augmentation=args.augmentation, subject=args.subject, overrides=overrides
+    )
+
+
+def _accuracy_table(cfg: dict, accuracy_by_rate: dict) -> str:
+    rates = sorted(accuracy_by_rate)
+    head = ["model", "augmentation", "subject", *(f"{r:.0%}" for r in rates)]
+    row = [str(cfg["model"]), str(cfg["augmentation"]), str(cfg["subject"]),
+           *(f"{100 * accuracy_by_rate[r]:.1f}" for r in rates)]
+    widths = [max(len(h), len(v)) for h, v in zip(head, row, strict=True)]
+    line = "  ".join(h.rjust(w) for h, w in zip(head, widths, strict=True))
+    values = "  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True))
+    return f"accuracy (%) by test dropout rate\n{line}\n{values}"
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run one experiment in this process and print its accuracy row."""
+    cfg = _run_config(args)
+    try:
+        from .experiment import run_experiment
+    except ImportError as err:
+        _error("run", f"robustemg.experiment is not available ({err})")
+        return EXIT_USAGE
+    logger = None
+    if args.track:
+        from .tracking import RunLogger
+
+        run_name = f"{cfg['model']}-aug{cfg['augmentation']}-s{cfg['subject']}"
+        logger = RunLogger.open(args.tracking_uri, experiment_name=args.experiment, run_name=run_name)
+    try:
+        result = run_experiment(cfg, logger=logger, progress=True)
+    except KeyboardInterrupt:
+        if logger is not None:
+            logger.close("KILLED")
+        raise
+    except Exception:
+        if logger is not None:
+            logger.close("FAILED")
+        raise
+    if logger is not None:
+        logger.close("FINISHED")
+        print(f"MLflow run {logger.run_id} in experiment '{args.experiment}' ({logger.tracking_uri})")
+    print(_accuracy_table(cfg, result.accuracy_by_rate))
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="python -m robustemg",
+        description="HD-sEMG gesture decoding robust to electrode dropout: grids, summaries, single runs.",
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for register in _REGISTRARS:
+        register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run the subcommand; returns the exit status."""
+    from .config import ConfigError
+    from .grid import NotebookError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, NotebookError, UsageError) as err:
+        _error(args.command, str(err))
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _error(args.command, "interrupted")
+        return EXIT_INTERRUPTED
