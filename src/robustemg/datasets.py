@@ -31,7 +31,8 @@ from .augment import PATCH_SIZE, OnlineMasks, expand_masks, resolve_offsets
 from .data.segments import Segments
 from .windows import n_windows
 
-__all__ = ["ItemIndex", "WindowDataset", "SegmentDataset", "BatchLoader"]
+# OnlineMasks lives in augment (a pure function of seeds); re-exported for dataset users.
+__all__ = ["ItemIndex", "WindowDataset", "SegmentDataset", "BatchLoader", "OnlineMasks"]
 
 
 class ItemIndex(NamedTuple):
