@@ -20,7 +20,7 @@ def prepared_segments(n_per_class=2, n_classes=3, n_samples=40, seed=0):
     return Segments(
         emg=emg,
         gesture=np.repeat(np.arange(n_classes), n_per_class).astype(np.int64),
-        repetition=np.tile([2, 5], n // 2).astype(np.int64),
+        repetition=np.resize([2, 5], n).astype(np.int64),
         fs=100.0,
         subject="t",
     )
@@ -55,7 +55,8 @@ def test_masks_drop_exactly_the_masked_electrode():
     seg = seg.with_emg(emg)
     banks = make_mask_banks([0.0, 0.25, 0.5], n_train=2, n_test=12, seed=3)
     result = evaluate_dropout(
-        ElectrodeReader(1, 2, 3), seg, banks, window_samples=10, step_samples=4, offsets="center"
+        ElectrodeReader(1, 2, 3), seg, banks, window_samples=10, step_samples=4, offsets="center",
+        rates=[0.0, 0.25, 0.5],
     )
     for rate in (0.25, 0.5):
         masks = banks.test[rate]
