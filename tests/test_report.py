@@ -8,6 +8,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
@@ -21,6 +22,14 @@ from robustemg.report import paper, plots, tables
 from robustemg.stats import marker
 
 SUBJECTS = ["s10", "s2", "s1"]
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    # The plots make pyplot figures (so that notebooks show them); do not pile them up.
+    yield
+    plt.close("all")
+
 # Scrambled on purpose: the tables must put them in the paper's order.
 AUGMENTATIONS = ["combined", "0.5", "0"]
 RATES = [0.0, 0.25, 0.5]
@@ -418,14 +427,52 @@ def test_gesture_rms_matches_a_loop_and_heatmaps_draw_each_grid():
 
 def test_plot_traces_one_line_per_channel_and_panel():
     rng = np.random.default_rng(2)
-    fig = plots.plot_traces(rng.normal(size=(200, 3)), rng.normal(size=(150, 3)), fs=100.0)
+    fig = plots.plot_traces(rng.normal(size=(200, 3)), rng.normal(size=(150, 3)), 100.0)
     assert len(fig.axes) == 2
     assert [len(ax.lines) for ax in fig.axes] == [3, 3]
     assert fig.axes[1].lines[0].get_xdata()[-1] == pytest.approx(149 / 100.0)
-    fig = plots.plot_traces(rng.normal(size=200), fs=100.0)
+    fig = plots.plot_traces(rng.normal(size=200), None, 100.0)
     assert len(fig.axes) == 1 and len(fig.axes[0].lines) == 1
     with pytest.raises(ValueError, match="same channels"):
-        plots.plot_traces(rng.normal(size=(200, 3)), rng.normal(size=(200, 2)), fs=100.0)
+        plots.plot_traces(rng.normal(size=(200, 3)), rng.normal(size=(200, 2)), 100.0)
+
+
+def test_plot_traces_picks_electrodes_of_a_segment():
+    rng = np.random.default_rng(3)
+    segment = rng.normal(size=(2, 120, 8, 8))  # (n_grids, n_samples, 8, 8)
+    fig = plots.plot_traces(segment, 2 * segment, 100.0, electrodes=[(0, 1, 2), (1, 7, 0)])
+    raw_ax, filtered_ax = fig.axes
+    spacing = 4.0 * max(segment[0, :, 1, 2].std(), segment[1, :, 7, 0].std())
+    np.testing.assert_allclose(raw_ax.lines[0].get_ydata(), segment[0, :, 1, 2])
+    np.testing.assert_allclose(raw_ax.lines[1].get_ydata(), segment[1, :, 7, 0] - spacing)
+    assert [t.get_text() for t in raw_ax.get_yticklabels()] == ["extensors r1 c2", "flexors r7 c0"]
+    assert len(plots.plot_traces(segment, None, 100.0).axes[0].lines) == 2  # (3, 3) of each grid
+    with pytest.raises(ValueError, match="electrodes must be"):
+        plots.plot_traces(segment, None, 100.0, electrodes=[(2, 0, 0)])
+
+
+def test_plot_label_timeline_shades_the_transient_window_of_each_movement():
+    fs = 10.0
+    cls = np.zeros(100, dtype=int)
+    cls[10:30] = 3
+    cls[50:70] = 3  # the next repetition, after rest
+    cls[80:95] = 7
+    cue = np.roll(cls, -2)
+    fig = plots.plot_label_timeline({"class": cue, "adjusted_class": cls}, fs, duration_s=1.2)
+    (ax,) = fig.axes
+    assert [line.get_label() for line in ax.lines] == ["class", "adjusted_class"]
+    # Step lines hold the change points only, and reproduce the vector.
+    line = ax.lines[1]
+    np.testing.assert_array_equal(line.get_xdata(), np.array([0, 10, 30, 50, 70, 80, 95, 99]) / fs)
+    spans = [p for p in ax.patches if isinstance(p, Rectangle)]
+    assert len(spans) == 3
+    starts = sorted(p.get_x() for p in spans)
+    np.testing.assert_allclose(starts, [1.0, 5.0, 8.0])
+    np.testing.assert_allclose([p.get_width() for p in spans], 1.2)  # round(1.2 * 10) samples
+    zoomed = plots.plot_label_timeline(cls, fs, time_range_s=(4.0, 10.0)).axes[0]
+    assert len([p for p in zoomed.patches if isinstance(p, Rectangle)]) == 2
+    with pytest.raises(ValueError, match="equally long"):
+        plots.plot_label_timeline({"a": cls, "b": cls[:50]}, fs)
 
 
 def test_plot_shift_patches_one_panel_and_rectangle_per_offset():

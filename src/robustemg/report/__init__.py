@@ -4,8 +4,8 @@
   bootstrap intervals, per-subject tables, the comparison with the paper, and
   Markdown / LaTeX / HTML export.
 - :mod:`robustemg.report.plots`: accuracy lines, per-rate boxes with markers, the
-  dropout masks (Fig. 1), confusion matrices, training curves, RMS heat maps, traces
-  and the shift patches.
+  dropout masks (Fig. 1), confusion matrices, training curves, RMS heat maps, traces,
+  the label timeline and the shift patches.
 - :mod:`robustemg.report.paper`: the paper's published Tables I-IV as data.
 """
 
@@ -15,6 +15,7 @@ from robustemg.report.plots import (
     plot_accuracy_lines,
     plot_confusion,
     plot_dropout_masks,
+    plot_label_timeline,
     plot_rate_boxes,
     plot_rms_heatmaps,
     plot_shift_patches,
@@ -46,6 +47,7 @@ __all__ = [
     "plot_accuracy_lines",
     "plot_confusion",
     "plot_dropout_masks",
+    "plot_label_timeline",
     "plot_rate_boxes",
     "plot_rms_heatmaps",
     "plot_shift_patches",

@@ -2,10 +2,10 @@
 
 Every function returns a :class:`matplotlib.figure.Figure` and accepts ``ax`` (an
 Axes, or a sequence of Axes for multi-panel figures) to draw into an existing
-figure. Without ``ax`` the figure is a plain ``Figure`` not registered with pyplot:
-nothing accumulates in pyplot's figure list over a grid of runs, a notebook shows it
-once when it is the cell's value, and the code runs under any backend (Agg
-included). Nothing here reads or writes files; saving is the caller's job
+figure. Without ``ax`` a new pyplot figure is made, so that notebooks show it with
+``plt.show()`` (or at the end of the cell) as any other; callers that make many
+(a grid of runs) close it with ``plt.close(fig)``. Nothing depends on the backend
+(Agg included), and nothing here reads or writes files; saving is the caller's job
 (``fig.savefig(path)``).
 """
 
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
@@ -39,6 +40,7 @@ __all__ = [
     "gesture_rms",
     "plot_rms_heatmaps",
     "plot_traces",
+    "plot_label_timeline",
     "plot_shift_patches",
 ]
 
@@ -48,7 +50,7 @@ FUNCTIONAL_COLOR = "white"
 
 def _single_ax(ax: Axes | None, figsize: tuple[float, float]) -> tuple[Figure, Axes]:
     if ax is None:
-        fig = Figure(figsize=figsize, layout="constrained")
+        fig = plt.figure(figsize=figsize, layout="constrained")
         return fig, fig.add_subplot()
     return ax.figure, ax
 
@@ -58,7 +60,7 @@ def _axes_grid(
 ) -> tuple[Figure, np.ndarray]:
     """A (n_rows, n_cols) array of Axes: new ones, or the caller's, checked for count."""
     if ax is None:
-        fig = Figure(figsize=figsize, layout="constrained")
+        fig = plt.figure(figsize=figsize, layout="constrained")
         axes = fig.subplots(n_rows, n_cols, squeeze=False)
         return fig, axes
     axes = np.asarray(ax, dtype=object)
@@ -392,11 +394,36 @@ def plot_rms_heatmaps(
     return fig
 
 
+def _trace_channels(
+    data: np.ndarray, name: str, electrodes: Sequence[tuple[int, int, int]] | None
+) -> tuple[np.ndarray, list[str] | None]:
+    """(n_samples, n_channels) from a 1-D, 2-D or (n_grids, n_samples, rows, cols) array."""
+    if data.ndim == 4:
+        n_grids = data.shape[0]
+        chosen = list(electrodes) if electrodes is not None else [(g, 3, 3) for g in range(n_grids)]
+        try:
+            columns = [data[g, :, r, c] for g, r, c in chosen]
+        except (IndexError, ValueError) as error:
+            raise ValueError(
+                f"electrodes must be (grid, row, col) within {name}'s shape {data.shape}, got {chosen}"
+            ) from error
+        names = [GRID_NAMES[g] if g < len(GRID_NAMES) else f"grid {g}" for g, _, _ in chosen]
+        labels = [f"{n} r{r} c{c}" for n, (_, r, c) in zip(names, chosen, strict=True)]
+        return np.stack(columns, axis=1), labels  # (n_samples, n_channels)
+    if data.ndim not in (1, 2) or data.shape[0] == 0:
+        raise ValueError(
+            f"{name} must have shape (n_samples,), (n_samples, n_channels) or "
+            f"(n_grids, n_samples, rows, cols), got {data.shape}"
+        )
+    return data.reshape(data.shape[0], -1), None  # (n_samples, n_channels)
+
+
 def plot_traces(
     raw: np.ndarray,
-    filtered: np.ndarray | None = None,
-    *,
+    filtered: np.ndarray | None,
     fs: float,
+    *,
+    electrodes: Sequence[tuple[int, int, int]] | None = None,
     channel_labels: Sequence[str] | None = None,
     ax: Sequence[Axes] | None = None,
 ) -> Figure:
@@ -404,13 +431,18 @@ def plot_traces(
 
     Parameters
     ----------
-    raw : ndarray, shape (n_samples,) or (n_samples, n_channels)
-    filtered : ndarray, shape (n_filtered_samples,) or (n_filtered_samples, n_channels), optional
-        Same channels after filtering (it may be shorter, e.g. context cropped).
+    raw : ndarray, shape (n_samples,), (n_samples, n_channels) or (n_grids, n_samples, rows, cols)
+        One segment, e.g. ``segments.emg[0]`` (the 4-D form, from which
+        ``electrodes`` are picked).
+    filtered : ndarray or None
+        The same in the same layout after filtering (it may be shorter, e.g. context
+        cropped); None draws the raw panel only.
     fs : float
         Sampling rate in Hz (time axis in seconds).
+    electrodes : sequence of (grid, row, col), optional
+        Channels to draw from 4-D input; default electrode (3, 3) of every grid.
     channel_labels : sequence of str, optional
-        One per channel, e.g. ``"ext r3 c4"``.
+        One per channel (default "extensors r3 c3", ... for 4-D input, else 0, 1, ...).
     ax : sequence of Axes, optional
         One per panel (1 without ``filtered``, 2 with).
 
@@ -419,33 +451,108 @@ def plot_traces(
     matplotlib.figure.Figure
         A "raw" and a "filtered" panel with one line per channel each.
     """
-    if fs <= 0:
+    if fs is None or not fs > 0:
         raise ValueError(f"fs must be > 0 Hz, got {fs}")
-    panels = [("raw", np.asarray(raw, dtype=np.float64))]
-    if filtered is not None:
-        panels.append(("filtered", np.asarray(filtered, dtype=np.float64)))
-    for name, data in panels:
-        if data.ndim not in (1, 2) or data.shape[0] == 0:
-            raise ValueError(f"{name} must have shape (n_samples,) or (n_samples, n_channels), got {data.shape}")
-    panels = [(name, data.reshape(data.shape[0], -1)) for name, data in panels]  # (n_samples, n_channels)
+    panels = []
+    labels = None
+    for name, data in (("raw", raw), ("filtered", filtered)):
+        if data is None:
+            continue
+        channels, default_labels = _trace_channels(np.asarray(data, dtype=np.float64), name, electrodes)
+        panels.append((name, channels))
+        labels = labels or default_labels
     n_channels = panels[0][1].shape[1]
     if any(data.shape[1] != n_channels for _, data in panels):
         raise ValueError(f"raw and filtered must have the same channels, got {[d.shape for _, d in panels]}")
-    if channel_labels is not None and len(channel_labels) != n_channels:
-        raise ValueError(f"channel_labels must have {n_channels} entries, got {len(channel_labels)}")
+    if channel_labels is not None:
+        labels = list(channel_labels)
+    labels = labels or [str(ch) for ch in range(n_channels)]
+    if len(labels) != n_channels:
+        raise ValueError(f"channel_labels must have {n_channels} entries, got {len(labels)}")
     fig, axes = _axes_grid(ax, len(panels), 1, (8.0, 1.0 + 0.6 * n_channels * len(panels)))
     for panel, (name, data) in zip(axes[:, 0], panels, strict=True):
-        # Offset by four standard deviations of the widest channel so that the channels do not overlap.
+        # Offset by four standard deviations of the widest channel so that the
+        # channels do not overlap.
         spacing = 4.0 * float(np.max(np.std(data, axis=0))) or 1.0
         time_s = np.arange(data.shape[0]) / fs
         for ch in range(n_channels):
             panel.plot(time_s, data[:, ch] - ch * spacing, linewidth=0.6)
-        panel.set_yticks(
-            -spacing * np.arange(n_channels),
-            list(channel_labels) if channel_labels is not None else [str(ch) for ch in range(n_channels)],
-        )
+        panel.set_yticks(-spacing * np.arange(n_channels), labels)
         panel.set_title(name)
         panel.set_xlabel("time (s)")
+    return fig
+
+
+def plot_label_timeline(
+    labels: Mapping[str, np.ndarray] | np.ndarray,
+    fs: float,
+    *,
+    duration_s: float = 1.2,
+    window_labels: str | None = None,
+    time_range_s: tuple[float, float] | None = None,
+    ax: Axes | None = None,
+) -> Figure:
+    """Per-sample gesture labels over the session, with the transient window of each movement.
+
+    The shaded spans are what the loader keeps: ``round(duration_s * fs)`` samples
+    from the first sample of each labelled movement segment (a run of one non-zero
+    label, :func:`robustemg.data.loader.label_runs`).
+
+    Parameters
+    ----------
+    labels : mapping str -> ndarray of shape (n_samples,), or ndarray (n_samples,)
+        Label vectors, 0 = rest (e.g. ``{"class": ..., "adjusted_class": ...}``).
+    fs : float
+        Sampling rate in Hz.
+    duration_s : float, default 1.2
+        Length of the transient window.
+    window_labels : str, optional
+        Which vector defines the segments; default ``"adjusted_class"`` when given,
+        else the first.
+    time_range_s : (float, float), optional
+        Part of the session to show, in seconds (default all of it).
+    ax : Axes, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One step line per label vector and one shaded span per movement segment
+        that starts in the shown range.
+    """
+    from robustemg.data.loader import label_runs
+    from robustemg.windows import seconds_to_samples
+
+    if not fs > 0:
+        raise ValueError(f"fs must be > 0 Hz, got {fs}")
+    vectors = {"label": labels} if isinstance(labels, np.ndarray) else dict(labels)
+    if not vectors:
+        raise ValueError("labels is empty; expected at least one label vector")
+    vectors = {name: np.asarray(v).reshape(-1) for name, v in vectors.items()}  # (n_samples,) each
+    sizes = {name: v.size for name, v in vectors.items()}
+    if len(set(sizes.values())) != 1 or 0 in sizes.values():
+        raise ValueError(f"label vectors must be non-empty and equally long, got lengths {sizes}")
+    if window_labels is None:
+        window_labels = "adjusted_class" if "adjusted_class" in vectors else next(iter(vectors))
+    if window_labels not in vectors:
+        raise ValueError(f"window_labels {window_labels!r} is not one of {list(vectors)}")
+    n_samples = next(iter(sizes.values()))
+    start_s, stop_s = (0.0, n_samples / fs) if time_range_s is None else map(float, time_range_s)
+    fig, ax = _single_ax(ax, (10.0, 3.0))
+    for name, vector in vectors.items():
+        # Only the change points: a session has millions of samples but few changes.
+        changes = np.concatenate(([0], np.flatnonzero(np.diff(vector)) + 1, [n_samples - 1]))
+        ax.plot(changes / fs, vector[changes], drawstyle="steps-post", linewidth=0.9, label=name)
+    window = seconds_to_samples(duration_s, fs)
+    cls = vectors[window_labels].astype(np.int64)
+    runs = label_runs(cls, np.ones_like(cls))
+    for first in runs.start:
+        if start_s <= first / fs < stop_s:
+            ax.axvspan(first / fs, (first + window) / fs, color="tab:orange", alpha=0.25, linewidth=0)
+    ax.set_xlim(start_s, stop_s)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("gesture label")
+    ax.set_title(f"labels and the {duration_s:g} s transient window of each movement ({window_labels})")
+    ax.legend(fontsize="small", loc="upper right")
     return fig
 
 
