@@ -21,7 +21,8 @@ import re
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -589,11 +590,27 @@ class GridResults:
         return not self.missing
 
 
+@contextmanager
+def _quiet_downloads() -> Iterator[None]:
+    """Turn off MLflow's per-download tqdm bar (one per run would flood a notebook)."""
+    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
+    before = os.environ.get(name)
+    os.environ[name] = "false"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before
+
+
 def _read_per_mask(client: MlflowClient, run: Run, key: RunKey, tmp: Path) -> pd.DataFrame:
     from mlflow.exceptions import MlflowException
 
     try:
-        local = client.download_artifacts(run.info.run_id, PER_MASK_ARTIFACT, dst_path=str(tmp))
+        with _quiet_downloads():
+            local = client.download_artifacts(run.info.run_id, PER_MASK_ARTIFACT, dst_path=str(tmp))
     except (MlflowException, OSError) as err:
         raise ValueError(
             f"run {run.info.run_id} ({key.name}) is FINISHED but has no artifact "
