@@ -1,0 +1,217 @@
+"""Capsule operations of Efficient-CapsNet: squash, the fully connected capsule layer, margin loss.
+
+Efficient-CapsNet replaces Sabour et al.'s iterative routing-by-agreement with one
+non-iterative self-attention step: each input capsule's prediction for an output
+capsule is weighted by how much it agrees with the sum of all predictions for that
+capsule. These are the pieces the 3D Dilated Efficient CapsNet's capsule block uses.
+
+References
+----------
+.. [1] V. Mazzia, F. Salvetti, M. Chiaberge, "Efficient-CapsNet: capsule network with
+   self-attention routing", Scientific Reports 11, 14634 (2021).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["squash", "capsule_lengths", "FCCaps", "margin_loss", "he_normal_"]
+
+#: Efficient-CapsNet's squash epsilon (written ``10e-21`` in its code).
+SQUASH_EPS = 1e-20
+
+# Keras' he_normal draws from a normal truncated at two standard deviations and
+# rescales the standard deviation so that the *truncated* distribution has the
+# requested variance; this is the std of a unit normal truncated to [-2, 2].
+_TRUNCATED_NORMAL_STD = 0.87962566103423978
+
+
+def squash(s: torch.Tensor, eps: float = SQUASH_EPS) -> torch.Tensor:
+    """Efficient-CapsNet's squash over the last axis.
+
+    ``v = (1 - 1 / (exp(|s|) + eps)) * s / (|s| + eps)``: keeps the direction of ``s``
+    and maps its length to ``1 - exp(-|s|)`` in [0, 1), so a capsule length reads as
+    a probability.
+
+    Parameters
+    ----------
+    s : torch.Tensor, shape (..., d)
+        Capsule vectors.
+    eps : float
+        Keeps the zero vector at zero instead of 0/0.
+
+    Returns
+    -------
+    torch.Tensor, shape (..., d)
+    """
+    # vector_norm's backward is 0 (not NaN) at the zero vector, so dropped-out
+    # (all-zero) capsules do not poison the gradients.
+    norm = torch.linalg.vector_norm(s, dim=-1, keepdim=True)  # (..., 1)
+    return (1.0 - 1.0 / (torch.exp(norm) + eps)) * (s / (norm + eps))
+
+
+def capsule_lengths(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean length of each capsule: ``(..., d) -> (...)``; the class scores of a CapsNet."""
+    return torch.linalg.vector_norm(v, dim=-1)
+
+
+def he_normal_(tensor: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Keras ``he_normal`` in place: truncated normal with std ``sqrt(2 / fan_in)``.
+
+    Keras computes the fan-in of an n-d kernel as ``shape[-2] * prod(shape[:-2])``,
+    which for ``W`` of shape ``(n_out, n_in, d_in, d_out)`` is ``d_in * n_out * n_in``.
+    Efficient-CapsNet initialises its capsule weights this way; we keep its scale.
+
+    Parameters
+    ----------
+    tensor : torch.Tensor, at least 2-d
+    generator : torch.Generator, optional
+        Source of randomness; None uses torch's default generator.
+    """
+    if tensor.ndim < 2:
+        raise ValueError(f"he_normal_ needs a tensor of >= 2 dims, got shape {tuple(tensor.shape)}")
+    fan_in = tensor.shape[-2] * math.prod(tensor.shape[:-2])
+    std = math.sqrt(2.0 / fan_in) / _TRUNCATED_NORMAL_STD
+    with torch.no_grad():
+        return nn.init.trunc_normal_(
+            tensor, mean=0.0, std=std, a=-2.0 * std, b=2.0 * std, generator=generator
+        )
+
+
+class FCCaps(nn.Module):
+    """Fully connected capsule layer with Efficient-CapsNet's self-attention routing.
+
+    For input capsules ``u`` (batch, n_in, d_in)::
+
+        u_hat[k, i] = u[i] @ W[k, i]                                  # (d_out,)
+        c[k, i]     = (u_hat[k, i] . sum_j u_hat[k, j]) / sqrt(d_out)
+        c           = softmax over k (the output capsules) of c, then c + b
+        s[k]        = sum_i c[k, i] u_hat[k, i]
+        v           = squash(s)
+
+    Parameters
+    ----------
+    n_in, d_in : int
+        Number and dimension of the input capsules.
+    n_out, d_out : int
+        Number and dimension of the output capsules.
+    eps : float
+        Epsilon of the output squash.
+
+    Attributes
+    ----------
+    W : nn.Parameter, shape (n_out, n_in, d_in, d_out)
+        Prediction matrices, Keras he-normal initialised.
+    b : nn.Parameter, shape (n_out, n_in, 1)
+        Log-prior added to the routing coefficients after the softmax, zeros.
+
+    Notes
+    -----
+    ``n_out * n_in * (d_in * d_out + 1)`` parameters.
+
+    References
+    ----------
+    .. [1] V. Mazzia, F. Salvetti, M. Chiaberge, "Efficient-CapsNet: capsule network
+       with self-attention routing", Scientific Reports 11, 14634 (2021).
+    """
+
+    def __init__(self, n_in: int, d_in: int, n_out: int, d_out: int, *, eps: float = SQUASH_EPS):
+        super().__init__()
+        for name, value in (("n_in", n_in), ("d_in", d_in), ("n_out", n_out), ("d_out", d_out)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"FCCaps: {name} must be an int >= 1, got {value!r}")
+        self.n_in, self.d_in, self.n_out, self.d_out = n_in, d_in, n_out, d_out
+        self.eps = float(eps)
+        self.W = nn.Parameter(torch.empty(n_out, n_in, d_in, d_out))
+        self.b = nn.Parameter(torch.empty(n_out, n_in, 1))
+        self.reset_parameters()
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """He-normal ``W`` (from ``generator``; None = torch's default) and zero ``b``."""
+        he_normal_(self.W, generator=generator)
+        with torch.no_grad():
+            self.b.zero_()
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        """Route input capsules to output capsules.
+
+        Parameters
+        ----------
+        u : torch.Tensor, shape (batch, n_in, d_in)
+
+        Returns
+        -------
+        torch.Tensor, shape (batch, n_out, d_out)
+        """
+        if u.ndim != 3 or u.shape[1:] != (self.n_in, self.d_in):
+            raise ValueError(
+                f"FCCaps: u has shape {tuple(u.shape)}; expected (batch, n_in={self.n_in}, "
+                f"d_in={self.d_in})"
+            )
+        batch = u.shape[0]
+        # Batched over input capsules i: (i, batch, d_in) @ (i, d_in, n_out * d_out). This
+        # layout keeps every later reduction over i a plain sum over the leading axis,
+        # about 3x faster forward + backward on CPU than einsum's (batch, k, i, z) layout.
+        weight = self.W.permute(1, 2, 0, 3).reshape(self.n_in, self.d_in, -1)  # (i, d_in, k * z)
+        u_hat = torch.bmm(u.transpose(0, 1), weight)  # (i, batch, k * z)
+        u_hat = u_hat.view(self.n_in, batch, self.n_out, self.d_out)  # (i, batch, k, z)
+        total = u_hat.sum(dim=0)  # (batch, k, z): sum_j u_hat[k, j]
+        agreement = (u_hat * total).sum(dim=-1) / math.sqrt(self.d_out)  # (i, batch, k)
+        prior = self.b[:, :, 0].t().unsqueeze(1)  # (i, 1, k)
+        c = F.softmax(agreement, dim=-1) + prior  # (i, batch, k): softmax over output capsules
+        s = (c.unsqueeze(-1) * u_hat).sum(dim=0)  # (batch, k, z)
+        return squash(s, self.eps)
+
+    def extra_repr(self) -> str:
+        return f"n_in={self.n_in}, d_in={self.d_in}, n_out={self.n_out}, d_out={self.d_out}"
+
+
+def margin_loss(
+    lengths: torch.Tensor,
+    target: torch.Tensor,
+    m_plus: float = 0.9,
+    m_minus: float = 0.1,
+    lam: float = 0.5,
+) -> torch.Tensor:
+    """Capsule margin loss, summed over classes and averaged over samples.
+
+    ``L = sum_k T_k max(0, m_plus - |v_k|)^2 + lam (1 - T_k) max(0, |v_k| - m_minus)^2``
+    with ``T`` the one-hot target.
+
+    Parameters
+    ----------
+    lengths : torch.Tensor, shape (..., n_classes)
+        Output capsule lengths. Any leading shape (batch, or batch x windows).
+    target : torch.Tensor of int, shape (...)
+        Class indices in ``[0, n_classes)``, the leading shape of ``lengths``.
+    m_plus, m_minus : float
+        Margins a present class must exceed and an absent class must stay under.
+    lam : float
+        Down-weighting of the absent classes.
+
+    Returns
+    -------
+    torch.Tensor, scalar
+    """
+    if lengths.ndim < 1 or target.shape != lengths.shape[:-1]:
+        raise ValueError(
+            f"margin_loss: lengths has shape {tuple(lengths.shape)} and target "
+            f"{tuple(target.shape)}; expected (..., n_classes) and (...)"
+        )
+    if target.dtype.is_floating_point or target.dtype == torch.bool:
+        raise ValueError(f"margin_loss: target must hold integer class indices, got {target.dtype}")
+    n_classes = lengths.shape[-1]
+    if target.numel() and (int(target.min()) < 0 or int(target.max()) >= n_classes):
+        raise ValueError(
+            f"margin_loss: target holds classes {int(target.min())}..{int(target.max())}; "
+            f"expected 0..{n_classes - 1}"
+        )
+    present = F.one_hot(target, num_classes=n_classes).to(lengths.dtype)  # (..., n_classes)
+    loss = present * torch.clamp(m_plus - lengths, min=0.0) ** 2 + lam * (1.0 - present) * (
+        torch.clamp(lengths - m_minus, min=0.0) ** 2
+    )
+    return loss.sum(dim=-1).mean()
