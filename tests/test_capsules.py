@@ -109,8 +109,10 @@ def test_fccaps_gradients_match_finite_differences():
         layer.W.copy_(torch.randn(layer.W.shape, generator=gen, dtype=torch.float64))
         layer.b.copy_(0.1 * torch.randn(layer.b.shape, generator=gen, dtype=torch.float64))
     u = torch.randn(2, 4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda u, W, b: torch.func.functional_call(
-        layer, {"W": W, "b": b}, (u,)), (u, layer.W, layer.b))
+    assert torch.autograd.gradcheck(
+        lambda u, W, b: torch.func.functional_call(layer, {"W": W, "b": b}, (u,)),
+        (u, layer.W, layer.b),
+    )
 
 
 def test_fccaps_init_is_keras_he_normal():

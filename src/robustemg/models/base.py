@@ -65,7 +65,9 @@ def time_scale_for(fs: float, reference_fs: float = 2048.0) -> float:
     """
     for name, value in (("fs", fs), ("reference_fs", reference_fs)):
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise ValueError(f"time_scale_for: {name} must be a positive number of Hz, got {value!r}")
+            raise ValueError(
+                f"time_scale_for: {name} must be a positive number of Hz, got {value!r}"
+            )
     return float(fs) / float(reference_fs)
 
 
@@ -78,8 +80,10 @@ def check_int(name: str, value: Any, minimum: int = 1) -> int:
 
 def check_positive(name: str, value: Any) -> float:
     """Return ``value`` as a float if it is a finite number > 0, else raise ValueError."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (
-        math.isfinite(value) and value > 0
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not (math.isfinite(value) and value > 0)
     ):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     return float(value)
@@ -298,7 +302,9 @@ class WindowModel(nn.Module):
             f"(batch, n_grids={self.n_grids}, {want_t}={self.n_times}, {PATCH_SIZE}, {PATCH_SIZE})"
         )
         if not isinstance(x, torch.Tensor):
-            raise ValueError(f"{name} must be a torch.Tensor of shape {want}, got {type(x).__name__}")
+            raise ValueError(
+                f"{name} must be a torch.Tensor of shape {want}, got {type(x).__name__}"
+            )
         shape = tuple(x.shape)
         if x.ndim != 5 or shape[1] != self.n_grids or shape[3:] != (PATCH_SIZE, PATCH_SIZE):
             raise ValueError(f"{name} has shape {shape}; expected {want}")
@@ -404,7 +410,11 @@ class WindowModel(nn.Module):
         return scores.argmax(dim=-1)
 
     def _check_loss_args(self, scores: torch.Tensor, target: torch.Tensor) -> None:
-        if scores.ndim < 2 or scores.shape[-1] != self.n_outputs or target.shape != scores.shape[:-1]:
+        if (
+            scores.ndim < 2
+            or scores.shape[-1] != self.n_outputs
+            or target.shape != scores.shape[:-1]
+        ):
             raise ValueError(
                 f"loss: scores has shape {tuple(scores.shape)} and target {tuple(target.shape)}; "
                 f"expected (..., n_outputs={self.n_outputs}) and (...)"

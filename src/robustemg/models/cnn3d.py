@@ -140,7 +140,9 @@ class CNN3D(WindowModel):
     def _build_head(self, feature_shape: tuple[int, int, int, int]) -> None:
         n_features = feature_shape[0] * feature_shape[1] * feature_shape[2] * feature_shape[3]
         self.classifier = nn.Sequential(
-            nn.Flatten(start_dim=1),  # (n, C, T, 1, 1) -> (n, C * T), C-major like the paper's Flatten
+            nn.Flatten(
+                start_dim=1
+            ),  # (n, C, T, 1, 1) -> (n, C * T), C-major like the paper's Flatten
             nn.Linear(n_features, self.dense[0]),
             self.activation(),
             self._dropout(),
