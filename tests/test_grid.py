@@ -403,3 +403,61 @@ def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys):
     assert artifacts(client, outcome.run_id) == {"notebook/summary.ipynb", "tables/accuracy.csv"}
     table = pd.read_csv(Path(outcome.output_dir) / "tables" / "accuracy.csv")
     assert table["accuracy"].tolist() == [pytest.approx(sum(expected) / 2)]
+
+
+def test_run_command_builds_the_config_and_prints_accuracy(tmp_path, monkeypatch, capsys):
+    import robustemg.experiment as experiment
+
+    seen = {}
+
+    def fake_run_experiment(cfg, *, logger=None, progress=True):
+        seen.update(cfg=cfg, logger=logger, progress=progress)
+        return type("R", (), {"accuracy_by_rate": {0.0: 0.875, 0.5: 0.5}})()
+
+    monkeypatch.setattr(experiment, "run_experiment", fake_run_experiment)
+    notebook = write_notebook(tmp_path / "nb.ipynb", RUN_PARAMS, RUN_BODY)
+    grid_file = write_grid(tmp_path, "t-run", notebook)
+    argv = ["run", "--model", "capsnet3d", "--augmentation", "0.5", "--subject", "3", "--params", str(grid_file),
+            "--data", str(tmp_path / "db"), "--set", "train.epochs=5", "--set", "train.lr=0.01"]
+    assert main(argv) == 0
+    cfg = seen["cfg"]
+    assert (cfg["model"], cfg["augmentation"], cfg["subject"]) == ("capsnet3d", "0.5", 3)
+    assert cfg["data"]["source"] == "database" and cfg["data"]["folder"] == str((tmp_path / "db").resolve())
+    assert cfg["train"]["epochs"] == 5 and cfg["train"]["lr"] == 0.01
+    assert seen["logger"] is None and seen["progress"] is True
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-2].split() == ["model", "augmentation", "subject", "0%", "50%"]
+    assert lines[-1].split() == ["capsnet3d", "0.5", "3", "87.5", "50.0"]
+
+    assert main(["run", "--model", "cnn3d", "--augmentation", "0", "--subject", "1", "--params", str(grid_file),
+                 "--set", "train.nope=1"]) == 2
+    assert "train.nope" in capsys.readouterr().err
+
+
+def test_ensure_kernel_registers_this_interpreter_when_missing(monkeypatch):
+    import subprocess
+    import sys
+
+    from jupyter_client import kernelspec
+
+    commands = []
+    registered = {"yes": False}
+    real_get = kernelspec.KernelSpecManager.get_kernel_spec
+
+    def get_spec(self, name):
+        if name == "t-absent" and not registered["yes"]:
+            raise kernelspec.NoSuchKernel(name)
+        return real_get(self, "python3")
+
+    def fake_run(command, **kwargs):
+        commands.append(command)
+        registered["yes"] = True
+        return subprocess.CompletedProcess(command, 0, "", "")
+
+    monkeypatch.setattr(kernelspec.KernelSpecManager, "get_kernel_spec", get_spec)
+    monkeypatch.setattr(grid_mod.subprocess, "run", fake_run)
+    grid_mod.ensure_kernel("t-absent")
+    assert commands == [[sys.executable, "-m", "ipykernel", "install", "--sys-prefix", "--name", "t-absent",
+                         "--display-name", "t-absent"]]
+    grid_mod.ensure_kernel("t-absent")  # known now: nothing installed again
+    assert len(commands) == 1

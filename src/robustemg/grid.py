@@ -192,6 +192,21 @@ def check_notebook(path: str | Path, required: Iterable[str] = ()) -> list[str]:
     return names
 
 
+def _kernel_extra_arguments(kernel_name: str) -> list[str]:
+    """Silence an IPython kernel's own warnings (one TCP-encryption warning per start).
+
+    Twelve identical warnings per grid would bury the outcome table; errors
+    still show. Other kernels get no extra arguments.
+    """
+    from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
+
+    try:
+        argv = KernelSpecManager().get_kernel_spec(kernel_name).argv
+    except NoSuchKernel:
+        return []
+    return ["--IPKernelApp.log_level=ERROR"] if any("ipykernel" in a for a in argv) else []
+
+
 def _cells_started(output_path: Path) -> bool:
     """Whether papermill began any cell (it records ``start_time`` in each cell's metadata)."""
     import nbformat
@@ -265,6 +280,7 @@ def execute_notebook(
     if max_tries < 1:
         raise ValueError(f"max_tries = {max_tries}: expected at least 1")
     output_path = Path(output_path)
+    extra_arguments = _kernel_extra_arguments(kernel_name)
     for attempt in range(1, max_tries + 1):
         output_path.unlink(missing_ok=True)  # a stale copy would fool _cells_started
         try:
@@ -278,6 +294,7 @@ def execute_notebook(
                 log_output=log_output,
                 start_timeout=int(start_timeout_s),
                 execution_timeout=None if cell_timeout_s is None else int(cell_timeout_s),
+                extra_arguments=extra_arguments,
             )
             return attempt
         except pm.PapermillExecutionError:
@@ -710,6 +727,9 @@ def run_grid(
     kernel_name: str = KERNEL_NAME,
     cell_timeout_s: float | None = None,
     log_output: bool = False,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    cluster_options: Mapping[str, Any] | None = None,
 ) -> GridReport:
     """Run every key of ``grid`` that has no finished run with its current parameters.
 
@@ -730,6 +750,15 @@ def run_grid(
         A tqdm bar over runs (on stderr).
     kernel_name, cell_timeout_s, log_output
         Passed to :func:`execute_notebook`.
+    scheduler : str, optional
+        ``tcp://HOST:8786``: run each key as a task on that Dask cluster
+        (:func:`robustemg.distributed.run_grid_on_cluster`, issue 7).
+    workers : int, optional
+        Start a Dask ``LocalCluster`` of this many worker processes instead.
+        Without ``scheduler`` or ``workers`` the runs go one after another here.
+    cluster_options : mapping, optional
+        More keyword arguments of ``run_grid_on_cluster`` (``retries``,
+        ``run_resource``, ``server_host``, ...); only with a cluster.
 
     Returns
     -------
@@ -743,6 +772,18 @@ def run_grid(
         If the run notebook is missing or its parameters cell is (before
         anything is created).
     """
+    if scheduler is not None or workers is not None:
+        from .distributed import run_grid_on_cluster
+
+        return run_grid_on_cluster(
+            grid, scheduler=scheduler, workers=workers, tracking_uri=tracking_uri, force=force,
+            dry_run=dry_run, output_root=output_root, progress=progress, kernel_name=kernel_name,
+            cell_timeout_s=cell_timeout_s, log_output=log_output, **dict(cluster_options or {}),
+        )
+    if cluster_options:
+        raise ValueError(
+            f"cluster_options = {dict(cluster_options)!r}: only used with scheduler or workers"
+        )
     from tqdm.auto import tqdm
 
     check_notebook(grid.notebook, RUN_PARAMETERS)
@@ -758,7 +799,7 @@ def run_grid(
     n_to_run = sum(p.action == "run" for p in plan)
     report.parent_run_id = create_parent_run(client, report.experiment_id, grid, force=force, n_to_run=n_to_run)
     root = _output_root(output_root) / safe_name(grid.name)
-    child_id = None  # the child that is RUNNING right now, for Ctrl-C
+    child_id, child_start = None, 0.0  # the child that is RUNNING right now, for Ctrl-C
     bar = tqdm(plan, desc=grid.name, unit="run", disable=not progress, file=sys.stderr)
     try:
         for planned in bar:
@@ -766,6 +807,7 @@ def run_grid(
             if planned.action == "skip":
                 report.outcomes.append(RunOutcome(planned.key, "SKIPPED", planned.previous_run_id))
                 continue
+            child_start = time.monotonic()
             child_id = create_child_run(
                 client, report.experiment_id, grid, planned.key,
                 parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
@@ -791,7 +833,10 @@ def run_grid(
         if child_id is not None:
             # execute_run already ended it KILLED unless Ctrl-C came before it started.
             client.set_terminated(child_id, status="KILLED")
-            report.outcomes.append(RunOutcome(planned.key, "KILLED", child_id, error="interrupted"))
+            report.outcomes.append(RunOutcome(
+                planned.key, "KILLED", child_id, duration_s=time.monotonic() - child_start,
+                error="interrupted (KeyboardInterrupt)\n",
+            ))
     finally:
         bar.close()
         _close_parent(client, report)
