@@ -57,6 +57,7 @@ __all__ = [
     "plan_grid",
     "create_parent_run",
     "create_child_run",
+    "make_run_task",
     "GridReport",
     "run_grid",
     "format_outcomes",
@@ -716,6 +717,35 @@ def _output_root(output_root: str | Path | None) -> Path:
     return Path(output_root).resolve() if output_root is not None else repo_root() / "outputs"
 
 
+def make_run_task(
+    grid: Grid,
+    key: RunKey,
+    run_id: str,
+    tracking_uri: str,
+    *,
+    output_root: str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    **options: Any,
+) -> RunTask:
+    """The :class:`RunTask` of ``key`` logging into child run ``run_id``.
+
+    Its scratch folder is ``<output_root>/<grid>/<key>-<run id[:8]>`` (default
+    root ``<repo>/outputs``); ``options`` are further :class:`RunTask` fields
+    (``kernel_name``, ``cell_timeout_s``, ...).
+    """
+    folder = _output_root(output_root) / safe_name(grid.name) / f"{key.name}-{run_id[:8]}"
+    return RunTask(
+        key=key,
+        params_file=str(grid.path),
+        notebook=str(grid.notebook),
+        run_id=run_id,
+        tracking_uri=tracking_uri,
+        output_dir=str(folder),
+        overrides=dict(overrides or {}),
+        **options,
+    )
+
+
 def run_grid(
     grid: Grid,
     *,
@@ -798,8 +828,14 @@ def run_grid(
     report.experiment_id = get_or_create_experiment(grid.name, uri)
     n_to_run = sum(p.action == "run" for p in plan)
     report.parent_run_id = create_parent_run(client, report.experiment_id, grid, force=force, n_to_run=n_to_run)
-    root = _output_root(output_root) / safe_name(grid.name)
+    root = _output_root(output_root)
     child_id, child_start = None, 0.0  # the child that is RUNNING right now, for Ctrl-C
+    if progress:
+        tqdm.write(
+            f"grid '{grid.name}': {len(plan)} runs, {len(plan) - n_to_run} already finished, "
+            f"{n_to_run} to run; store {uri}",
+            file=sys.stderr,
+        )
     bar = tqdm(plan, desc=grid.name, unit="run", disable=not progress, file=sys.stderr)
     try:
         for planned in bar:
@@ -812,16 +848,9 @@ def run_grid(
                 client, report.experiment_id, grid, planned.key,
                 parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
             )
-            task = RunTask(
-                key=planned.key,
-                params_file=str(grid.path),
-                notebook=str(grid.notebook),
-                run_id=child_id,
-                tracking_uri=uri,
-                output_dir=str(root / f"{planned.key.name}-{child_id[:8]}"),
-                kernel_name=kernel_name,
-                cell_timeout_s=cell_timeout_s,
-                log_output=log_output,
+            task = make_run_task(
+                grid, planned.key, child_id, uri, output_root=root,
+                kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
             )
             outcome = execute_run(task)
             child_id = None
