@@ -1,0 +1,773 @@
+"""A seeded HD-sEMG simulator that writes subjects in the database's own file format.
+
+The signal is built from physiology rather than labelled noise:
+
+* **Anatomy.** Each grid (8 x 8 electrodes, 10 mm apart; rows run along the
+  muscle fibres) lies over ``n_compartments`` muscle compartments spread across
+  the forearm at random depths under a subject-specific fat layer. Each
+  compartment holds ``motor_units`` motor units (MUs) scattered around its
+  centre.
+* **Action potentials.** A MU's action potential is a Hermite-Gauss
+  (triphasic) waveform whose width grows with depth (the volume conductor
+  low-passes deep sources, which places the spectrum's peak near 100 Hz),
+  plus a biphasic component whose sign flips along the fibre direction (the
+  shape change of a propagating potential). Its amplitude decays with
+  distance to each electrode, ``(h_ref / h) * (1 + rho**2 / h**2) ** -0.75``
+  with ``h`` the depth and ``rho`` the anisotropic surface distance (potentials
+  spread twice as far along the fibres as across).
+* **Firing.** Gestures are combinations of a few muscle synergies: each
+  gesture activates the compartments of both grids to its own levels, with
+  realistic overlap between gestures. A compartment's drive recruits its MUs
+  in order of size (low threshold = small MU first, Henneman); a recruited
+  MU fires at 8 Hz rising with drive to 25-35 Hz, with gamma-distributed
+  inter-spike intervals (CV 0.15).
+* **Dynamics and variability.** Each movement starts after a reaction time
+  (the cue labels ``class``/``repetition`` start at the cue, the
+  ``adjusted_*`` labels at the EMG onset), the compartments ramp up over
+  0.3-0.8 s with gesture-specific delays, so the first 1.2 s is a transient,
+  and ramp down at the end. Each repetition varies in effort, per-compartment
+  gain, timing and a 1 mm grid shift.
+* **Recording.** Additive electrode noise (per-channel level) and a weak 50 Hz
+  interference, rest (label 0) between movements, and a force signal (5
+  channels) following the drive.
+
+Everything is drawn from ``numpy.random.default_rng`` streams derived from the
+seed, one for the subject's anatomy and one per block of the recording, so a
+recording can be generated block by block (:func:`write_subject_file` streams
+it to disk) and is identical however it is produced. Signals are in mV.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..windows import seconds_to_samples
+from .loader import EMG_VARIABLES, N_REPETITIONS
+from .matfile import USERBLOCK_BYTES, write_mat73_header
+from .segments import N_GESTURES
+
+__all__ = [
+    "SIMULATOR_VERSION",
+    "SETTINGS_ATTRIBUTE",
+    "default_seed",
+    "ensure_subject_file",
+    "recording_settings",
+    "simulate_recording",
+    "write_subject_file",
+]
+
+#: Bump whenever the generated signal changes, so cached files are rewritten.
+SIMULATOR_VERSION = 1
+#: HDF5 root attribute holding the JSON settings a synthetic file was written with.
+SETTINGS_ATTRIBUTE = "robustemg_synthetic"
+
+IED_MM = 10.0  # inter-electrode distance of the 8 x 8 grids
+N_FORCE = 5  # force channels
+_N_GRIDS = len(EMG_VARIABLES)
+_H_REF_MM = 5.0  # depth at which a MU's amplitude factor is 1
+_ANISOTROPY = 2.0  # potentials spread this much further along the fibres (rows)
+_DECAY_POWER = 1.5  # amplitude ~ (1 + rho^2/h^2)^(-p/2)
+_RATE_MIN_HZ = 8.0
+_ISI_CV = 0.15
+_REACTION_S = (0.12, 0.3)
+_RAMP_DOWN_S = 0.25
+_LEAD_S = 0.03  # activity starts this long before the adjusted label (onset detectors lag)
+_COARSE_S = 0.005  # time step of the (slow) drive and firing-rate trajectories
+
+
+def _one_blas_thread() -> contextlib.AbstractContextManager:
+    """Run the mixing matmuls on one BLAS thread.
+
+    They are small (64 x ~200 x a few thousand): a multi-threaded BLAS gains
+    nothing there and, on a busy 2-core machine, was measured 10x slower
+    than one thread. threadpoolctl ships with scikit-learn; without it the
+    BLAS default stays.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def default_seed(subject: int) -> int:
+    """Seed of synthetic subject ``subject`` when none is given: the subject number."""
+    return int(subject)
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+@dataclass(frozen=True)
+class _Settings:
+    seed: int
+    n_gestures: int
+    n_repetitions: int
+    fs: float
+    movement_s: float
+    rest_s: float
+    n_compartments: int
+    motor_units: int
+    noise_rms: float
+    powerline_rms: float
+    powerline_hz: float
+    variability: float
+    repeat_gesture: int | None
+    omit: tuple[tuple[int, int], ...]
+
+    def __post_init__(self) -> None:
+        def fail(name: str, expected: str) -> None:
+            raise ValueError(f"{name}={getattr(self, name)!r}: expected {expected}")
+
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, int | np.integer)
+            or self.seed < 0
+        ):
+            fail("seed", "a non-negative integer")
+        if not 1 <= self.n_gestures <= N_GESTURES:
+            fail("n_gestures", f"an integer in 1..{N_GESTURES} (the database's class labels)")
+        if not 1 <= self.n_repetitions <= N_REPETITIONS:
+            fail("n_repetitions", f"an integer in 1..{N_REPETITIONS}")
+        if not self.fs > 0:
+            fail("fs", "a positive sampling rate in Hz")
+        if not self.movement_s >= 0.5:
+            fail("movement_s", "at least 0.5 s")
+        if not self.rest_s >= 0.5:
+            fail("rest_s", "at least 0.5 s (the release lags the cue by up to 0.3 s)")
+        if self.n_compartments < 1:
+            fail("n_compartments", "at least 1 compartment per grid")
+        if self.motor_units < 1:
+            fail("motor_units", "at least 1 motor unit per compartment")
+        for name in ("noise_rms", "powerline_rms", "powerline_hz", "variability"):
+            if not getattr(self, name) >= 0:
+                fail(name, "a non-negative number")
+        if self.repeat_gesture is not None and not 1 <= self.repeat_gesture <= self.n_gestures:
+            fail("repeat_gesture", f"None or a class label in 1..{self.n_gestures}")
+        for pair in self.omit:
+            if not (1 <= pair[0] <= self.n_gestures and 1 <= pair[1] <= self.n_repetitions):
+                fail(
+                    "omit",
+                    f"(class, repetition) pairs within 1..{self.n_gestures} x 1..{self.n_repetitions}",
+                )
+
+    @property
+    def movement_samples(self) -> int:
+        return seconds_to_samples(self.movement_s, self.fs)
+
+    @property
+    def rest_samples(self) -> int:
+        return seconds_to_samples(self.rest_s, self.fs)
+
+    def schedule(self) -> list[tuple[int, int]]:
+        """(class, repetition) of each movement in recording order.
+
+        The database's protocol: each gesture's repetitions in a row, gesture
+        after gesture; ``repeat_gesture`` appends that gesture's repetitions
+        once more (the database's repeated movement), ``omit`` drops pairs.
+        """
+        order = [
+            (g, r) for g in range(1, self.n_gestures + 1) for r in range(1, self.n_repetitions + 1)
+        ]
+        if self.repeat_gesture is not None:
+            order += [(self.repeat_gesture, r) for r in range(1, self.n_repetitions + 1)]
+        omitted = set(self.omit)
+        return [pair for pair in order if pair not in omitted]
+
+
+def _make_settings(seed: int, kwargs: dict) -> _Settings:
+    bound = inspect.signature(simulate_recording).bind(seed, **kwargs)
+    bound.apply_defaults()
+    values = dict(bound.arguments)
+    values["seed"] = (
+        int(values["seed"]) if isinstance(values["seed"], np.integer) else values["seed"]
+    )
+    values["fs"] = float(values["fs"])
+    values["omit"] = tuple((int(c), int(r)) for c, r in values["omit"])
+    return _Settings(**values)
+
+
+def recording_settings(seed: int, **kwargs: object) -> dict:
+    """The fully resolved simulator settings as a JSON-able dict (defaults filled in).
+
+    This is what :func:`write_subject_file` stores in the file and what
+    :func:`ensure_subject_file` compares against.
+    """
+    settings = _make_settings(seed, kwargs)
+    values = {f: getattr(settings, f) for f in settings.__dataclass_fields__}
+    values["omit"] = [list(pair) for pair in settings.omit]
+    return values
+
+
+@dataclass(frozen=True)
+class _Anatomy:
+    """Subject-level draws shared by every block of a recording."""
+
+    mu_grid: np.ndarray  # (n_mu,) grid of each MU
+    mu_comp: np.ndarray  # (n_mu,) compartment (0..n_grids*n_compartments-1)
+    mu_xy: np.ndarray  # (n_mu, 2) position under the grid, mm (x across, y along fibres)
+    mu_depth: np.ndarray  # (n_mu,) depth below the skin, mm
+    mu_threshold: np.ndarray  # (n_mu,) recruitment threshold (drive units)
+    mu_amp: np.ndarray  # (n_mu,) amplitude scale, mV
+    mu_sigma_s: np.ndarray  # (n_mu,) waveform width, s
+    mu_rate_max: np.ndarray  # (n_mu,) peak firing rate, Hz
+    activation: np.ndarray  # (n_gestures, n_comp) gesture drive of each compartment
+    delay_s: np.ndarray  # (n_gestures, n_comp) onset delay of each compartment
+    force_map: np.ndarray  # (n_comp, N_FORCE)
+    noise_rms: np.ndarray  # (n_grids*64,) per-channel noise level, mV
+    line_amp: np.ndarray  # (n_grids*64,) 50 Hz amplitude, mV
+    line_phase: np.ndarray  # (n_grids*64,) rad
+    comp_sigma: float  # per-repetition log-gain spread of each compartment
+
+
+def _draw_anatomy(s: _Settings) -> _Anatomy:
+    rng = np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(0,)))
+    n_comp = _N_GRIDS * s.n_compartments
+    fat_mm = rng.uniform(2.0, 5.0)
+    # Compartments side by side across the forearm (x), anywhere along it (y).
+    across = np.tile(np.linspace(0.0, 7 * IED_MM, s.n_compartments), _N_GRIDS)
+    comp_x = across + rng.normal(0.0, 4.0, n_comp)
+    comp_y = rng.uniform(1.5 * IED_MM, 5.5 * IED_MM, n_comp)
+    comp_depth = rng.uniform(1.0, 10.0, n_comp)
+
+    mu_comp = np.repeat(np.arange(n_comp), s.motor_units)
+    n_mu = mu_comp.size
+    mu_xy = np.stack([comp_x[mu_comp], comp_y[mu_comp]], axis=1) + rng.normal(
+        0.0, [3.0, 6.0], (n_mu, 2)
+    )
+    mu_depth = fat_mm + np.clip(comp_depth[mu_comp] + rng.normal(0.0, 1.5, n_mu), 0.5, None)
+    size = rng.uniform(0.0, 1.0, n_mu)  # 0 = smallest MU of the pool
+    mu_threshold = 0.6 * size**2  # most MUs are small and recruited early
+    mu_amp = 0.08 * np.exp(1.2 * size) * rng.lognormal(0.0, 0.25, n_mu)
+    mu_sigma_s = (1.2 + 0.1 * mu_depth) * 1e-3 * rng.lognormal(0.0, 0.1, n_mu)
+    mu_rate_max = rng.uniform(25.0, 35.0, n_mu)
+
+    # Gestures as sparse combinations of muscle synergies spanning both grids:
+    # shared synergies make gestures overlap the way real ones do.
+    n_syn = max(3, n_comp // 2)
+    synergies = rng.gamma(0.5, 1.0, (n_syn, n_comp))
+    synergies /= synergies.max(axis=1, keepdims=True)
+    weights = np.zeros((s.n_gestures, n_syn))
+    for g in range(s.n_gestures):
+        chosen = rng.choice(n_syn, size=rng.integers(1, 4), replace=False)
+        weights[g, chosen] = rng.uniform(0.4, 1.0, chosen.size)
+    own = rng.gamma(0.3, 0.15, (s.n_gestures, n_comp))  # idiosyncratic part of each gesture
+    activation = weights @ synergies + own
+    activation *= rng.uniform(0.35, 0.8, (s.n_gestures, 1)) / activation.max(axis=1, keepdims=True)
+    activation += rng.uniform(0.0, 0.04, (s.n_gestures, n_comp))  # co-contraction
+    delay_s = rng.uniform(0.0, 0.15, (s.n_gestures, n_comp))
+    force_map = rng.gamma(0.5, 1.0, (n_comp, N_FORCE))
+
+    n_ch = _N_GRIDS * 64
+    noise_rms = s.noise_rms * rng.lognormal(0.0, 0.25, n_ch)
+    line_amp = s.powerline_rms * np.sqrt(2.0) * rng.uniform(0.5, 1.5, n_ch)
+    line_phase = rng.uniform(0, 2 * np.pi) + rng.normal(0.0, 0.3, n_ch)
+    return _Anatomy(
+        mu_grid=mu_comp // s.n_compartments,
+        mu_comp=mu_comp,
+        mu_xy=mu_xy,
+        mu_depth=mu_depth,
+        mu_threshold=mu_threshold,
+        mu_amp=mu_amp,
+        mu_sigma_s=mu_sigma_s,
+        mu_rate_max=mu_rate_max,
+        activation=activation,
+        delay_s=delay_s,
+        force_map=force_map,
+        noise_rms=noise_rms,
+        line_amp=line_amp,
+        line_phase=line_phase,
+        comp_sigma=float(rng.uniform(0.15, 0.3)),
+    )
+
+
+def _electrodes_mm() -> tuple[np.ndarray, np.ndarray]:
+    """x (across, = column c) and y (along the fibres, = row r) of the 64 electrodes.
+
+    Channels are ordered ``c * 8 + r``, the order of the files' h5py layout
+    ``[c, r, t]``, so a block reshapes to that layout without a transpose.
+    """
+    cols, rows = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
+    return cols.reshape(-1) * IED_MM, rows.reshape(-1) * IED_MM  # (8c, 8r) -> (64,)
+
+
+def _spike_trains(
+    rate_hz: np.ndarray, dt_s: float, fs: float, n_times: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Spike trains of each MU for a firing-rate trajectory.
+
+    A MU fires whenever its integrated rate (phase, in expected spikes)
+    crosses the next of a series of thresholds spaced by gamma-distributed
+    increments of mean 1 (CV 0.15): intervals follow the rate with realistic
+    irregularity. The rate is given on a coarse grid (it changes slowly);
+    crossing times are interpolated exactly within each coarse step, where
+    the phase is linear.
+
+    Parameters
+    ----------
+    rate_hz : ndarray, shape (n_coarse, n_mu)
+        Firing rate over consecutive coarse steps of ``dt_s`` seconds.
+    dt_s, fs : float
+        Coarse step and sampling rate.
+    n_times : int
+        Samples covered (``n_coarse * dt_s * fs``, rounded).
+    rng : Generator
+
+    Returns
+    -------
+    mu, sample : ndarray of int64, shape (n_spikes,)
+        Firing MU and sample of each discharge.
+    amplitude : ndarray of float64, shape (n_spikes,)
+        Discharge amplitude, about 1 (small discharge-to-discharge variation).
+    """
+    n_coarse, n_mu = rate_hz.shape
+    edges = np.zeros((n_coarse + 1, n_mu))
+    np.cumsum(rate_hz * dt_s, axis=0, out=edges[1:])  # phase at the coarse step edges
+    n_max = int(np.ceil(edges[-1].max())) + 2
+    shape_k = 1.0 / _ISI_CV**2
+    steps = rng.gamma(shape_k, 1.0 / shape_k, (n_max, n_mu))
+    steps[0] = rng.uniform(0.0, 1.0, n_mu)  # random phase at recruitment: no synchrony
+    thresholds = np.cumsum(steps, axis=0)
+    # Search every MU at once: offset MU m's phase and thresholds by m*big so
+    # the columns, laid end to end, form one increasing sequence.
+    big = max(edges[-1].max(), thresholds[-1].max()) + 10.0
+    offset = big * np.arange(n_mu)
+    flat_phase = (edges + offset).T.reshape(-1)  # (n_mu, n_coarse+1) -> (n_mu*(n_coarse+1),)
+    flat_thr = (thresholds + offset).T.reshape(-1)  # (n_mu, n_max) -> (n_mu*n_max,)
+    idx = np.searchsorted(flat_phase, flat_thr)
+    mu = np.repeat(np.arange(n_mu), n_max)
+    j = idx - mu * (n_coarse + 1)  # first edge of MU m at or past the threshold
+    hit = (j >= 1) & (j <= n_coarse)
+    j, mu, thr = j[hit], mu[hit], flat_thr[hit] - offset[mu[hit]]
+    before = edges[j - 1, mu]
+    time_s = (j - 1 + (thr - before) / (edges[j, mu] - before)) * dt_s
+    sample = np.minimum((time_s * fs).astype(np.int64), n_times - 1)
+    return mu, sample, rng.lognormal(0.0, 0.05, sample.size)
+
+
+def _waveforms(sigma_s: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Triphasic and biphasic waveforms of each MU, shape (n_mu, n_taps) each, and the centre tap."""
+    half = int(np.ceil(4.0 * sigma_s.max() * fs))
+    t = np.arange(-half, half + 1)[None, :] / fs / sigma_s[:, None]  # (n_mu, n_taps), in widths
+    gauss = np.exp(-0.5 * t**2)
+    triphasic = (1.0 - t**2) * gauss  # Hermite-Gauss order 2, peak 1
+    biphasic = -t * gauss * np.exp(0.5)  # Hermite-Gauss order 1, peak 1
+    return triphasic.astype(np.float32), biphasic.astype(np.float32), half
+
+
+def _mu_sources(
+    spikes: tuple[np.ndarray, np.ndarray, np.ndarray],
+    kernels: tuple[np.ndarray, ...],
+    half: int,
+    n_times: int,
+) -> list[np.ndarray]:
+    """Each MU's spike train convolved with each of its kernels, taps centred on the spike.
+
+    Spikes are sparse (a few percent of the samples), so each discharge's
+    taps are scattered with one ``bincount`` per kernel: cheaper than an FFT
+    convolution of the dense trains.
+
+    Parameters
+    ----------
+    spikes : (mu, sample, amplitude)
+        As returned by :func:`_spike_trains`.
+    kernels : tuple of ndarray, each shape (n_mu, 2*half + 1)
+    half : int
+        Centre tap.
+    n_times : int
+
+    Returns
+    -------
+    list of ndarray of float32, each shape (n_mu, n_times)
+    """
+    mu, sample, amplitude = spikes
+    n_mu = kernels[0].shape[0]
+    pos = sample[:, None] + np.arange(-half, half + 1)[None, :]  # (n_spikes, n_taps)
+    inside = (pos >= 0) & (pos < n_times)
+    flat = (mu[:, None] * n_times + pos)[inside]
+    return [
+        np.bincount(flat, (amplitude[:, None] * k[mu])[inside], minlength=n_mu * n_times)
+        .astype(np.float32)
+        .reshape(n_mu, n_times)  # (n_mu*n_times,) -> (n_mu, n_times)
+        for k in kernels
+    ]
+
+
+def _spatial_maps(a: _Anatomy, shift_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Amplitude of each MU's two waveform components at its grid's electrodes, (n_mu, 64) each."""
+    ex, ey = _electrodes_mm()
+    dx = ex[None, :] + shift_mm[a.mu_grid, 0:1] - a.mu_xy[:, 0:1]
+    dy = ey[None, :] + shift_mm[a.mu_grid, 1:2] - a.mu_xy[:, 1:2]
+    h = a.mu_depth[:, None]
+    rho2 = dx**2 + (dy / _ANISOTROPY) ** 2
+    main = a.mu_amp[:, None] * (_H_REF_MM / h) * (1.0 + rho2 / h**2) ** (-_DECAY_POWER / 2)
+    # The biphasic share flips sign across the MU along the fibres: the
+    # potential travels away from the end-plate in both directions.
+    shape = 0.5 * main * np.tanh(dy / (_ANISOTROPY * h))
+    return main.astype(np.float32), shape.astype(np.float32)
+
+
+@dataclass
+class _Block:
+    start: int
+    emg: np.ndarray  # (n_grids, 8, 8, n) float32 in the files' h5py layout [grid][c, r, t]
+    labels: np.ndarray  # (4, n) float64: class, repetition, adjusted_class, adjusted_repetition
+    force: np.ndarray  # (N_FORCE, n) float64
+
+    @property
+    def n(self) -> int:
+        return self.emg.shape[-1]
+
+
+def _background(
+    s: _Settings, a: _Anatomy, start: int, n: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Electrode noise plus power-line interference, (n_grids*64, n) float32."""
+    out = rng.standard_normal((a.noise_rms.size, n), dtype=np.float32)
+    out *= a.noise_rms.astype(np.float32)[:, None]
+    if s.powerline_rms > 0:
+        # The phase runs on the recording's clock, continuous across blocks;
+        # sin(wt + p) = sin(wt) cos(p) + cos(wt) sin(p) keeps it to two sines.
+        wt = 2 * np.pi * s.powerline_hz * (start + np.arange(n)) / s.fs
+        out += (a.line_amp * np.cos(a.line_phase)).astype(np.float32)[:, None] * np.sin(wt).astype(
+            np.float32
+        )
+        out += (a.line_amp * np.sin(a.line_phase)).astype(np.float32)[:, None] * np.cos(wt).astype(
+            np.float32
+        )
+    return out
+
+
+def _movement(
+    s: _Settings, a: _Anatomy, cls: int, rep: int, start: int, rng: np.random.Generator
+) -> _Block:
+    """One repetition: the cued movement followed by rest."""
+    move_n, n = s.movement_samples, s.movement_samples + s.rest_samples
+    n_comp = a.activation.shape[1]
+    v = s.variability
+    labels = np.zeros((4, n))
+    labels[0, :move_n], labels[1, :move_n] = cls, rep
+    onset = seconds_to_samples(rng.uniform(*_REACTION_S), s.fs)
+    offset = move_n + seconds_to_samples(rng.uniform(*_REACTION_S), s.fs)
+    labels[2, onset:offset], labels[3, onset:offset] = cls, rep
+
+    gain = a.activation[cls - 1] * np.exp(
+        rng.normal(0.0, 0.15 * v) + rng.normal(0.0, a.comp_sigma * v, n_comp)
+    )
+    delay = np.clip(a.delay_s[cls - 1] + rng.normal(0.0, 0.02 * v, n_comp), 0.0, None)
+    ramp_s = rng.uniform(0.3, 0.8) * rng.uniform(0.8, 1.2, n_comp)
+    shift_mm = rng.normal(0.0, 1.0 * v, (_N_GRIDS, 2))
+    t_on = onset / s.fs - _LEAD_S + delay  # (n_comp,) start of each compartment's rise
+    t_off = offset / s.fs  # every compartment is silent at the adjusted offset
+
+    tri, bi, half = _waveforms(a.mu_sigma_s, s.fs)
+    lo = max(0, int(np.floor(t_on.min() * s.fs)) - half - 1)
+    hi = min(n, offset + half + 1)
+    # The drive changes over tenths of a second: evaluate it on a 5 ms grid
+    # (spike times are still exact to the sample, see _spike_trains).
+    n_coarse = int(np.ceil((hi - lo) / s.fs / _COARSE_S))
+    t = (
+        lo / s.fs + (np.arange(n_coarse)[:, None] + 0.5) * _COARSE_S
+    )  # (n_coarse, 1) s into the block
+    envelope = _smoothstep((t - t_on) / ramp_s) * (
+        1.0 - _smoothstep((t - t_off + _RAMP_DOWN_S) / _RAMP_DOWN_S)
+    )
+    # Slow force fluctuation (~1-3 Hz) so the drive is not a flat plateau.
+    freqs = rng.uniform(0.5, 3.0, (3, n_comp))
+    phases = rng.uniform(0, 2 * np.pi, (3, n_comp))
+    wobble = 1.0 + 0.03 * np.sin(2 * np.pi * freqs[None] * t[:, :, None] + phases[None]).sum(axis=1)
+    drive = gain * envelope * wobble  # (n_coarse, n_comp)
+
+    mu_drive = drive[:, a.mu_comp] - a.mu_threshold  # (n_coarse, n_mu), > 0 once recruited
+    slope = (a.mu_rate_max - _RATE_MIN_HZ) / 0.5  # peak rate at 0.5 above threshold
+    rate = np.where(mu_drive > 0, np.minimum(_RATE_MIN_HZ + slope * mu_drive, a.mu_rate_max), 0.0)
+    spikes = _spike_trains(rate, _COARSE_S, s.fs, hi - lo, rng)
+    src_tri, src_bi = _mu_sources(spikes, (tri, bi), half, hi - lo)
+    main, shape = _spatial_maps(a, shift_mm)
+
+    emg = _background(s, a, start, n, rng).reshape(_N_GRIDS, 64, n)  # (128, n) -> (grids, 64, n)
+    for g in range(_N_GRIDS):
+        sel = a.mu_grid == g
+        maps = np.concatenate([main[sel], shape[sel]], axis=0)  # (2*n_mu_g, 64)
+        sources = np.concatenate([src_tri[sel], src_bi[sel]], axis=0)  # (2*n_mu_g, n_active)
+        emg[g, :, lo:hi] += maps.T @ sources  # (64, n_active)
+
+    force = rng.normal(0.0, 0.002, (N_FORCE, n))
+    t_samples = np.arange(lo, hi) / s.fs
+    coarse_force = drive @ a.force_map  # (n_coarse, N_FORCE)
+    for k in range(N_FORCE):
+        force[k, lo:hi] += np.interp(t_samples, t[:, 0], coarse_force[:, k])
+    return _Block(
+        start=start, emg=emg.reshape(_N_GRIDS, 8, 8, n), labels=labels, force=force
+    )  # 64 -> (8c, 8r)
+
+
+def _rest(s: _Settings, a: _Anatomy, start: int, n: int, rng: np.random.Generator) -> _Block:
+    emg = _background(s, a, start, n, rng).reshape(
+        _N_GRIDS, 8, 8, n
+    )  # (128, n) -> (grids, 8c, 8r, n)
+    return _Block(
+        start=start, emg=emg, labels=np.zeros((4, n)), force=rng.normal(0.0, 0.002, (N_FORCE, n))
+    )
+
+
+def _blocks(s: _Settings) -> Iterator[_Block]:
+    """The recording block by block: a lead-in rest, then one block per movement."""
+    a = _draw_anatomy(s)
+
+    def block_rng(i: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(1, i)))
+
+    yield _rest(s, a, 0, s.rest_samples, block_rng(0))
+    start = s.rest_samples
+    for i, (cls, rep) in enumerate(s.schedule(), start=1):
+        block = _movement(s, a, cls, rep, start, block_rng(i))
+        yield block
+        start += block.n
+
+
+def _n_total(s: _Settings) -> int:
+    return s.rest_samples + len(s.schedule()) * (s.movement_samples + s.rest_samples)
+
+
+def simulate_recording(
+    seed: int,
+    *,
+    n_gestures: int = 65,
+    n_repetitions: int = 5,
+    fs: float = 2048.0,
+    movement_s: float = 3.0,
+    rest_s: float = 2.0,
+    n_compartments: int = 8,
+    motor_units: int = 12,
+    noise_rms: float = 0.004,
+    powerline_rms: float = 0.002,
+    powerline_hz: float = 50.0,
+    variability: float = 1.0,
+    repeat_gesture: int | None = None,
+    omit: Sequence[tuple[int, int]] = (),
+) -> dict[str, np.ndarray]:
+    """Simulate one subject's session in the database's variables and h5py layout.
+
+    The session is a rest of ``rest_s``, then for each gesture (class 1..
+    ``n_gestures``) its ``n_repetitions`` repetitions in a row, each a cued
+    movement of ``movement_s`` followed by ``rest_s`` of rest. The full-size
+    default (65 gestures x 5 repetitions at 2048 Hz) is 1630 s, 3.3 M samples;
+    the real sessions are longer, the defaults keep a synthetic subject at
+    1.7 GB of float32 in memory. For the demo on a small CPU,
+    ``n_gestures=12, fs=1024`` simulates in about a second.
+
+    Parameters
+    ----------
+    seed : int
+        Subject seed; the same seed and settings give identical arrays.
+    n_gestures : int
+        Gestures 1..n_gestures of the database's 65.
+    n_repetitions : int
+        Repetitions per gesture, at most 5.
+    fs : float
+        Sampling rate in Hz.
+    movement_s, rest_s : float
+        Duration of each cued movement and of the rest after it.
+    n_compartments : int
+        Muscle compartments under each grid.
+    motor_units : int
+        Motor units per compartment.
+    noise_rms : float
+        Electrode noise level (mV RMS, varies +-25% between channels).
+    powerline_rms, powerline_hz : float
+        Residual power-line interference (mV RMS) and its frequency.
+    variability : float
+        Scale of the repetition-to-repetition variability (effort, per-compartment
+        gain, timing, grid shift); 0 repeats each gesture identically but for
+        the firing and the noise.
+    repeat_gesture : int, optional
+        Class label whose repetitions are recorded a second time at the end,
+        like the database's repeated movement (the loader keeps the first).
+    omit : sequence of (int, int)
+        (class, repetition) pairs left out of the session, like the pairs
+        missing from some database files.
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``emg_extensors``, ``emg_flexors``: float32 ``(8, 8, N)`` as h5py sees
+        the files, i.e. ``[c, r, t]`` = MATLAB ``emg(t, r, c)``, in mV;
+        ``class``, ``repetition``, ``adjusted_class``, ``adjusted_repetition``:
+        float64 ``(1, N)``; ``force``: float64 ``(5, N)`` (MATLAB
+        ``[N, 5]``); ``fs``: float64 ``(1, 1)``.
+
+    Raises
+    ------
+    ValueError
+        For a setting out of range, naming it.
+    """
+    settings = dict(locals())
+    del settings["seed"]
+    return _collect(_make_settings(seed, settings))
+
+
+def _collect(s: _Settings) -> dict[str, np.ndarray]:
+    n_total = _n_total(s)
+    out = {name: np.empty((8, 8, n_total), dtype=np.float32) for name in EMG_VARIABLES}
+    label_names = ("class", "repetition", "adjusted_class", "adjusted_repetition")
+    out.update({name: np.zeros((1, n_total)) for name in label_names})
+    out["force"] = np.empty((N_FORCE, n_total))
+    out["fs"] = np.array([[s.fs]])
+    with _one_blas_thread():
+        for block in _blocks(s):
+            a, b = block.start, block.start + block.n
+            for g, name in enumerate(EMG_VARIABLES):
+                out[name][:, :, a:b] = block.emg[g]
+            for k, name in enumerate(label_names):
+                out[name][0, a:b] = block.labels[k]
+            out["force"][:, a:b] = block.force
+    return out
+
+
+def write_subject_file(
+    path: str | Path, seed: int, *, dtype: str = "float64", **kwargs: object
+) -> Path:
+    """Simulate a subject and write it as a MATLAB v7.3 file that :func:`load_subject` reads.
+
+    The file is HDF5 with MATLAB's 512-byte user block and header, one
+    contiguous dataset per variable in the h5py shapes of the database
+    (``emg_*`` ``(8, 8, N)``, labels ``(1, N)``, ``force`` ``(5, N)``, ``fs``
+    ``(1, 1)``) with MATLAB class attributes, and the settings as JSON in the
+    root attribute ``robustemg_synthetic``. The recording is generated and
+    written block by block, so memory stays at one block whatever its length;
+    it is written to a temporary file in the same folder and moved into place,
+    so a reader never sees a half-written file.
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination, e.g. ``data/s1.mat``; its folder is created if missing.
+    seed : int
+        Subject seed.
+    dtype : {"float64", "float32"}
+        Storage type of the signals: the database's float64 by default,
+        float32 halves the file.
+    **kwargs
+        Settings of :func:`simulate_recording`.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    if dtype not in ("float64", "float32"):
+        raise ValueError(f"dtype={dtype!r}: expected 'float64' or 'float32'")
+    s = _make_settings(seed, kwargs)
+    settings = recording_settings(seed, **kwargs)
+    meta = {
+        "generator": __name__,
+        "version": SIMULATOR_VERSION,
+        "dtype": dtype,
+        "settings": settings,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        _write_hdf5(tmp, s, dtype, json.dumps(meta, sort_keys=True))
+        write_mat73_header(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write_hdf5(path: Path, s: _Settings, dtype: str, meta_json: str) -> None:
+    n_total = _n_total(s)
+    matlab_class = np.bytes_("double" if dtype == "float64" else "single")
+    label_names = ("class", "repetition", "adjusted_class", "adjusted_repetition")
+    with h5py.File(path, "w", userblock_size=USERBLOCK_BYTES) as f:
+        f.attrs[SETTINGS_ATTRIBUTE] = meta_json
+        emg = [f.create_dataset(name, shape=(8, 8, n_total), dtype=dtype) for name in EMG_VARIABLES]
+        labels = [
+            f.create_dataset(name, shape=(1, n_total), dtype="float64") for name in label_names
+        ]
+        force = f.create_dataset("force", shape=(N_FORCE, n_total), dtype="float64")
+        fs = f.create_dataset("fs", data=np.array([[s.fs]]))
+        for ds in emg:
+            ds.attrs["MATLAB_class"] = matlab_class
+        for ds in [*labels, force, fs]:
+            ds.attrs["MATLAB_class"] = np.bytes_("double")
+        with _one_blas_thread():
+            for block in _blocks(s):
+                a, b = block.start, block.start + block.n
+                for g, ds in enumerate(emg):
+                    ds[:, :, a:b] = block.emg[g]
+                for k, ds in enumerate(labels):
+                    ds[0, a:b] = block.labels[k]
+                force[:, a:b] = block.force
+
+
+def _stored_meta(path: Path) -> dict | None:
+    try:
+        with h5py.File(path, "r") as f:
+            return json.loads(f.attrs[SETTINGS_ATTRIBUTE])
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+
+
+def ensure_subject_file(
+    folder: str | Path,
+    subject: int,
+    *,
+    seed: int | None = None,
+    dtype: str = "float64",
+    **kwargs: object,
+) -> Path:
+    """``folder/s{subject}.mat``, written unless it exists with the same settings.
+
+    The settings (seed, every simulator setting with defaults filled in,
+    storage dtype and :data:`SIMULATOR_VERSION`) are compared with those
+    stored in the file's ``robustemg_synthetic`` attribute; a missing,
+    unreadable or differently made file is (re)written.
+
+    Parameters
+    ----------
+    folder : str or Path
+        Where the subject files live.
+    subject : int
+        Subject number (the file name).
+    seed : int, optional
+        Default :func:`default_seed` ``(subject)``, so subjects differ.
+    dtype : {"float64", "float32"}
+        Storage type of the signals.
+    **kwargs
+        Settings of :func:`simulate_recording`.
+
+    Returns
+    -------
+    Path
+        The subject file.
+    """
+    seed = default_seed(subject) if seed is None else seed
+    path = Path(folder) / f"s{int(subject)}.mat"
+    wanted = {
+        "generator": __name__,
+        "version": SIMULATOR_VERSION,
+        "dtype": dtype,
+        "settings": recording_settings(seed, **kwargs),
+    }
+    if path.is_file() and _stored_meta(path) == json.loads(json.dumps(wanted, sort_keys=True)):
+        return path
+    return write_subject_file(path, seed, dtype=dtype, **kwargs)

@@ -1,0 +1,109 @@
+"""Shared tiny fixtures: hand-made MAT files and a small synthetic subject."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import scipy.io
+
+from robustemg.data.synthetic import write_subject_file
+
+#: Sampling rate of the hand-made recordings (Hz): 0.2 s = 20 samples.
+TINY_FS = 100.0
+TINY_N = 400
+#: (class, repetition, first sample, one past the last) of each labelled run.
+TINY_RUNS = ((1, 1, 50, 80), (1, 2, 120, 150), (2, 1, 200, 240), (2, 2, 300, 330))
+
+
+def tiny_value(grid: int, t: int, r: int, c: int) -> float:
+    """The hand-made signal: every (grid, sample, row, column) has its own exact float32 value."""
+    return float(grid * 100_000 + t * 64 + r * 8 + c)
+
+
+def _tiny_recording() -> dict[str, np.ndarray]:
+    """Variables in MATLAB layout: emg ``[t, r, c]`` (N, 8, 8), labels (N, 1)."""
+    out = {}
+    for grid, name in enumerate(("emg_extensors", "emg_flexors")):
+        emg = np.empty((TINY_N, 8, 8))
+        for t in range(TINY_N):
+            for r in range(8):
+                for c in range(8):
+                    emg[t, r, c] = tiny_value(grid, t, r, c)
+        out[name] = emg
+    cls, rep = np.zeros((TINY_N, 1)), np.zeros((TINY_N, 1))
+    for label, repetition, start, stop in TINY_RUNS:
+        cls[start:stop], rep[start:stop] = label, repetition
+    out.update({"adjusted_class": cls, "adjusted_repetition": rep})
+    # Cue labels lead the adjusted ones by 5 samples.
+    out.update({"class": np.roll(cls, -5, axis=0), "repetition": np.roll(rep, -5, axis=0)})
+    out["fs"] = np.array([[TINY_FS]])
+    return out
+
+
+@pytest.fixture
+def tiny_recording() -> dict[str, np.ndarray]:
+    """A fresh copy of the hand-made recording (tests may edit it before writing)."""
+    return _tiny_recording()
+
+
+def _write_v73(path: Path, variables: dict[str, np.ndarray]) -> Path:
+    """Write MATLAB-layout variables the way MATLAB v7.3 stores them, element by element.
+
+    MATLAB is column-major, so an array ``[N, 8, 8]`` appears in HDF5 (and
+    h5py) as ``(8, 8, N)`` with ``h5[c, r, t] = emg(t, r, c)``; a column
+    vector ``[N, 1]`` appears as ``(1, N)``.
+    """
+    with h5py.File(path, "w", userblock_size=512) as f:
+        for name, value in variables.items():
+            value = np.asarray(value)
+            if value.ndim == 3:
+                n, rows, cols = value.shape
+                stored = np.empty((cols, rows, n), dtype=value.dtype)
+                for t in range(n):
+                    for r in range(rows):
+                        for c in range(cols):
+                            stored[c, r, t] = value[t, r, c]
+            else:
+                stored = value.T
+            f.create_dataset(name, data=stored).attrs["MATLAB_class"] = np.bytes_("double")
+    header = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: test HDF5 schema 1.00 ."
+    with path.open("r+b") as fh:
+        fh.write(header.ljust(116, b" ") + b"\x00" * 8 + b"\x00\x02IM")
+    return path
+
+
+def _write_v5(path: Path, variables: dict[str, np.ndarray]) -> Path:
+    scipy.io.savemat(path, variables, format="5")
+    return path
+
+
+@pytest.fixture
+def write_v73() -> Callable[[Path, dict[str, np.ndarray]], Path]:
+    """``write_v73(path, variables)`` writes MATLAB-layout variables as a v7.3 (HDF5) file."""
+    return _write_v73
+
+
+@pytest.fixture
+def write_v5() -> Callable[[Path, dict[str, np.ndarray]], Path]:
+    """``write_v5(path, variables)`` writes MATLAB-layout variables as a v5 file."""
+    return _write_v5
+
+
+#: Settings of the small synthetic subject: 3 gestures x 5 repetitions at 1024 Hz, 31.5 s.
+SMALL_SYNTHETIC = {
+    "n_gestures": 3,
+    "n_repetitions": 5,
+    "fs": 1024.0,
+    "movement_s": 1.5,
+    "rest_s": 0.6,
+}
+
+
+@pytest.fixture(scope="session")
+def synthetic_subject_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small synthetic subject written once per session (read-only for tests)."""
+    return write_subject_file(tmp_path_factory.mktemp("synthetic") / "s1.mat", 7, **SMALL_SYNTHETIC)
