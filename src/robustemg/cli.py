@@ -115,7 +115,45 @@ def add_grid(subparsers: Any) -> None:
     p.add_argument("--cell-timeout-s", type=float, help="per-cell time limit in seconds (default none)")
     p.add_argument("--log-output", action="store_true", help="echo the notebooks' output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cluster = p.add_argument_group(
+        "scaling out (issue 7)",
+        "run each run's notebook as a task on a Dask cluster; runs log through an MLflow server "
+        "(started on 127.0.0.1 for the SQLite store, or give --tracking-uri http://HOST:PORT)",
+    )
+    where = cluster.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="tcp://HOST:8786", help="address of a running Dask scheduler")
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="start a local Dask cluster of N single-threaded worker processes")
+    cluster.add_argument("--retries", type=int, metavar="K",
+                         help="resubmissions of a task that raised (default 2)")
+    cluster.add_argument("--run-resource", metavar="NAME",
+                         help="Dask resource each run holds one unit of (workers started with "
+                         "--resources NAME=1 give a run all their --nthreads)")
+    cluster.add_argument("--server-host", metavar="HOST",
+                         help="interface of the tracking server started for a SQLite store "
+                         "(default 127.0.0.1: workers on this machine only)")
     p.set_defaults(func=cmd_grid)
+
+
+def _cluster_arguments(args: argparse.Namespace) -> dict[str, Any]:
+    """``scheduler``, ``workers`` and ``cluster_options`` of run_grid from the grid options."""
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: expected at least 1")
+    if args.retries is not None and args.retries < 0:
+        raise UsageError(f"--retries {args.retries}: expected 0 or more")
+    options = {
+        name: value
+        for name, value in (
+            ("retries", args.retries), ("run_resource", args.run_resource), ("server_host", args.server_host),
+        )
+        if value is not None
+    }
+    if options and args.scheduler is None and args.workers is None:
+        flags = ", ".join("--" + name.replace("_", "-") for name in options)
+        raise UsageError(f"{flags}: only with --scheduler or --workers")
+    if args.scheduler is None and args.workers is None:
+        return {}
+    return {"scheduler": args.scheduler, "workers": args.workers, "cluster_options": options}
 
 
 def cmd_grid(args: argparse.Namespace) -> int:
@@ -132,6 +170,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         cell_timeout_s=args.cell_timeout_s,
         log_output=args.log_output,
+        **_cluster_arguments(args),
     )
     if args.dry_run:
         n_run = sum(p.action == "run" for p in report.plan)
@@ -276,6 +315,76 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"MLflow run {logger.run_id} in experiment '{args.experiment}' ({logger.tracking_uri})")
     print(_accuracy_table(cfg, result.accuracy_by_rate))
     return EXIT_OK
+
+
+# --------------------------------------------------------------------------- server
+
+
+@subcommand
+def add_server(subparsers: Any) -> None:
+    """``server [--backend-store-uri URI] [--host 127.0.0.1] [--port 5000] ...``."""
+    p = subparsers.add_parser(
+        "server",
+        help="start an MLflow tracking server (serving artifacts) for parallel or distributed grids",
+        description="Start `mlflow server` with --serve-artifacts on the project's SQLite store (or the "
+        "given backend: a postgresql:// URL for a cluster) and keep it running until Ctrl-C. Grids "
+        "log to it with --tracking-uri http://HOST:PORT.",
+    )
+    p.add_argument("--backend-store-uri", metavar="URI",
+                   help="run store (default sqlite:///<repo>/mlruns/mlflow.db; postgresql://user:pw@host/db "
+                   "for clusters)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to bind (default 127.0.0.1; 0.0.0.0 for workers on other machines)")
+    p.add_argument("--port", type=int, default=5000, help="port (default 5000; 0 picks a free one)")
+    p.add_argument("--artifacts-destination", metavar="DIR_OR_URI",
+                   help="where served artifacts go (default artifacts/ next to a SQLite store, else "
+                   "<repo>/mlruns/artifacts)")
+    p.add_argument("--server-workers", type=int, metavar="N",
+                   help="server processes (default 1 for SQLite, 4 otherwise)")
+    p.add_argument("--startup-timeout-s", type=float, default=120.0, help="wait this long for /health")
+    p.set_defaults(func=cmd_server)
+
+
+def cmd_server(args: argparse.Namespace) -> int:
+    """Run the tracking server in the foreground; Ctrl-C stops it (exit 0)."""
+    import socket
+    import time
+
+    from .server import ServerError, start_server
+
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: expected 0..65535")
+    try:
+        server = start_server(
+            args.backend_store_uri,
+            host=args.host,
+            port=args.port or None,
+            artifacts_destination=args.artifacts_destination,
+            workers=args.server_workers,
+            startup_timeout_s=args.startup_timeout_s,
+        )
+    except (ServerError, ValueError) as err:
+        _error("server", str(err))
+        return EXIT_FAILED
+    try:
+        print(f"MLflow server on {server.url} (up in {server.startup_s:.1f} s)")
+        if args.host in ("0.0.0.0", ""):
+            print(f"  from other machines: http://{socket.getfqdn()}:{server.port}")
+        print(f"  backend store: {server.backend_store_uri}")
+        print(f"  artifacts:     {server.artifacts_destination}")
+        print(f"  log:           {server.log_path}")
+        print(f"  grids:         python -m robustemg grid FILE --workers N --tracking-uri {server.url}")
+        print("  Ctrl-C stops it", flush=True)
+        while server.running:
+            time.sleep(1.0)
+        _error("server", f"the server exited with status {server.process.returncode}; log {server.log_path}:")
+        print(server.log_tail(), file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print("stopping the MLflow server")
+        return EXIT_OK
+    finally:
+        server.stop()
 
 
 # --------------------------------------------------------------------------- main
