@@ -1,0 +1,102 @@
+"""The notebook suite end to end: clean committed notebooks, the smoke grid through papermill, the summary."""
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from robustemg.config import load_grid
+from robustemg.grid import run_grid, run_summary
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_committed_notebooks_have_no_outputs_and_one_parameters_cell(path):
+    book = json.loads(path.read_text())
+    code = [c for c in book["cells"] if c["cell_type"] == "code"]
+    assert code, f"{path.name} has no code"
+    for cell in code:
+        assert not cell.get("outputs"), f"{path.name} is committed with outputs"
+        assert cell.get("execution_count") is None, f"{path.name} is committed with execution counts"
+    tagged = [c for c in book["cells"] if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(tagged) == 1, f"{path.name} needs exactly one cell tagged 'parameters'"
+    assert book["metadata"]["kernelspec"]["name"] == "robustemg"
+
+
+def test_notebook_suite_is_complete():
+    assert {p.stem for p in NOTEBOOKS} >= {"train_evaluate", "summary", "explore_data"}
+
+
+@pytest.fixture(scope="module")
+def smoke_grid(tmp_path_factory):
+    """The smoke grid run once through papermill into a temporary store."""
+    tmp = tmp_path_factory.mktemp("smoke")
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    grid_file = tmp / "smoke.yaml"
+    text = (REPO / "params" / "smoke.yaml").read_text()
+    # Synthetic subjects are cached per settings; keep the test's away from the repo's data/.
+    grid_file.write_text(text.replace("source: synthetic", f"source: synthetic\n  folder: {tmp / 'data'}"))
+    grid = load_grid(grid_file)
+    report = run_grid(grid, tracking_uri=uri, output_root=tmp / "outputs", progress=False)
+    return grid, uri, report, tmp
+
+
+@pytest.mark.slow
+def test_smoke_grid_runs_every_notebook_and_logs_everything(smoke_grid):
+    grid, uri, report, tmp = smoke_grid
+    assert [o.status for o in report.outcomes] == ["FINISHED"] * len(grid.runs), report.outcomes
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name(grid.name)
+    runs = client.search_runs([experiment.experiment_id])
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(children) == len(grid.runs)
+    for run in children:
+        data = run.data
+        assert run.info.status == "FINISHED"
+        for rate in (0, 10, 25, 50, 75):
+            assert 0.0 <= data.metrics[f"acc_{rate}"] <= 1.0
+        assert data.params["train.epochs"] == "2"
+        assert data.params["model"] == data.tags["model"]
+        for tag in ("git_commit", "param_hash", "data_fingerprint", "augmentation", "subject"):
+            assert data.tags.get(tag), f"tag {tag} missing"
+        history = client.get_metric_history(run.info.run_id, "train_loss")
+        assert [m.step for m in history] == [1, 2]
+        local = Path(client.download_artifacts(run.info.run_id, "", str(tmp / run.info.run_id)))
+        per_mask = pd.read_csv(local / "results" / "per_mask.csv")
+        assert len(per_mask) == 5 * 3  # 5 rates x 3 test masks (smoke)
+        assert set(per_mask.columns) >= {"model", "augmentation", "subject", "rate", "mask", "accuracy"}
+        state = torch.load(local / "model" / "state_dict.pt", weights_only=True)
+        assert any(k.startswith("final_layer") or "caps" in k for k in state)
+        assert (local / "notebook" / "train_evaluate.ipynb").exists()
+        assert (local / "plots" / "training_curves.png").stat().st_size > 1000
+        assert (local / "results" / "confusion_acc_0.csv").exists()
+
+
+@pytest.mark.slow
+def test_rerun_skips_finished_runs(smoke_grid):
+    grid, uri, _, tmp = smoke_grid
+    again = run_grid(grid, tracking_uri=uri, output_root=tmp / "outputs2", progress=False)
+    assert [o.status for o in again.outcomes] == ["SKIPPED"] * len(grid.runs)
+
+
+@pytest.mark.slow
+def test_summary_builds_the_paper_tables(smoke_grid):
+    grid, uri, _, tmp = smoke_grid
+    outcome = run_summary(grid, tracking_uri=uri, output_root=tmp / "summary")
+    assert outcome.status == "FINISHED", outcome
+    client = MlflowClient(uri)
+    local = Path(client.download_artifacts(outcome.run_id, "", str(tmp / "summary_dl")))
+    files = {p.relative_to(local).as_posix() for p in local.rglob("*") if p.is_file()}
+    for model in ("cnn3d", "capsnet3d"):
+        for kind in ("accuracy", "significance"):
+            assert any(f.endswith(f"{model}_{kind}.md") for f in files), files
+        assert any(f.endswith(f"{model}_lines.png") for f in files)
+    table = next(local.rglob("cnn3d_accuracy.md")).read_text()
+    assert "0% Augmentation" in table and "Combined" in table and "75%" in table
+    sig = next(local.rglob("cnn3d_significance.md")).read_text()
+    assert "-" in sig
