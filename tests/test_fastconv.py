@@ -1,0 +1,122 @@
+"""Fast Conv3d formulations against F.conv3d: FFT overlap-save, im2col, dispatch, cache."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from robustemg.models import CNN3D, CapsNet3D, fastconv
+from robustemg.models.base import run_sequential
+
+torch.set_num_threads(1)
+
+
+def rand(*shape, seed=0, dtype=torch.float64):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+
+
+@pytest.mark.parametrize(
+    "x_shape, w_shape, n_fft",
+    [
+        ((2, 3, 60, 6, 6), (4, 3, 20, 2, 2), None),  # one block
+        ((1, 2, 130, 5, 4), (3, 2, 17, 2, 1), 32),  # 8 blocks, last one padded
+        ((2, 1, 40, 3, 3), (2, 1, 40, 3, 3), None),  # kernel as long as the input
+        ((1, 2, 90, 2, 2), (5, 2, 16, 1, 1), 31),  # odd n_fft, 1x1 spatial kernel
+    ],
+)
+def test_fft_equals_direct_conv(x_shape, w_shape, n_fft):
+    x, w, b = rand(*x_shape, seed=1), rand(*w_shape, seed=2), rand(w_shape[0], seed=3)
+    expected = F.conv3d(x, w, b)
+    got = fastconv.conv3d_fft(x, w, b, n_fft=n_fft)
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-10)
+    # the same with a precomputed spectrum
+    n = n_fft or fastconv.fft_block_samples(x_shape[2], w_shape[2])
+    spectrum = fastconv.kernel_spectrum(w, n)
+    torch.testing.assert_close(
+        fastconv.conv3d_fft(x, w, None, n_fft=n, spectrum=spectrum),
+        F.conv3d(x, w),
+        rtol=0,
+        atol=1e-10,
+    )
+
+
+def test_fft_float32_is_as_accurate_as_direct():
+    """At CNN3D's paper size the float32 FFT is no further from float64 than F.conv3d."""
+    x = rand(1, 16, 700, 4, 4, seed=4, dtype=torch.float32).abs()
+    w = 0.02 * rand(32, 16, 100, 2, 2, seed=5, dtype=torch.float32)
+    exact = F.conv3d(x.double(), w.double())
+    fft_err = (fastconv.conv3d_fft(x, w).double() - exact).abs().max()
+    direct_err = (F.conv3d(x, w).double() - exact).abs().max()
+    assert fft_err <= max(direct_err, 1e-6 * exact.abs().max())
+
+
+def test_fft_gradients_equal_direct():
+    x = rand(2, 2, 50, 4, 4, seed=6).requires_grad_()
+    w = rand(3, 2, 20, 2, 2, seed=7).requires_grad_()
+    b = rand(3, seed=8).requires_grad_()
+    upstream = rand(2, 3, 31, 3, 3, seed=9)
+    grads_fft = torch.autograd.grad((fastconv.conv3d_fft(x, w, b, n_fft=24) * upstream).sum(), (x, w, b))
+    grads_ref = torch.autograd.grad((F.conv3d(x, w, b) * upstream).sum(), (x, w, b))
+    for got, expected in zip(grads_fft, grads_ref, strict=True):
+        torch.testing.assert_close(got, expected, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("x_shape, w_shape", [((2, 16, 30, 2, 2), (8, 16, 4, 2, 2)), ((1, 20, 9, 3, 4), (5, 20, 3, 2, 3))])
+def test_im2col_equals_direct_conv(x_shape, w_shape, monkeypatch):
+    x, w, b = rand(*x_shape, seed=10), rand(*w_shape, seed=11), rand(w_shape[0], seed=12)
+    expected = F.conv3d(x, w, b)
+    torch.testing.assert_close(fastconv.conv3d_im2col(x, w, b), expected, rtol=0, atol=1e-10)
+    monkeypatch.setattr(fastconv, "IM2COL_CHUNK_ELEMENTS", 1)  # one time step per chunk
+    torch.testing.assert_close(fastconv.conv3d_im2col(x, w, None), F.conv3d(x, w), rtol=0, atol=1e-10)
+
+
+def test_dispatch_rules():
+    assert fastconv.uses_fft(nn.Conv3d(2, 8, (100, 2, 2)))
+    assert not fastconv.uses_fft(nn.Conv3d(2, 8, (100, 2, 2), dilation=(2, 1, 1)))
+    assert not fastconv.uses_fft(nn.Conv3d(2, 8, (3, 2, 2)))
+    assert fastconv.uses_im2col(nn.Conv3d(64, 128, (4, 2, 2)))
+    assert not fastconv.uses_im2col(nn.Conv3d(128, 128, (3, 2, 2), dilation=(4, 1, 1)))
+    assert not fastconv.uses_im2col(nn.Conv3d(2, 128, (3, 2, 2)))
+    assert fastconv.fft_block_samples(410, 100) == 432  # one block of a fast size
+    assert fastconv.fft_block_samples(2458, 100) == 512  # blocks of FFT_MAX_BLOCK
+    with pytest.raises(ValueError, match="n_samples=5 is shorter than the kernel"):
+        fastconv.fft_block_samples(5, 10)
+
+
+def test_spectrum_cache_follows_weight_updates():
+    conv = nn.Conv3d(2, 3, (20, 2, 2))
+    x = rand(1, 2, 40, 3, 3, seed=13, dtype=torch.float32)
+    with torch.no_grad():
+        before = fastconv.conv3d(conv, x)
+        torch.testing.assert_close(before, conv(x), rtol=0, atol=1e-5)
+        conv.weight.mul_(-2.0)  # in place, like an optimizer step: bumps weight._version
+        after = fastconv.conv3d(conv, x)
+    torch.testing.assert_close(after, conv(x), rtol=0, atol=1e-5)
+    assert not torch.allclose(before, after)
+
+
+@pytest.mark.parametrize(
+    "model",
+    [
+        CNN3D(n_times=205, n_outputs=5, width=0.25, time_scale=0.5, seed=0),
+        CapsNet3D(n_times=205, n_outputs=5, width=0.25, time_scale=0.5, seed=0),
+    ],
+    ids=["cnn3d", "capsnet3d"],
+)
+def test_trunk_equals_module_forward(model):
+    x = rand(2, 2, 240, 6, 6, seed=14, dtype=torch.float32).abs()
+    model.eval()
+    with torch.no_grad():
+        expected = model.features(x)
+        torch.testing.assert_close(model.trunk(x), expected, rtol=0, atol=1e-5)
+        torch.testing.assert_close(run_sequential(model.features, x), expected, rtol=0, atol=1e-5)
+    # training mode (autograd on): the differentiable FFT, gradients as the modules'
+    model.train()
+    model.set_dropout_generator(torch.Generator().manual_seed(0))
+    fast = torch.autograd.grad(model.trunk(x).square().sum(), model.features[0][0].weight)[0]
+    model.set_dropout_generator(torch.Generator().manual_seed(0))
+    slow = torch.autograd.grad(model.features(x).square().sum(), model.features[0][0].weight)[0]
+    torch.testing.assert_close(fast, slow, rtol=1e-4, atol=1e-6)
