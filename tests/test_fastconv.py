@@ -58,19 +58,26 @@ def test_fft_gradients_equal_direct():
     w = rand(3, 2, 20, 2, 2, seed=7).requires_grad_()
     b = rand(3, seed=8).requires_grad_()
     upstream = rand(2, 3, 31, 3, 3, seed=9)
-    grads_fft = torch.autograd.grad((fastconv.conv3d_fft(x, w, b, n_fft=24) * upstream).sum(), (x, w, b))
+    grads_fft = torch.autograd.grad(
+        (fastconv.conv3d_fft(x, w, b, n_fft=24) * upstream).sum(), (x, w, b)
+    )
     grads_ref = torch.autograd.grad((F.conv3d(x, w, b) * upstream).sum(), (x, w, b))
     for got, expected in zip(grads_fft, grads_ref, strict=True):
         torch.testing.assert_close(got, expected, rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("x_shape, w_shape", [((2, 16, 30, 2, 2), (8, 16, 4, 2, 2)), ((1, 20, 9, 3, 4), (5, 20, 3, 2, 3))])
+@pytest.mark.parametrize(
+    "x_shape, w_shape",
+    [((2, 16, 30, 2, 2), (8, 16, 4, 2, 2)), ((1, 20, 9, 3, 4), (5, 20, 3, 2, 3))],
+)
 def test_im2col_equals_direct_conv(x_shape, w_shape, monkeypatch):
     x, w, b = rand(*x_shape, seed=10), rand(*w_shape, seed=11), rand(w_shape[0], seed=12)
     expected = F.conv3d(x, w, b)
     torch.testing.assert_close(fastconv.conv3d_im2col(x, w, b), expected, rtol=0, atol=1e-10)
     monkeypatch.setattr(fastconv, "IM2COL_CHUNK_ELEMENTS", 1)  # one time step per chunk
-    torch.testing.assert_close(fastconv.conv3d_im2col(x, w, None), F.conv3d(x, w), rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        fastconv.conv3d_im2col(x, w, None), F.conv3d(x, w), rtol=0, atol=1e-10
+    )
 
 
 def test_dispatch_rules():
