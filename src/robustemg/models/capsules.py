@@ -82,6 +82,78 @@ def he_normal_(tensor: torch.Tensor, generator: torch.Generator | None = None) -
         )
 
 
+def _weighted_sum(weights: torch.Tensor, u_hat: torch.Tensor) -> torch.Tensor:
+    """``sum_i weights[m, i] * u_hat[i, m, :]``: (m, i) and (i, m, z) -> (m, z).
+
+    Accumulating one input capsule at a time reads ``u_hat`` once, in memory order,
+    with the (m, z) accumulator in cache: about twice as fast on CPU as the broadcast
+    product or ``bmm`` over m (which strides across ``u_hat``).
+    """
+    weights_t = weights.t().contiguous()  # (i, m)
+    out = torch.zeros(u_hat.shape[1:], dtype=u_hat.dtype, device=u_hat.device)  # (m, z)
+    for i in range(u_hat.shape[0]):
+        out.addcmul_(weights_t[i].unsqueeze(-1), u_hat[i])
+    return out
+
+
+def _dot_each(u_hat: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
+    """``u_hat[i, m, :] . vectors[m, :]``: (i, m, z) and (m, z) -> (m, i), one read of ``u_hat``."""
+    m, z = vectors.shape
+    return torch.bmm(u_hat.transpose(0, 1), vectors.view(m, z, 1)).view(m, -1)  # (m, i)
+
+
+class _SelfAttentionRouting(torch.autograd.Function):
+    """Efficient-CapsNet routing from predictions ``u_hat`` to output capsules ``s``.
+
+    Forward, with m = (batch, k) flattened::
+
+        total[m] = sum_i u_hat[i, m]
+        c0[m, i] = softmax over k of (u_hat[i, m] . total[m]) / sqrt(z)
+        s[m]     = sum_i (c0[m, i] + prior[k, i]) u_hat[i, m]
+
+    A hand-written backward touches the large ``u_hat``-sized tensors about half as
+    often as autograd through the broadcast expressions; the routing dominates the
+    CapsNet's head. Tests compare it with finite differences and a loop reference.
+    """
+
+    @staticmethod
+    def forward(ctx, u_hat: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        # u_hat (i, batch, k, z); prior (k, i)
+        n_in, batch, n_out, d_out = u_hat.shape
+        scale = 1.0 / math.sqrt(d_out)
+        flat = u_hat.reshape(n_in, batch * n_out, d_out)  # (i, m, z), a view
+        total = flat.sum(dim=0)  # (m, z)
+        logits = _dot_each(flat, total).view(batch, n_out, n_in) * scale  # (batch, k, i)
+        c0 = torch.softmax(logits, dim=1)  # over the output capsules k
+        c = c0 + prior  # (batch, k, i)
+        s = _weighted_sum(c.view(batch * n_out, n_in), flat)  # (m, z)
+        ctx.save_for_backward(u_hat, prior, total, c0)
+        return s.view(batch, n_out, d_out)  # (batch, k, z)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        u_hat, prior, total, c0 = ctx.saved_tensors
+        n_in, batch, n_out, d_out = u_hat.shape
+        scale = 1.0 / math.sqrt(d_out)
+        flat = u_hat.reshape(n_in, batch * n_out, d_out)  # (i, m, z)
+        grad_s = grad_s.reshape(batch * n_out, d_out)  # (m, z)
+        grad_c = _dot_each(flat, grad_s).view(batch, n_out, n_in)  # (batch, k, i)
+        grad_prior = grad_c.sum(dim=0)  # (k, i)
+        # softmax backward over k, then the 1/sqrt(z) of the logits
+        grad_logits = c0 * (grad_c - (c0 * grad_c).sum(dim=1, keepdim=True)) * scale
+        grad_logits = grad_logits.view(batch * n_out, n_in)  # (m, i)
+        grad_total = _weighted_sum(grad_logits, flat)  # (m, z)
+        # (i, m) copies made contiguous so that grad_u_hat comes out contiguous (i, m, z)
+        c_t = (c0 + prior).view(batch * n_out, n_in).t().contiguous()  # (i, m)
+        grad_logits_t = grad_logits.t().contiguous()  # (i, m)
+        # d s / d u_hat, d logits / d u_hat (through the dot), d total / d u_hat
+        grad_u_hat = c_t.unsqueeze(-1) * grad_s  # (i, m, z)
+        grad_u_hat.addcmul_(grad_logits_t.unsqueeze(-1), total)
+        grad_u_hat.add_(grad_total)
+        return grad_u_hat.view(n_in, batch, n_out, d_out), grad_prior
+
+
 class FCCaps(nn.Module):
     """Fully connected capsule layer with Efficient-CapsNet's self-attention routing.
 
@@ -154,16 +226,11 @@ class FCCaps(nn.Module):
             )
         batch = u.shape[0]
         # Batched over input capsules i: (i, batch, d_in) @ (i, d_in, n_out * d_out). This
-        # layout keeps every later reduction over i a plain sum over the leading axis,
-        # about 3x faster forward + backward on CPU than einsum's (batch, k, i, z) layout.
+        # layout makes every reduction over i a reduction over the leading axis.
         weight = self.W.permute(1, 2, 0, 3).reshape(self.n_in, self.d_in, -1)  # (i, d_in, k * z)
         u_hat = torch.bmm(u.transpose(0, 1), weight)  # (i, batch, k * z)
         u_hat = u_hat.view(self.n_in, batch, self.n_out, self.d_out)  # (i, batch, k, z)
-        total = u_hat.sum(dim=0)  # (batch, k, z): sum_j u_hat[k, j]
-        agreement = (u_hat * total).sum(dim=-1) / math.sqrt(self.d_out)  # (i, batch, k)
-        prior = self.b[:, :, 0].t().unsqueeze(1)  # (i, 1, k)
-        c = F.softmax(agreement, dim=-1) + prior  # (i, batch, k): softmax over output capsules
-        s = (c.unsqueeze(-1) * u_hat).sum(dim=0)  # (batch, k, z)
+        s = _SelfAttentionRouting.apply(u_hat, self.b[:, :, 0])  # (batch, k, z)
         return squash(s, self.eps)
 
     def extra_repr(self) -> str:
