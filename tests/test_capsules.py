@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from robustemg.models.capsules import FCCaps, capsule_lengths, he_normal_, margin_loss, squash
+from robustemg.models.capsules import (
+    FCCaps,
+    _weighted_sum,
+    capsule_lengths,
+    he_normal_,
+    margin_loss,
+    squash,
+)
 
 torch.set_num_threads(1)
 
@@ -100,6 +107,19 @@ def test_fccaps_matches_loop():
     got = layer(torch.from_numpy(u)).detach().numpy()
     assert got.shape == (batch, n_out, d_out)
     np.testing.assert_allclose(got, fccaps_loop(u, W, b, layer.eps), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("loop", [True, False])
+def test_weighted_sum_paths_match_loop(loop):
+    """The CPU accumulation loop and the accelerator bmm both give sum_i w[m, i] u[i, m]."""
+    rng = np.random.default_rng(4)
+    weights, u_hat = rng.normal(size=(5, 7)), rng.normal(size=(7, 5, 3))
+    expected = np.zeros((5, 3))
+    for m in range(5):
+        for z in range(3):
+            expected[m, z] = sum(weights[m, i] * u_hat[i, m, z] for i in range(7))
+    got = _weighted_sum(torch.from_numpy(weights), torch.from_numpy(u_hat), loop=loop)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12, atol=1e-12)
 
 
 def test_fccaps_gradients_match_finite_differences():

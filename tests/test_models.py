@@ -291,6 +291,18 @@ def test_bad_arguments_raise(name, kwargs, match):
         build_model(name, **{**CNN_SMALL, **kwargs})
 
 
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_hparams_rebuild_and_activation_names(name):
+    model = build_model(name, **CNN_SMALL, activation="ELU", seed=3)
+    assert isinstance(model.features.block1[1], nn.ELU)
+    twin = build_model(name, **model.hparams)
+    assert twin.hparams == model.hparams and model.hparams["activation"] == "ELU"
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, twin.state_dict()[key]), key
+    with pytest.raises(ValueError, match="'Relu' is not a module class of torch.nn"):
+        build_model(name, **CNN_SMALL, activation="Relu")
+
+
 def test_build_model_and_registry():
     assert MODELS == {"cnn3d": CNN3D, "capsnet3d": CapsNet3D}
     assert isinstance(build_model("capsnet3d", **CAPS_SMALL, seed=0), CapsNet3D)

@@ -99,7 +99,16 @@ def check_probability(name: str, value: Any) -> float:
 
 
 def check_activation(value: Any) -> Callable[[], nn.Module]:
-    """``activation`` must be a class (or factory) that builds an ``nn.Module`` with no arguments."""
+    """An activation class (or no-argument factory) building an ``nn.Module``.
+
+    A string names a class of ``torch.nn`` ("ReLU", "ELU", "SiLU"), so that grid files
+    and logged hyper-parameters can spell it.
+    """
+    if isinstance(value, str):
+        found = getattr(nn, value, None)
+        if not (isinstance(found, type) and issubclass(found, nn.Module)):
+            raise ValueError(f"activation={value!r} is not a module class of torch.nn, e.g. 'ReLU'")
+        return found
     if not callable(value) or isinstance(value, nn.Module):
         raise ValueError(
             f"activation must be a module class such as nn.ReLU (not an instance), got {value!r}"

@@ -60,14 +60,17 @@ class CapsNet3D(WindowModel):
         primary stride (2) are unchanged.
     drop_prob : float
         Dropout rate after each conv activation; 0.5 in the paper.
-    activation : type of nn.Module
-        Built with no arguments after each conv layer.
+    activation : type of nn.Module or str
+        A class (or the name of one in ``torch.nn``) built with no arguments after each conv layer.
     seed : int or None
         Seeds a local ``torch.Generator`` for the initial weights; None uses torch's
         default generator.
 
     Attributes
     ----------
+    hparams : dict
+        The keyword arguments, JSON-friendly (the activation by name):
+        ``build_model(name, **model.hparams)`` rebuilds the same model.
     min_times : int
         Receptive field in samples, ``2 * sum(dilations) + 1 + 2`` (173 by default).
     trunk_stride : int
@@ -126,7 +129,7 @@ class CapsNet3D(WindowModel):
             "width": self.width,
             "time_scale": self.time_scale,
             "drop_prob": self.drop_prob,
-            "activation": getattr(activation, "__name__", repr(activation)),
+            "activation": getattr(self.activation, "__name__", repr(activation)),
             "seed": seed,
         }
         self._construct(seed)

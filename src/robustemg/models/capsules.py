@@ -82,13 +82,21 @@ def he_normal_(tensor: torch.Tensor, generator: torch.Generator | None = None) -
         )
 
 
-def _weighted_sum(weights: torch.Tensor, u_hat: torch.Tensor) -> torch.Tensor:
+def _weighted_sum(
+    weights: torch.Tensor, u_hat: torch.Tensor, loop: bool | None = None
+) -> torch.Tensor:
     """``sum_i weights[m, i] * u_hat[i, m, :]``: (m, i) and (i, m, z) -> (m, z).
 
-    Accumulating one input capsule at a time reads ``u_hat`` once, in memory order,
-    with the (m, z) accumulator in cache: about twice as fast on CPU as the broadcast
-    product or ``bmm`` over m (which strides across ``u_hat``).
+    On CPU (``loop`` None or True) one input capsule is accumulated at a time: that
+    reads ``u_hat`` once, in memory order, with the (m, z) accumulator in cache, about
+    twice as fast as the broadcast product or ``bmm`` over m (which strides across
+    ``u_hat``). On accelerators, where a kernel launch per capsule would dominate, it
+    is one ``bmm``.
     """
+    if loop is None:
+        loop = u_hat.device.type == "cpu"
+    if not loop:
+        return torch.bmm(weights.unsqueeze(1), u_hat.transpose(0, 1)).squeeze(1)  # (m, z)
     weights_t = weights.t().contiguous()  # (i, m)
     out = torch.zeros(u_hat.shape[1:], dtype=u_hat.dtype, device=u_hat.device)  # (m, z)
     for i in range(u_hat.shape[0]):

@@ -51,8 +51,8 @@ class CNN3D(WindowModel):
         Multiplies the temporal kernel lengths 100 and 4 (rounded, at least 1) so that
         a recording at another sampling rate keeps the receptive field in seconds; see
         :func:`robustemg.models.time_scale_for`. 1 is the paper at 2048 Hz.
-    activation : type of nn.Module
-        Built with no arguments after every conv and hidden dense layer; ReLU as in
+    activation : type of nn.Module or str
+        A class (or the name of one in ``torch.nn``) built with no arguments after every conv and hidden dense layer; ReLU as in
         the reference CNN.
     drop_prob : float
         Dropout after each activation; 0 (the paper names none) leaves it out.
@@ -62,6 +62,9 @@ class CNN3D(WindowModel):
 
     Attributes
     ----------
+    hparams : dict
+        The keyword arguments, JSON-friendly (the activation by name):
+        ``build_model(name, **model.hparams)`` rebuilds the same model.
     min_times : int
         Receptive field in samples, ``4 * (k - 1) + (k5 - 1) + 1`` for temporal kernels
         ``k`` and ``k5`` (400 by default).
@@ -114,7 +117,7 @@ class CNN3D(WindowModel):
             "n_outputs": n_outputs,
             "width": self.width,
             "time_scale": self.time_scale,
-            "activation": getattr(activation, "__name__", repr(activation)),
+            "activation": getattr(self.activation, "__name__", repr(activation)),
             "drop_prob": self.drop_prob,
             "seed": seed,
         }
