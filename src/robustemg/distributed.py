@@ -135,6 +135,10 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 _ATTEMPT_TAGS = ("attempt", "retry_of", "lost", "duplicate", "error", "worker", "worker_host",
                  "worker_pid", "torch_threads")
 _LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+# With an http:// tracking URI MLflow prints two "View run ... at" lines (and
+# makes one more request) for every run it ends: a line pair per run and
+# attempt, from the driver and every worker, would bury the outcome table.
+_QUIET_MLFLOW = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true"}
 
 
 @dataclass(frozen=True)
@@ -373,6 +377,8 @@ def run_task(task: DistributedTask) -> RunOutcome:
     if threads < 1:
         raise ValueError(f"threads = {threads}: expected at least 1")
 
+    for name, value in _QUIET_MLFLOW.items():
+        os.environ.setdefault(name, value)
     client = make_client(task.run.tracking_uri)
     attempt = claim_attempt(client, task, worker=where)
     if attempt.result is not None:
@@ -397,6 +403,18 @@ def run_task(task: DistributedTask) -> RunOutcome:
 
 
 # --------------------------------------------------------------------------- driver side
+
+
+@contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables the caller has not set, restoring them afterwards."""
+    added = [name for name in values if name not in os.environ]
+    os.environ.update({name: values[name] for name in added})
+    try:
+        yield
+    finally:
+        for name in added:
+            os.environ.pop(name, None)
 
 
 @contextmanager
@@ -525,11 +543,17 @@ def _drop_duplicates(client: MlflowClient, experiment_id: str, task_id: str, kep
 
 
 def _future_error(future: Any) -> str:
+    """The traceback of a failed future (or why it has none: cancelled, lost)."""
     import traceback
 
-    err = future.exception()
-    lines = traceback.format_exception(type(err), err, future.traceback())
-    return "".join(lines)
+    try:
+        err = future.exception()
+        tb = future.traceback()
+    except Exception as why:  # a cancelled future raises instead of returning its error
+        return f"{type(why).__name__}: {why} (future {future.key} is {future.status})\n"
+    if err is None:
+        return f"future {future.key} ended {future.status} without an error\n"
+    return "".join(traceback.format_exception(type(err), err, tb))
 
 
 def run_grid_on_cluster(
@@ -628,7 +652,7 @@ def run_grid_on_cluster(
     starting = pool.submit(tracking_for_tasks, uri, server_host=server_host, server_log=server_log)
     server = None
     try:
-        with open_cluster(scheduler, workers) as (dask_client, cluster):
+        with _environment(_QUIET_MLFLOW), open_cluster(scheduler, workers) as (dask_client, cluster):
             task_uri, server = starting.result()
             client = make_client(task_uri)
             report.parent_run_id = create_parent_run(
