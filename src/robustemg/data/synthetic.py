@@ -81,7 +81,7 @@ _RATE_MIN_HZ = 8.0
 _ISI_CV = 0.15
 _REACTION_S = (0.12, 0.3)
 _RAMP_DOWN_S = 0.25
-_LEAD_S = 0.03  # activity starts this long before the adjusted label (onset detectors lag)
+_LEAD_S = 0.1  # activity starts this long before the adjusted label (onset detectors lag)
 _COARSE_S = 0.005  # time step of the (slow) drive and firing-rate trajectories
 
 
@@ -235,7 +235,7 @@ class _Anatomy:
 def _draw_anatomy(s: _Settings) -> _Anatomy:
     rng = np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(0,)))
     n_comp = _N_GRIDS * s.n_compartments
-    fat_mm = rng.uniform(2.0, 5.0)
+    fat_mm = rng.uniform(2.0, 7.0)
     # Compartments side by side across the forearm (x), anywhere along it (y).
     across = np.tile(np.linspace(0.0, 7 * IED_MM, s.n_compartments), _N_GRIDS)
     comp_x = across + rng.normal(0.0, 4.0, n_comp)
@@ -256,18 +256,18 @@ def _draw_anatomy(s: _Settings) -> _Anatomy:
 
     # Gestures as sparse combinations of muscle synergies spanning both grids:
     # shared synergies make gestures overlap the way real ones do.
-    n_syn = max(3, n_comp // 2)
+    n_syn = max(3, n_comp)
     synergies = rng.gamma(0.5, 1.0, (n_syn, n_comp))
     synergies /= synergies.max(axis=1, keepdims=True)
     weights = np.zeros((s.n_gestures, n_syn))
     for g in range(s.n_gestures):
         chosen = rng.choice(n_syn, size=rng.integers(1, 4), replace=False)
         weights[g, chosen] = rng.uniform(0.4, 1.0, chosen.size)
-    own = rng.gamma(0.3, 0.15, (s.n_gestures, n_comp))  # idiosyncratic part of each gesture
+    own = rng.gamma(0.6, 0.4, (s.n_gestures, n_comp))  # idiosyncratic part of each gesture
     activation = weights @ synergies + own
     activation *= rng.uniform(0.35, 0.8, (s.n_gestures, 1)) / activation.max(axis=1, keepdims=True)
     activation += rng.uniform(0.0, 0.04, (s.n_gestures, n_comp))  # co-contraction
-    delay_s = rng.uniform(0.0, 0.15, (s.n_gestures, n_comp))
+    delay_s = rng.uniform(0.0, 0.1, (s.n_gestures, n_comp))
     force_map = rng.gamma(0.5, 1.0, (n_comp, N_FORCE))
 
     n_ch = _N_GRIDS * 64
@@ -289,7 +289,7 @@ def _draw_anatomy(s: _Settings) -> _Anatomy:
         noise_rms=noise_rms,
         line_amp=line_amp,
         line_phase=line_phase,
-        comp_sigma=float(rng.uniform(0.15, 0.3)),
+        comp_sigma=float(rng.uniform(0.08, 0.25)),
     )
 
 
@@ -638,7 +638,7 @@ def _collect(s: _Settings) -> dict[str, np.ndarray]:
 
 
 def write_subject_file(
-    path: str | Path, seed: int, *, dtype: str = "float64", **kwargs: object
+    path: str | Path, seed: int, *, dtype: str = "float32", **kwargs: object
 ) -> Path:
     """Simulate a subject and write it as a MATLAB v7.3 file that :func:`load_subject` reads.
 
@@ -657,9 +657,11 @@ def write_subject_file(
         Destination, e.g. ``data/s1.mat``; its folder is created if missing.
     seed : int
         Subject seed.
-    dtype : {"float64", "float32"}
-        Storage type of the signals: the database's float64 by default,
-        float32 halves the file.
+    dtype : {"float32", "float64"}
+        Storage type of the signals. The simulator computes in float32 and
+        the loader returns float32, so float32 (the default) loses nothing
+        and halves the file and its writing time; ``"float64"`` stores them
+        like the database does.
     **kwargs
         Settings of :func:`simulate_recording`.
 
@@ -669,7 +671,7 @@ def write_subject_file(
         ``path``.
     """
     if dtype not in ("float64", "float32"):
-        raise ValueError(f"dtype={dtype!r}: expected 'float64' or 'float32'")
+        raise ValueError(f"dtype={dtype!r}: expected 'float32' or 'float64'")
     s = _make_settings(seed, kwargs)
     settings = recording_settings(seed, **kwargs)
     meta = {
@@ -732,7 +734,7 @@ def ensure_subject_file(
     subject: int,
     *,
     seed: int | None = None,
-    dtype: str = "float64",
+    dtype: str = "float32",
     **kwargs: object,
 ) -> Path:
     """``folder/s{subject}.mat``, written unless it exists with the same settings.
@@ -750,8 +752,8 @@ def ensure_subject_file(
         Subject number (the file name).
     seed : int, optional
         Default :func:`default_seed` ``(subject)``, so subjects differ.
-    dtype : {"float64", "float32"}
-        Storage type of the signals.
+    dtype : {"float32", "float64"}
+        Storage type of the signals, see :func:`write_subject_file`.
     **kwargs
         Settings of :func:`simulate_recording`.
 

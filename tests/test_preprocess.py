@@ -1,0 +1,181 @@
+"""Preprocessing against scipy (filter gains) and slow per-channel references (no leakage)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from robustemg import preprocess
+from robustemg.data import Segments
+from robustemg.preprocess import (
+    apply_zscore,
+    bandpass,
+    bandpass_sos,
+    fit_zscore,
+    prepare_subject,
+    rectify,
+)
+
+FS = 2048.0
+
+
+def random_segments(seed: int = 0, *, context: int = 40, n_labelled: int = 300) -> Segments:
+    """2 gestures x 5 repetitions of random 'EMG' with per-channel offsets and scales."""
+    rng = np.random.default_rng(seed)
+    n = n_labelled + 2 * context
+    scale = rng.uniform(0.5, 3.0, (1, 2, 1, 8, 8))
+    offset = rng.uniform(-1.0, 1.0, (1, 2, 1, 8, 8))
+    emg = (rng.standard_normal((10, 2, n, 8, 8)) * scale + offset).astype(np.float32)
+    return Segments(
+        emg=emg,
+        gesture=np.repeat([0, 1], 5),
+        repetition=np.tile([1, 2, 3, 4, 5], 2),
+        fs=FS,
+        subject="random",
+        context_samples=context,
+    )
+
+
+def reference_prepare(seg: Segments, train_reps=(1, 3, 4), test_reps=(2, 5)):
+    """Slow reference: every channel of every segment filtered on its own, statistics by loops."""
+    sos = scipy.signal.butter(4, [10.0, 500.0], btype="band", fs=seg.fs, output="sos")
+    c = seg.context_samples
+    filtered = np.empty((seg.n_segments, seg.n_grids, seg.labelled_samples, 8, 8))
+    for i in range(seg.n_segments):
+        for g in range(seg.n_grids):
+            for r in range(8):
+                for col in range(8):
+                    y = scipy.signal.sosfiltfilt(sos, seg.emg[i, g, :, r, col].astype(np.float64))
+                    filtered[i, g, :, r, col] = y[c : seg.n_samples - c]
+    train = np.isin(seg.repetition, train_reps)
+    test = np.isin(seg.repetition, test_reps)
+    mean, std = np.empty((seg.n_grids, 8, 8)), np.empty((seg.n_grids, 8, 8))
+    for g in range(seg.n_grids):
+        for r in range(8):
+            for col in range(8):
+                values = filtered[train, g, :, r, col].ravel()
+                mean[g, r, col], std[g, r, col] = values.mean(), values.std()
+    z = np.abs((filtered - mean[None, :, None]) / std[None, :, None])
+    return z[train], z[test], mean, std
+
+
+@pytest.mark.parametrize("freq_hz", [5.0, 100.0, 700.0])
+def test_filter_gain_matches_sosfreqz_squared_and_phase_is_zero(freq_hz):
+    """sosfiltfilt applies the filter twice, forward and backward: gain |H(f)|^2, no phase shift."""
+    n, crop = 4 * int(FS), int(FS // 2)
+    t = np.arange(n) / FS
+    phases = np.linspace(0, np.pi, 64).reshape(8, 8)
+    x = np.sin(2 * np.pi * freq_hz * t[:, None, None] + phases)[None]  # (1, n, 8, 8)
+    y = bandpass(x, FS, crop_samples=crop)  # the 0.5 s at each end hold the edge transients
+    tc = t[crop : n - crop]
+    design = np.stack([np.sin(2 * np.pi * freq_hz * tc), np.cos(2 * np.pi * freq_hz * tc)], axis=1)
+    coef, *_ = np.linalg.lstsq(design, y[0].reshape(tc.size, 64).astype(np.float64), rcond=None)
+    gain = np.hypot(coef[0], coef[1])
+    phase = np.arctan2(coef[1], coef[0])
+    _, h = scipy.signal.sosfreqz(
+        scipy.signal.butter(4, [10, 500], btype="band", fs=FS, output="sos"), worN=[freq_hz], fs=FS
+    )
+    expected = np.abs(h[0]) ** 2
+    np.testing.assert_allclose(gain, expected, rtol=1e-3, atol=1e-6)
+    if expected > 1e-3:
+        np.testing.assert_allclose(np.angle(np.exp(1j * (phase - phases.ravel()))), 0.0, atol=2e-3)
+    assert (gain[0] > 0.99) == (freq_hz == 100.0)
+
+
+def test_bandpass_equals_a_per_channel_loop_for_any_layout_and_block_size(monkeypatch):
+    seg = random_segments(1)
+    sos = bandpass_sos(FS)
+    expected = np.empty_like(seg.emg[:, :, 40:-40], dtype=np.float64)
+    for i in range(seg.n_segments):
+        for g in range(2):
+            for r in range(8):
+                for c in range(8):
+                    expected[i, g, :, r, c] = scipy.signal.sosfiltfilt(
+                        sos, seg.emg[i, g, :, r, c].astype(np.float64)
+                    )[40:-40]
+    monkeypatch.setattr(preprocess, "_BLOCK_VALUES", 3 * seg.n_samples * 64)  # several blocks
+    got = bandpass(seg.emg, FS, crop_samples=40)
+    assert got.dtype == np.float32 and got.flags.c_contiguous and got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    chunk = bandpass(seg.emg[3], FS, crop_samples=40)  # a streaming chunk (n_grids, n_times, 8, 8)
+    np.testing.assert_allclose(chunk, expected[3], rtol=1e-5, atol=1e-5)
+
+
+def test_prepare_subject_matches_the_slow_reference():
+    seg = random_segments(2)
+    prepared = prepare_subject(seg)
+    train, test, mean, std = reference_prepare(seg)
+    np.testing.assert_allclose(prepared.mean, mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(prepared.std, std, rtol=1e-5)
+    np.testing.assert_allclose(prepared.train.emg, train, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(prepared.test.emg, test, rtol=1e-4, atol=1e-4)
+    for part, reps in ((prepared.train, {1, 3, 4}), (prepared.test, {2, 5})):
+        assert part.emg.dtype == np.float32 and part.emg.flags.c_contiguous
+        assert part.context_samples == 0 and part.n_samples == seg.labelled_samples
+        assert set(part.repetition.tolist()) == reps and (part.emg >= 0).all()
+    assert prepared.mean.dtype == prepared.std.dtype == np.float32
+    assert prepared.mean.shape == prepared.std.shape == (2, 8, 8)
+
+
+def test_zscore_statistics_ignore_the_test_repetitions():
+    seg = random_segments(3)
+    base = prepare_subject(seg)
+    emg = seg.emg.copy()
+    test = np.isin(seg.repetition, (2, 5))
+    emg[test] = emg[test] * 100.0 + 7.0  # wildly different test data
+    changed = prepare_subject(seg.with_emg(emg))
+    np.testing.assert_array_equal(changed.mean, base.mean)
+    np.testing.assert_array_equal(changed.std, base.std)
+    np.testing.assert_array_equal(changed.train.emg, base.train.emg)
+    assert not np.allclose(changed.test.emg, base.test.emg)
+    # ...and they follow the training repetitions.
+    other = prepare_subject(seg, train_repetitions=(1, 2), test_repetitions=(3,))
+    assert not np.allclose(other.std, base.std)
+
+
+def test_band_above_nyquist_and_bad_splits_raise():
+    seg = random_segments(4)
+    low_rate = Segments(
+        seg.emg, seg.gesture, seg.repetition, fs=1000.0, subject="x", context_samples=40
+    )
+    with pytest.raises(ValueError, match=r"10-500 Hz at fs=1000 Hz"):
+        prepare_subject(low_rate)
+    assert prepare_subject(low_rate, high_hz=450.0).train.n_segments == 6
+    with pytest.raises(ValueError, match="disjoint"):
+        prepare_subject(seg, train_repetitions=(1, 2), test_repetitions=(2, 5))
+    with pytest.raises(ValueError, match=r"train_repetitions=\(7,\)"):
+        prepare_subject(seg, train_repetitions=(7,))
+    with pytest.raises(ValueError, match="low_hz"):
+        bandpass_sos(FS, low_hz=0.0)
+
+
+def test_empty_test_split_is_allowed():
+    prepared = prepare_subject(random_segments(5), test_repetitions=())
+    assert prepared.test.n_segments == 0 and prepared.test.emg.shape[1:] == (2, 300, 8, 8)
+
+
+def test_flat_channel_warns_and_stays_zero():
+    seg = random_segments(6, context=0)
+    emg = seg.emg.copy()
+    emg[:, 1, :, 2, 5] = 0.0
+    with pytest.warns(RuntimeWarning, match=r"flat channel.*\(1, 2, 5\)"):
+        prepared = prepare_subject(seg.with_emg(emg))
+    assert prepared.std[1, 2, 5] == 1.0
+    assert np.isfinite(prepared.train.emg).all() and not prepared.test.emg[:, 1, :, 2, 5].any()
+
+
+def test_pieces_work_on_streaming_chunks():
+    rng = np.random.default_rng(7)
+    chunk = rng.standard_normal((2, 20, 8, 8)).astype(np.float32)  # (n_grids, step, 8, 8)
+    mean = rng.standard_normal((2, 8, 8)).astype(np.float32)
+    std = rng.uniform(0.5, 2, (2, 8, 8)).astype(np.float32)
+    z = apply_zscore(chunk, mean, std)
+    for g in range(2):
+        np.testing.assert_allclose(z[g], (chunk[g] - mean[g]) / std[g], rtol=1e-6)
+    np.testing.assert_array_equal(rectify(z), np.abs(z))
+    m, s = fit_zscore(chunk)
+    np.testing.assert_allclose(m, chunk.mean(axis=1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s, chunk.std(axis=1), rtol=1e-5)
+    with pytest.raises(ValueError, match=r"mean \(3, 8, 8\)"):
+        apply_zscore(chunk, np.zeros((3, 8, 8)), np.ones((3, 8, 8)))
