@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import warnings
 
 import h5py
@@ -238,3 +239,12 @@ def test_loading_with_default_duration_warns_nothing(synthetic_subject_file):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_subject(synthetic_subject_file)
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        path = synthetic.write_subject_file(tmp_path / "s1.mat", 1, **TINY)
+    finally:
+        os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o644  # readable by others, like any file the user writes

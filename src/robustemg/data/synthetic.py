@@ -9,7 +9,7 @@ The signal is built from physiology rather than labelled noise:
   centre.
 * **Action potentials.** A MU's action potential is a Hermite-Gauss
   (triphasic) waveform whose width grows with depth (the volume conductor
-  low-passes deep sources, which places the spectrum's peak near 100 Hz),
+  low-passes deep sources, which places the spectrum's peak at 80-100 Hz),
   plus a biphasic component whose sign flips along the fibre direction (the
   shape change of a propagating potential). Its amplitude decays with
   distance to each electrode, ``(h_ref / h) * (1 + rho**2 / h**2) ** -0.75``
@@ -23,10 +23,13 @@ The signal is built from physiology rather than labelled noise:
   inter-spike intervals (CV 0.15).
 * **Dynamics and variability.** Each movement starts after a reaction time
   (the cue labels ``class``/``repetition`` start at the cue, the
-  ``adjusted_*`` labels at the EMG onset), the compartments ramp up over
-  0.3-0.8 s with gesture-specific delays, so the first 1.2 s is a transient,
-  and ramp down at the end. Each repetition varies in effort, per-compartment
-  gain, timing and a 1 mm grid shift.
+  ``adjusted_*`` labels at the EMG onset, which the activity leads by up to
+  0.1 s as onset detectors lag), the compartments ramp up over 0.3-0.8 s with
+  gesture-specific delays, so the first 1.2 s is a transient, and ramp down
+  at the end. Each repetition varies in effort, per-compartment gain (by a
+  subject-specific amount), timing and a 1 mm grid shift; subjects also
+  differ in fat thickness (2-7 mm), anatomy and gesture patterns, so
+  decoding accuracy differs between seeds.
 * **Recording.** Additive electrode noise (per-channel level) and a weak 50 Hz
   interference, rest (label 0) between movements, and a force signal (5
   channels) following the drive.
@@ -43,7 +46,7 @@ import contextlib
 import inspect
 import json
 import os
-import tempfile
+import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -682,9 +685,10 @@ def write_subject_file(
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
+    # A unique name in the same folder (os.replace is atomic within a file
+    # system); h5py creates it with the usual umask permissions, which
+    # tempfile.mkstemp's 0600 would not give.
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp"
     try:
         _write_hdf5(tmp, s, dtype, json.dumps(meta, sort_keys=True))
         write_mat73_header(tmp)
