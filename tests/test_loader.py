@@ -320,3 +320,30 @@ def test_fingerprint_follows_content(tmp_path, tiny_recording, write_v73):
     assert fingerprint(big) != first
     with pytest.raises(FileNotFoundError):
         fingerprint(tmp_path / "absent")
+
+
+def test_large_chunks_get_a_chunk_cache_and_read_the_same(tmp_path, write_v73):
+    """Chunks over 1 MiB (HDF5's default cache) make the loader reopen with a larger cache."""
+    rng = np.random.default_rng(0)
+    n = 2400
+    rec = {name: rng.standard_normal((n, 8, 8)) for name in ("emg_extensors", "emg_flexors")}
+    cls, rep = np.zeros((n, 1)), np.zeros((n, 1))
+    for k, start in enumerate(range(100, 2300, 300)):
+        cls[start : start + 150], rep[start : start + 150] = 1 + k // 2, 1 + k % 2
+    rec.update({"adjusted_class": cls, "adjusted_repetition": rep, "fs": np.array([[TINY_FS]])})
+    plain = tmp_path / "plain.mat"
+    with h5py.File(plain, "w") as f:
+        for name, value in rec.items():
+            f.create_dataset(name, data=value.T)  # MATLAB [N, 8, 8] -> h5py (8, 8, N)
+    chunked = tmp_path / "chunked.mat"
+    with h5py.File(chunked, "w") as f:
+        for name, value in rec.items():
+            chunks = (8, 8, 1200) if value.ndim == 3 else None  # 600 KiB per grid, 1.2 MiB in all
+            f.create_dataset(
+                name, data=value.T, chunks=chunks, compression="gzip" if chunks else None
+            )
+    a = load_subject(plain, duration_s=1.0, context_s=0.2)
+    b = load_subject(chunked, duration_s=1.0, context_s=0.2)
+    assert a.n_segments == 8 and a.skipped == ()
+    np.testing.assert_array_equal(a.emg, b.emg)
+    np.testing.assert_array_equal(a.emg[0, 1], rec["emg_flexors"][80:220].astype(np.float32))

@@ -70,7 +70,7 @@ __all__ = [
 ]
 
 #: Bump whenever the generated signal changes, so cached files are rewritten.
-SIMULATOR_VERSION = 1
+SIMULATOR_VERSION = 2
 #: HDF5 root attribute holding the JSON settings a synthetic file was written with.
 SETTINGS_ATTRIBUTE = "robustemg_synthetic"
 
