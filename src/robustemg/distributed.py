@@ -758,7 +758,12 @@ def _run_tasks(
                 error = _future_error(future)
                 _end_open_attempts(client, report.experiment_id, task.task_id, "FAILED",
                                    error.strip().splitlines()[-1][:500])
-                outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
+                done = [r for r in attempts_of(client, report.experiment_id, task.task_id)
+                        if r.info.status == "FINISHED"]
+                if done:  # an attempt finished, then its worker died before reporting
+                    outcome = RunOutcome(key, "FINISHED", done[-1].info.run_id, error=None)
+                else:
+                    outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
             _drop_duplicates(client, report.experiment_id, task.task_id,
                              outcome.run_id if outcome.status == "FINISHED" else None)
             outcomes[key] = outcome
