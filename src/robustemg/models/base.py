@@ -261,7 +261,11 @@ class WindowModel(nn.Module):
         """
         generator = None
         if seed is not None:
-            generator = torch.Generator().manual_seed(check_int("seed", seed, minimum=0))
+            # On the parameters' device, as torch.nn.init requires; the same seed gives the
+            # same weights on the same device type (CPU and CUDA generators differ).
+            device = next(self.parameters()).device
+            generator = torch.Generator(device=device)
+            generator.manual_seed(check_int("seed", seed, minimum=0))
         for module in self.modules():
             owns_tensors = any(True for _ in module.parameters(recurse=False)) or any(
                 True for _ in module.buffers(recurse=False)
