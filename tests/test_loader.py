@@ -347,3 +347,17 @@ def test_large_chunks_get_a_chunk_cache_and_read_the_same(tmp_path, write_v73):
     assert a.n_segments == 8 and a.skipped == ()
     np.testing.assert_array_equal(a.emg, b.emg)
     np.testing.assert_array_equal(a.emg[0, 1], rec["emg_flexors"][80:220].astype(np.float32))
+
+
+def test_read_labels_returns_the_file_vectors_in_both_formats(tmp_path, tiny_recording, write_v73, write_v5):
+    from robustemg.data.loader import read_labels
+
+    for writer, name in ((write_v73, "a.mat"), (write_v5, "b.mat")):
+        labels = read_labels(writer(tmp_path / name, tiny_recording))
+        assert set(labels) == {"class", "repetition", "adjusted_class", "adjusted_repetition"}
+        for key, values in labels.items():
+            np.testing.assert_array_equal(values, np.asarray(tiny_recording[key]).reshape(-1))
+            assert values.dtype == np.int64
+    bad = dict(tiny_recording, adjusted_class=np.asarray(tiny_recording["adjusted_class"]) + 100)
+    with pytest.raises(DatabaseError, match="adjusted_class"):
+        read_labels(write_v73(tmp_path / "c.mat", bad), names=["adjusted_class"])

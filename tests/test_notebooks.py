@@ -100,3 +100,23 @@ def test_summary_builds_the_paper_tables(smoke_grid):
     assert "0% Augmentation" in table and "Combined" in table and "75%" in table
     sig = next(local.rglob("cnn3d_significance.md")).read_text()
     assert "-" in sig
+
+
+def test_explore_notebook_runs_on_a_smoke_subject(tmp_path):
+    import papermill
+
+    from robustemg.grid import KERNEL_NAME, ensure_kernel
+
+    grid_file = tmp_path / "smoke.yaml"
+    text = (REPO / "params" / "smoke.yaml").read_text()
+    grid_file.write_text(text.replace("source: synthetic", f"source: synthetic\n  folder: {tmp_path / 'data'}"))
+    out = tmp_path / "explore.ipynb"
+    ensure_kernel()
+    papermill.execute_notebook(
+        str(REPO / "notebooks" / "explore_data.ipynb"), str(out), cwd=str(REPO / "notebooks"),
+        parameters={"params_file": str(grid_file), "subject": 1, "gestures": [0, 1]},
+        kernel_name=KERNEL_NAME, progress_bar=False,
+    )
+    book = json.loads(out.read_text())
+    images = [o for c in book["cells"] for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    assert len(images) >= 5, "traces, RMS maps, timeline, shift patches and masks should all be drawn"

@@ -38,6 +38,7 @@ __all__ = [
     "label_runs",
     "load_database",
     "load_subject",
+    "read_labels",
 ]
 
 #: Sampling rate of the database (Hz), used when a file stores no ``fs`` variable.
@@ -270,6 +271,35 @@ def _checked_labels(source: _Source, name: str, n_samples: int, max_label: int) 
     if lo < 0 or hi > max_label:
         raise source._error(name, f"expected labels in 0..{max_label}, found {lo:g}..{hi:g}")
     return values.astype(np.int64)
+
+
+def read_labels(path: str | Path, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+    """The per-sample label vectors of a subject file (for plots of the session timeline).
+
+    Parameters
+    ----------
+    path : path-like
+        A database file (MATLAB v7.3 or v5).
+    names : iterable of str, optional
+        Label variables to read; default every class and repetition vector of
+        :data:`LABEL_VARIABLES`.
+
+    Returns
+    -------
+    dict of str -> ndarray of int64, shape (n_samples,)
+        0 = rest. Checked like :func:`load_subject` checks them (finite integers in
+        range, as many samples as the signals).
+    """
+    path = Path(path)
+    wanted = list(names) if names is not None else [n for pair in LABEL_VARIABLES.values() for n in pair]
+    with _open(path, [*EMG_VARIABLES, *wanted]) as source:
+        n_samples = source.emg_samples(EMG_VARIABLES[0])
+        return {
+            name: _checked_labels(
+                source, name, n_samples, N_GESTURES if name.endswith("class") else N_REPETITIONS
+            )
+            for name in wanted
+        }
 
 
 def _file_fs(source: _Source, fs: float | None) -> float:
