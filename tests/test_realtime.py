@@ -1,0 +1,221 @@
+"""StreamingDecoder: cached trunk equals forward on its windows; causal preprocessing oracle."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+import torch
+from torch import nn
+
+from robustemg.models import CNN3D, CapsNet3D, FCCaps
+from robustemg.realtime import StreamingDecoder
+
+torch.set_num_threads(1)
+
+SMALL = dict(n_grids=2, n_times=205, n_outputs=12, width=0.25, time_scale=0.5)
+FS = 1024.0
+
+
+def randomise_(model: nn.Module, seed: int) -> nn.Module:
+    """Random batch-norm statistics and larger capsule weights, so outputs are not ~0."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, nn.BatchNorm3d):
+                shape = module.running_mean.shape
+                module.running_mean.copy_(0.3 * torch.randn(shape, generator=gen))
+                module.running_var.copy_(0.5 + torch.rand(shape, generator=gen))
+                module.weight.copy_(1 + 0.2 * torch.randn(shape, generator=gen))
+                module.bias.copy_(0.2 * torch.randn(shape, generator=gen))
+            if isinstance(module, FCCaps):
+                std = 0.5 * module.n_out / math.sqrt(module.n_in * module.d_in)
+                module.W.normal_(0.0, std, generator=gen)
+    return model
+
+
+@functools.cache
+def small_model(name: str, **overrides) -> nn.Module:
+    cls = {"cnn3d": CNN3D, "capsnet3d": CapsNet3D}[name]
+    return randomise_(cls(**{**SMALL, **overrides}, seed=0), seed=1).eval()
+
+
+@functools.cache
+def paper_model(name: str) -> nn.Module:
+    cls = {"cnn3d": CNN3D, "capsnet3d": CapsNet3D}[name]
+    return randomise_(cls(seed=0), seed=1).eval()
+
+
+def stats(n_grids: int = 2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    mean = 0.2 * rng.standard_normal((n_grids, 8, 8))
+    std = 0.5 + rng.random((n_grids, 8, 8))
+    return mean.astype(np.float32), std.astype(np.float32)
+
+
+def raw_stream(n_samples: int, seed: int = 0, n_grids: int = 2) -> np.ndarray:
+    """Raw-like signal (n_grids, n_samples, 8, 8): noise, a DC offset and a 50 Hz hum."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_samples) / FS
+    hum = 3.0 * np.sin(2 * np.pi * 50 * t)[None, :, None, None]
+    return 2.0 * rng.standard_normal((n_grids, n_samples, 8, 8)) + 5.0 + hum
+
+
+def decoder(model, step_samples, **kwargs) -> StreamingDecoder:
+    mean, std = stats(model.n_grids)
+    return StreamingDecoder(
+        model,
+        fs=FS,
+        mean=mean,
+        std=std,
+        window_samples=model.n_times,
+        step_samples=step_samples,
+        **kwargs,
+    )
+
+
+def stream_and_compare(dec, model, signal, step_samples, atol=1e-5):
+    """Push ``signal`` chunk by chunk; every score must equal ``forward`` on ``dec.window()``."""
+    n_none, compared, scores = 0, 0, []
+    for start in range(0, signal.shape[1] - step_samples + 1, step_samples):
+        out = dec.push(signal[:, start : start + step_samples])
+        if out is None:
+            n_none += 1
+            continue
+        with torch.no_grad():
+            expected = model(torch.from_numpy(dec.window())[None])[0].numpy()
+        assert out.shape == (model.n_outputs,) and out.dtype == np.float32
+        np.testing.assert_allclose(out, expected, rtol=0, atol=atol)
+        scores.append(out)
+        compared += 1
+    return n_none, compared, np.array(scores)
+
+
+@pytest.mark.parametrize(
+    "name, step_samples, use_fft",
+    [
+        ("cnn3d", 10, None),  # FFT for the 50-tap kernels
+        ("cnn3d", 10, False),  # GEMM everywhere
+        ("cnn3d", 7, None),  # the window (205) is not a multiple of the step
+        ("cnn3d", 250, None),  # chunks longer than a window
+        ("capsnet3d", 10, None),
+        ("capsnet3d", 4, None),
+        ("capsnet3d", 26, None),  # more than the 15 new positions the last layers need
+    ],
+)
+def test_scores_equal_forward_on_the_decoders_windows(name, step_samples, use_fft):
+    model = small_model(name)
+    dec = decoder(model, step_samples, use_fft=use_fft)
+    n_none, compared, scores = stream_and_compare(
+        dec, model, raw_stream(205 + 8 * step_samples), step_samples
+    )
+    assert n_none == math.ceil(205 / step_samples) - 1  # None until the first window is full
+    assert compared >= 8
+    assert scores.std(axis=0).max() > 1e-3  # the windows differ: not a constant output
+
+
+@pytest.mark.parametrize("name", ["cnn3d", "capsnet3d"])
+def test_paper_size_a_few_steps(name):
+    model = paper_model(name)
+    mean, std = stats()
+    dec = StreamingDecoder(
+        model, fs=2048.0, mean=mean, std=std, window_samples=410, step_samples=20
+    )
+    signal = raw_stream(420 + 2 * 20, seed=3)
+    n_none, compared, _ = stream_and_compare(dec, model, signal, 20)
+    assert (n_none, compared) == (20, 3)
+
+
+def test_causal_preprocessing_oracle():
+    """Chunked preprocessing equals one sosfilt over the whole signal, z-score, abs, crop."""
+    model = small_model("cnn3d")
+    mean, std = stats()
+    signal = raw_stream(300, seed=4)
+    dec = decoder(model, 10, offset=(0, 2))
+    chunks = [dec.preprocess(signal[:, i : i + 10]) for i in range(0, 300, 10)]
+    got = np.concatenate(chunks, axis=1)  # (2, 300, 6, 6)
+
+    sos = scipy.signal.butter(4, [10.0, 500.0], btype="band", fs=FS, output="sos")
+    patch = signal[:, :, 0:6, 2:8]  # (2, 300, 6, 6) at offset (0, 2)
+    # steady state for the first sample; zi is (sections, grid, 2, 6, 6) for axis=1
+    zi = scipy.signal.sosfilt_zi(sos)[:, None, :, None, None] * patch[None, :, 0:1]
+    filtered, _ = scipy.signal.sosfilt(sos, patch, axis=1, zi=zi)
+    mean_p, std_p = mean[:, None, 0:6, 2:8], std[:, None, 0:6, 2:8]
+    expected = np.abs((filtered - mean_p) / std_p)
+    assert got.shape == expected.shape and got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    # A constant (DC) input does not ring: the filter starts in its steady state.
+    dc = decoder(model, 10).preprocess(np.full((2, 40, 8, 8), 7.0))
+    np.testing.assert_allclose(dc, np.abs(mean / std)[:, None, 1:7, 1:7].repeat(40, 1), atol=1e-5)
+
+
+def test_window_is_the_last_preprocessed_samples_at_the_offset():
+    model = small_model("capsnet3d")
+    signal = raw_stream(250, seed=5)
+    dec, shadow = decoder(model, 10, offset=(2, 0)), decoder(model, 10, offset=(2, 0))
+    history = []
+    for i in range(0, signal.shape[1], 10):
+        dec.push(signal[:, i : i + 10])
+        history.append(shadow.preprocess(signal[:, i : i + 10]))
+    expected = np.concatenate(history, axis=1)[:, -205:]
+    np.testing.assert_array_equal(dec.window(), expected)
+    assert dec.n_received == 250
+
+
+def test_reset_replays_identically_and_the_model_is_untouched():
+    model = small_model("capsnet3d").train()
+    try:
+        dec = decoder(model, 10)
+        signal = raw_stream(260, seed=6)
+        first = [dec.push(signal[:, i : i + 10]) for i in range(0, 260, 10)]
+        dec.reset()
+        second = [dec.push(signal[:, i : i + 10]) for i in range(0, 260, 10)]
+        assert model.training  # the decoder works on an eval copy
+    finally:
+        model.eval()
+    for a, b in zip(first, second, strict=True):
+        assert (a is None and b is None) or np.array_equal(a, b)
+    with pytest.raises(ValueError, match="first window is full after 210"):
+        dec.reset() or dec.window()
+
+
+def test_bad_arguments_raise():
+    cnn, caps = small_model("cnn3d"), small_model("capsnet3d")
+    mean, std = stats()
+    common = dict(fs=FS, mean=mean, std=std, window_samples=205)
+    with pytest.raises(ValueError, match=r"step_samples=5.*multiple of 2"):
+        StreamingDecoder(caps, **common, step_samples=5)
+    with pytest.raises(ValueError, match=r"window_samples=204; expected the model's n_times=205"):
+        StreamingDecoder(cnn, **{**common, "window_samples": 204}, step_samples=10)
+    with pytest.raises(ValueError, match=r"std has 1 value\(s\) <= 0"):
+        StreamingDecoder(
+            cnn,
+            **{**common, "std": np.where(np.arange(128).reshape(2, 8, 8) == 3, 0.0, std)},
+            step_samples=10,
+        )
+    with pytest.raises(ValueError, match=r"mean has shape \(8, 8\); expected \(2, 8, 8\)"):
+        StreamingDecoder(cnn, **{**common, "mean": mean[0]}, step_samples=10)
+    with pytest.raises(ValueError, match="Nyquist"):
+        StreamingDecoder(cnn, **{**common, "high_hz": 600.0}, step_samples=10)
+    with pytest.raises(ValueError, match="offsets"):
+        StreamingDecoder(cnn, **common, step_samples=10, offset=(3, 0))
+    with pytest.raises(ValueError, match="WindowModel"):
+        StreamingDecoder(nn.Linear(2, 2), **common, step_samples=10)
+    dec = StreamingDecoder(cnn, **common, step_samples=10)
+    with pytest.raises(
+        ValueError, match=r"chunk has shape \(2, 9, 8, 8\); expected .*step_samples=10"
+    ):
+        dec.push(np.zeros((2, 9, 8, 8)))
+    with pytest.raises(ValueError, match=r"chunk has shape \(3, 10, 8, 8\); expected \(n_grids=2"):
+        dec.push(np.zeros((3, 10, 8, 8)))
+
+
+def test_unstreamable_trunk_raises():
+    model = CNN3D(**SMALL, seed=0)
+    model.features.block2.append(nn.MaxPool3d(1))  # not element-wise over time steps
+    mean, std = stats()
+    with pytest.raises(ValueError, match="MaxPool3d, which is not element-wise"):
+        StreamingDecoder(model, fs=FS, mean=mean, std=std, window_samples=205, step_samples=10)
