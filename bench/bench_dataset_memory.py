@@ -25,6 +25,7 @@ and 130 test segments x 2 grids x 2458 samples x 8 x 8.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import importlib.util
 import tempfile
@@ -38,6 +39,11 @@ from robustemg.datasets import BatchLoader, SegmentDataset, WindowDataset
 from robustemg.windows import seconds_to_samples, window_params
 
 MB = 2**20
+
+try:
+    _LIBC = ctypes.CDLL("libc.so.6")
+except OSError:  # not glibc: no trimming, figures may read low after big frees
+    _LIBC = None
 
 
 def _status_kb(field: str) -> int:
@@ -55,6 +61,10 @@ class Stage:
 
     def __enter__(self) -> Stage:
         gc.collect()
+        # Hand freed heap pages back to the OS, so that a stage cannot hide its
+        # allocations in memory an earlier stage (e.g. preprocessing) freed.
+        if _LIBC is not None:
+            _LIBC.malloc_trim(0)
         Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
         self.start_kb = _status_kb("VmRSS")
         return self
