@@ -388,3 +388,24 @@ def test_fits_eight_samples(make):
             if accuracy == 1.0:
                 break
     assert accuracy == 1.0, f"training accuracy {accuracy} after {step + 1} steps"
+
+
+def test_cnn3d_batch_norm_option_keeps_forward_windows_exact():
+    torch.manual_seed(0)
+    model = CNN3D(n_grids=2, n_times=24, n_outputs=3, width=0.25, time_scale=0.06,
+                  batch_norm=True, seed=0)
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm3d)]
+    assert len(bns) == 5
+    with torch.no_grad():  # non-trivial running statistics
+        for bn in bns:
+            bn.running_mean.uniform_(-1, 1)
+            bn.running_var.uniform_(0.5, 2)
+    model.eval()
+    x = torch.randn(2, 2, 40, 6, 6)
+    seq = model.forward_windows(x, 24, 4)
+    ref = torch.stack([model(x[:, :, s:s + 24]) for s in range(0, 40 - 24 + 1, 4)], dim=1)
+    torch.testing.assert_close(seq, ref, rtol=1e-5, atol=1e-5)
+    plain = CNN3D(n_grids=2, n_times=24, n_outputs=3, width=0.25, time_scale=0.06, seed=0)
+    assert model.n_parameters == plain.n_parameters + sum(2 * m.num_features for m in bns)
+    with pytest.raises(ValueError, match="batch_norm"):
+        CNN3D(n_grids=2, n_times=24, n_outputs=3, batch_norm="yes")

@@ -56,6 +56,12 @@ class CNN3D(WindowModel):
         the reference CNN.
     drop_prob : float
         Dropout after each activation; 0 (the paper names none) leaves it out.
+    batch_norm : bool
+        Batch normalisation between each conv and its activation. Off in the paper's
+        model; a training aid for narrow CPU presets, whose plain ReLU stack over
+        rectified (all-positive) input starts with near-constant outputs and can sit at
+        chance for hundreds of steps. In eval mode it is an affine map, so
+        ``forward_windows`` still equals ``forward`` per window.
     seed : int or None
         Seeds a local ``torch.Generator`` for the initial weights; None uses torch's
         default generator.
@@ -101,6 +107,7 @@ class CNN3D(WindowModel):
         time_scale: float = 1.0,
         activation: Callable[[], nn.Module] = nn.ReLU,
         drop_prob: float = 0.0,
+        batch_norm: bool = False,
         seed: int | None = None,
     ):
         super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs)
@@ -108,6 +115,9 @@ class CNN3D(WindowModel):
         self.time_scale = check_positive("time_scale", time_scale)
         self.activation = check_activation(activation)
         self.drop_prob = check_probability("drop_prob", drop_prob)
+        if not isinstance(batch_norm, bool):
+            raise ValueError(f"batch_norm must be True or False, got {batch_norm!r}")
+        self.batch_norm = batch_norm
         self.filters = tuple(scale_count(n, self.width) for n in self.FILTERS)
         self.kernel_times = tuple(scale_time(k, self.time_scale) for k in self.KERNEL_TIMES)
         self.dense = tuple(scale_count(n, self.width) for n in self.DENSE)
@@ -119,6 +129,7 @@ class CNN3D(WindowModel):
             "time_scale": self.time_scale,
             "activation": getattr(self.activation, "__name__", repr(activation)),
             "drop_prob": self.drop_prob,
+            "batch_norm": self.batch_norm,
             "seed": seed,
         }
         self._construct(seed)
@@ -132,11 +143,10 @@ class CNN3D(WindowModel):
         for index, (channels, kernel_time) in enumerate(
             zip(self.filters, self.kernel_times, strict=True), start=1
         ):
-            blocks[f"block{index}"] = nn.Sequential(
-                nn.Conv3d(in_channels, channels, (kernel_time, *self.KERNEL_SPACE)),
-                self.activation(),
-                self._dropout(),
-            )
+            layers = [nn.Conv3d(in_channels, channels, (kernel_time, *self.KERNEL_SPACE))]
+            if self.batch_norm:
+                layers.append(nn.BatchNorm3d(channels))
+            blocks[f"block{index}"] = nn.Sequential(*layers, self.activation(), self._dropout())
             in_channels = channels
         return nn.Sequential(blocks)
 
