@@ -1,0 +1,132 @@
+"""Benchmark 1: the dropout protocol, sequence mode vs the window-by-window reference.
+
+Both paths score the same subset of one full-size synthetic subject's prepared test
+set at paper size (2048 Hz, 1.2 s segments of 2458 samples, 410-sample windows every
+20 samples = 103 windows per segment) with paper-size models (seeded, untrained: the
+cost depends on shapes only): ``--segments`` test segments x one 50% test mask x the
+centre offset, through the real functions ``evaluate.evaluate_dropout`` (sequence
+mode: one trunk pass per segment, ``forward_windows``) and
+``evaluate.evaluate_dropout_reference`` (one ``forward`` per window). The window-by-
+window reference at full size would take days (CapsNet3D is ~3.4 GMAC per window),
+so the full protocol (130 test segments x 103 windows x 9 offsets x 121 distinct
+masks: 30 per rate at 10-75% plus the single empty mask of 0%) is extrapolated
+from the measured per-window cost.
+
+Prints per model: per-window cost of each path, the speed-up, whether the
+predictions are identical (per-window argmax of ``forward_windows`` vs ``forward``,
+and the two functions' confusion matrices), and the extrapolated wall time of the
+full protocol for each path. Targets (issue 8): at least 10x for CapsNet3D and 5x
+for CNN3D.
+
+    .venv/bin/python bench/bench_protocol.py
+    .venv/bin/python bench/bench_protocol.py --segments 2 --source random --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import full_size_subject, machine_line, random_prepared, timed  # noqa: E402
+from robustemg.augment import MaskBanks, make_mask_banks  # noqa: E402
+from robustemg.evaluate import evaluate_dropout, evaluate_dropout_reference  # noqa: E402
+from robustemg.models import build_model  # noqa: E402
+from robustemg.windows import n_windows, window_params  # noqa: E402
+
+TARGETS = {"cnn3d": 5.0, "capsnet3d": 10.0}
+FULL = {"segments": 130, "offsets": 9, "masks": 121}
+
+
+def test_segments(source: str, seed: int):
+    """The prepared test repetitions (2, 5) of the full-size synthetic subject, or random ones."""
+    if source == "random":
+        return random_prepared(seed, 130)
+    from robustemg.preprocess import prepare_subject
+
+    return prepare_subject(full_size_subject(1)).test
+
+
+def per_window_predictions(model, x_seq, window_samples, step_samples):
+    """Argmax of forward_windows and of forward on each window, and the largest score gap."""
+    with torch.inference_mode():
+        fast = model.forward_windows(x_seq, window_samples, step_samples)  # (S, W, n_out)
+        slow = torch.stack(
+            [
+                model(x_seq[:, :, s : s + window_samples])
+                for s in range(0, x_seq.shape[2] - window_samples + 1, step_samples)
+            ],
+            dim=1,
+        )  # (S, W, n_out)
+    return fast.argmax(-1), slow.argmax(-1), float((fast - slow).abs().max())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", default=["cnn3d", "capsnet3d"])
+    parser.add_argument("--segments", type=int, default=1, help="test segments in the subset")
+    parser.add_argument("--source", choices=("synthetic", "random"), default="synthetic")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(machine_line(args.threads))
+
+    test = test_segments(args.source, args.seed)
+    window_samples, step_samples = window_params(test.fs)
+    subset = test.select(np.arange(args.segments))
+    per_segment = n_windows(subset.n_samples, window_samples, step_samples)
+    banks = make_mask_banks([0.5], seed=args.seed)
+    one_mask = MaskBanks(
+        train={0.5: banks.train[0.5]}, test={0.5: banks.test[0.5][:1]}, seed=banks.seed
+    )
+    n_subset = args.segments * per_segment
+    full_windows = FULL["segments"] * per_segment * FULL["offsets"] * FULL["masks"]
+    print(
+        f"test set {test.emg.shape} ({args.source}); subset {args.segments} segment(s) x 1 mask "
+        f"(50%) x centre offset = {n_subset} windows of {window_samples} samples, step "
+        f"{step_samples}; full protocol {FULL['segments']} x {per_segment} x {FULL['offsets']} x "
+        f"{FULL['masks']} = {full_windows:,} windows"
+    )
+    geometry = dict(window_samples=window_samples, step_samples=step_samples, offsets="center")
+    for name in args.models:
+        model = build_model(name, n_grids=2, n_times=window_samples, n_outputs=65, seed=args.seed)
+        model.eval()
+        # Warm up (FFT plans, kernel spectra, oneDNN primitives) outside the timings.
+        evaluate_dropout(model, subset.select(np.arange(1)), one_mask, rates=[0.5], **geometry)
+        seq_s, seq = timed(
+            lambda m=model: evaluate_dropout(m, subset, one_mask, rates=[0.5], **geometry)
+        )
+        ref_s, ref = timed(
+            lambda m=model: evaluate_dropout_reference(m, subset, one_mask, rates=[0.5], **geometry)
+        )
+        same_confusion = np.array_equal(seq.confusion[0.5], ref.confusion[0.5])
+        same_acc = np.array_equal(seq.per_mask["accuracy"], ref.per_mask["accuracy"])
+        keep = torch.from_numpy(~one_mask.test[0.5][0])[None, :, None]  # (1, G, 1, 6, 6)
+        x_seq = torch.from_numpy(subset.emg[..., 1:7, 1:7]) * keep
+        fast, slow, gap = per_window_predictions(model, x_seq, window_samples, step_samples)
+        n_diff = int((fast != slow).sum())
+        seq_w, ref_w = seq_s / n_subset, ref_s / n_subset
+        ratio = ref_w / seq_w
+        verdict = "meets" if ratio >= TARGETS[name] else "misses"
+        print(
+            f"{name:10s} sequence {seq_w * 1e3:8.3f} ms/window  reference {ref_w * 1e3:8.2f} "
+            f"ms/window  speed-up {ratio:6.1f}x ({verdict} the {TARGETS[name]:.0f}x target)"
+        )
+        print(
+            f"{'':10s} predictions identical: {n_diff == 0} ({n_diff} of {fast.numel()} "
+            f"windows differ; max |score gap| {gap:.1e}); confusion matrices equal: "
+            f"{same_confusion}; accuracies equal: {same_acc}"
+        )
+        print(
+            f"{'':10s} full protocol extrapolated: sequence {seq_w * full_windows / 3600:8.1f} h, "
+            f"reference {ref_w * full_windows / 3600:9.1f} h ({ref_w * full_windows / 86400:.1f} days)"
+        )
+
+
+if __name__ == "__main__":
+    main()
