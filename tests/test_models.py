@@ -391,17 +391,17 @@ def test_fits_eight_samples(make):
 
 
 def test_cnn3d_batch_norm_option_keeps_forward_windows_exact():
-    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
     model = CNN3D(n_grids=2, n_times=24, n_outputs=3, width=0.25, time_scale=0.06,
                   batch_norm=True, seed=0)
     bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm3d)]
     assert len(bns) == 5
     with torch.no_grad():  # non-trivial running statistics
         for bn in bns:
-            bn.running_mean.uniform_(-1, 1)
-            bn.running_var.uniform_(0.5, 2)
+            bn.running_mean.uniform_(-1, 1, generator=gen)
+            bn.running_var.uniform_(0.5, 2, generator=gen)
     model.eval()
-    x = torch.randn(2, 2, 40, 6, 6)
+    x = torch.randn(2, 2, 40, 6, 6, generator=gen)
     seq = model.forward_windows(x, 24, 4)
     ref = torch.stack([model(x[:, :, s:s + 24]) for s in range(0, 40 - 24 + 1, 4)], dim=1)
     torch.testing.assert_close(seq, ref, rtol=1e-5, atol=1e-5)
