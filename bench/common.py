@@ -75,7 +75,9 @@ def full_size_subject(seed_subject: int = 1, *, context_s: float = 0.25):
     return load_subject(path, context_s=context_s)
 
 
-def random_prepared(seed: int, n_segments: int, fs: float = 2048.0, duration_s: float = 1.2):
+def random_prepared(
+    seed: int, n_segments: int, fs: float = 2048.0, duration_s: float = 1.2, n_classes: int = 65
+):
     """Random rectified float32 segments of the prepared size (timings depend on shapes only)."""
     from robustemg.data import Segments
     from robustemg.windows import seconds_to_samples
@@ -86,7 +88,7 @@ def random_prepared(seed: int, n_segments: int, fs: float = 2048.0, duration_s: 
     np.abs(emg, out=emg)
     return Segments(
         emg=emg,
-        gesture=np.arange(n_segments) % 65,
+        gesture=np.arange(n_segments) % n_classes,
         repetition=np.where(np.arange(n_segments) % 2 == 0, 2, 5),
         fs=fs,
         subject="random",
