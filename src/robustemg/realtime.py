@@ -43,6 +43,10 @@ __all__ = ["StreamingDecoder", "ELEMENTWISE_MODULES"]
 PATCH = 6
 GRID = 8
 
+#: Kernels of at most this many taps are one GEMM per tap on the unfolded input rows
+#: (no copy); longer ones are one GEMM over an im2col copy of the taps.
+_PER_TAP_MAX = 4
+
 #: Modules a trunk block may contain after its Conv3d: per-element (or per-channel, for
 #: batch norm in eval mode) maps, which commute with computing time steps separately.
 #: Dropout is the identity at inference.
@@ -329,7 +333,11 @@ class StreamingDecoder:
         for p in self._model.parameters():
             p.requires_grad_(False)
         self._stages = self._compile_trunk(self._model, use_fft)
-        self._input = _Ring(window_samples, (PATCH, PATCH, self.n_grids), torch.float32)
+        first = self._stages[0]
+        if first.source.data.shape[1:] == (PATCH, PATCH, self.n_grids):
+            self._input = first.source  # the first layer reads plain frames: share the ring
+        else:
+            self._input = _Ring(window_samples, (PATCH, PATCH, self.n_grids), torch.float32)
         last = self._stages[-1]
         self._features = _Ring(last.t_out, (last.h_out, last.w_out, last.c_out), torch.float32)
         if isinstance(self._model, CapsNet3D):
@@ -500,7 +508,8 @@ class StreamingDecoder:
         end = start + self.step_samples
         skip = max(0, -start, end - self.window_samples - start)
         if skip < self.step_samples:
-            self._input.write(start + skip, frames[skip:])
+            if self._input is not self._stages[0].source:
+                self._input.write(start + skip, frames[skip:])
             self._feed(0, start + skip, frames[skip:])
         window = max(0, (self.n_received - self._first_end) // self.step_samples)
         self._advance(window, available=self.n_received - first_start)
@@ -550,11 +559,24 @@ class StreamingDecoder:
 
     @staticmethod
     def _gemm_outputs(stage: _Stage, q0: int, q1: int) -> torch.Tensor:
-        n, s = q1 - q0, stage.stride
+        n, s, d = q1 - q0, stage.stride, stage.dilation
+        if stage.kernel > _PER_TAP_MAX:
+            # Long kernel: one GEMM over the im2col of the new outputs' taps.
+            block = stage.source.read(s * q0, s * (n - 1) + stage.span)  # (t, h_out, w_out, K)
+            s_t, s_h, s_w, _ = block.stride()
+            rows = block.as_strided(
+                (n, stage.h_out, stage.w_out, stage.kernel, block.shape[-1]),
+                (s * s_t, s_h, s_w, d * s_t, 1),
+                block.storage_offset(),
+            )  # (n, h_out, w_out, tap, kh*kw*c_in): a view
+            columns = rows.reshape(n * stage.h_out * stage.w_out, -1)  # (n*h*w, k*kh*kw*c_in)
+            out = torch.addmm(stage.bias, columns, stage.taps.view(-1, stage.c_out))
+            return StreamingDecoder._finish(stage, out)
         out = None
         for j in range(stage.kernel):
-            # Tap j of outputs q0..q1-1 reads unfolded input frames s*q + j*dilation.
-            frames = stage.source.read(s * q0 + j * stage.dilation, s * (n - 1) + 1)[::s]
+            # Tap j of outputs q0..q1-1 reads unfolded input frames s*q + j*dilation:
+            # contiguous rows, so each tap is one GEMM without any copy.
+            frames = stage.source.read(s * q0 + j * d, s * (n - 1) + 1)[::s]
             rows = frames.reshape(n * stage.h_out * stage.w_out, -1)  # (n*h_out*w_out, kh*kw*c_in)
             if out is None:
                 out = torch.addmm(stage.bias, rows, stage.taps[j])  # (n*h_out*w_out, c_out)
@@ -629,7 +651,7 @@ class StreamingDecoder:
         """Forget the stream: filter state, received samples and cached activations."""
         self._pre.zi = None
         self.n_received = 0
-        self._input.data.zero_()
+        self._input.data.zero_()  # (may be the first layer's source, zeroed again below)
         self._features.data.zero_()
         for stage in self._stages:
             stage.done = 0
