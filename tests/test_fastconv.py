@@ -87,6 +87,9 @@ def test_dispatch_rules():
     assert fastconv.uses_im2col(nn.Conv3d(64, 128, (4, 2, 2)))
     assert not fastconv.uses_im2col(nn.Conv3d(128, 128, (3, 2, 2), dilation=(4, 1, 1)))
     assert not fastconv.uses_im2col(nn.Conv3d(2, 128, (3, 2, 2)))
+    assert fastconv.uses_channels_last(nn.Conv3d(128, 256, (3, 2, 2), dilation=(16, 1, 1)))
+    assert not fastconv.uses_channels_last(nn.Conv3d(256, 256, (3, 2, 2), dilation=(64, 1, 1)))
+    assert not fastconv.uses_channels_last(nn.Conv3d(2, 128, (3, 2, 2), dilation=(4, 1, 1)))
     assert fastconv.fft_block_samples(410, 100) == 432  # one block of a fast size
     assert fastconv.fft_block_samples(2458, 100) == 512  # blocks of FFT_MAX_BLOCK
     with pytest.raises(ValueError, match="n_samples=5 is shorter than the kernel"):

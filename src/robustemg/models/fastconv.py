@@ -15,10 +15,10 @@ complex matrix product ``(C_out, C_in * kh * kw) @ (C_in * kh * kw, batch * bloc
 h_out * w_out)`` (the spatial taps folded into the contraction), and each block gives
 ``n_fft - k + 1`` valid outputs. Short kernels (CapsNet3D's 3 taps, CNN3D's last layer)
 gain nothing from an FFT. CNN3D's last layer (4 taps, 64 channels, 2x2 -> 1x1) is
-one GEMM over a channels-last im2col (``conv3d_im2col``), 3-6x faster than
+one GEMM over a channels-last im2col (``conv3d_im2col``), 2-3x faster than
 ``F.conv3d``, which sends batch-1 inputs of this size to ``slow_conv3d``; CapsNet3D's
-dilated 3-tap layers stay with ``F.conv3d`` (oneDNN), which beat both im2col and
-folded ``Conv2d`` forms there.
+dilated 3-tap layers stay with ``F.conv3d`` (oneDNN), which beat im2col and the
+folded ``Conv2d`` form there, on ``channels_last_3d`` input for dilations 4 and 16.
 
 Everything here is differentiable (``torch.fft`` and ``matmul``), so training uses the
 same formulation. In inference (no grad) the kernel spectra are cached per weight
@@ -42,7 +42,9 @@ __all__ = [
     "conv3d_im2col",
     "fft_block_samples",
     "kernel_spectrum",
+    "uses_channels_last",
     "uses_fft",
+    "uses_im2col",
 ]
 
 #: Temporal kernels at least this long go through the FFT. Measured on the 2-core
@@ -280,14 +282,31 @@ def conv3d_im2col(
     return out.permute(0, 4, 1, 2, 3).contiguous()  # (batch, C_out, t_out, h_out, w_out)
 
 
+#: Dilated short kernels over many channels with at most this temporal dilation run on
+#: channels_last_3d input (oneDNN): 20-30% faster than channels-first for CapsNet3D's
+#: dilation-4 and -16 layers, but twice slower at dilation 64 (bench/bench_conv.py).
+CHANNELS_LAST_MAX_DILATION = 16
+
+
+def uses_channels_last(conv: nn.Conv3d) -> bool:
+    """True when :func:`conv3d` runs ``conv`` on channels_last_3d input (inference only)."""
+    return (
+        not uses_fft(conv)
+        and not uses_im2col(conv)
+        and conv.in_channels >= IM2COL_MIN_CHANNELS
+        and 1 < conv.dilation[0] <= CHANNELS_LAST_MAX_DILATION
+    )
+
+
 def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)`` by the fastest exact formulation for this layer.
 
     FFT (:func:`conv3d_fft`) for long temporal kernels (:func:`uses_fft`), with the
     kernel spectra cached when autograd is off; without autograd, an im2col GEMM
     (:func:`conv3d_im2col`) for short undilated kernels over many channels
-    (:func:`uses_im2col`); ``conv`` itself otherwise, and on devices other than the
-    CPU (cuDNN).
+    (:func:`uses_im2col`) and channels_last_3d input for moderately dilated ones
+    (:func:`uses_channels_last`); ``conv`` itself otherwise (channels-first), and on
+    devices other than the CPU (cuDNN).
     """
     if x.device.type != "cpu":
         return conv(x)
@@ -296,7 +315,11 @@ def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     if not uses_fft(conv):
         if uses_im2col(conv) and not grad:
             return conv3d_im2col(x, weight, conv.bias)
-        return conv(x)
+        if uses_channels_last(conv) and not grad:
+            return conv(x.contiguous(memory_format=torch.channels_last_3d))
+        # oneDNN follows the input's layout: a channels-last input (from the layer
+        # above) would send this layer down the channels-last path too.
+        return conv(x.contiguous())
     n_fft = fft_block_samples(x.shape[2], conv.kernel_size[0])
     spectrum = None
     if not grad:
