@@ -101,13 +101,14 @@ def stream_and_compare(dec, model, signal, step_samples, atol=1e-5):
         ("cnn3d", 10, False),  # GEMM everywhere
         ("cnn3d", 7, None),  # the window (205) is not a multiple of the step
         ("cnn3d", 250, None),  # chunks longer than a window
+        ("cnn3d-bn", 10, None),  # batch norm between conv and ReLU: an affine map in eval
         ("capsnet3d", 10, None),
         ("capsnet3d", 4, None),
         ("capsnet3d", 26, None),  # more than the 15 new positions the last layers need
     ],
 )
 def test_scores_equal_forward_on_the_decoders_windows(name, step_samples, use_fft):
-    model = small_model(name)
+    model = small_model("cnn3d", batch_norm=True) if name == "cnn3d-bn" else small_model(name)
     dec = decoder(model, step_samples, use_fft=use_fft)
     n_none, compared, scores = stream_and_compare(
         dec, model, raw_stream(205 + 8 * step_samples), step_samples
@@ -219,3 +220,71 @@ def test_unstreamable_trunk_raises():
     mean, std = stats()
     with pytest.raises(ValueError, match="MaxPool3d, which is not element-wise"):
         StreamingDecoder(model, fs=FS, mean=mean, std=std, window_samples=205, step_samples=10)
+
+
+def test_replay_paces_chunks_and_scores_labelled_windows():
+    """Fake clock: real-time pacing sleeps one period per chunk; decisions from forward."""
+    from robustemg.data import Segments
+    from robustemg.realtime import replay
+
+    model = small_model("cnn3d")
+    rng = np.random.default_rng(7)
+    context, labelled = 30, 260
+    emg = rng.standard_normal((2, 2, labelled + 2 * context, 8, 8)).astype(np.float32)
+    segments = Segments(
+        emg=emg,
+        gesture=np.array([3, 5]),
+        repetition=np.array([2, 5]),
+        fs=FS,
+        subject="t",
+        context_samples=context,
+    )
+    now = [0.0]
+    slept = []
+
+    def sleep(seconds):
+        slept.append(seconds)
+        now[0] += seconds
+
+    dec = decoder(model, 10)
+    report = replay(dec, segments, speed=2.0, vote_steps=5, clock=lambda: now[0], sleep=sleep)
+    n_chunks = (labelled + 2 * context) // 10
+    assert len(slept) == 2 * n_chunks and report.late_steps == 0
+    np.testing.assert_allclose(slept, 10 / FS / 2.0)  # half a chunk's duration each
+    assert report.step_ms.shape == (2 * (n_chunks - 20),)  # 20 chunks before the first window
+
+    # The same predictions from forward on each labelled window of the decoder's stream.
+    shadow = decoder(model, 10)
+    for index, row in report.segments.iterrows():
+        shadow.reset()
+        predictions = []
+        for start in range(0, emg.shape[2], 10):
+            out = shadow.push(emg[index, :, start : start + 10])
+            end = start + 10
+            if out is not None and end - 205 >= context and end <= context + labelled:
+                predictions.append(int(np.argmax(out)))
+        assert row["n_steps"] == len(predictions) == (labelled - 205) // 10 + 1
+        assert row["decision"] == np.bincount(predictions[-5:]).argmax()
+        assert row["step_accuracy"] == np.mean(np.equal(predictions, segments.gesture[index]))
+    with pytest.raises(ValueError, match="speed=-1"):
+        replay(dec, segments, speed=-1)
+
+
+@pytest.mark.slow
+def test_stream_command(tmp_path, capsys):
+    """``python -m robustemg stream`` on the smoke grid's subject with an untrained model."""
+    from robustemg import cli
+    from robustemg.config import REPO_ROOT, load_run_config
+    from robustemg.experiment import build_model, load_run_data
+
+    params = str(REPO_ROOT / "params" / "smoke.yaml")
+    cfg = load_run_config(params, model="capsnet3d", augmentation="0", subject=1)
+    state = tmp_path / "state_dict.pt"
+    torch.save(build_model(cfg, load_run_data(cfg)).state_dict(), state)
+    argv = ["stream", "--model-state", str(state), "--params", params, "--speed", "0"]
+    assert cli.main([*argv, "--segments", "2"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("capsnet3d from") and "2 raw test segments" in out
+    assert "latency per step (ms): p50" in out and "decisions (majority of the last 10" in out
+    assert out.count("  segment ") == 2
+    assert cli.main(["stream", "--model-state", str(tmp_path / "missing.pt")]) == cli.EXIT_USAGE

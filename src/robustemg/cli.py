@@ -3,7 +3,7 @@
 Each subcommand is a small ``add_<name>(subparsers)`` function registered with
 :func:`subcommand`; it adds its parser and sets ``func`` to the function that
 runs it and returns the exit status. ``server`` (issue 7) and ``stream``
-(issue 8) are added the same way.
+(issue 8, :func:`add_stream`) are added the same way.
 
 Exit statuses: 0 success, 1 some run failed, 2 bad input (a missing grid file,
 a bad ``--only`` key, a notebook without its parameters), 130 interrupted.
@@ -385,6 +385,89 @@ def cmd_server(args: argparse.Namespace) -> int:
         return EXIT_OK
     finally:
         server.stop()
+
+
+# --------------------------------------------------------------------------- stream
+
+
+@subcommand
+def add_stream(subparsers: Any) -> None:
+    """``stream --model-state PATH [--params FILE] [--subject N] [--speed 1.0] ...`` (issue 8)."""
+    p = subparsers.add_parser(
+        "stream",
+        help="replay test recordings through the real-time decoder; latency and decisions",
+        description="Load a trained model (a state_dict, e.g. a run's model/state_dict.pt artifact; "
+        "its architecture comes from the grid file's settings), replay the subject's raw test "
+        "segments chunk by chunk through robustemg.realtime.StreamingDecoder (causal filter, "
+        "cached trunk) and print the latency of each step and the decisions.",
+    )
+    p.add_argument("--model-state", required=True, metavar="PATH", help="state_dict file (.pt)")
+    p.add_argument("--params", help="grid file the model was trained with (default params/demo.yaml)")
+    p.add_argument("--model", help="cnn3d or capsnet3d (default: read from the state_dict)")
+    p.add_argument("--subject", type=int, default=1, help="subject whose test repetitions to replay")
+    p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
+    p.add_argument("--segments", type=int, help="replay only the first N test segments")
+    p.add_argument("--vote-steps", type=int, default=10, help="steps in the majority decision")
+    p.add_argument("--offset", default="center", help="patch offset ROW,COL (default center)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
+                   help="override a setting of the grid file; repeatable")
+    p.set_defaults(func=cmd_stream)
+
+
+def cmd_stream(args: argparse.Namespace) -> int:
+    """Replay a subject's test segments through the streaming decoder and print the figures."""
+    import numpy as np
+    import torch
+
+    from .config import REPO_ROOT, load_run_config
+    from .experiment import build_model, load_run_data
+    from .realtime import StreamingDecoder, replay
+
+    if not Path(args.model_state).is_file():
+        raise UsageError(f"--model-state {args.model_state}: file not found")
+    state = torch.load(args.model_state, map_location="cpu", weights_only=True)
+    name = args.model or ("capsnet3d" if "final_layer.W" in state else "cnn3d")
+    offset = args.offset if args.offset in ("center", "centre") else tuple(
+        int(v) for v in args.offset.split(",")
+    )
+    torch.set_num_threads(args.threads)
+    cfg = load_run_config(
+        args.params or str(REPO_ROOT / "params" / "demo.yaml"),
+        model=name,
+        augmentation="0",
+        subject=args.subject,
+        overrides=parse_assignments(args.overrides, option="--set"),
+    )
+    run = load_run_data(cfg)
+    model = build_model(cfg, run)
+    model.load_state_dict(state)
+    pre = cfg["preprocess"]
+    decoder = StreamingDecoder(
+        model, fs=run.segments.fs, mean=run.prepared.mean, std=run.prepared.std, offset=offset,
+        low_hz=pre["low_hz"], high_hz=pre["high_hz"], order=pre["order"],
+        window_samples=run.window_samples, step_samples=run.step_samples,
+    )
+    test = run.segments.select(np.flatnonzero(np.isin(run.segments.repetition, pre["test_repetitions"])))
+    if args.segments:
+        test = test.select(np.arange(min(args.segments, test.n_segments)))
+    period_ms = 1e3 * run.step_samples / run.segments.fs
+    print(f"{name} from {args.model_state}; subject {args.subject}: {test.n_segments} raw test "
+          f"segments of {test.n_samples} samples at {run.segments.fs:g} Hz; window "
+          f"{run.window_samples}, step {run.step_samples} ({period_ms:.2f} ms); speed {args.speed:g}")
+    report = replay(decoder, test, speed=args.speed, vote_steps=args.vote_steps)
+    for row in report.segments.itertuples():
+        print(f"  segment {row.segment:3d}  gesture {row.gesture + 1:2d} rep {row.repetition}  "
+              f"decision {row.decision + 1:2d} {'ok' if row.correct else '--'}  "
+              f"step accuracy {row.step_accuracy:6.1%} over {row.n_steps} steps")
+    q = report.percentiles()
+    print(f"latency per step (ms): p50 {q['p50']:.2f}  p90 {q['p90']:.2f}  p99 {q['p99']:.2f}  "
+          f"max {q['max']:.2f} over {report.step_ms.size} steps (budget {period_ms:.2f} ms; "
+          f"{report.late_steps} late)")
+    print(f"decisions (majority of the last {args.vote_steps} steps): "
+          f"{report.segments['correct'].mean():.1%} correct; per-step accuracy "
+          f"{report.segments['step_accuracy'].mean():.1%}")
+    return EXIT_OK
 
 
 # --------------------------------------------------------------------------- main
