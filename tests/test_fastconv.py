@@ -130,3 +130,17 @@ def test_trunk_equals_module_forward(model):
     model.set_dropout_generator(torch.Generator().manual_seed(0))
     slow = torch.autograd.grad(model.features(x).square().sum(), model.features[0][0].weight)[0]
     torch.testing.assert_close(fast, slow, rtol=1e-4, atol=1e-6)
+
+
+def test_forward_windows_head_chunks_equal_one_call(monkeypatch):
+    """Without autograd the head runs in chunks of windows: same scores as one call."""
+    from robustemg.models import base
+
+    model = CapsNet3D(n_times=205, n_outputs=5, width=0.25, time_scale=0.5, seed=0).eval()
+    x = rand(2, 2, 260, 6, 6, seed=15, dtype=torch.float32).abs()
+    with torch.no_grad():
+        whole = model.forward_windows(x, 205, 10)  # 12 windows: one head call
+        monkeypatch.setattr(base, "HEAD_CHUNK_WINDOWS", 5)
+        chunked = model.forward_windows(x, 205, 10)
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-6)
+    assert chunked.shape == (2, 6, 5)

@@ -36,6 +36,9 @@ __all__ = [
 #: Side of the square electrode patch a model sees (6x6 crops of the 8x8 grids).
 PATCH_SIZE = 6
 
+#: Windows per head call in ``forward_windows`` without autograd (evaluation).
+HEAD_CHUNK_WINDOWS = 64
+
 
 def round_half_up(x: float) -> int:
     """``floor(x + 0.5)``: the rounding :func:`robustemg.windows.seconds_to_samples` uses."""
@@ -417,7 +420,18 @@ class WindowModel(nn.Module):
             )
         slices = slices[:, :, :count].permute(0, 2, 1, 5, 3, 4)  # (batch, n_win, C, T, h, w)
         slices = slices.reshape(batch * count, channels, self.feature_times, height, width)
-        scores = self.head(slices)  # (batch * n_win, n_outputs)
+        if torch.is_grad_enabled() or slices.shape[0] <= HEAD_CHUNK_WINDOWS:
+            scores = self.head(slices)  # (batch * n_win, n_outputs)
+        else:
+            # Without autograd, chunks bound the head's temporaries (CapsNet3D's routing
+            # holds n_windows x 1904 x 65 x 8 floats: 6.5 GB for 16 paper-size segments)
+            # at no cost in speed (measured: 64-window chunks as fast as one call).
+            scores = torch.cat(
+                [
+                    self.head(slices[i : i + HEAD_CHUNK_WINDOWS])
+                    for i in range(0, slices.shape[0], HEAD_CHUNK_WINDOWS)
+                ]
+            )  # (batch * n_win, n_outputs)
         return scores.reshape(batch, count, self.n_outputs)  # (batch, n_win, n_outputs)
 
     def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
