@@ -42,7 +42,7 @@ from robustemg.windows import window_params  # noqa: E402
 
 PRESETS = {
     "paper": dict(
-        fs=2048.0, n_outputs=65, n_segments=195, width={}, time_scale=1.0, seq=2, win=32
+        fs=2048.0, n_outputs=65, n_segments=195, width={}, time_scale=1.0, seq=2, win=16
     ),
     "demo": dict(
         fs=1024.0,
