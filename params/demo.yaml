@@ -1,8 +1,14 @@
 # The CPU demo: the paper's whole grid (both models x six augmentations) on one
-# synthetic subject sized for a 2-core laptop (`make demo`, about 15 minutes).
-# Differences from the paper, all for CPU time: 12 gestures instead of 65,
-# 1024 Hz instead of 2048 (the models' temporal kernels and dilations scale with fs),
-# narrower models (width), a fixed budget of batches per epoch.
+# synthetic subject, sized so that `make demo` finishes in about 15 minutes on a
+# 2-core laptop. Differences from the paper, all for CPU time and all logged:
+# - 8 gestures instead of 65, one subject, recorded at 1024 Hz instead of 2048
+#   (the 10-500 Hz band still fits; the models' temporal kernels and dilations
+#   scale with fs, so receptive fields stay the same in seconds);
+# - narrow models (width), and CNN3D with batch normalisation: without it the
+#   narrow plain-ReLU CNN sits at chance for this step budget;
+# - windows every 39 ms (40 samples) instead of 10 ms, and a fixed budget of
+#   25 batches per epoch, so every augmentation gets the same gradient steps;
+# - the test protocol at the centre shift patch only (30 masks per rate as in the paper).
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
@@ -11,13 +17,13 @@ grid:
   subject: [1]
 data:
   source: synthetic
-  synthetic: {n_gestures: 12, fs: 1024, movement_s: 3.0, rest_s: 2.0}
+  synthetic: {n_gestures: 8, fs: 1024, movement_s: 3.0, rest_s: 2.0}
   duration_s: 1.2
   context_s: 0.25
-windows: {window_s: 0.2, step_s: 0.01}
+windows: {window_s: 0.2, step_s: 0.039}
 augment: {n_train_masks: 6, n_test_masks: 30, mask_seed: 0}
 model_options:
-  cnn3d: {width: 0.25}
-  capsnet3d: {width: 0.125}
-train: {mode: sequence, epochs: 8, batch_size: 8, max_batches_per_epoch: 40, lr: 0.001}
-evaluate: {offsets: all, batch_size: 32}
+  cnn3d: {width: 0.25, batch_norm: true}
+  capsnet3d: {width: 0.0625}
+train: {mode: sequence, epochs: 8, batch_size: 8, max_batches_per_epoch: 25, lr: 0.002}
+evaluate: {offsets: center, batch_size: 32}
