@@ -37,6 +37,7 @@ def patterned_segments(n_classes=3, reps=(1, 3, 4), seed=0, noise=0.6):
 
 #: The narrowest presets that train reliably here (a 1-filter first CNN layer dies).
 WIDTH = {"cnn3d": 0.25, "capsnet3d": 0.0625}
+LR = {"cnn3d": 1e-3, "capsnet3d": 3e-3}
 
 
 def tiny_model(name="cnn3d", seed=0, n_outputs=3):
@@ -54,7 +55,7 @@ def test_training_beats_chance_on_held_out_repetitions(name):
     train = patterned_segments(reps=(1, 3, 4), seed=0)
     test = patterned_segments(reps=(2, 5), seed=1)
     model = tiny_model(name)
-    trainer = Trainer(model, TrainConfig(epochs=15, lr=1e-3, seed=0), window_samples=WINDOW,
+    trainer = Trainer(model, TrainConfig(epochs=15, lr=LR[name], seed=0), window_samples=WINDOW,
                       step_samples=STEP, progress=False)
     history = trainer.fit(segment_loader(train))
     assert list(history["epoch"]) == list(range(1, 16))
