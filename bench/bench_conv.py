@@ -10,13 +10,16 @@ reference and real-time decoding see) and segment length (2458 samples, what
 - ``conv2d``: the 2x2 spatial taps folded into channels, a ``Conv2d`` with kernel
   ``(k, 1)`` over (time, position);
 - ``unfold``: im2col + one matmul (channels-last, chunked: ``fastconv.conv3d_im2col``);
+- ``taps``: one GEMM per temporal tap on a time-major copy with the spatial taps folded
+  into channels (``fastconv.conv3d_taps``);
 - ``fft``: overlap-save FFT (``fastconv.conv3d_fft``, kernel spectrum precomputed as
   in inference);
 
 and the largest deviation of each from a float64 ``F.conv3d``, relative to the output
 scale. ``fastconv.conv3d`` uses the FFT for kernels of at least 16 taps, im2col for
-CNN3D's last layer and ``channels_last_3d`` for CapsNet3D's layers of dilation 4 and
-16 (inference); the marked column (``*``) is what it picks.
+CNN3D's last layer, ``channels_last_3d`` for CapsNet3D's layers of dilation 4 and 16
+and one GEMM per tap for dilation 64 (inference); the marked column (``*``) is
+what it picks.
 
     .venv/bin/python bench/bench_conv.py
     .venv/bin/python bench/bench_conv.py --repeats 5 --threads 2
@@ -51,21 +54,6 @@ LAYERS = [
 # Input lengths of each layer in a window / a segment: the previous layers' valid outputs.
 WINDOW_T = {"cnn3d": [410, 311, 212, 113, 14], "capsnet3d": [408, 400, 368]}
 SEGMENT_T = {"cnn3d": [2458, 2359, 2260, 2161, 2062], "capsnet3d": [2456, 2448, 2416]}
-
-
-def fold_weight(w: torch.Tensor) -> torch.Tensor:
-    """(C_out, C_in, k, 2, 2) -> (C_out, C_in*4, k) in (c, dy, dx) order."""
-    c_out, c_in, k = w.shape[:3]
-    return w.permute(0, 1, 3, 4, 2).reshape(c_out, c_in * 4, k)
-
-
-def conv2d_folded(x, w, b, dilation):
-    """The spatial taps as channels: Conv2d with kernel (k, 1) over (time, position)."""
-    batch, c, t, h, wd = x.shape
-    taps = [x[..., dy : h - 1 + dy, dx : wd - 1 + dx] for dy in (0, 1) for dx in (0, 1)]
-    folded = torch.stack(taps, 2).reshape(batch, c * 4, t, (h - 1) * (wd - 1))  # (B, 4C, T, P)
-    y = F.conv2d(folded, fold_weight(w)[..., None], b, dilation=(dilation, 1))
-    return y.reshape(batch, w.shape[0], -1, h - 1, wd - 1)  # (B, C_out, T', h-1, w-1)
 
 
 def main() -> None:
@@ -140,8 +128,9 @@ FORMS = {
             x.contiguous(memory_format=torch.channels_last_3d), w, b, dilation=(d, 1, 1)
         )
     ),
-    "conv2d": lambda x, w, b, d, conv: lambda: conv2d_folded(x, w, b, d),
+    "conv2d": lambda x, w, b, d, conv: lambda: fastconv.conv3d_folded(x, w, b, d),
     "unfold": _unfold,
+    "taps": lambda x, w, b, d, conv: lambda: fastconv.conv3d_taps(x, w, b, d),
     "fft": _fft,
 }
 

@@ -3,7 +3,8 @@
 Both paths score the same subset of one full-size synthetic subject's prepared test
 set at paper size (2048 Hz, 1.2 s segments of 2458 samples, 410-sample windows every
 20 samples = 103 windows per segment) with paper-size models (seeded, untrained: the
-cost depends on shapes only): ``--segments`` test segments x one 50% test mask x the
+cost depends on shapes only; CapsNet3D's capsule weights spread so that its scores are
+not all ~0): ``--segments`` test segments x one 50% test mask x the
 centre offset, through the real functions ``evaluate.evaluate_dropout`` (sequence
 mode: one trunk pass per segment, ``forward_windows``) and
 ``evaluate.evaluate_dropout_reference`` (one ``forward`` per window). The window-by-
@@ -51,8 +52,23 @@ def test_segments(source: str, seed: int):
     return prepare_subject(full_size_subject(1)).test
 
 
+def spread_capsule_weights_(model, seed: int) -> None:
+    """Capsule weights scaled so that an untrained CapsNet's scores are O(0.1), not ~1e-3.
+
+    At its Keras init the untrained CapsNet's 65 capsule lengths differ by less than
+    float32 rounding for some windows, so the two paths' argmax could differ on exact
+    ties; the tests scale ``W`` the same way (``randomise_`` in tests/test_models.py).
+    """
+    layer = getattr(model, "final_layer", None)
+    if layer is None or not hasattr(layer, "W"):
+        return
+    std = 0.5 * layer.n_out / (layer.n_in * layer.d_in) ** 0.5
+    with torch.no_grad():
+        layer.W.normal_(0.0, std, generator=torch.Generator().manual_seed(seed))
+
+
 def per_window_predictions(model, x_seq, window_samples, step_samples):
-    """Argmax of forward_windows and of forward on each window, and the largest score gap."""
+    """Argmax of forward_windows and of forward on each window, largest score gap, top-2 margin."""
     with torch.inference_mode():
         fast = model.forward_windows(x_seq, window_samples, step_samples)  # (S, W, n_out)
         slow = torch.stack(
@@ -62,7 +78,9 @@ def per_window_predictions(model, x_seq, window_samples, step_samples):
             ],
             dim=1,
         )  # (S, W, n_out)
-    return fast.argmax(-1), slow.argmax(-1), float((fast - slow).abs().max())
+    top2 = slow.topk(2, dim=-1).values  # (S, W, 2)
+    margin = float((top2[..., 0] - top2[..., 1]).min())
+    return fast.argmax(-1), slow.argmax(-1), float((fast - slow).abs().max()), margin
 
 
 def main() -> None:
@@ -96,6 +114,7 @@ def main() -> None:
     for name in args.models:
         model = build_model(name, n_grids=2, n_times=window_samples, n_outputs=65, seed=args.seed)
         model.eval()
+        spread_capsule_weights_(model, args.seed)
         # Warm up (FFT plans, kernel spectra, oneDNN primitives) outside the timings.
         evaluate_dropout(model, subset.select(np.arange(1)), one_mask, rates=[0.5], **geometry)
         seq_s, seq = timed(
@@ -108,7 +127,7 @@ def main() -> None:
         same_acc = np.array_equal(seq.per_mask["accuracy"], ref.per_mask["accuracy"])
         keep = torch.from_numpy(~one_mask.test[0.5][0])[None, :, None]  # (1, G, 1, 6, 6)
         x_seq = torch.from_numpy(subset.emg[..., 1:7, 1:7]) * keep
-        fast, slow, gap = per_window_predictions(model, x_seq, window_samples, step_samples)
+        fast, slow, gap, margin = per_window_predictions(model, x_seq, window_samples, step_samples)
         n_diff = int((fast != slow).sum())
         seq_w, ref_w = seq_s / n_subset, ref_s / n_subset
         ratio = ref_w / seq_w
@@ -119,7 +138,8 @@ def main() -> None:
         )
         print(
             f"{'':10s} predictions identical: {n_diff == 0} ({n_diff} of {fast.numel()} "
-            f"windows differ; max |score gap| {gap:.1e}); confusion matrices equal: "
+            f"windows differ; max |score gap| {gap:.1e}, smallest top-2 margin {margin:.1e}); "
+            "confusion matrices equal: "
             f"{same_confusion}; accuracies equal: {same_acc}"
         )
         print(

@@ -80,6 +80,25 @@ def test_im2col_equals_direct_conv(x_shape, w_shape, monkeypatch):
     )
 
 
+@pytest.mark.parametrize("dilation, kernel", [(1, (3, 2, 2)), (5, (3, 2, 2)), (2, (4, 2, 3))])
+def test_folded_and_taps_equal_direct_conv(dilation, kernel):
+    x = rand(2, 6, 40, 4, 5, seed=19)
+    w, b = rand(7, 6, *kernel, seed=20), rand(7, seed=21)
+    expected = F.conv3d(x, w, b, dilation=(dilation, 1, 1))
+    for got in (
+        fastconv.conv3d_folded(x, w, b, dilation),
+        fastconv.conv3d_taps(x, w, b, dilation),
+    ):
+        assert got.shape == expected.shape
+        torch.testing.assert_close(got, expected, rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        fastconv.conv3d_taps(x, w, None, dilation),
+        F.conv3d(x, w, dilation=(dilation, 1, 1)),
+        rtol=0,
+        atol=1e-10,
+    )
+
+
 def test_dispatch_rules():
     assert fastconv.uses_fft(nn.Conv3d(2, 8, (100, 2, 2)))
     assert not fastconv.uses_fft(nn.Conv3d(2, 8, (100, 2, 2), dilation=(2, 1, 1)))
@@ -90,6 +109,8 @@ def test_dispatch_rules():
     assert fastconv.uses_channels_last(nn.Conv3d(128, 256, (3, 2, 2), dilation=(16, 1, 1)))
     assert not fastconv.uses_channels_last(nn.Conv3d(256, 256, (3, 2, 2), dilation=(64, 1, 1)))
     assert not fastconv.uses_channels_last(nn.Conv3d(2, 128, (3, 2, 2), dilation=(4, 1, 1)))
+    assert fastconv.uses_taps(nn.Conv3d(256, 256, (3, 2, 2), dilation=(64, 1, 1)))
+    assert not fastconv.uses_taps(nn.Conv3d(128, 256, (3, 2, 2), dilation=(16, 1, 1)))
     assert fastconv.fft_block_samples(410, 100) == 432  # one block of a fast size
     assert fastconv.fft_block_samples(2458, 100) == 512  # blocks of FFT_MAX_BLOCK
     with pytest.raises(ValueError, match="n_samples=5 is shorter than the kernel"):
@@ -144,3 +165,34 @@ def test_forward_windows_head_chunks_equal_one_call(monkeypatch):
         chunked = model.forward_windows(x, 205, 10)
     torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-6)
     assert chunked.shape == (2, 6, 5)
+
+
+@pytest.mark.parametrize("batch", [1, 3, 9])
+def test_fccaps_without_grad_equals_the_autograd_path(batch):
+    """FCCaps' chunked no-grad routing equals its differentiable path (and a plain loop)."""
+    from robustemg.models import FCCaps
+
+    layer = FCCaps(23, 8, 5, 8)
+    with torch.no_grad():
+        layer.W.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(16))
+        layer.b.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(17))
+    u = rand(batch, 23, 8, seed=18, dtype=torch.float32)
+    with torch.no_grad():
+        fast = layer(u)
+    slow = layer(u.clone().requires_grad_())  # autograd path
+    torch.testing.assert_close(fast, slow.detach(), rtol=0, atol=1e-6)
+    # A loop over samples and output capsules, straight from the definition.
+    W, b = layer.W.detach(), layer.b.detach()
+    for n in range(batch):
+        u_hat = torch.einsum("id,kidz->kiz", u[n], W)  # (k, i, z)
+        agreement = (u_hat * u_hat.sum(1, keepdim=True)).sum(-1) / 8**0.5  # (k, i)
+        c = torch.softmax(agreement, dim=0) + b[:, :, 0]
+        s = (c[..., None] * u_hat).sum(1)  # (k, z)
+        norm = s.norm(dim=-1, keepdim=True)
+        expected = (1 - 1 / (torch.exp(norm) + 1e-20)) * s / (norm + 1e-20)
+        torch.testing.assert_close(fast[n], expected, rtol=0, atol=1e-6)
+    with torch.no_grad():
+        layer.W.mul_(-0.5)  # in place, like an optimizer step: the cached layout is stale
+        again = layer(u)
+    torch.testing.assert_close(again, layer(u.clone().requires_grad_()).detach(), rtol=0, atol=1e-6)
+    assert not torch.allclose(again, fast)

@@ -233,6 +233,10 @@ class FCCaps(nn.Module):
                 f"d_in={self.d_in})"
             )
         batch = u.shape[0]
+        if u.device.type == "cpu" and not (
+            torch.is_grad_enabled() and (u.requires_grad or self.W.requires_grad)
+        ):
+            return self._route_without_grad(u, self._inference_weight())
         # Batched over input capsules i: (i, batch, d_in) @ (i, d_in, n_out * d_out). This
         # layout makes every reduction over i a reduction over the leading axis.
         weight = self.W.permute(1, 2, 0, 3).reshape(self.n_in, self.d_in, -1)  # (i, d_in, k * z)
@@ -240,6 +244,59 @@ class FCCaps(nn.Module):
         u_hat = u_hat.view(self.n_in, batch, self.n_out, self.d_out)  # (i, batch, k, z)
         s = _SelfAttentionRouting.apply(u_hat, self.b[:, :, 0])  # (batch, k, z)
         return squash(s, self.eps)
+
+    #: Samples per chunk of :meth:`_route_without_grad`: small enough that a chunk's
+    #: ``u_hat`` (2 x 1904 x 65 x 8 floats at paper size) stays in cache; 2 was the
+    #: fastest of 1, 2, 4, 8 at paper size.
+    INFERENCE_CHUNK = 2
+
+    def _inference_weight(self) -> torch.Tensor:
+        """``W`` as (n_in, d_in, n_out * d_out), cached while ``W`` is unchanged (no grad).
+
+        The permuted copy is 32 MB at paper size: rebuilding it for every window of a
+        window-by-window evaluation would cost more than the routing itself.
+        """
+        stamp = (self.W._version, self.W.data_ptr(), self.W.device, self.W.dtype)
+        cached = getattr(self, "_weight_cache", None)
+        if cached is None or cached[0] != stamp:
+            weight = self.W.detach().permute(1, 2, 0, 3).reshape(self.n_in, self.d_in, -1)
+            cached = (stamp, weight.contiguous())  # (i, d_in, k * z)
+            self._weight_cache = cached  # a plain attribute: not in the state_dict
+        return cached[1]
+
+    def _route_without_grad(self, u: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """The forward on CPU without autograd: the same routing, a few samples at a time.
+
+        Evaluation scores thousands of windows per call; in chunks of
+        :attr:`INFERENCE_CHUNK` samples each pass over ``u_hat`` runs in cache instead
+        of memory, and the per-capsule loop of the autograd path (a fixed cost per
+        call) is replaced by ``bmm``: at paper size 2.5 ms per window instead of 13.5
+        (103 windows) and 40 (one window).
+
+        Parameters
+        ----------
+        u : torch.Tensor, shape (batch, n_in, d_in)
+        weight : torch.Tensor, shape (n_in, d_in, n_out * d_out)
+
+        Returns
+        -------
+        torch.Tensor, shape (batch, n_out, d_out)
+        """
+        n_in, n_out, d_out = self.n_in, self.n_out, self.d_out
+        prior = self.b[:, :, 0]  # (k, i)
+        out = u.new_empty(u.shape[0], n_out, d_out)
+        for b0 in range(0, u.shape[0], self.INFERENCE_CHUNK):
+            chunk = u[b0 : b0 + self.INFERENCE_CHUNK]
+            n = chunk.shape[0]
+            u_hat = torch.bmm(chunk.transpose(0, 1), weight)  # (i, n, k * z)
+            u_hat = u_hat.view(n_in, n * n_out, d_out)  # (i, m, z) with m = (n, k)
+            total = u_hat.sum(dim=0)  # (m, z)
+            logits = _dot_each(u_hat, total).view(n, n_out, n_in)  # (n, k, i)
+            c = torch.softmax(logits / math.sqrt(d_out), dim=1) + prior  # softmax over k
+            # sum_i c[m, i] u_hat[i, m]: bmm over m on a transposed view of u_hat
+            s = torch.bmm(c.view(n * n_out, 1, n_in), u_hat.transpose(0, 1))  # (m, 1, z)
+            out[b0 : b0 + n] = squash(s.view(n, n_out, d_out), self.eps)
+        return out
 
     def extra_repr(self) -> str:
         return f"n_in={self.n_in}, d_in={self.d_in}, n_out={self.n_out}, d_out={self.d_out}"

@@ -17,8 +17,11 @@ h_out * w_out)`` (the spatial taps folded into the contraction), and each block 
 gain nothing from an FFT. CNN3D's last layer (4 taps, 64 channels, 2x2 -> 1x1) is
 one GEMM over a channels-last im2col (``conv3d_im2col``), 2-3x faster than
 ``F.conv3d``, which sends batch-1 inputs of this size to ``slow_conv3d``; CapsNet3D's
-dilated 3-tap layers stay with ``F.conv3d`` (oneDNN), which beat im2col and the
-folded ``Conv2d`` form there, on ``channels_last_3d`` input for dilations 4 and 16.
+dilated 3-tap layers use oneDNN's ``F.conv3d`` on ``channels_last_3d`` input for
+dilations 4 and 16, and three accumulating GEMMs over a time-major, spatially folded
+copy of the input (``conv3d_taps``) for dilation 64; the folded ``Conv2d`` form
+(``conv3d_folded``, spatial taps as channels, kernel ``(3, 1)``) is kept for the
+benchmark.
 
 Everything here is differentiable (``torch.fft`` and ``matmul``), so training uses the
 same formulation. In inference (no grad) the kernel spectra are cached per weight
@@ -39,10 +42,13 @@ __all__ = [
     "FFT_MAX_BLOCK",
     "conv3d",
     "conv3d_fft",
+    "conv3d_folded",
     "conv3d_im2col",
+    "conv3d_taps",
     "fft_block_samples",
     "kernel_spectrum",
     "uses_channels_last",
+    "uses_taps",
     "uses_fft",
     "uses_im2col",
 ]
@@ -298,15 +304,114 @@ def uses_channels_last(conv: nn.Conv3d) -> bool:
     )
 
 
+def uses_taps(conv: nn.Conv3d) -> bool:
+    """True when :func:`conv3d` runs ``conv`` as one GEMM per tap (inference only).
+
+    Dilations above :data:`CHANNELS_LAST_MAX_DILATION` (CapsNet3D's 64): there
+    :func:`conv3d_taps` beat ``F.conv3d`` by 1.5x at window and segment length, and the
+    folded ``Conv2d`` too (bench/bench_conv.py); at dilation 4 its copies make it lose.
+    """
+    return (
+        not uses_fft(conv)
+        and not uses_im2col(conv)
+        and conv.in_channels >= IM2COL_MIN_CHANNELS
+        and conv.dilation[0] > CHANNELS_LAST_MAX_DILATION
+        and conv.stride == (1, 1, 1)
+        and conv.padding == (0, 0, 0)
+        and conv.groups == 1
+        and conv.dilation[1:] == (1, 1)
+    )
+
+
+def conv3d_folded(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, dilation: int = 1
+) -> torch.Tensor:
+    """Valid, stride-1 ``F.conv3d`` with temporal ``dilation`` as a ``Conv2d`` over (time, position).
+
+    The ``kh x kw`` spatial taps are folded into the channels (one copy of the input,
+    ``kh * kw * h_out * w_out / (H * W)`` times its size), so that the layer is a
+    ``Conv2d`` with kernel ``(k, 1)`` whose second axis runs over the output positions.
+
+    Parameters
+    ----------
+    x : torch.Tensor, shape (batch, C_in, T, H, W)
+    weight : torch.Tensor, shape (C_out, C_in, k, kh, kw)
+    bias : torch.Tensor, shape (C_out,), optional
+    dilation : int
+        Temporal dilation.
+
+    Returns
+    -------
+    torch.Tensor, shape (batch, C_out, T - dilation * (k - 1), H - kh + 1, W - kw + 1)
+    """
+    batch, c_in, n_samples, height, width = x.shape
+    c_out, _, k, kh, kw = weight.shape
+    h_out, w_out = height - kh + 1, width - kw + 1
+    taps = [x[..., dy : dy + h_out, dx : dx + w_out] for dy in range(kh) for dx in range(kw)]
+    folded = torch.stack(taps, dim=2)  # (batch, C_in, kh*kw, T, h_out, w_out)
+    folded = folded.reshape(batch, c_in * kh * kw, n_samples, h_out * w_out)  # (B, C*kh*kw, T, P)
+    kernel = weight.permute(0, 1, 3, 4, 2).reshape(c_out, c_in * kh * kw, k, 1)  # same order
+    y = F.conv2d(folded, kernel, bias, dilation=(dilation, 1))  # (B, C_out, T', P)
+    return y.reshape(batch, c_out, -1, h_out, w_out)  # (B, C_out, T', h_out, w_out)
+
+
+def conv3d_taps(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, dilation: int = 1
+) -> torch.Tensor:
+    """Valid, stride-1 ``F.conv3d`` with temporal ``dilation`` as one GEMM per temporal tap.
+
+    ``x`` is laid out time-major and channels-last with the ``kh x kw`` spatial taps
+    folded into the channels, ``(T, batch, h_out, w_out, kh*kw*C_in)`` (one copy); the
+    rows tap ``j`` reads for every output are then one contiguous block, starting at
+    ``j * dilation``, and the layer is ``k`` accumulating GEMMs with no im2col copy.
+
+    Parameters
+    ----------
+    x : torch.Tensor, shape (batch, C_in, T, H, W)
+    weight : torch.Tensor, shape (C_out, C_in, k, kh, kw)
+    bias : torch.Tensor, shape (C_out,), optional
+    dilation : int
+        Temporal dilation.
+
+    Returns
+    -------
+    torch.Tensor, shape (batch, C_out, T - dilation * (k - 1), H - kh + 1, W - kw + 1)
+    """
+    batch, c_in, n_samples, height, width = x.shape
+    c_out, _, k, kh, kw = weight.shape
+    h_out, w_out = height - kh + 1, width - kw + 1
+    t_out = n_samples - dilation * (k - 1)
+    if t_out < 1 or h_out < 1 or w_out < 1 or x.shape[1] != weight.shape[1]:
+        raise ValueError(
+            f"conv3d_taps: x has shape {tuple(x.shape)} and weight {tuple(weight.shape)} with "
+            f"dilation {dilation}; expected (batch, C_in, T, H, W) covering the kernel"
+        )
+    xt = x.permute(2, 0, 3, 4, 1)  # (T, batch, H, W, C_in), a view
+    folded = torch.cat(
+        [xt[:, :, dy : dy + h_out, dx : dx + w_out] for dy in range(kh) for dx in range(kw)],
+        dim=-1,
+    )  # (T, batch, h_out, w_out, kh*kw*C_in) in (dy, dx, c) order
+    per_tap = weight.permute(2, 3, 4, 1, 0).reshape(k, kh * kw * c_in, c_out)  # same order
+    rows = t_out * batch * h_out * w_out
+    if bias is None:
+        bias = weight.new_zeros(c_out)
+    y = torch.addmm(bias, folded[:t_out].reshape(rows, -1), per_tap[0])  # (rows, C_out)
+    for j in range(1, k):
+        y.addmm_(folded[j * dilation : j * dilation + t_out].reshape(rows, -1), per_tap[j])
+    y = y.view(t_out, batch, h_out, w_out, c_out)  # split the rows
+    return y.permute(1, 4, 0, 2, 3).contiguous()  # (batch, C_out, t_out, h_out, w_out)
+
+
 def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)`` by the fastest exact formulation for this layer.
 
     FFT (:func:`conv3d_fft`) for long temporal kernels (:func:`uses_fft`), with the
     kernel spectra cached when autograd is off; without autograd, an im2col GEMM
     (:func:`conv3d_im2col`) for short undilated kernels over many channels
-    (:func:`uses_im2col`) and channels_last_3d input for moderately dilated ones
-    (:func:`uses_channels_last`); ``conv`` itself otherwise (channels-first), and on
-    devices other than the CPU (cuDNN).
+    (:func:`uses_im2col`), channels_last_3d input for moderately dilated ones
+    (:func:`uses_channels_last`) and one GEMM per tap for strongly dilated ones
+    (:func:`uses_taps`); ``conv`` itself otherwise (channels-first), and on devices
+    other than the CPU (cuDNN, not measured here).
     """
     if x.device.type != "cpu":
         return conv(x)
@@ -317,6 +422,8 @@ def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
             return conv3d_im2col(x, weight, conv.bias)
         if uses_channels_last(conv) and not grad:
             return conv(x.contiguous(memory_format=torch.channels_last_3d))
+        if uses_taps(conv) and not grad:
+            return conv3d_taps(x, weight, conv.bias, conv.dilation[0])
         # oneDNN follows the input's layout: a channels-last input (from the layer
         # above) would send this layer down the channels-last path too.
         return conv(x.contiguous())
