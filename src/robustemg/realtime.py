@@ -30,11 +30,10 @@ import numpy as np
 import scipy.fft
 import scipy.signal
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .augment import resolve_offsets
-from .models import CapsNet3D, FCCaps, WindowModel, squash
+from .models import WindowModel
 from .models.fastconv import FFT_MIN_KERNEL
 from .preprocess import bandpass_sos
 
@@ -119,7 +118,6 @@ class _Stage:
     n_fft: int = 0
     source: _Ring | None = None  # the input over the window; unfolded for the GEMM path
     done: int = 0  # positions computed so far are [.., done)
-    capsules: int = 0  # > 0: squash the output as capsules of this dimension
 
     @property
     def span(self) -> int:
@@ -171,47 +169,6 @@ def _block_modules(block: nn.Module) -> tuple[nn.Conv3d, list[nn.Module]]:
     return children[0], tail
 
 
-class _CapsuleHead:
-    """Efficient-CapsNet's routing for one window, with the weights laid out for ``bmm``.
-
-    The same computation as :class:`~robustemg.models.capsules.FCCaps` followed by the
-    capsule lengths, for a batch of one: ``u_hat = u @ W`` is one batched GEMV over the
-    input capsules (``W`` as ``(n_in, d_in, n_out * d_out)``, read once, the step's
-    memory floor: 32 MB at paper size), and the routing reuses preallocated buffers.
-    """
-
-    def __init__(self, layer: FCCaps):
-        self.n_in, self.d_in, self.n_out, self.d_out = (
-            layer.n_in,
-            layer.d_in,
-            layer.n_out,
-            layer.d_out,
-        )
-        weight = layer.W.detach().float()  # (n_out, n_in, d_in, d_out)
-        self.weight = (
-            weight.permute(1, 2, 0, 3)
-            .reshape(self.n_in, self.d_in, self.n_out * self.d_out)
-            .contiguous()
-        )  # (n_in, d_in, n_out * d_out)
-        self.prior = layer.b.detach().float()[:, :, 0].t().contiguous()  # (n_in, n_out)
-        self.eps = layer.eps
-        self.u_hat = torch.empty(self.n_in, 1, self.n_out * self.d_out)  # reused every step
-
-    def __call__(self, u: torch.Tensor) -> torch.Tensor:
-        """Capsule lengths ``(n_out,)`` of input capsules ``u`` ``(n_in, d_in)``."""
-        torch.bmm(u.unsqueeze(1), self.weight, out=self.u_hat)  # (n_in, 1, n_out*d_out)
-        u_hat = self.u_hat.view(self.n_in, self.n_out, self.d_out)  # (n_in, n_out, d_out)
-        # bmm over the outputs k on a permuted view: measured faster than einsum or
-        # broadcast-multiply-and-sum for these (65, 1904, 8) shapes.
-        by_output = u_hat.permute(1, 0, 2)  # (n_out, n_in, d_out), a view
-        total = u_hat.sum(dim=0)  # (n_out, d_out): sum over input capsules
-        agreement = torch.bmm(by_output, total.unsqueeze(-1))  # (n_out, n_in, 1)
-        agreement = agreement[:, :, 0].t() / math.sqrt(self.d_out)  # (n_in, n_out)
-        c = F.softmax(agreement, dim=1).add_(self.prior)  # (n_in, n_out): softmax over outputs
-        s = torch.bmm(c.t().unsqueeze(1), by_output)[:, 0]  # (n_out, d_out): sum_i c u_hat
-        return torch.linalg.vector_norm(squash(s, self.eps), dim=-1)
-
-
 @dataclass
 class _Preprocessor:
     """Causal band-pass, z-score and rectification of the chosen patch's channels."""
@@ -256,9 +213,9 @@ class StreamingDecoder:
     GEMM. The stride-2 primary capsules need ``step_samples`` even (a multiple of the
     trunk stride), as ``forward_windows`` does. The layers' positions of the first
     window are computed as their inputs arrive, spreading its cost over the first
-    chunks. Then the head runs on the newest window: the model's own ``head``, or for a
-    :class:`~robustemg.models.CapsNet3D` the same routing with its weights laid out
-    for a batch of one.
+    chunks. Then the model's own ``head`` runs on the newest window (for CapsNet3D
+    the capsule routing, whose no-grad path reads the 32 MB of capsule weights once
+    per step: the step's memory floor at paper size).
 
     Parameters
     ----------
@@ -340,11 +297,9 @@ class StreamingDecoder:
             self._input = _Ring(window_samples, (PATCH, PATCH, self.n_grids), torch.float32)
         last = self._stages[-1]
         self._features = _Ring(last.t_out, (last.h_out, last.w_out, last.c_out), torch.float32)
-        if isinstance(self._model, CapsNet3D):
-            self._capsule_head: _CapsuleHead | None = _CapsuleHead(self._model.final_layer)
-            self._stages[-1].capsules = self._model.CAPSULE_DIM
-        else:
-            self._capsule_head = None
+        with torch.inference_mode():
+            # Warm the head once (capsule weight layout, allocator) outside the stream.
+            self._model.head(torch.zeros(1, last.c_out, last.t_out, last.h_out, last.w_out))
         # The first decoded window ends with the first chunk that completes it.
         self._first_end = -(-window_samples // step_samples) * step_samples
         self.n_received = 0
@@ -614,13 +569,6 @@ class StreamingDecoder:
         last = self._stages[-1]
         lo = window * last.advance
         feats = self._features.read(lo, last.t_out)  # (T, h, w, C), oldest first
-        if self._capsule_head is not None:
-            dim = last.capsules
-            n_t, h, w, n_c = feats.shape
-            caps = feats.view(n_t, h, w, n_c // dim, dim).permute(3, 0, 1, 2, 4)
-            # (caps channel, T, h, w, dim): capsule index ((c * T + t) * h + y) * w + x
-            caps = squash(caps.reshape(-1, dim))  # (n_primary_capsules, dim)
-            return self._capsule_head(caps)
         x = feats.permute(3, 0, 1, 2).unsqueeze(0)  # (1, C, T, h, w)
         return self._model.head(x)[0]
 
