@@ -4,7 +4,8 @@ At paper size (2048 Hz, 410-sample windows, 20-sample steps = 10 ms, 65 gestures
 seeded untrained models: the cost depends on shapes only):
 
 - ``forward`` of one window ``(1, 2, 410, 6, 6)``, the cost a decoder without caching
-  pays every step;
+  pays every step, with the fast paths (``models.fastconv``, FCCaps' no-grad routing)
+  and without them (every layer's own ``F.conv3d``, the autograd routing);
 - :class:`robustemg.realtime.StreamingDecoder` fed ``--steps`` raw chunks
   ``(2, 20, 8, 8)`` after its first window: per-step wall time of ``push``
   (preprocessing, the new positions of every layer, the head), as percentiles; for
@@ -29,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, repeat_times  # noqa: E402
-from robustemg.models import build_model  # noqa: E402
+from robustemg.models import FCCaps, build_model, fastconv  # noqa: E402
 from robustemg.realtime import StreamingDecoder  # noqa: E402
 from robustemg.windows import window_params  # noqa: E402
 
@@ -92,7 +93,13 @@ def main() -> None:
         model.eval()
         with torch.inference_mode():
             forward = repeat_times(lambda m=model: m(x), args.repeats, warmup=2)
+            fastconv.ENABLED, FCCaps.FAST_INFERENCE = False, False
+            try:
+                native = repeat_times(lambda m=model: m(x), max(3, args.repeats // 4), warmup=1)
+            finally:
+                fastconv.ENABLED, FCCaps.FAST_INFERENCE = True, True
         print(f"{name:10s} forward, one window     {percentiles(forward)}")
+        print(f"{name:10s}   (fast paths off)      {percentiles(native)}")
         variants = {"": {}}
         if name == "cnn3d":
             variants = {" (FFT)": {}, " (GEMM)": {"use_fft": False}}

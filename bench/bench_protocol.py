@@ -21,6 +21,7 @@ for CNN3D.
 
     .venv/bin/python bench/bench_protocol.py
     .venv/bin/python bench/bench_protocol.py --segments 2 --source random --threads 2
+    .venv/bin/python bench/bench_protocol.py --native   # fast paths off, for comparison
 """
 
 from __future__ import annotations
@@ -90,9 +91,19 @@ def main() -> None:
     parser.add_argument("--source", choices=("synthetic", "random"), default="synthetic")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--native",
+        action="store_true",
+        help="fast paths off: F.conv3d for every layer and FCCaps' autograd routing",
+    )
     args = parser.parse_args()
+    if args.native:
+        from robustemg.models import FCCaps, fastconv
+
+        fastconv.ENABLED = False
+        FCCaps.FAST_INFERENCE = False
     torch.set_num_threads(args.threads)
-    print(machine_line(args.threads))
+    print(machine_line(args.threads) + ("; fast paths OFF (--native)" if args.native else ""))
 
     test = test_segments(args.source, args.seed)
     window_samples, step_samples = window_params(test.fs)

@@ -233,8 +233,10 @@ class FCCaps(nn.Module):
                 f"d_in={self.d_in})"
             )
         batch = u.shape[0]
-        if u.device.type == "cpu" and not (
-            torch.is_grad_enabled() and (u.requires_grad or self.W.requires_grad)
+        if (
+            self.FAST_INFERENCE
+            and u.device.type == "cpu"
+            and not (torch.is_grad_enabled() and (u.requires_grad or self.W.requires_grad))
         ):
             return self._route_without_grad(u, self._inference_weight())
         # Batched over input capsules i: (i, batch, d_in) @ (i, d_in, n_out * d_out). This
@@ -244,6 +246,10 @@ class FCCaps(nn.Module):
         u_hat = u_hat.view(self.n_in, batch, self.n_out, self.d_out)  # (i, batch, k, z)
         s = _SelfAttentionRouting.apply(u_hat, self.b[:, :, 0])  # (batch, k, z)
         return squash(s, self.eps)
+
+    #: Route without autograd by :meth:`_route_without_grad` (CPU); False keeps the
+    #: autograd path everywhere (the benchmarks' "fast paths off" baseline).
+    FAST_INFERENCE = True
 
     #: Samples per chunk of :meth:`_route_without_grad`: small enough that a chunk's
     #: ``u_hat`` (2 x 1904 x 65 x 8 floats at paper size) stays in cache; 2 was the

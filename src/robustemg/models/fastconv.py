@@ -53,6 +53,10 @@ __all__ = [
     "uses_im2col",
 ]
 
+#: False sends every layer to its own ``Conv3d.forward`` (the benchmarks' "fast paths
+#: off" baseline).
+ENABLED = True
+
 #: Temporal kernels at least this long go through the FFT. Measured on the 2-core
 #: Xeon (bench/bench_conv.py): at 100 taps the FFT is 10-50x faster than any direct
 #: form; at 3-4 taps it is slower.
@@ -413,7 +417,7 @@ def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     (:func:`uses_taps`); ``conv`` itself otherwise (channels-first), and on devices
     other than the CPU (cuDNN, not measured here).
     """
-    if x.device.type != "cpu":
+    if x.device.type != "cpu" or not ENABLED:
         return conv(x)
     weight = conv.weight
     grad = torch.is_grad_enabled() and (weight.requires_grad or x.requires_grad)
