@@ -343,7 +343,7 @@ class WindowModel(nn.Module):
 
         The same computation as ``self.features(x)``, but each ``Conv3d`` goes through
         :func:`robustemg.models.fastconv.conv3d` (FFT for long temporal kernels), which
-        is 10-50x faster on CPU for CNN3D's 100-sample kernels.
+        is 3-40x faster on CPU for CNN3D's 100-sample kernels.
         """
         return run_sequential(self.features, x)
 

@@ -4,10 +4,11 @@ CNN3D's temporal kernels are 100 samples long. On CPU, ``F.conv3d`` falls back t
 ``slow_conv3d`` (im2col + GEMM) for them and is memory bound; we measured the
 alternatives (``bench/bench_conv.py``: mkldnn/``slow_conv3d`` as-is, ``channels_last_3d``,
 unfold + matmul, the spatial taps folded into channels so that the layer becomes a
-``Conv1d``/``Conv2d`` over time, and FFT) and the FFT wins by 10-50x for every layer
-with a long kernel, at window and at segment length, while being *more* accurate
-than the direct float32 sum (about 3e-7 against a float64 reference instead of 1e-6
-to 5e-6: the FFT's error grows with log n, a direct sum's with the kernel length).
+``Conv1d``/``Conv2d`` over time, and FFT) and the FFT wins for every layer with a
+long kernel, by 6-40x on a window and 3-20x on a segment, while being *more*
+accurate than the direct float32 sum (2e-7 to 5e-7 against a float64 reference
+instead of up to 6e-6: the FFT's error grows with log n, a direct sum's with the
+kernel length).
 
 The FFT formulation is overlap-save: the input is cut into overlapping blocks of
 ``n_fft`` samples; in the frequency domain the layer is, per frequency bin, one
@@ -58,8 +59,8 @@ __all__ = [
 ENABLED = True
 
 #: Temporal kernels at least this long go through the FFT. Measured on the 2-core
-#: Xeon (bench/bench_conv.py): at 100 taps the FFT is 10-50x faster than any direct
-#: form; at 3-4 taps it is slower.
+#: Xeon (bench/bench_conv.py): at 100 taps the FFT beats every direct form (the best
+#: of them by 2-9x); at 3-4 taps it is slower.
 FFT_MIN_KERNEL = 16
 
 #: Longest FFT block. Long segments are cut into overlapping blocks of this size:
