@@ -7,7 +7,7 @@
 # - narrow models (width), and CNN3D with batch normalisation: without it the
 #   narrow plain-ReLU CNN sits at chance for this step budget;
 # - windows every 39 ms (40 samples) instead of 10 ms, and a fixed budget of
-#   25 batches per epoch, so every augmentation gets the same gradient steps;
+#   25 batches per epoch (250 steps), so every augmentation gets the same gradient steps;
 # - the test protocol at the centre shift patch only (30 masks per rate as in the paper).
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
@@ -25,5 +25,5 @@ augment: {n_train_masks: 6, n_test_masks: 30, mask_seed: 0}
 model_options:
   cnn3d: {width: 0.25, batch_norm: true}
   capsnet3d: {width: 0.0625}
-train: {mode: sequence, epochs: 8, batch_size: 8, max_batches_per_epoch: 25, lr: 0.002}
+train: {mode: sequence, epochs: 10, batch_size: 8, max_batches_per_epoch: 25, lr: 0.004}
 evaluate: {offsets: center, batch_size: 32}
