@@ -8,7 +8,11 @@
 #   narrow plain-ReLU CNN sits at chance for this step budget;
 # - windows every 39 ms (40 samples) instead of 10 ms, and a fixed budget of
 #   25 batches per epoch (250 steps), so every augmentation gets the same gradient steps;
-# - the test protocol at the centre shift patch only (30 masks per rate as in the paper).
+# - the test protocol at the centre shift patch only (30 masks per rate as in the paper);
+# - CNN3D trains in windows mode (batches of 128 single windows): in sequence mode
+#   (8 whole segments a batch) its batch-norm statistics come from 8 segments and it
+#   reached 0.35 instead of 0.64 accuracy for the same steps
+#   (bench/compare_train_modes.py); CapsNet3D keeps the 10x cheaper sequence mode.
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
@@ -27,3 +31,6 @@ model_options:
   capsnet3d: {width: 0.0625}
 train: {mode: sequence, epochs: 10, batch_size: 8, max_batches_per_epoch: 25, lr: 0.004}
 evaluate: {offsets: center, batch_size: 32}
+per_model:
+  cnn3d:
+    train: {mode: windows, batch_size: 128}

@@ -132,3 +132,24 @@ def test_shipped_grid_files_validate(monkeypatch, tmp_path):
     assert sizes["paper"] == 19 * 2 * 6
     assert 5 not in load_grid(REPO / "params" / "paper.yaml").axes["subject"]
     assert sizes["smoke"] >= 2
+
+
+def test_per_model_sections_override_the_shared_settings(tmp_path):
+    text = GOOD + "per_model: {cnn3d: {train: {mode: windows, batch_size: 64}}}\n"
+    grid = load_grid(write(tmp_path, text))
+    cnn = grid.run_config(RunKey("cnn3d", "0", 1))
+    caps = grid.run_config(RunKey("capsnet3d", "0", 1))
+    assert (cnn["train"]["mode"], cnn["train"]["batch_size"]) == ("windows", 64)
+    assert cnn["train"]["epochs"] == 2 and cnn["train"]["lr"] == 1.0  # the shared settings stay
+    assert (caps["train"]["mode"], caps["train"]["batch_size"]) == ("sequence", 32)
+    shared = load_grid(write(tmp_path, GOOD)).run_config(RunKey("cnn3d", "0", 1))
+    assert config_hash(cnn) != config_hash(shared), "a per-model setting must change the run's hash"
+    assert config_hash(caps) == config_hash(load_grid(write(tmp_path, GOOD)).run_config(RunKey("capsnet3d", "0", 1)))
+    for bad, pattern in [
+        ("per_model: {resnet: {train: {epochs: 1}}}", r"per_model.resnet"),
+        ("per_model: {cnn3d: {train: {epochz: 1}}}", r"per_model.cnn3d: unknown key 'train.epochz'"),
+        ("per_model: {cnn3d: {train: {mode: frames}}}", r"per_model.cnn3d.*'train.mode'"),
+        ("per_model: {cnn3d: {trian: {mode: windows}}}", r"unknown key 'trian'"),
+    ]:
+        with pytest.raises(ConfigError, match=pattern):
+            load_grid(write(tmp_path, GOOD + bad + "\n"))

@@ -192,6 +192,7 @@ _TOP_LEVEL = {
     "summary_notebook": "summary notebook (default notebooks/summary.ipynb)",
     "tracking_uri": "MLflow tracking URI (default: the project's SQLite store)",
     "grid": "axes: model, augmentation, subject (lists)",
+    "per_model": "settings that differ by model, e.g. {cnn3d: {train: {mode: windows}}}",
     **{section: f"settings section ({', '.join(fields)})" for section, fields in SCHEMA.items()},
 }
 _GRID_AXES = ("model", "augmentation", "subject")
@@ -380,10 +381,11 @@ class Grid:
     axes: dict[str, list]
     runs: list[RunKey]
     settings: dict[str, dict[str, Any]]
+    per_model: dict[str, dict[str, dict[str, Any]]]
 
     def run_config(self, key: RunKey) -> dict[str, Any]:
-        """The fully resolved, JSON-able config of one run."""
-        cfg = copy.deepcopy(self.settings)
+        """The fully resolved, JSON-able config of one run (``per_model`` settings applied)."""
+        cfg = copy.deepcopy(self.per_model.get(key.model, self.settings))
         cfg.update(model=key.model, augmentation=key.augmentation, subject=key.subject)
         cfg["grid"] = self.name
         return cfg
@@ -445,6 +447,31 @@ def _resolve_repo_path(value: str | None, default: str) -> Path:
     return p if p.is_absolute() else (REPO_ROOT / p).resolve()
 
 
+def _per_model_settings(
+    raw: Any, settings: dict[str, dict[str, Any]], path: Path
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Each model's full settings: the shared ones with its ``per_model`` sections merged in.
+
+    A model's own sections override the shared ones key by key, so the CPU demo can train
+    one model in windows mode and the other in sequence mode from one grid file.
+    """
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: 'per_model' must map model names to settings sections")
+    out = {}
+    for model, sections in raw.items():
+        if model not in MODEL_NAMES:
+            raise ConfigError(f"{path}: 'per_model.{model}': valid models: {list(MODEL_NAMES)}")
+        if not isinstance(sections, dict):
+            raise ConfigError(f"{path}: 'per_model.{model}' must be a mapping of settings sections")
+        merged = _merge(settings, sections, f"{path}: per_model.{model}: ")
+        _normalise(merged)
+        validate_config({**merged, "model": model}, source=f"{path} (per_model.{model})")
+        out[model] = merged
+    return out
+
+
 def load_grid(
     path: str | os.PathLike, *, only: Mapping[str, Sequence[Any]] | None = None
 ) -> Grid:
@@ -499,6 +526,7 @@ def load_grid(
     _normalise(settings)
     probe = {**settings, "model": axes["model"][0], "augmentation": axes["augmentation"][0]}
     validate_config(probe, source=path)
+    per_model = _per_model_settings(raw.get("per_model"), settings, path)
 
     runs = [
         RunKey(m, a, s) for m in axes["model"] for a in axes["augmentation"] for s in axes["subject"]
@@ -513,6 +541,7 @@ def load_grid(
         axes=axes,
         runs=runs,
         settings=settings,
+        per_model=per_model,
     )
 
 
