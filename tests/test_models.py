@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model_helpers import randomise_
 from robustemg.models import (
     CNN3D,
     MODELS,
@@ -144,25 +145,6 @@ def test_capsnet_block_order_and_walkable_trunk():
     cnn = CNN3D(**CNN_SMALL, drop_prob=0.2, seed=0)
     assert [type(m) for m in cnn.features.block1] == [nn.Conv3d, nn.ReLU, Dropout]
     assert [type(m) for m in CNN3D(**CNN_SMALL, seed=0).features.block1][-1] is nn.Identity
-
-
-def randomise_(model: nn.Module, seed: int) -> nn.Module:
-    """Random batch-norm statistics and larger capsule weights, so outputs are not ~0."""
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, nn.BatchNorm3d):
-                shape = module.running_mean.shape
-                module.running_mean.copy_(0.3 * torch.randn(shape, generator=gen))
-                module.running_var.copy_(0.5 + torch.rand(shape, generator=gen))
-                module.weight.copy_(1 + 0.2 * torch.randn(shape, generator=gen))
-                module.bias.copy_(0.2 * torch.randn(shape, generator=gen))
-            if isinstance(module, FCCaps):
-                # s = sum_i c_i u_hat_i with c_i ~ 1 / n_out: scale so lengths are O(0.1)
-                std = 0.5 * module.n_out / math.sqrt(module.n_in * module.d_in)
-                module.W.normal_(0.0, std, generator=gen)
-                module.b.normal_(0.0, 0.01, generator=gen)
-    return model.eval()
 
 
 def per_window_loop(model, x_seq, window_samples, step_samples):

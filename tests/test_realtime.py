@@ -11,30 +11,14 @@ import scipy.signal
 import torch
 from torch import nn
 
-from robustemg.models import CNN3D, CapsNet3D, FCCaps
+from model_helpers import randomise_
+from robustemg.models import CNN3D, CapsNet3D
 from robustemg.realtime import StreamingDecoder
 
 torch.set_num_threads(1)
 
 SMALL = dict(n_grids=2, n_times=205, n_outputs=12, width=0.25, time_scale=0.5)
 FS = 1024.0
-
-
-def randomise_(model: nn.Module, seed: int) -> nn.Module:
-    """Random batch-norm statistics and larger capsule weights, so outputs are not ~0."""
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, nn.BatchNorm3d):
-                shape = module.running_mean.shape
-                module.running_mean.copy_(0.3 * torch.randn(shape, generator=gen))
-                module.running_var.copy_(0.5 + torch.rand(shape, generator=gen))
-                module.weight.copy_(1 + 0.2 * torch.randn(shape, generator=gen))
-                module.bias.copy_(0.2 * torch.randn(shape, generator=gen))
-            if isinstance(module, FCCaps):
-                std = 0.5 * module.n_out / math.sqrt(module.n_in * module.d_in)
-                module.W.normal_(0.0, std, generator=gen)
-    return model
 
 
 @functools.cache
