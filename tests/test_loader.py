@@ -361,3 +361,35 @@ def test_read_labels_returns_the_file_vectors_in_both_formats(tmp_path, tiny_rec
     bad = dict(tiny_recording, adjusted_class=np.asarray(tiny_recording["adjusted_class"]) + 100)
     with pytest.raises(DatabaseError, match="adjusted_class"):
         read_labels(write_v73(tmp_path / "c.mat", bad), names=["adjusted_class"])
+
+
+def test_open_subject_reads_any_subset_as_load_subject_does(
+    tmp_path, tiny_recording, write_v73, write_v5
+):
+    from robustemg.data import open_subject
+
+    for writer, name in ((write_v73, "a.mat"), (write_v5, "b.mat")):
+        path = writer(tmp_path / name, tiny_recording)
+        whole = load_subject(path, duration_s=0.2, context_s=0.05)
+        with open_subject(path, duration_s=0.2, context_s=0.05) as reader:
+            table = reader.table
+            assert (table.n_segments, table.n_samples, table.context_samples) == (4, 30, 5)
+            assert (table.fs, table.subject, table.skipped) == (
+                whole.fs,
+                whole.subject,
+                whole.skipped,
+            )
+            np.testing.assert_array_equal(table.gesture, whole.gesture)
+            np.testing.assert_array_equal(table.repetition, whole.repetition)
+            np.testing.assert_array_equal(table.first, [start - 5 for _, _, start, _ in TINY_RUNS])
+            assert reader.n_file_samples == TINY_N
+            buffer = np.empty((2, 2, 30, 8, 8), dtype=np.float32)
+            assert reader.read([3, 1], out=buffer) is buffer
+            np.testing.assert_array_equal(buffer, whole.emg[[3, 1]])
+            assert reader.read([]).shape == (0, 2, 30, 8, 8)
+            with pytest.raises(
+                ValueError, match=r"index: expected positions in 0\.\.3, got 0\.\.4"
+            ):
+                reader.read([0, 4])
+            with pytest.raises(ValueError, match=r"out: expected float32 \(1, 2, 30, 8, 8\)"):
+                reader.read([0], out=buffer)

@@ -6,7 +6,16 @@ in the database's file format, so the same loader reads real and synthetic data.
 
 from . import synthetic
 from .fingerprint import fingerprint
-from .loader import DatabaseWarning, label_runs, load_database, load_subject, subject_files
+from .loader import (
+    DatabaseWarning,
+    SegmentTable,
+    SubjectReader,
+    label_runs,
+    load_database,
+    load_subject,
+    open_subject,
+    subject_files,
+)
 from .segments import GRID_NAMES, N_GESTURES, DatabaseError, Segments
 
 __all__ = [
@@ -14,11 +23,14 @@ __all__ = [
     "DatabaseWarning",
     "GRID_NAMES",
     "N_GESTURES",
+    "SegmentTable",
     "Segments",
+    "SubjectReader",
     "fingerprint",
     "label_runs",
     "load_database",
     "load_subject",
+    "open_subject",
     "subject_files",
     "synthetic",
 ]

@@ -5,6 +5,9 @@ A subject file holds the two grids' signals (h5py shape ``(8, 8, N)``, MATLAB
 of float64. The loader finds the labelled segments from the label vectors (a
 few tens of MB), then reads only each segment's samples from the two signal
 datasets, so its memory is about the returned arrays plus the label vectors.
+:func:`open_subject` is the first half on its own: the segment table, then
+:meth:`SubjectReader.read` for any subset of segments, so a caller can
+process a subject a chunk at a time (``robustemg.preprocess.load_prepared_subject``).
 
 Both MATLAB v7.3 (HDF5, read with h5py) and v5 files (``scipy.io.loadmat``,
 which reads the variables whole) are accepted; the format is read from the
@@ -35,9 +38,12 @@ __all__ = [
     "N_REPETITIONS",
     "DatabaseWarning",
     "LabelRuns",
+    "SegmentTable",
+    "SubjectReader",
     "label_runs",
     "load_database",
     "load_subject",
+    "open_subject",
     "read_labels",
 ]
 
@@ -343,6 +349,254 @@ def _select_runs(runs: LabelRuns, names: tuple[str, str]) -> tuple[np.ndarray, l
     return np.array(sorted(first.values()), dtype=np.int64), notes
 
 
+@dataclass(frozen=True)
+class SegmentTable:
+    """Where a subject file's labelled segments lie and what they are (no signal read).
+
+    Attributes
+    ----------
+    gesture : ndarray of int64, shape (n_segments,)
+        0-based gesture index (file label minus one), in file order.
+    repetition : ndarray of int64, shape (n_segments,)
+        1-based repetition number.
+    first : ndarray of int64, shape (n_segments,)
+        File sample of each segment's first sample, context included; negative
+        where the context runs past the recording's start.
+    n_samples : int
+        Samples per segment, ``round(duration_s*fs) + 2*context_samples``.
+    context_samples : int
+        Samples of context on each side.
+    fs : float
+        Sampling rate in Hz.
+    subject : str
+        Identifier for :class:`Segments`.
+    skipped : tuple of str
+        The notes :func:`load_subject` warns about and stores in ``Segments.skipped``:
+        duplicate runs, missing pairs, reflect-padded context.
+    """
+
+    gesture: np.ndarray
+    repetition: np.ndarray
+    first: np.ndarray
+    n_samples: int
+    context_samples: int
+    fs: float
+    subject: str
+    skipped: tuple[str, ...]
+
+    @property
+    def n_segments(self) -> int:
+        return self.first.size
+
+
+class SubjectReader:
+    """An open subject file and its :class:`SegmentTable`; reads the EMG of any segments.
+
+    Made by :func:`open_subject`. A context manager: leaving it closes the file.
+
+    Attributes
+    ----------
+    path : Path
+    table : SegmentTable
+    n_file_samples : int
+        Samples in the whole recording.
+    """
+
+    def __init__(self, source: _Source, table: SegmentTable, n_file_samples: int) -> None:
+        self._source = source
+        self.path = source.path
+        self.table = table
+        self.n_file_samples = n_file_samples
+
+    def close(self) -> None:
+        self._source.close()
+
+    def __enter__(self) -> SubjectReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def read(self, index: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+        """The EMG of segments ``table[index]``, context included, NaN/Inf checked.
+
+        Each segment and grid is one sliced read; context past either end of
+        the recording is filled by reflecting the segment about its edge
+        (``numpy.pad(mode="reflect")``).
+
+        Parameters
+        ----------
+        index : array-like of int, shape (n,)
+            Positions in the table, in any order (file order reads compressed
+            chunks once).
+        out : ndarray of float32, shape (n, n_grids, n_samples, 8, 8), optional
+            Where to write (e.g. a chunk buffer reused across calls).
+
+        Returns
+        -------
+        ndarray of float32, shape (n, n_grids, n_samples, 8, 8)
+            ``out`` if given.
+
+        Raises
+        ------
+        DatabaseError
+            If a returned segment holds NaN or Inf.
+        ValueError
+            If ``index`` is out of range or ``out`` has the wrong shape or dtype.
+        """
+        table = self.table
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        if index.size and not (0 <= index.min() and index.max() < table.n_segments):
+            raise ValueError(
+                f"index: expected positions in 0..{table.n_segments - 1}, got "
+                f"{index.min()}..{index.max()}"
+            )
+        shape = (index.size, len(EMG_VARIABLES), table.n_samples, 8, 8)
+        if out is None:
+            out = np.empty(shape, dtype=np.float32)
+        elif out.shape != shape or out.dtype != np.float32:
+            raise ValueError(f"out: expected float32 {shape}, got {out.dtype} {out.shape}")
+        n_file = self.n_file_samples
+        for k, i in enumerate(index.tolist()):
+            lo = int(table.first[i])
+            hi = lo + table.n_samples
+            a, b = max(lo, 0), min(hi, n_file)
+            for g, name in enumerate(EMG_VARIABLES):
+                out[k, g, a - lo : b - lo] = self._source.read(name, a, b)
+                if not np.isfinite(out[k, g, a - lo : b - lo]).all():
+                    raise DatabaseError(
+                        f"{self.path}: variable '{name}': NaN or Inf in the segment of class "
+                        f"{table.gesture[i] + 1} repetition {table.repetition[i]} (samples "
+                        f"{lo}:{hi}); expected finite samples"
+                    )
+            if lo < 0 or hi > n_file:
+                pad = ((0, 0), (a - lo, hi - b), (0, 0), (0, 0))
+                out[k] = np.pad(out[k, :, a - lo : b - lo], pad, mode="reflect")
+        return out
+
+
+def _check_load_arguments(labels: str, duration_s: float, context_s: float) -> None:
+    if labels not in LABEL_VARIABLES:
+        raise ValueError(f"labels={labels!r}: expected one of {sorted(LABEL_VARIABLES)}")
+    if not duration_s > 0:
+        raise ValueError(f"duration_s={duration_s}: expected a positive duration in seconds")
+    if not context_s >= 0:
+        raise ValueError(f"context_s={context_s}: expected a non-negative duration in seconds")
+
+
+def _segment_table(
+    source: _Source,
+    *,
+    duration_s: float,
+    context_s: float,
+    label_names: tuple[str, str],
+    fs: float | None,
+    subject: str,
+) -> tuple[SegmentTable, int]:
+    """Check the file's variables, find its segments; the table and the recording's length."""
+    path = source.path
+    lengths = [source.emg_samples(name) for name in EMG_VARIABLES]
+    if lengths[0] != lengths[1]:
+        raise DatabaseError(
+            f"{path}: '{EMG_VARIABLES[0]}' has {lengths[0]} samples but "
+            f"'{EMG_VARIABLES[1]}' has {lengths[1]}; expected equal lengths"
+        )
+    n_file = lengths[0]
+    rate = _file_fs(source, fs)
+    cls = _checked_labels(source, label_names[0], n_file, N_GESTURES)
+    rep = _checked_labels(source, label_names[1], n_file, N_REPETITIONS)
+    unlabelled = (cls > 0) & (rep == 0)
+    if unlabelled.any():
+        first_bad = int(np.flatnonzero(unlabelled)[0])
+        raise DatabaseError(
+            f"{path}: variable '{label_names[1]}': expected a repetition 1..{N_REPETITIONS} "
+            f"wherever '{label_names[0]}' > 0, found 0 at sample {first_bad}"
+        )
+    runs = label_runs(cls, rep)
+    del cls, rep  # the label vectors are the largest temporaries; free them early
+    if runs.start.size == 0:
+        raise DatabaseError(f"{path}: variable '{label_names[0]}': no labelled movement (all zero)")
+    keep, notes = _select_runs(runs, label_names)
+
+    duration = seconds_to_samples(duration_s, rate)
+    context = seconds_to_samples(context_s, rate)
+    for i in keep:
+        if runs.stop[i] - runs.start[i] < duration:
+            raise DatabaseError(
+                f"{path}: variable '{label_names[0]}': class {runs.label[i]} repetition "
+                f"{runs.repetition[i]} runs {runs.stop[i] - runs.start[i]} samples "
+                f"(samples {runs.start[i]}:{runs.stop[i]}); expected at least "
+                f"duration_s={duration_s} s = {duration} samples at {rate:g} Hz"
+            )
+    first = runs.start[keep] - context
+    n_samples = duration + 2 * context
+    for i, lo in zip(keep, first.tolist(), strict=True):
+        hi = lo + n_samples
+        if lo < 0 or hi > n_file:
+            side = "start" if lo < 0 else "end"
+            notes.append(
+                f"class {runs.label[i]} repetition {runs.repetition[i]}: context runs "
+                f"{max(-lo, hi - n_file)} samples past the recording's {side}; reflect-padded"
+            )
+    table = SegmentTable(
+        gesture=runs.label[keep] - 1,
+        repetition=runs.repetition[keep],
+        first=first,
+        n_samples=n_samples,
+        context_samples=context,
+        fs=rate,
+        subject=subject,
+        skipped=tuple(notes),
+    )
+    return table, n_file
+
+
+def open_subject(
+    path: str | Path,
+    *,
+    duration_s: float = 1.2,
+    context_s: float = 0.0,
+    labels: Literal["adjusted", "cue"] = "adjusted",
+    fs: float | None = None,
+    subject: str | None = None,
+) -> SubjectReader:
+    """Open a subject file and find its segments, reading no signal yet.
+
+    The segment-finding half of :func:`load_subject` (same arguments, same
+    checks and notes); :meth:`SubjectReader.read` then reads the EMG of any
+    subset of segments, so a caller can process a subject a chunk at a time.
+    The caller warns about ``table.skipped`` (as :func:`load_subject` does).
+
+    Returns
+    -------
+    SubjectReader
+        Open; use it in a ``with`` block.
+
+    Raises
+    ------
+    DatabaseError, ValueError
+        As :func:`load_subject`, except NaN/Inf, which :meth:`SubjectReader.read`
+        finds in the segments it reads.
+    """
+    _check_load_arguments(labels, duration_s, context_s)
+    path = Path(path)
+    label_names = LABEL_VARIABLES[labels]
+    source = _open(path, [*EMG_VARIABLES, *label_names, _FS_VARIABLE])
+    try:
+        table, n_file = _segment_table(
+            source,
+            duration_s=duration_s,
+            context_s=context_s,
+            label_names=label_names,
+            fs=fs,
+            subject=path.stem if subject is None else subject,
+        )
+    except BaseException:
+        source.close()
+        raise
+    return SubjectReader(source, table, n_file)
+
+
 def load_subject(
     path: str | Path,
     *,
@@ -398,82 +652,27 @@ def load_subject(
         ``duration_s`` or a file with no labelled run. Nothing is returned then.
     ValueError
         For a bad argument (``labels``, negative or zero durations).
-    """
-    if labels not in LABEL_VARIABLES:
-        raise ValueError(f"labels={labels!r}: expected one of {sorted(LABEL_VARIABLES)}")
-    if not duration_s > 0:
-        raise ValueError(f"duration_s={duration_s}: expected a positive duration in seconds")
-    if not context_s >= 0:
-        raise ValueError(f"context_s={context_s}: expected a non-negative duration in seconds")
-    path = Path(path)
-    label_names = LABEL_VARIABLES[labels]
-    with _open(path, [*EMG_VARIABLES, *label_names, _FS_VARIABLE]) as source:
-        lengths = [source.emg_samples(name) for name in EMG_VARIABLES]
-        if lengths[0] != lengths[1]:
-            raise DatabaseError(
-                f"{path}: '{EMG_VARIABLES[0]}' has {lengths[0]} samples but "
-                f"'{EMG_VARIABLES[1]}' has {lengths[1]}; expected equal lengths"
-            )
-        n_file = lengths[0]
-        rate = _file_fs(source, fs)
-        cls = _checked_labels(source, label_names[0], n_file, N_GESTURES)
-        rep = _checked_labels(source, label_names[1], n_file, N_REPETITIONS)
-        unlabelled = (cls > 0) & (rep == 0)
-        if unlabelled.any():
-            first_bad = int(np.flatnonzero(unlabelled)[0])
-            raise DatabaseError(
-                f"{path}: variable '{label_names[1]}': expected a repetition 1..{N_REPETITIONS} "
-                f"wherever '{label_names[0]}' > 0, found 0 at sample {first_bad}"
-            )
-        runs = label_runs(cls, rep)
-        del cls, rep  # the label vectors are the largest temporaries; free them early
-        if runs.start.size == 0:
-            raise DatabaseError(
-                f"{path}: variable '{label_names[0]}': no labelled movement (all zero)"
-            )
-        keep, notes = _select_runs(runs, label_names)
 
-        duration = seconds_to_samples(duration_s, rate)
-        context = seconds_to_samples(context_s, rate)
-        for i in keep:
-            if runs.stop[i] - runs.start[i] < duration:
-                raise DatabaseError(
-                    f"{path}: variable '{label_names[0]}': class {runs.label[i]} repetition "
-                    f"{runs.repetition[i]} runs {runs.stop[i] - runs.start[i]} samples "
-                    f"(samples {runs.start[i]}:{runs.stop[i]}); expected at least "
-                    f"duration_s={duration_s} s = {duration} samples at {rate:g} Hz"
-                )
-        n_samples = duration + 2 * context
-        emg = np.empty((keep.size, len(EMG_VARIABLES), n_samples, 8, 8), dtype=np.float32)
-        for k, i in enumerate(keep):
-            lo, hi = int(runs.start[i]) - context, int(runs.start[i]) + duration + context
-            a, b = max(lo, 0), min(hi, n_file)
-            for g, name in enumerate(EMG_VARIABLES):
-                emg[k, g, a - lo : b - lo] = source.read(name, a, b)
-                if not np.isfinite(emg[k, g, a - lo : b - lo]).all():
-                    raise DatabaseError(
-                        f"{path}: variable '{name}': NaN or Inf in the segment of class "
-                        f"{runs.label[i]} repetition {runs.repetition[i]} (samples {lo}:{hi}); "
-                        "expected finite samples"
-                    )
-            if lo < 0 or hi > n_file:
-                pad = ((0, 0), (a - lo, hi - b), (0, 0), (0, 0))
-                emg[k] = np.pad(emg[k, :, a - lo : b - lo], pad, mode="reflect")
-                side = "start" if lo < 0 else "end"
-                notes.append(
-                    f"class {runs.label[i]} repetition {runs.repetition[i]}: context runs "
-                    f"{max(a - lo, hi - b)} samples past the recording's {side}; reflect-padded"
-                )
-    if notes:
-        warnings.warn(f"{path}: " + "; ".join(notes), DatabaseWarning, stacklevel=2)
+    See Also
+    --------
+    open_subject : the same segments, read a subset at a time.
+    """
+    path = Path(path)
+    with open_subject(
+        path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject
+    ) as reader:
+        emg = reader.read(np.arange(reader.table.n_segments))
+    table = reader.table
+    if table.skipped:
+        warnings.warn(f"{path}: " + "; ".join(table.skipped), DatabaseWarning, stacklevel=2)
     return Segments(
         emg=emg,
-        gesture=runs.label[keep] - 1,
-        repetition=runs.repetition[keep],
-        fs=rate,
-        subject=path.stem if subject is None else subject,
-        context_samples=context,
-        skipped=tuple(notes),
+        gesture=table.gesture,
+        repetition=table.repetition,
+        fs=table.fs,
+        subject=table.subject,
+        context_samples=table.context_samples,
+        skipped=table.skipped,
     )
 
 
