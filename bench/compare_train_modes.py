@@ -35,7 +35,7 @@ def main() -> None:
 
     cfg = load_run_config(args.params, model=args.model, augmentation=args.augmentation, subject=1)
     run = experiment.load_run_data(cfg)
-    banks = experiment.make_banks(cfg, run.segments.n_grids)
+    banks = experiment.make_banks(cfg, run.n_grids)
     per_segment = n_windows(run.prepared.train.n_samples, run.window_samples, run.step_samples)
     modes = {
         "sequence": cfg,

@@ -439,7 +439,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         subject=args.subject,
         overrides=parse_assignments(args.overrides, option="--set"),
     )
-    run = load_run_data(cfg)
+    run = load_run_data(cfg, keep_segments=True)  # the raw test segments are replayed
     model = build_model(cfg, run)
     model.load_state_dict(state)
     pre = cfg["preprocess"]

@@ -23,7 +23,7 @@ from .config import REPO_ROOT
 from .data import N_GESTURES, Segments, load_subject
 from .data.synthetic import ensure_subject_file
 from .evaluate import ProtocolResult, evaluate_dropout
-from .preprocess import PreparedSubject, prepare_subject
+from .preprocess import PreparedSubject, load_prepared_subject, prepare_subject
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
 
@@ -48,8 +48,6 @@ class RunData:
 
     Attributes
     ----------
-    segments : Segments
-        As loaded (with context), shape ``(n_segments, n_grids, n_samples, 8, 8)``.
     prepared : PreparedSubject
         Filtered, z-scored (train statistics), rectified train and test segments.
     path : Path
@@ -58,16 +56,35 @@ class RunData:
     n_outputs : int
         Classes the model predicts (65 for the database).
     seconds : dict
-        Wall time of loading and preparing.
+        Wall time of loading and preparing (``load_prepare``, or ``load`` and
+        ``prepare`` when the loaded segments are kept).
+    segments : Segments or None
+        As loaded (with context), shape ``(n_segments, n_grids, n_samples, 8,
+        8)``; only with ``load_run_data(cfg, keep_segments=True)`` (raw traces,
+        streaming replay), else None: a run holds only the prepared arrays.
     """
 
-    segments: Segments
     prepared: PreparedSubject
     path: Path
     window_samples: int
     step_samples: int
     n_outputs: int
     seconds: dict[str, float] = field(default_factory=dict)
+    segments: Segments | None = None
+
+    @property
+    def fs(self) -> float:
+        """Sampling rate in Hz."""
+        return self.prepared.train.fs
+
+    @property
+    def n_grids(self) -> int:
+        return self.prepared.train.n_grids
+
+    @property
+    def skipped(self) -> tuple[str, ...]:
+        """What the loader left out or padded (``Segments.skipped``)."""
+        return self.prepared.train.skipped
 
 
 @dataclass
@@ -102,39 +119,67 @@ def subject_path(cfg: dict[str, Any]) -> Path:
     return folder / f"s{subject}.mat"
 
 
-def load_run_data(cfg: dict[str, Any]) -> RunData:
-    """Load the subject and prepare it (filter, z-score fitted on training repetitions, rectify)."""
+def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunData:
+    """Load the subject and prepare it (filter, z-score fitted on training repetitions, rectify).
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved run config.
+    keep_segments : bool
+        Also keep the loaded segments (with context) as ``RunData.segments``:
+        loads with :func:`robustemg.data.load_subject` and prepares with
+        :func:`robustemg.preprocess.prepare_subject`. By default the subject goes
+        through :func:`robustemg.preprocess.load_prepared_subject` (the same
+        prepared arrays, a chunk of segments at a time), so the run never holds
+        the loaded segments: its peak memory is about the prepared arrays.
+
+    Returns
+    -------
+    RunData
+    """
     t0 = time.perf_counter()
     path = subject_path(cfg)
-    data = cfg["data"]
-    segments = load_subject(
-        path, duration_s=data["duration_s"], context_s=data["context_s"], labels=data["labels"]
-    )
-    t1 = time.perf_counter()
-    pre = cfg["preprocess"]
-    prepared = prepare_subject(
-        segments,
-        train_repetitions=tuple(pre["train_repetitions"]),
-        test_repetitions=tuple(pre["test_repetitions"]),
-        low_hz=pre["low_hz"],
-        high_hz=pre["high_hz"],
-        order=pre["order"],
-    )
-    t2 = time.perf_counter()
+    data, pre = cfg["data"], cfg["preprocess"]
+    load = {
+        "duration_s": data["duration_s"],
+        "context_s": data["context_s"],
+        "labels": data["labels"],
+    }
+    prepare = {
+        "train_repetitions": tuple(pre["train_repetitions"]),
+        "test_repetitions": tuple(pre["test_repetitions"]),
+        "low_hz": pre["low_hz"],
+        "high_hz": pre["high_hz"],
+        "order": pre["order"],
+    }
+    segments = None
+    if keep_segments:
+        segments = load_subject(path, **load)
+        t1 = time.perf_counter()
+        prepared = prepare_subject(segments, **prepare)
+        seconds = {"load": t1 - t0, "prepare": time.perf_counter() - t1}
+    else:
+        prepared = load_prepared_subject(path, **load, **prepare)
+        seconds = {"load_prepare": time.perf_counter() - t0}
+    fs = prepared.train.fs
     window_samples, step_samples = window_params(
-        segments.fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"]
+        fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"]
     )
+    # Synthetic subjects have as many classes as the largest gesture in the prepared splits.
     n_outputs = (
-        N_GESTURES if data["source"] == "database" else int(segments.gesture.max()) + 1
+        N_GESTURES
+        if data["source"] == "database"
+        else int(max(prepared.train.gesture.max(), prepared.test.gesture.max(initial=0))) + 1
     )
     return RunData(
-        segments=segments,
         prepared=prepared,
         path=Path(path),
         window_samples=window_samples,
         step_samples=step_samples,
         n_outputs=n_outputs,
-        seconds={"load": t1 - t0, "prepare": t2 - t1},
+        seconds=seconds,
+        segments=segments,
     )
 
 
@@ -156,11 +201,11 @@ def build_model(cfg: dict[str, Any], run: RunData) -> torch.nn.Module:
     """The run's model, sized for its data; ``time_scale`` follows fs unless given."""
     options = dict(cfg["model_options"][cfg["model"]])
     if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
-        options["time_scale"] = models.time_scale_for(run.segments.fs)
+        options["time_scale"] = models.time_scale_for(run.fs)
     options.setdefault("seed", cfg["train"]["seed"])
     return models.build_model(
         cfg["model"],
-        n_grids=run.segments.n_grids,
+        n_grids=run.n_grids,
         n_times=run.window_samples,
         n_outputs=run.n_outputs,
         **options,
@@ -340,7 +385,7 @@ def run_tags(cfg: dict[str, Any], run: RunData) -> dict[str, str]:
         "data_source": cfg["data"]["source"],
         "data_file": str(run.path),
         "data_fingerprint": fingerprint(run.path),
-        "fs": f"{run.segments.fs:g}",
+        "fs": f"{run.fs:g}",
     }
 
 
@@ -370,7 +415,7 @@ def run_experiment(
     """
     t0 = time.perf_counter()
     run = load_run_data(cfg)
-    banks = make_banks(cfg, run.segments.n_grids)
+    banks = make_banks(cfg, run.n_grids)
     model = build_model(cfg, run)
     if logger is not None:
         logger.log_params(cfg)

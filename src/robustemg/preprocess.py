@@ -10,6 +10,11 @@ The pieces (:func:`bandpass_sos`, :func:`bandpass`, :func:`fit_zscore`,
 :func:`apply_zscore`, :func:`rectify`) work on any array laid out
 ``(..., n_grids, n_times, 8, 8)``, so a streaming decoder can reuse them on
 chunks ``(n_grids, n_times, 8, 8)``.
+
+:func:`prepare_subject` works on loaded :class:`Segments`;
+:func:`load_prepared_subject` gives the identical result straight from a
+subject file, reading and filtering a chunk of segments at a time into the
+prepared arrays, so the loaded segments (with context) never exist whole.
 """
 
 from __future__ import annotations
@@ -18,10 +23,13 @@ import dataclasses
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import scipy.signal
 
+from .data.loader import EMG_VARIABLES, DatabaseWarning, open_subject
 from .data.segments import Segments
 
 __all__ = [
@@ -30,6 +38,7 @@ __all__ = [
     "bandpass",
     "bandpass_sos",
     "fit_zscore",
+    "load_prepared_subject",
     "prepare_subject",
     "rectify",
 ]
@@ -39,6 +48,11 @@ __all__ = [
 _BLOCK_VALUES = 1 << 22
 # A channel whose training std is below this is flat (a dead electrode).
 _FLAT_STD = 1e-12
+#: Segments :func:`load_prepared_subject` reads and filters at a time: a 29 MB
+#: buffer at 2048 Hz with 0.25 s context, small beside a subject's prepared
+#: arrays (390 MB). On the full-size subject 1 segment per chunk took 6.6 s,
+#: 16 took 5.5 s and 64 took 5.3 s for 70 MB more peak.
+DEFAULT_CHUNK_SEGMENTS = 16
 
 
 def bandpass_sos(
@@ -89,6 +103,7 @@ def bandpass(
     high_hz: float = 500.0,
     order: int = 4,
     crop_samples: int = 0,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Zero-phase band-pass along the time axis, then crop both ends.
 
@@ -106,11 +121,14 @@ def bandpass(
         around each segment so the filter's edge transients fall outside it).
         ``sosfiltfilt`` itself extends each end by odd reflection of
         ``3 * (2 * len(sos) + 1)`` samples.
+    out : ndarray of float32, shape (..., n_times - 2 * crop_samples, 8, 8), optional
+        C-contiguous array to write into (e.g. rows of a preallocated
+        output), not overlapping ``x``.
 
     Returns
     -------
     ndarray of float32, shape (..., n_times - 2 * crop_samples, 8, 8)
-        C-contiguous.
+        C-contiguous; ``out`` if given.
     """
     x = np.asarray(x)
     if x.ndim < 3 or x.shape[-2:] != (8, 8):
@@ -122,15 +140,25 @@ def bandpass(
         )
     sos = bandpass_sos(fs, low_hz, high_hz, order)
     lead = x.shape[:-3]
+    n_out = n_times - 2 * crop_samples
+    if out is None:
+        out = np.empty((*lead, n_out, 8, 8), dtype=np.float32)
+    elif out.shape != (*lead, n_out, 8, 8) or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(
+            f"out: expected a C-contiguous float32 array of shape {(*lead, n_out, 8, 8)}, got "
+            f"{out.dtype} {out.shape}{'' if out.flags.c_contiguous else ' (not C-contiguous)'}"
+        )
     flat = x.reshape(-1, n_times, 64)  # (..., n_times, 8, 8) -> (n_lead, n_times, 64)
-    out = np.empty((flat.shape[0], n_times - 2 * crop_samples, 64), dtype=np.float32)
+    flat_out = out.reshape(-1, n_out, 64)  # (..., n_out, 8, 8) -> (n_lead, n_out, 64), a view
     step = max(1, _BLOCK_VALUES // (n_times * 64))
     for i in range(0, flat.shape[0], step):
         # Time last and contiguous: sosfiltfilt runs its C loop along the last axis.
         block = np.ascontiguousarray(flat[i : i + step].transpose(0, 2, 1), dtype=np.float64)
         filtered = scipy.signal.sosfiltfilt(sos, block, axis=-1)
-        out[i : i + step] = filtered[:, :, crop_samples : n_times - crop_samples].transpose(0, 2, 1)
-    return out.reshape(*lead, out.shape[1], 8, 8)  # (n_lead, n, 64) -> (..., n, 8, 8)
+        flat_out[i : i + step] = filtered[:, :, crop_samples : n_times - crop_samples].transpose(
+            0, 2, 1
+        )
+    return out
 
 
 def _channel_axes(x: np.ndarray) -> tuple[int, ...]:
@@ -138,6 +166,12 @@ def _channel_axes(x: np.ndarray) -> tuple[int, ...]:
     if x.ndim < 4 or x.shape[-2:] != (8, 8):
         raise ValueError(f"x: expected shape (..., n_grids, n_times, 8, 8), got {x.shape}")
     return (*range(x.ndim - 4), x.ndim - 3)
+
+
+def _squared_deviation(block: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """``(block - centre) ** 2`` in float64, squared in place: one temporary, not two."""
+    deviation = block - centre
+    return np.square(deviation, out=deviation)
 
 
 def fit_zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +199,7 @@ def fit_zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mean = sum(np.sum(b, axis=axes, dtype=np.float64) for b in blocks) / count
     # Two passes: the sum of squared deviations is exact where E[x^2]-E[x]^2 is not.
     centre = np.expand_dims(mean, -3)  # (n_grids, 8, 8) -> (n_grids, 1, 8, 8)
-    var = sum(np.sum(np.square(b - centre), axis=axes) for b in blocks) / count
+    var = sum(np.sum(_squared_deviation(b, centre), axis=axes) for b in blocks) / count
     std = np.sqrt(var)
     flat = std < _FLAT_STD
     if flat.any():
@@ -249,6 +283,45 @@ def _repetitions(name: str, reps: Iterable[int]) -> tuple[int, ...]:
     return reps
 
 
+def _splits(
+    train_repetitions: Iterable[int], test_repetitions: Iterable[int]
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The checked train and test repetitions: each distinct, the two disjoint."""
+    train_reps = _repetitions("train_repetitions", train_repetitions)
+    test_reps = _repetitions("test_repetitions", test_repetitions)
+    if set(train_reps) & set(test_reps):
+        raise ValueError(
+            f"train_repetitions={train_reps} and test_repetitions={test_reps}: expected disjoint "
+            "splits (shared repetitions would leak test data into the z-score statistics)"
+        )
+    return train_reps, test_reps
+
+
+def _split_index(
+    repetition: np.ndarray, train_reps: tuple[int, ...], test_reps: tuple[int, ...], subject: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the training and test segments, in file order; no training segment is an error."""
+    train_idx = np.flatnonzero(np.isin(repetition, train_reps))
+    test_idx = np.flatnonzero(np.isin(repetition, test_reps))
+    if train_idx.size == 0:
+        raise ValueError(
+            f"train_repetitions={train_reps}: no segment of {subject} has these "
+            f"repetitions (present: {sorted(set(repetition.tolist()))})"
+        )
+    return train_idx, test_idx
+
+
+def _normalise_in_place(
+    train_emg: np.ndarray, test_emg: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the z-score on the filtered training emg, then z-score and rectify both splits in place."""
+    mean, std = fit_zscore(train_emg)
+    for emg in (train_emg, test_emg):
+        apply_zscore(emg, mean, std, out=emg)
+        rectify(emg, out=emg)
+    return mean, std
+
+
 def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: float) -> np.ndarray:
     """Band-passed, context-cropped emg of ``segments[index]``, a block of segments at a time."""
     n_out = segments.labelled_samples
@@ -256,8 +329,12 @@ def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: float) -
     step = max(1, _BLOCK_VALUES // (segments.n_grids * segments.n_samples * 64))
     for i in range(0, index.size, step):
         rows = index[i : i + step]
-        out[i : i + rows.size] = bandpass(
-            segments.emg[rows], fs, crop_samples=segments.context_samples, **band
+        bandpass(
+            segments.emg[rows],
+            fs,
+            crop_samples=segments.context_samples,
+            out=out[i : i + rows.size],
+            **band,
         )
     return out
 
@@ -294,29 +371,19 @@ def prepare_subject(
     ValueError
         If the band does not fit below ``segments.fs / 2`` (naming fs and the
         band), the splits overlap, or no segment has a training repetition.
+
+    See Also
+    --------
+    load_prepared_subject : the same result straight from a file, without
+        holding the loaded segments (the memory-lean path runs use).
     """
     bandpass_sos(segments.fs, low_hz, high_hz, order)  # validate before any work
-    train_reps = _repetitions("train_repetitions", train_repetitions)
-    test_reps = _repetitions("test_repetitions", test_repetitions)
-    if set(train_reps) & set(test_reps):
-        raise ValueError(
-            f"train_repetitions={train_reps} and test_repetitions={test_reps}: expected disjoint "
-            "splits (shared repetitions would leak test data into the z-score statistics)"
-        )
-    train_idx = np.flatnonzero(np.isin(segments.repetition, train_reps))
-    test_idx = np.flatnonzero(np.isin(segments.repetition, test_reps))
-    if train_idx.size == 0:
-        raise ValueError(
-            f"train_repetitions={train_reps}: no segment of {segments.subject} has these "
-            f"repetitions (present: {sorted(set(segments.repetition.tolist()))})"
-        )
+    train_reps, test_reps = _splits(train_repetitions, test_repetitions)
+    train_idx, test_idx = _split_index(segments.repetition, train_reps, test_reps, segments.subject)
     band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
     train_emg = _filtered(segments, train_idx, segments.fs, **band)
     test_emg = _filtered(segments, test_idx, segments.fs, **band)
-    mean, std = fit_zscore(train_emg)
-    for emg in (train_emg, test_emg):
-        apply_zscore(emg, mean, std, out=emg)
-        rectify(emg, out=emg)
+    mean, std = _normalise_in_place(train_emg, test_emg)
 
     def split(index: np.ndarray, emg: np.ndarray) -> Segments:
         return dataclasses.replace(
@@ -325,6 +392,142 @@ def prepare_subject(
             gesture=segments.gesture[index],
             repetition=segments.repetition[index],
             context_samples=0,
+        )
+
+    return PreparedSubject(
+        train=split(train_idx, train_emg),
+        test=split(test_idx, test_emg),
+        mean=mean,
+        std=std,
+        low_hz=float(low_hz),
+        high_hz=float(high_hz),
+        order=int(order),
+    )
+
+
+def load_prepared_subject(
+    path: str | Path,
+    *,
+    train_repetitions: Iterable[int] = (1, 3, 4),
+    test_repetitions: Iterable[int] = (2, 5),
+    duration_s: float = 1.2,
+    context_s: float = 0.0,
+    labels: Literal["adjusted", "cue"] = "adjusted",
+    fs: float | None = None,
+    subject: str | None = None,
+    low_hz: float = 10.0,
+    high_hz: float = 500.0,
+    order: int = 4,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+) -> PreparedSubject:
+    """``prepare_subject(load_subject(path, ...), ...)`` without holding the loaded segments.
+
+    Reads the segment table once, allocates the prepared train and test
+    arrays, then reads ``chunk_segments`` segments at a time (in file order,
+    so compressed chunks are decompressed once) and band-passes each into its
+    rows of the output; the z-score is then fitted on the training output and
+    applied, with the rectification, in place. Peak memory is the prepared
+    arrays plus one chunk and the filter's scratch, instead of the loaded
+    segments (with context) plus the prepared arrays. The result is identical
+    to the two-step path, to the bit: the same filter per channel and the
+    same z-score arithmetic on an identical training array.
+
+    Parameters
+    ----------
+    path : str or Path
+        A subject file, see :func:`robustemg.data.load_subject`.
+    train_repetitions, test_repetitions
+        See :func:`prepare_subject`. Segments of repetitions in neither split
+        are never read (so not checked for NaN/Inf).
+    duration_s, context_s, labels, fs, subject
+        See :func:`robustemg.data.load_subject`.
+    low_hz, high_hz, order
+        The band-pass, see :func:`bandpass_sos`; checked against the file's
+        sampling rate before any signal is read.
+    chunk_segments : int
+        Segments read and filtered at a time: a buffer of ``chunk_segments x
+        n_grids x n_samples x 64`` float32 (about 1.8 MB per segment at 2048 Hz
+        with 0.25 s context).
+
+    Returns
+    -------
+    PreparedSubject
+        ``train``/``test`` carry the loader's ``fs``, ``subject`` and ``skipped``.
+
+    Raises
+    ------
+    DatabaseError
+        As :func:`robustemg.data.load_subject`.
+    ValueError
+        As :func:`prepare_subject` and :func:`robustemg.data.load_subject`, or
+        for ``chunk_segments`` below 1.
+
+    Warns
+    -----
+    DatabaseWarning
+        What was left out or padded, as :func:`robustemg.data.load_subject` warns.
+    """
+    train_reps, test_reps = _splits(train_repetitions, test_repetitions)
+    if (
+        isinstance(chunk_segments, bool)
+        or int(chunk_segments) != chunk_segments
+        or chunk_segments < 1
+    ):
+        raise ValueError(f"chunk_segments={chunk_segments}: expected a positive integer")
+    chunk_segments = int(chunk_segments)
+    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
+    path = Path(path)
+    with open_subject(
+        path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject
+    ) as reader:
+        table = reader.table
+        bandpass_sos(table.fs, low_hz, high_hz, order)  # validate before reading signal
+        train_idx, test_idx = _split_index(table.repetition, train_reps, test_reps, table.subject)
+        n_out = table.n_samples - 2 * table.context_samples
+        outputs = [
+            np.empty((index.size, len(EMG_VARIABLES), n_out, 8, 8), dtype=np.float32)
+            for index in (train_idx, test_idx)
+        ]
+        # For every segment: which output (0 train, 1 test, -1 neither) and its row there.
+        split_of = np.full(table.n_segments, -1, dtype=np.int64)
+        row_of = np.zeros(table.n_segments, dtype=np.int64)
+        for k, index in enumerate((train_idx, test_idx)):
+            split_of[index], row_of[index] = k, np.arange(index.size)
+        wanted = np.flatnonzero(split_of >= 0)  # file order
+        raw = np.empty(
+            (min(chunk_segments, wanted.size), len(EMG_VARIABLES), table.n_samples, 8, 8),
+            dtype=np.float32,
+        )
+        for start in range(0, wanted.size, chunk_segments):
+            rows = wanted[start : start + chunk_segments]
+            chunk = reader.read(rows, out=raw[: rows.size])
+            # A run of consecutive segments of one split fills consecutive rows of
+            # its output: filter each run straight into them (no second buffer).
+            breaks = np.flatnonzero(np.diff(split_of[rows])) + 1
+            for a, b in zip([0, *breaks.tolist()], [*breaks.tolist(), rows.size], strict=True):
+                first_row = int(row_of[rows[a]])
+                bandpass(
+                    chunk[a:b],
+                    table.fs,
+                    crop_samples=table.context_samples,
+                    out=outputs[split_of[rows[a]]][first_row : first_row + b - a],
+                    **band,
+                )
+        del raw, chunk
+    if table.skipped:
+        warnings.warn(f"{path}: " + "; ".join(table.skipped), DatabaseWarning, stacklevel=2)
+    train_emg, test_emg = outputs
+    mean, std = _normalise_in_place(train_emg, test_emg)
+
+    def split(index: np.ndarray, emg: np.ndarray) -> Segments:
+        return Segments(
+            emg=emg,
+            gesture=table.gesture[index],
+            repetition=table.repetition[index],
+            fs=table.fs,
+            subject=table.subject,
+            context_samples=0,
+            skipped=table.skipped,
         )
 
     return PreparedSubject(
