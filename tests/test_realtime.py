@@ -272,3 +272,22 @@ def test_stream_command(tmp_path, capsys):
     assert "latency per step (ms): p50" in out and "decisions (majority of the last 10" in out
     assert out.count("  segment ") == 2
     assert cli.main(["stream", "--model-state", str(tmp_path / "missing.pt")]) == cli.EXIT_USAGE
+
+
+@pytest.mark.parametrize("n_fft", [8, 9, 120, 125])
+def test_partial_irfft_matrix_equals_irfft(n_fft):
+    # The FFT stages' inverse transform: a matrix over the spectrum's real and imaginary
+    # planes whose rows are the first samples of torch.fft.irfft (oracle), including the
+    # DC and Nyquist bins' imaginary parts, which irfft ignores.
+    from robustemg.realtime import _partial_irfft_matrix
+
+    rng = np.random.default_rng(n_fft)
+    bins = n_fft // 2 + 1
+    spectrum = torch.from_numpy(
+        rng.standard_normal((bins, 5)) + 1j * rng.standard_normal((bins, 5))
+    )
+    n = n_fft - 3
+    expected = torch.fft.irfft(spectrum, n=n_fft, dim=0)[:n]  # (n, 5)
+    planes = torch.view_as_real(spectrum).permute(0, 2, 1).reshape(2 * bins, 5)  # (bin, re/im)
+    got = _partial_irfft_matrix(n_fft, n) @ planes
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)

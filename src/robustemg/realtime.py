@@ -115,6 +115,7 @@ class _Stage:
     post: list[Callable[[torch.Tensor], torch.Tensor]]  # in place on (n, c_out)
     taps: torch.Tensor | None = None  # (kernel, kh*kw*c_in, c_out) for the GEMM path
     spectrum: torch.Tensor | None = None  # (bins, kh*kw*c_in, c_out) for the FFT path
+    inverse: torch.Tensor | None = None  # (hop, 2*bins) real: the first outputs of an irfft
     n_fft: int = 0
     source: _Ring | None = None  # the input over the window; unfolded for the GEMM path
     done: int = 0  # positions computed so far are [.., done)
@@ -123,6 +124,32 @@ class _Stage:
     def span(self) -> int:
         """Input positions one output reads: ``dilation * (kernel - 1) + 1``."""
         return self.dilation * (self.kernel - 1) + 1
+
+
+def _partial_irfft_matrix(n_fft: int, n: int) -> torch.Tensor:
+    """The first ``n`` samples of ``irfft(X, n_fft)`` as a matrix over X's real and imaginary parts.
+
+    ``x[t] = (1/N) sum_b w_b (Re X_b cos(2 pi b t / N) - Im X_b sin(2 pi b t / N))``
+    with ``w_b = 2`` except for the DC bin and (``N`` even) the Nyquist bin, whose
+    imaginary parts ``irfft`` ignores, as here (their sines are 0).
+
+    Returns
+    -------
+    torch.Tensor, float64, shape (n, 2 * (n_fft // 2 + 1))
+        Column ``2 * b`` multiplies ``Re X_b``, ``2 * b + 1`` multiplies ``Im X_b``.
+    """
+    bins = n_fft // 2 + 1
+    b = torch.arange(bins, dtype=torch.float64)
+    weight = torch.full((bins,), 2.0, dtype=torch.float64)
+    weight[0] = 1.0
+    if n_fft % 2 == 0:
+        weight[-1] = 1.0
+    angle = 2 * math.pi * torch.outer(torch.arange(n, dtype=torch.float64), b) / n_fft
+    matrix = torch.stack([torch.cos(angle), -torch.sin(angle)], dim=-1) * weight[:, None] / n_fft
+    if n_fft % 2 == 0:
+        matrix[:, -1, 1] = 0.0  # sin(pi t) is 0 in exact arithmetic
+    matrix[:, 0, 1] = 0.0
+    return matrix.reshape(n, 2 * bins)
 
 
 def _post_op(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | None:
@@ -369,8 +396,11 @@ class StreamingDecoder:
                 # One block holds a step's new outputs and their k - 1 samples of history.
                 stage.n_fft = scipy.fft.next_fast_len(stage.new + k - 1, real=True)
                 taps = weight.permute(2, 3, 4, 1, 0).reshape(k, kh * kw * c_in, stage.c_out)
-                spectrum = torch.fft.rfft(taps, n=stage.n_fft, dim=0)  # (bins, kh*kw*c_in, c_out)
-                stage.spectrum = spectrum.conj().contiguous()  # conj: Conv3d is a correlation
+                spectrum = torch.fft.rfft(taps.double(), n=stage.n_fft, dim=0).conj()
+                # (bins, kh*kw*c_in, c_out); conj: Conv3d is a correlation
+                stage.spectrum = spectrum.to(torch.complex64).contiguous()
+                hop = stage.n_fft - k + 1  # outputs of a block (more than `new` at the start)
+                stage.inverse = _partial_irfft_matrix(stage.n_fft, hop).float()
             else:
                 # Rows in (dy, dx, c_in) order, that of the unfolded input frames.
                 stage.taps = weight.permute(2, 3, 4, 1, 0).reshape(k, -1, stage.c_out).contiguous()
@@ -541,7 +571,7 @@ class StreamingDecoder:
 
     @staticmethod
     def _fft_outputs(stage: _Stage, q0: int, q1: int) -> torch.Tensor:
-        n = q1 - q0
+        n, positions = q1 - q0, stage.h_out * stage.w_out
         block = stage.source.read(q0, n + stage.kernel - 1)  # (n + k - 1, h, w, c_in)
         spec = torch.fft.rfft(block, n=stage.n_fft, dim=0)  # (bins, h, w, c_in)
         taps = torch.cat(
@@ -551,12 +581,15 @@ class StreamingDecoder:
                 for dx in range(stage.kw)
             ],
             dim=-1,
-        )  # (bins, h_out, w_out, kh*kw*c_in) in (dy, dx, c_in) order
-        taps = taps.reshape(taps.shape[0], stage.h_out * stage.w_out, -1)  # (bins, h_out*w_out, K)
-        out = torch.fft.irfft(torch.matmul(taps, stage.spectrum), n=stage.n_fft, dim=0)
-        # (n_fft, h_out*w_out, c_out); the first n outputs of a block are free of wrap-around
-        out = out[:n].reshape(-1, stage.c_out) + stage.bias  # (n*h_out*w_out, c_out)
-        return StreamingDecoder._finish(stage, out)
+        )  # (bins, h_out, w_out, K = kh*kw*c_in) in (dy, dx, c_in) order
+        taps = taps.reshape(taps.shape[0], positions, -1)  # (bins, P, K)
+        product = torch.matmul(taps, stage.spectrum)  # (bins, P, c_out), complex
+        # Only the first n outputs of the block are wanted (the rest wrap around): the
+        # inverse real FFT restricted to them is one small real GEMM over the (bin,
+        # re/im) planes, half the cost of irfft here.
+        planes = torch.view_as_real(product).permute(0, 3, 1, 2)  # (bins, re/im, P, c_out)
+        out = torch.mm(stage.inverse[:n], planes.reshape(-1, positions * stage.c_out))
+        return StreamingDecoder._finish(stage, out.view(-1, stage.c_out).add_(stage.bias))
 
     @staticmethod
     def _finish(stage: _Stage, rows: torch.Tensor) -> torch.Tensor:
