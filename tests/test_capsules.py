@@ -94,17 +94,21 @@ def test_squash_gradient_finite_at_zero():
     assert torch.isfinite(s.grad).all()
 
 
-def test_fccaps_matches_loop():
+@pytest.mark.parametrize("grad", [True, False], ids=["autograd", "no-grad"])
+def test_fccaps_matches_loop(grad):
+    # No grad: the chunked inference path (5 samples: chunks of 2, 2, 1), with weights
+    # large enough that the routing logits reach tens (the softmax must subtract the max).
     rng = np.random.default_rng(1)
-    batch, n_in, d_in, n_out, d_out = 2, 5, 3, 4, 2
+    batch, n_in, d_in, n_out, d_out = 5, 5, 3, 4, 2
     layer = FCCaps(n_in, d_in, n_out, d_out).double()
-    W = rng.normal(size=(n_out, n_in, d_in, d_out))
+    W = rng.normal(size=(n_out, n_in, d_in, d_out)) * (1.0 if grad else 3.0)
     b = rng.normal(scale=0.1, size=(n_out, n_in, 1))  # non-zero so that "+ b" is checked
     with torch.no_grad():
         layer.W.copy_(torch.from_numpy(W))
         layer.b.copy_(torch.from_numpy(b))
     u = rng.normal(size=(batch, n_in, d_in))
-    got = layer(torch.from_numpy(u)).detach().numpy()
+    with torch.set_grad_enabled(grad):
+        got = layer(torch.from_numpy(u)).detach().numpy()
     assert got.shape == (batch, n_out, d_out)
     np.testing.assert_allclose(got, fccaps_loop(u, W, b, layer.eps), rtol=1e-10, atol=1e-12)
 

@@ -110,6 +110,17 @@ def _dot_each(u_hat: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
     return torch.bmm(u_hat.transpose(0, 1), vectors.view(m, z, 1)).view(m, -1)  # (m, i)
 
 
+def _softmax_over_outputs(logits: torch.Tensor) -> torch.Tensor:
+    """``torch.softmax(logits, dim=1)`` for (n, k, i) logits, in place, without autograd.
+
+    torch's softmax over a middle axis takes a slow path on CPU once n > 1 (1.1 ms
+    against 0.4 here for 2 x 65 x 1904 logits); max, exp and sum over the axis are
+    each vectorised along the contiguous i.
+    """
+    logits.sub_(logits.amax(dim=1, keepdim=True)).exp_()
+    return logits.div_(logits.sum(dim=1, keepdim=True))
+
+
 class _SelfAttentionRouting(torch.autograd.Function):
     """Efficient-CapsNet routing from predictions ``u_hat`` to output capsules ``s``.
 
@@ -288,21 +299,34 @@ class FCCaps(nn.Module):
         -------
         torch.Tensor, shape (batch, n_out, d_out)
         """
-        n_in, n_out, d_out = self.n_in, self.n_out, self.d_out
-        prior = self.b[:, :, 0]  # (k, i)
-        out = u.new_empty(u.shape[0], n_out, d_out)
+        out = u.new_empty(u.shape[0], self.n_out, self.d_out)
         for b0 in range(0, u.shape[0], self.INFERENCE_CHUNK):
             chunk = u[b0 : b0 + self.INFERENCE_CHUNK]
-            n = chunk.shape[0]
             u_hat = torch.bmm(chunk.transpose(0, 1), weight)  # (i, n, k * z)
-            u_hat = u_hat.view(n_in, n * n_out, d_out)  # (i, m, z) with m = (n, k)
-            total = u_hat.sum(dim=0)  # (m, z)
-            logits = _dot_each(u_hat, total).view(n, n_out, n_in)  # (n, k, i)
-            c = torch.softmax(logits / math.sqrt(d_out), dim=1) + prior  # softmax over k
-            # sum_i c[m, i] u_hat[i, m]: bmm over m on a transposed view of u_hat
-            s = torch.bmm(c.view(n * n_out, 1, n_in), u_hat.transpose(0, 1))  # (m, 1, z)
-            out[b0 : b0 + n] = squash(s.view(n, n_out, d_out), self.eps)
+            out[b0 : b0 + chunk.shape[0]] = self._route_predictions(u_hat)
         return out
+
+    def _route_predictions(self, u_hat: torch.Tensor) -> torch.Tensor:
+        """Self-attention routing of one chunk's predictions to squashed output capsules (no grad).
+
+        Parameters
+        ----------
+        u_hat : torch.Tensor, shape (n_in, n, n_out * d_out)
+            ``u_hat[i, b] = u[b, i] @ W[:, i]`` for ``n`` samples.
+
+        Returns
+        -------
+        torch.Tensor, shape (n, n_out, d_out)
+        """
+        n_in, n_out, d_out = self.n_in, self.n_out, self.d_out
+        n = u_hat.shape[1]
+        u_hat = u_hat.reshape(n_in, n * n_out, d_out)  # (i, m, z) with m = (n, k)
+        total = u_hat.sum(dim=0)  # (m, z)
+        logits = _dot_each(u_hat, total).view(n, n_out, n_in)  # (n, k, i)
+        c = _softmax_over_outputs(logits.mul_(1.0 / math.sqrt(d_out))).add_(self.b[:, :, 0])
+        # sum_i c[m, i] u_hat[i, m]: bmm over m on a transposed view of u_hat
+        s = torch.bmm(c.view(n * n_out, 1, n_in), u_hat.transpose(0, 1))  # (m, 1, z)
+        return squash(s.view(n, n_out, d_out), self.eps)
 
     def extra_repr(self) -> str:
         return f"n_in={self.n_in}, d_in={self.d_in}, n_out={self.n_out}, d_out={self.d_out}"
