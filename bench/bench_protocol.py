@@ -13,8 +13,10 @@ so the full protocol (130 test segments x 103 windows x 9 offsets x 121 distinct
 masks: 30 per rate at 10-75% plus the single empty mask of 0%) is extrapolated
 from the measured per-window cost.
 
-Prints per model: per-window cost of each path, the speed-up, whether the
-predictions are identical (per-window argmax of ``forward_windows`` vs ``forward``,
+Prints per model: per-window cost of each path, the speed-up, the trunk's and the
+head's shares of both (the head runs once per window in both paths, so it bounds the
+speed-up however well the trunk's overlap is reused), whether the predictions are
+identical (per-window argmax of ``forward_windows`` vs ``forward``,
 and the two functions' confusion matrices), and the extrapolated wall time of the
 full protocol for each path. Targets (issue 8): at least 10x for CapsNet3D and 5x
 for CNN3D.
@@ -34,7 +36,13 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import full_size_subject, machine_line, random_prepared, timed  # noqa: E402
+from common import (  # noqa: E402
+    full_size_subject,
+    machine_line,
+    random_prepared,
+    repeat_times,
+    timed,
+)
 from robustemg.augment import MaskBanks, make_mask_banks  # noqa: E402
 from robustemg.evaluate import evaluate_dropout, evaluate_dropout_reference  # noqa: E402
 from robustemg.models import build_model  # noqa: E402
@@ -82,6 +90,37 @@ def per_window_predictions(model, x_seq, window_samples, step_samples):
     top2 = slow.topk(2, dim=-1).values  # (S, W, 2)
     margin = float((top2[..., 0] - top2[..., 1]).min())
     return fast.argmax(-1), slow.argmax(-1), float((fast - slow).abs().max()), margin
+
+
+def trunk_and_head_ms(model, x_seq, window_samples, step_samples, repeats=3):
+    """Per-window ms of the trunk and of the head, in sequence mode and window by window.
+
+    Sequence mode: ``model.trunk`` on the whole segment, and ``forward_windows`` minus
+    that, per window. Window by window: ``model.trunk`` on one window, and ``model``
+    minus that (medians over ``repeats`` calls, the first windows of the segment).
+    The trunk's windows overlap (sequence mode computes each position once); the head
+    runs once per window in both, on different inputs, so it has nothing to reuse.
+    """
+    count = n_windows(x_seq.shape[2], window_samples, step_samples)
+    window = x_seq[:, :, :window_samples]
+    with torch.inference_mode():
+        trunk_seq = float(np.median(repeat_times(lambda: model.trunk(x_seq), repeats)))
+        whole_seq = float(
+            np.median(
+                repeat_times(
+                    lambda: model.forward_windows(x_seq, window_samples, step_samples), repeats
+                )
+            )
+        )
+        trunk_ref = float(np.median(repeat_times(lambda: model.trunk(window), 3 * repeats)))
+        whole_ref = float(np.median(repeat_times(lambda: model(window), 3 * repeats)))
+    per = 1e3 / (count * x_seq.shape[0])
+    return {
+        "trunk_seq": trunk_seq * per,
+        "head_seq": (whole_seq - trunk_seq) * per,
+        "trunk_ref": trunk_ref * 1e3,
+        "head_ref": (whole_ref - trunk_ref) * 1e3,
+    }
 
 
 def main() -> None:
@@ -153,6 +192,21 @@ def main() -> None:
             "confusion matrices equal: "
             f"{same_confusion}; accuracies equal: {same_acc}"
         )
+        costs = trunk_and_head_ms(model, x_seq[:1], window_samples, step_samples)
+        line = (
+            f"{'':10s} of which trunk {costs['trunk_seq']:.3f} vs {costs['trunk_ref']:.2f} "
+            f"ms/window ({costs['trunk_ref'] / costs['trunk_seq']:.1f}x: the overlap the "
+            "sequence mode reuses)"
+        )
+        if costs["head_seq"] > 0.05 * costs["trunk_seq"]:
+            line += (
+                f" and head {costs['head_seq']:.3f} vs {costs['head_ref']:.3f} ms/window (once "
+                "per window in both paths): with a free trunk the speed-up would be at most "
+                f"{(costs['trunk_ref'] + costs['head_ref']) / costs['head_seq']:.1f}x"
+            )
+        else:
+            line += "; the head is under 5% of the trunk"
+        print(line)
         print(
             f"{'':10s} full protocol extrapolated: sequence {seq_w * full_windows / 3600:8.1f} h, "
             f"reference {ref_w * full_windows / 3600:9.1f} h ({ref_w * full_windows / 86400:.1f} days)"
