@@ -198,6 +198,22 @@ def test_bad_arguments_raise():
         dec.push(np.zeros((3, 10, 8, 8)))
 
 
+def test_batch_norm_after_the_last_activation_of_the_trunk():
+    # A batch norm after the ReLU of the last block has no convolution after it to fold
+    # into: the decoder must still apply it (and fold the others). Extra batch norms in
+    # every CNN3D block, before and after the ReLU, with random running statistics.
+    model = CNN3D(**SMALL, batch_norm=True, seed=0)
+    for block in model.features.children():
+        block.append(nn.BatchNorm3d(block[0].out_channels))
+    model = randomise_(model, seed=2).eval()
+    dec = decoder(model, 10)
+    assert any(
+        type(op).__name__ == "_Affine" for op in dec._stages[-1].post
+    )  # the last block's trailing batch norm is applied, not folded
+    _, compared, _ = stream_and_compare(dec, model, raw_stream(205 + 40), 10)
+    assert compared == 4
+
+
 def test_unstreamable_trunk_raises():
     model = CNN3D(**SMALL, seed=0)
     model.features.block2.append(nn.MaxPool3d(1))  # not element-wise over time steps

@@ -152,6 +152,60 @@ def _partial_irfft_matrix(n_fft: int, n: int) -> torch.Tensor:
     return matrix.reshape(n, 2 * bins)
 
 
+@dataclass
+class _Affine:
+    """A per-channel affine map ``y * scale + shift`` (eval-mode batch norm), float64.
+
+    Kept apart from the other element-wise maps so that the trunk compiler can fold it
+    into a neighbouring convolution instead of applying it to every step's outputs.
+    """
+
+    scale: torch.Tensor  # (channels,)
+    shift: torch.Tensor  # (channels,)
+
+    def __call__(self, rows: torch.Tensor) -> torch.Tensor:
+        """Apply in place to (n, channels) rows."""
+        return rows.mul_(self.scale.to(rows.dtype)).add_(self.shift.to(rows.dtype))
+
+
+def _fold_affines(
+    weight: torch.Tensor, bias: torch.Tensor, before: _Affine | None, post: list
+) -> tuple[torch.Tensor, torch.Tensor, list, _Affine | None]:
+    """Fold affine maps next to a convolution into its weights; exact up to rounding.
+
+    ``before`` acts on the conv's input channels (a trailing affine of the layer
+    below): ``conv(x * a + b) = conv'(x)`` with the weights scaled per input channel
+    and ``bias + sum(weight * b)``. Leading affines of ``post`` act on its output
+    channels: ``conv(x) * a + b`` scales the weights per output channel. A trailing
+    affine of ``post`` (after the non-linearity) is returned to be folded into the
+    next layer in turn.
+
+    Parameters
+    ----------
+    weight : torch.Tensor, float64, shape (c_out, c_in, k, kh, kw)
+    bias : torch.Tensor, float64, shape (c_out,)
+    before : _Affine or None
+        Over ``c_in`` channels.
+    post : list
+        The block's maps after the conv, in order.
+
+    Returns
+    -------
+    weight, bias, post, after
+        The folded conv, the maps still to apply, and the trailing affine (or None).
+    """
+    if before is not None:
+        bias = bias + (weight * before.shift.view(1, -1, 1, 1, 1)).sum(dim=(1, 2, 3, 4))
+        weight = weight * before.scale.view(1, -1, 1, 1, 1)
+    post = list(post)
+    while post and isinstance(post[0], _Affine):
+        affine = post.pop(0)
+        weight = weight * affine.scale.view(-1, 1, 1, 1, 1)
+        bias = bias * affine.scale + affine.shift
+    after = post.pop() if len(post) > 1 and isinstance(post[-1], _Affine) else None
+    return weight, bias, post, after
+
+
 def _post_op(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | None:
     """The in-place map on (n, channels) rows that ``module`` is at inference; None for identity."""
     if isinstance(module, nn.Identity | nn.Dropout):
@@ -171,8 +225,7 @@ def _post_op(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor] | None
         shift = -module.running_mean.detach().double() * scale
         if module.bias is not None:
             shift = shift + module.bias.detach().double()
-        scale, shift = scale.float(), shift.float()
-        return lambda y: y.mul_(scale).add_(shift)
+        return _Affine(scale, shift)
     return module  # another element-wise activation: applied as is
 
 
@@ -356,6 +409,7 @@ class StreamingDecoder:
         stages: list[_Stage] = []
         t_in, h_in, w_in, c_in = self.window_samples, PATCH, PATCH, self.n_grids
         new_in = self.step_samples
+        pending: _Affine | None = None  # the layer below's trailing batch norm
         for name, block in model.features.named_children():
             conv, tail = _block_modules(block)
             k, kh, kw = conv.kernel_size
@@ -383,27 +437,34 @@ class StreamingDecoder:
                 t_out=t_out,
                 advance=new_in // s,
                 new=min(t_out, new_in // s),
-                bias=(
-                    conv.bias.detach().clone()
-                    if conv.bias is not None
-                    else torch.zeros(conv.out_channels)
-                ),
-                post=[op for op in map(_post_op, tail) if op is not None],
+                bias=torch.zeros(conv.out_channels),
+                post=[],
             )
-            weight = conv.weight.detach()  # (c_out, c_in, k, kh, kw)
+            # Eval-mode batch norms are folded into the convolutions next to them (two
+            # passes over every step's outputs fewer; equal up to float rounding).
+            weight, bias, stage.post, pending = _fold_affines(
+                conv.weight.detach().double(),  # (c_out, c_in, k, kh, kw)
+                conv.bias.detach().double()
+                if conv.bias is not None
+                else torch.zeros(conv.out_channels, dtype=torch.float64),
+                pending,
+                [op for op in map(_post_op, tail) if op is not None],
+            )
+            stage.bias = bias.float()
             fft = k >= FFT_MIN_KERNEL and d == 1 and s == 1 if use_fft is None else use_fft
             if fft and d == 1 and s == 1:
                 # One block holds a step's new outputs and their k - 1 samples of history.
                 stage.n_fft = scipy.fft.next_fast_len(stage.new + k - 1, real=True)
                 taps = weight.permute(2, 3, 4, 1, 0).reshape(k, kh * kw * c_in, stage.c_out)
-                spectrum = torch.fft.rfft(taps.double(), n=stage.n_fft, dim=0).conj()
+                spectrum = torch.fft.rfft(taps, n=stage.n_fft, dim=0).conj()
                 # (bins, kh*kw*c_in, c_out); conj: Conv3d is a correlation
                 stage.spectrum = spectrum.to(torch.complex64).contiguous()
                 hop = stage.n_fft - k + 1  # outputs of a block (more than `new` at the start)
                 stage.inverse = _partial_irfft_matrix(stage.n_fft, hop).float()
             else:
                 # Rows in (dy, dx, c_in) order, that of the unfolded input frames.
-                stage.taps = weight.permute(2, 3, 4, 1, 0).reshape(k, -1, stage.c_out).contiguous()
+                stage.taps = weight.permute(2, 3, 4, 1, 0).reshape(k, -1, stage.c_out)
+                stage.taps = stage.taps.float().contiguous()
             # The GEMM path reads its input spatially unfolded: each frame is unfolded
             # once when written instead of once per tap when read.
             frame = (
@@ -422,6 +483,8 @@ class StreamingDecoder:
             )
         if not stages:
             raise ValueError("the model's trunk has no Conv3d layer to stream")
+        if pending is not None:  # the last layer's trailing batch norm: no conv to fold into
+            stages[-1].post.append(pending)
         return stages
 
     # -- preprocessing ---------------------------------------------------------------------
