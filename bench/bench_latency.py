@@ -11,6 +11,9 @@ seeded untrained models: the cost depends on shapes only):
   (preprocessing, the new positions of every layer, the head), as percentiles; for
   CNN3D both formulations of its 100-tap layers (FFT, the default, and GEMM).
 
+Everything is measured with one torch thread and then with two (both cores of the
+2-core CPU the targets name), side by side in one run.
+
 Targets (issue 8): at most 2 ms per step for CNN3D and 5 ms for CapsNet3D; a step
 must also fit its 10 ms of signal to keep up in real time.
 
@@ -76,17 +79,25 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=["cnn3d", "capsnet3d"])
     parser.add_argument("--steps", type=int, default=300, help="timed decoder steps")
     parser.add_argument("--repeats", type=int, default=20, help="timed window forwards")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts, in turn"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
     fs = 2048.0
     window_samples, step_samples = window_params(fs)
-    print(machine_line(args.threads))
     print(
         f"paper size: {fs:g} Hz, window {window_samples} samples, step {step_samples} samples "
         f"= {step_samples / fs * 1e3:.2f} ms of signal per step"
     )
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        print(machine_line(threads))
+        measure(args, fs, window_samples, step_samples)
+
+
+def measure(args, fs: float, window_samples: int, step_samples: int) -> None:
+    """Window forwards and decoder steps of each model at the current torch thread count."""
     x = torch.rand(1, 2, window_samples, 6, 6, generator=torch.Generator().manual_seed(args.seed))
     for name in args.models:
         model = build_model(name, n_grids=2, n_times=window_samples, n_outputs=65, seed=args.seed)
