@@ -307,3 +307,21 @@ def test_partial_irfft_matrix_equals_irfft(n_fft):
     planes = torch.view_as_real(spectrum).permute(0, 2, 1).reshape(2 * bins, 5)  # (bin, re/im)
     got = _partial_irfft_matrix(n_fft, n) @ planes
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+
+
+def test_ring_reads_only_the_positions_it_holds():
+    from robustemg.realtime import _Ring
+
+    ring = _Ring(4, (1,), torch.float32)
+    for start in range(0, 10, 3):  # positions 0..11 in writes of 3 (wrapping)
+        ring.write(start, torch.arange(start, start + 3, dtype=torch.float32)[:, None])
+    assert ring.read(8, 4)[:, 0].tolist() == [8.0, 9.0, 10.0, 11.0]  # contiguous across the wrap
+    with pytest.raises(RuntimeError, match="holds 8..11"):
+        ring.read(7, 2)  # overwritten
+    with pytest.raises(RuntimeError, match="holds 8..11"):
+        ring.read(10, 3)  # not written yet
+    with pytest.raises(RuntimeError, match="holds 4"):
+        ring.write(12, torch.zeros(5, 1))
+    ring.clear()
+    with pytest.raises(RuntimeError):
+        ring.read(0, 1)

@@ -6,7 +6,9 @@ window every 10 ms. Two things make a step cheap:
 
 - the preprocessing is causal and stateful (filter state, fixed z-score statistics),
   so each chunk is filtered once;
-- every trunk layer keeps a ring buffer of its outputs over the current window. The
+- every trunk layer keeps a ring buffer of the inputs its next outputs read (the
+  whole window for the FFT layers, only the dilated taps' reach for the GEMM ones),
+  and the head's input is a ring of the trunk's outputs over the window. The
   window advances by ``step_samples``, i.e. by ``step / stride`` positions at each
   layer, so a step computes only those new positions (CapsNet3D: 20 of 408..240 at
   each conv layer, 10 primary capsules; CNN3D: 20 new positions of its first three
@@ -70,16 +72,26 @@ class _Ring:
 
     Frame ``p`` lives at rows ``p % capacity`` and ``p % capacity + capacity``; any
     ``capacity`` consecutive frames are then one contiguous slice, so reading the taps
-    of new outputs needs no copy and no wrap-around logic.
+    of new outputs needs no copy and no wrap-around logic. Reads are checked against
+    the positions the ring holds (the last ``capacity`` written).
     """
 
     def __init__(self, capacity: int, frame: tuple[int, ...], dtype: torch.dtype):
         self.capacity = capacity
         self.data = torch.zeros((2 * capacity, *frame), dtype=dtype)
+        self.end = 0  # one past the newest position written
+
+    def clear(self) -> None:
+        """Zero the frames and forget the positions written."""
+        self.data.zero_()
+        self.end = 0
 
     def write(self, start: int, frames: torch.Tensor) -> None:
         """Store ``frames`` (n, h, w, c), n <= capacity, as positions ``start .. start + n - 1``."""
         n = frames.shape[0]
+        if n > self.capacity:
+            raise RuntimeError(f"ring write of {n} frames; it holds {self.capacity}")
+        self.end = max(self.end, start + n)
         i = start % self.capacity
         first = min(n, self.capacity - i)  # frames before the wrap
         for row in (i, i + self.capacity):
@@ -90,6 +102,12 @@ class _Ring:
 
     def read(self, start: int, n: int) -> torch.Tensor:
         """Positions ``start .. start + n - 1`` (n <= capacity) as a contiguous view (n, h, w, c)."""
+        if start < self.end - self.capacity or start + n > self.end:
+            # A geometry bug would otherwise read stale or unwritten frames silently.
+            raise RuntimeError(
+                f"ring read of positions {start}..{start + n - 1}; it holds "
+                f"{max(0, self.end - self.capacity)}..{self.end - 1}"
+            )
         i = start % self.capacity
         return self.data[i : i + n]
 
@@ -283,8 +301,10 @@ class StreamingDecoder:
     Trunk. The decoder copies the model (eval mode, CPU, float32) and walks its trunk
     ``model.features``: each block must be a ``Conv3d`` (valid padding) followed by
     element-wise modules (:data:`ELEMENTWISE_MODULES`; batch norm in eval mode is a
-    per-channel affine map). Every layer keeps a ring buffer of its outputs over the
-    current window, laid out ``(time, h, w, channels)``; a step computes only the new
+    per-channel affine map, folded into a neighbouring convolution). Every layer reads
+    a ring buffer of its inputs laid out ``(time, h, w, channels)``, spatially unfolded
+    for the GEMM layers and then holding only what the next outputs read (11.5 MB of
+    rings for CapsNet3D at paper size instead of 60); a step computes only the new
     positions of each layer (``step_samples / stride`` of them, or fewer when a window
     needs fewer, as for CNN3D's last two layers), reading the dilated taps they need
     (a CapsNet layer with dilation ``d`` keeps ``2 d`` positions of history beyond
@@ -472,7 +492,13 @@ class StreamingDecoder:
                 if stage.taps is not None
                 else (h_in, w_in, c_in)
             )
-            stage.source = _Ring(t_in, frame, torch.float32)
+            capacity = t_in
+            if stage.taps is not None:
+                # A step's new outputs read the last s * new + span - 1 inputs; one more
+                # chunk of them as slack. The unfolded input over a whole window would be
+                # 55 MB for CapsNet3D at paper size, far out of cache.
+                capacity = min(t_in, s * stage.new + stage.span - 1 + new_in)
+            stage.source = _Ring(capacity, frame, torch.float32)
             stages.append(stage)
             t_in, h_in, w_in, c_in, new_in = (
                 t_out,
@@ -695,11 +721,11 @@ class StreamingDecoder:
         """Forget the stream: filter state, received samples and cached activations."""
         self._pre.zi = None
         self.n_received = 0
-        self._input.data.zero_()  # (may be the first layer's source, zeroed again below)
-        self._features.data.zero_()
+        self._input.clear()  # (may be the first layer's source, cleared again below)
+        self._features.clear()
         for stage in self._stages:
             stage.done = 0
-            stage.source.data.zero_()
+            stage.source.clear()
 
 
 @dataclass
