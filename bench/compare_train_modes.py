@@ -3,7 +3,10 @@
 Both modes take the same number of gradient steps with the same number of
 windows per step (sequence mode: ``batch_size`` whole segments, i.e.
 ``batch_size * n_windows`` windows; windows mode: that many single windows), so
-they optimise the same objective and differ only in batch composition.
+they optimise the same objective and differ only in batch composition. ``batch_size``
+is the grid's shared ``train.batch_size``: a ``per_model`` section's training
+settings (the demo trains CNN3D in windows mode, 128 windows a step) are replaced by
+the two modes compared here.
 
     .venv/bin/python bench/compare_train_modes.py [--params params/demo.yaml]
         [--model cnn3d] [--augmentation combined]
@@ -18,7 +21,7 @@ from pathlib import Path
 import torch
 
 from robustemg import experiment
-from robustemg.config import apply_overrides, load_run_config
+from robustemg.config import apply_overrides, load_grid, load_run_config
 from robustemg.windows import n_windows
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,16 +40,21 @@ def main() -> None:
     run = experiment.load_run_data(cfg)
     banks = experiment.make_banks(cfg, run.n_grids)
     per_segment = n_windows(run.prepared.train.n_samples, run.window_samples, run.step_samples)
+    segments = load_grid(args.params).settings["train"]["batch_size"]  # shared, not per_model
     modes = {
-        "sequence": cfg,
+        "sequence": apply_overrides(cfg, {"train.mode": "sequence", "train.batch_size": segments}),
         "windows": apply_overrides(
-            cfg, {"train.mode": "windows", "train.batch_size": cfg["train"]["batch_size"] * per_segment}
+            cfg, {"train.mode": "windows", "train.batch_size": segments * per_segment}
         ),
     }
-    print(f"{args.model}, augmentation {args.augmentation}, {cfg['train']['epochs']} epochs x "
-          f"{cfg['train']['max_batches_per_epoch']} steps, {cfg['train']['batch_size'] * per_segment} "
-          f"windows per step, torch threads {args.threads}")
-    print(f"{'mode':>9} {'train s':>8} {'windows/s':>10} {'acc 0%':>7} {'acc 25%':>8} {'acc 50%':>8}")
+    print(
+        f"{args.model}, augmentation {args.augmentation}, {cfg['train']['epochs']} epochs x "
+        f"{cfg['train']['max_batches_per_epoch']} steps, {segments * per_segment} windows per "
+        f"step, torch threads {args.threads}"
+    )
+    print(
+        f"{'mode':>9} {'train s':>8} {'windows/s':>10} {'acc 0%':>7} {'acc 25%':>8} {'acc 50%':>8}"
+    )
     for mode, mode_cfg in modes.items():
         model = experiment.build_model(mode_cfg, run)
         t0 = time.perf_counter()
@@ -54,7 +62,9 @@ def main() -> None:
         seconds = time.perf_counter() - t0
         acc = experiment.test_model(mode_cfg, run, model, banks, progress=False).accuracy_by_rate
         rate = history["n_windows"].sum() / seconds
-        print(f"{mode:>9} {seconds:8.1f} {rate:10.0f} {acc[0.0]:7.3f} {acc[0.25]:8.3f} {acc[0.5]:8.3f}")
+        print(
+            f"{mode:>9} {seconds:8.1f} {rate:10.0f} {acc[0.0]:7.3f} {acc[0.25]:8.3f} {acc[0.5]:8.3f}"
+        )
 
 
 if __name__ == "__main__":
