@@ -195,7 +195,8 @@ class Dropout(nn.Dropout):
 class WindowModel(nn.Module):
     """Base class: a temporal-conv trunk ``self.features`` and a per-window ``head``.
 
-    Subclasses set their own hyper-parameters, then call :meth:`_construct`, which
+    Subclasses check and store the shared hyper-parameters with :meth:`_set_scaling`,
+    set their own, record them with :meth:`_record_hparams`, then call :meth:`_construct`, which
     calls their ``_build_trunk`` and ``_build_head`` on the meta device (so that building
     draws no random numbers) and then initialises every parameter once, from a local
     ``torch.Generator`` when ``seed`` is an int.
@@ -221,6 +222,32 @@ class WindowModel(nn.Module):
         self.hparams: dict[str, Any] = {}
 
     # -- construction ------------------------------------------------------------------
+
+    def _set_scaling(self, *, width: Any, time_scale: Any, drop_prob: Any, activation: Any) -> None:
+        """Check and store the hyper-parameters every model shares besides its shape."""
+        self.width = check_positive("width", width)
+        self.time_scale = check_positive("time_scale", time_scale)
+        self.drop_prob = check_probability("drop_prob", drop_prob)
+        self.activation = check_activation(activation)
+
+    def _record_hparams(self, seed: int | None, **specific: Any) -> None:
+        """Set :attr:`hparams`: the shared keyword arguments, ``specific`` ones, then ``seed``.
+
+        The activation is recorded by name, so that the dict is JSON-friendly and
+        ``build_model(name, **hparams)`` rebuilds the same model.
+        """
+        self.hparams = {
+            "n_grids": self.n_grids,
+            "n_times": self.n_times,
+            "n_outputs": self.n_outputs,
+            "width": self.width,
+            "time_scale": self.time_scale,
+            **specific,
+            "seed": seed,
+        }
+
+    def _activation_name(self) -> str:
+        return getattr(self.activation, "__name__", repr(self.activation))
 
     def _build_trunk(self) -> nn.Sequential:
         raise NotImplementedError

@@ -11,9 +11,6 @@ from torch import nn
 from .base import (
     Dropout,
     WindowModel,
-    check_activation,
-    check_positive,
-    check_probability,
     scale_count,
     scale_time,
 )
@@ -115,23 +112,13 @@ class CapsNet3D(WindowModel):
         seed: int | None = None,
     ):
         super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs)
-        self.width = check_positive("width", width)
-        self.time_scale = check_positive("time_scale", time_scale)
-        self.drop_prob = check_probability("drop_prob", drop_prob)
-        self.activation = check_activation(activation)
+        self._set_scaling(
+            width=width, time_scale=time_scale, drop_prob=drop_prob, activation=activation
+        )
         self.filters = tuple(scale_count(n, self.width) for n in self.FILTERS)
         self.dilations = tuple(scale_time(d, self.time_scale) for d in self.DILATIONS)
         self.primary_channels = scale_count(self.PRIMARY_CHANNELS, self.width)
-        self.hparams = {
-            "n_grids": n_grids,
-            "n_times": n_times,
-            "n_outputs": n_outputs,
-            "width": self.width,
-            "time_scale": self.time_scale,
-            "drop_prob": self.drop_prob,
-            "activation": getattr(self.activation, "__name__", repr(activation)),
-            "seed": seed,
-        }
+        self._record_hparams(seed, drop_prob=self.drop_prob, activation=self._activation_name())
         self._construct(seed)
 
     def _build_trunk(self) -> nn.Sequential:

@@ -12,9 +12,6 @@ from torch import nn
 from .base import (
     Dropout,
     WindowModel,
-    check_activation,
-    check_positive,
-    check_probability,
     scale_count,
     scale_time,
 )
@@ -111,27 +108,21 @@ class CNN3D(WindowModel):
         seed: int | None = None,
     ):
         super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs)
-        self.width = check_positive("width", width)
-        self.time_scale = check_positive("time_scale", time_scale)
-        self.activation = check_activation(activation)
-        self.drop_prob = check_probability("drop_prob", drop_prob)
+        self._set_scaling(
+            width=width, time_scale=time_scale, drop_prob=drop_prob, activation=activation
+        )
         if not isinstance(batch_norm, bool):
             raise ValueError(f"batch_norm must be True or False, got {batch_norm!r}")
         self.batch_norm = batch_norm
         self.filters = tuple(scale_count(n, self.width) for n in self.FILTERS)
         self.kernel_times = tuple(scale_time(k, self.time_scale) for k in self.KERNEL_TIMES)
         self.dense = tuple(scale_count(n, self.width) for n in self.DENSE)
-        self.hparams = {
-            "n_grids": n_grids,
-            "n_times": n_times,
-            "n_outputs": n_outputs,
-            "width": self.width,
-            "time_scale": self.time_scale,
-            "activation": getattr(self.activation, "__name__", repr(activation)),
-            "drop_prob": self.drop_prob,
-            "batch_norm": self.batch_norm,
-            "seed": seed,
-        }
+        self._record_hparams(
+            seed,
+            activation=self._activation_name(),
+            drop_prob=self.drop_prob,
+            batch_norm=self.batch_norm,
+        )
         self._construct(seed)
 
     def _dropout(self) -> nn.Module:
