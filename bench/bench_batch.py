@@ -24,27 +24,28 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import statistics
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from robustemg.augment import TEST_RATES, OnlineMasks, make_mask_banks, training_masks
-from robustemg.data import Segments
-from robustemg.datasets import SegmentDataset, WindowDataset
-from robustemg.windows import seconds_to_samples, window_params
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import repeat_times  # noqa: E402
+from robustemg.augment import (  # noqa: E402
+    TEST_RATES,
+    OnlineMasks,
+    make_mask_banks,
+    training_masks,
+)
+from robustemg.data import Segments  # noqa: E402
+from robustemg.datasets import SegmentDataset, WindowDataset  # noqa: E402
+from robustemg.windows import seconds_to_samples, window_params  # noqa: E402
 
 
 def median_time(function, repeats: int, warmup: int = 1) -> float:
     """Median wall time of ``repeats`` calls in seconds, after ``warmup`` calls."""
-    for _ in range(warmup):
-        function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return statistics.median(repeat_times(function, repeats, warmup))
 
 
 def prepared_train(seed: int, fs: float = 2048.0, n_segments: int = 195) -> Segments:

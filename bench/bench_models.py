@@ -14,23 +14,20 @@ preset: 1024 Hz synthetic data (1.2 s segments = 1229 samples, 205-sample window
 from __future__ import annotations
 
 import argparse
-import time
+import sys
+from pathlib import Path
 
 import torch
 
-from robustemg.models import MODELS, build_model
-from robustemg.windows import n_windows
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import repeat_times  # noqa: E402
+from robustemg.models import MODELS, build_model  # noqa: E402
+from robustemg.windows import n_windows  # noqa: E402
 
 
 def best_time(function, repeats: int) -> float:
     """Best wall time of ``repeats`` calls, in seconds (after one warm-up call)."""
-    function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return min(times)
+    return min(repeat_times(function, repeats))
 
 
 def main() -> None:
