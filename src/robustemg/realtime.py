@@ -366,18 +366,7 @@ class StreamingDecoder:
             raise ValueError(
                 f"model must be a robustemg WindowModel (CNN3D, CapsNet3D), got {type(model).__name__}"
             )
-        for name, value in (("window_samples", window_samples), ("step_samples", step_samples)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if window_samples != model.n_times:
-            raise ValueError(
-                f"window_samples={window_samples}; expected the model's n_times={model.n_times}"
-            )
-        if step_samples % model.trunk_stride != 0:
-            raise ValueError(
-                f"step_samples={step_samples}; the trunk has stride {model.trunk_stride} in time, "
-                f"so step_samples must be a multiple of {model.trunk_stride}"
-            )
+        model.check_window_geometry(window_samples, step_samples)
         self.n_grids = model.n_grids
         self.n_outputs = model.n_outputs
         self.fs = float(fs)

@@ -393,6 +393,26 @@ class WindowModel(nn.Module):
         self._check_input(x, "x", self.n_times)
         return self.head(self.trunk(x))
 
+    def check_window_geometry(self, window_samples: int, step_samples: int) -> None:
+        """Raise ValueError unless windows of ``window_samples`` every ``step_samples`` fit this model.
+
+        The window must be the model's ``n_times`` (the head is sized for it) and the
+        step a multiple of ``trunk_stride``, so that every window starts on a trunk
+        output position.
+        """
+        check_int("window_samples", window_samples)
+        check_int("step_samples", step_samples)
+        if window_samples != self.n_times:
+            raise ValueError(
+                f"window_samples={window_samples}; expected the model's n_times={self.n_times}"
+            )
+        if step_samples % self.trunk_stride != 0:
+            raise ValueError(
+                f"step_samples={step_samples}; {type(self).__name__}'s trunk has stride "
+                f"{self.trunk_stride} in time, so step_samples must be a multiple of "
+                f"{self.trunk_stride}"
+            )
+
     def forward_windows(
         self, x_seq: torch.Tensor, window_samples: int, step_samples: int
     ) -> torch.Tensor:
@@ -419,18 +439,7 @@ class WindowModel(nn.Module):
         -------
         torch.Tensor, shape (batch, n_windows, n_outputs)
         """
-        check_int("window_samples", window_samples)
-        check_int("step_samples", step_samples)
-        if window_samples != self.n_times:
-            raise ValueError(
-                f"window_samples={window_samples}; expected the model's n_times={self.n_times}"
-            )
-        if step_samples % self.trunk_stride != 0:
-            raise ValueError(
-                f"step_samples={step_samples}; {type(self).__name__}'s trunk has stride "
-                f"{self.trunk_stride} in time, so step_samples must be a multiple of "
-                f"{self.trunk_stride}"
-            )
+        self.check_window_geometry(window_samples, step_samples)
         self._check_input(x_seq, "x_seq", None)
         batch, n_samples = x_seq.shape[0], x_seq.shape[2]
         count = n_windows(n_samples, window_samples, step_samples)
