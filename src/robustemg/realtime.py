@@ -181,9 +181,13 @@ class _Affine:
     scale: torch.Tensor  # (channels,)
     shift: torch.Tensor  # (channels,)
 
+    def __post_init__(self) -> None:
+        # float32 copies for the rows it is applied to, made once rather than per step
+        self._scale32, self._shift32 = self.scale.float(), self.shift.float()
+
     def __call__(self, rows: torch.Tensor) -> torch.Tensor:
-        """Apply in place to (n, channels) rows."""
-        return rows.mul_(self.scale.to(rows.dtype)).add_(self.shift.to(rows.dtype))
+        """Apply in place to (n, channels) float32 rows."""
+        return rows.mul_(self._scale32).add_(self._shift32)
 
 
 def _fold_affines(
@@ -432,6 +436,16 @@ class StreamingDecoder:
                 raise ValueError(f"{name}: {conv} does not fit its input ({c_in} channels)")
             span = d * (k - 1) + 1
             t_out = (t_in - span) // s + 1
+            # Eval-mode batch norms are folded into the convolutions next to them (two
+            # passes over every step's outputs fewer; equal up to float rounding).
+            weight, bias, post, pending = _fold_affines(
+                conv.weight.detach().double(),  # (c_out, c_in, k, kh, kw)
+                conv.bias.detach().double()
+                if conv.bias is not None
+                else torch.zeros(conv.out_channels, dtype=torch.float64),
+                pending,
+                [op for op in map(_post_op, tail) if op is not None],
+            )
             stage = _Stage(
                 name=name,
                 kernel=k,
@@ -446,20 +460,9 @@ class StreamingDecoder:
                 t_out=t_out,
                 advance=new_in // s,
                 new=min(t_out, new_in // s),
-                bias=torch.zeros(conv.out_channels),
-                post=[],
+                bias=bias.float(),
+                post=post,
             )
-            # Eval-mode batch norms are folded into the convolutions next to them (two
-            # passes over every step's outputs fewer; equal up to float rounding).
-            weight, bias, stage.post, pending = _fold_affines(
-                conv.weight.detach().double(),  # (c_out, c_in, k, kh, kw)
-                conv.bias.detach().double()
-                if conv.bias is not None
-                else torch.zeros(conv.out_channels, dtype=torch.float64),
-                pending,
-                [op for op in map(_post_op, tail) if op is not None],
-            )
-            stage.bias = bias.float()
             fft = k >= FFT_MIN_KERNEL and d == 1 and s == 1 if use_fft is None else use_fft
             if fft and d == 1 and s == 1:
                 # One block holds a step's new outputs and their k - 1 samples of history.
