@@ -24,8 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from robustemg.config import REPO_ROOT, load_grid
-from robustemg.grid import run_grid
+from robustemg.config import load_grid
+from robustemg.orchestration.cluster import run_grid_on_cluster
+from robustemg.orchestration.local import run_grid
+from robustemg.paths import repo_root
 
 LOCK_PATTERNS = re.compile(r"database is locked|sqlite3\.OperationalError", re.IGNORECASE)
 
@@ -45,11 +47,12 @@ def run_mode(grid_file: Path, mode: str, workers: int, folder: Path) -> dict:
     """Run the whole grid once in ``mode`` ("sequential" or "parallel") in ``folder``."""
     uri = f"sqlite:///{folder / 'store' / 'mlflow.db'}"
     grid = load_grid(grid_file)
-    options = {}
-    if mode == "parallel":
-        options = {"workers": workers, "cluster_options": {"server_log": str(folder / "server.log")}}
+    options = {"tracking_uri": uri, "output_root": folder / "outputs", "progress": False}
     start = time.perf_counter()
-    report = run_grid(grid, tracking_uri=uri, output_root=folder / "outputs", progress=False, **options)
+    if mode == "parallel":
+        report = run_grid_on_cluster(grid, workers=workers, server_log=str(folder / "server.log"), **options)
+    else:
+        report = run_grid(grid, **options)
     wall_s = time.perf_counter() - start
     return {
         "wall_s": wall_s,
@@ -63,7 +66,7 @@ def run_mode(grid_file: Path, mode: str, workers: int, folder: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--grid", default=str(REPO_ROOT / "params" / "smoke.yaml"), help="grid file")
+    parser.add_argument("--grid", default=str(repo_root() / "params" / "smoke.yaml"), help="grid file")
     parser.add_argument("--workers", type=int, default=2, help="local Dask workers (default 2)")
     parser.add_argument("--modes", nargs="+", default=["sequential", "parallel"],
                         choices=["sequential", "parallel"])

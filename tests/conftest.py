@@ -107,3 +107,70 @@ SMALL_SYNTHETIC = {
 def synthetic_subject_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small synthetic subject written once per session (read-only for tests)."""
     return write_subject_file(tmp_path_factory.mktemp("synthetic") / "s1.mat", 7, **SMALL_SYNTHETIC)
+
+
+# --------------------------------------------------------------------------- orchestration
+# Fixtures of the grid, cluster, tracking and notebook tests (kept in one block).
+
+import yaml  # noqa: E402
+
+from robustemg.paths import repo_root  # noqa: E402
+
+#: The ``parameters`` cell of a stub run notebook: the names the grid injects.
+STUB_RUN_PARAMS = '''params_file = ""  # grid file
+model = "cnn3d"
+augmentation = "0"
+subject = 1
+overrides = {}
+tracking_uri = None
+run_id = None
+output_dir = "."
+'''
+
+
+def _write_stub_notebook(path: Path, body: str, params: str | None = STUB_RUN_PARAMS) -> Path:
+    """A notebook on the project's kernel: a ``parameters``-tagged cell (unless None), then ``body``."""
+    import nbformat
+
+    cells = []
+    if params is not None:
+        cell = nbformat.v4.new_code_cell(params)
+        cell.metadata["tags"] = ["parameters"]
+        cells.append(cell)
+    cells.append(nbformat.v4.new_code_cell(body))
+    nb = nbformat.v4.new_notebook(cells=cells)
+    nb.metadata["kernelspec"] = {"name": "robustemg", "display_name": "Python (robustemg)", "language": "python"}
+    nb.metadata["language_info"] = {"name": "python"}
+    nbformat.write(nb, path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def write_stub_notebook() -> Callable[..., Path]:
+    """``write_stub_notebook(path, body, params=STUB_RUN_PARAMS)`` writes a stub run notebook."""
+    return _write_stub_notebook
+
+
+def _smoke_grid_file(folder: Path, *, name: str | None = None, notebook: Path | None = None) -> Path:
+    """``params/smoke.yaml`` copied into ``folder``, its synthetic data cached in ``folder/data``.
+
+    Synthetic subjects are cached per settings in the data folder; the copy keeps
+    the test's away from the checkout's ``data/``. ``name`` renames the grid (its
+    experiment), ``notebook`` replaces the run notebook.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    settings = yaml.safe_load((repo_root() / "params" / "smoke.yaml").read_text())
+    settings["data"]["folder"] = str(folder / "data")
+    if name is not None:
+        settings["name"] = name
+    if notebook is not None:
+        settings["notebook"] = str(notebook)
+    path = folder / f"{settings['name']}.yaml"
+    path.write_text(yaml.safe_dump(settings, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="session")
+def smoke_grid_file() -> Callable[..., Path]:
+    """``smoke_grid_file(folder, name=None, notebook=None)``: a copy of the smoke grid in ``folder``."""
+    return _smoke_grid_file

@@ -1,4 +1,4 @@
-"""The grid on Dask with an MLflow tracking server (issue 7).
+"""The cluster driver: the grid on Dask, logging through an MLflow tracking server.
 
 Fast checks: the thread rule, the attempt rule on a SQLite store, the server
 helpers and the CLI's option checks. End-to-end (``slow``): a LocalCluster of
@@ -18,21 +18,19 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import nbformat
 import pytest
-import yaml
 
 from robustemg.cli import main
-from robustemg.config import REPO_ROOT, RunKey, load_grid
-from robustemg.distributed import (
+from robustemg.config import RunKey, load_grid
+from robustemg.orchestration.cluster import (
     TASK_TAG,
     DistributedTask,
     claim_attempt,
     run_grid_on_cluster,
     worker_threads,
 )
-from robustemg.grid import RunTask, create_child_run, create_parent_run, run_grid
-from robustemg.server import (
+from robustemg.orchestration.runs import RunTask, create_child_run, create_parent_run
+from robustemg.orchestration.server import (
     ServerError,
     free_port,
     is_healthy,
@@ -40,19 +38,10 @@ from robustemg.server import (
     start_server,
     wait_until_healthy,
 )
+from robustemg.paths import repo_root
 from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
 
 RATES = (0, 10, 25, 50, 75)
-
-RUN_PARAMS = '''params_file = ""
-model = "cnn3d"
-augmentation = "0"
-subject = 1
-overrides = {}
-tracking_uri = None
-run_id = None
-output_dir = "."
-'''
 
 # Logs what the real notebook's checks look at (params, per-epoch metrics with
 # steps, acc_<rate>, the per-mask CSV). A key listed in kill.txt kills its own
@@ -85,26 +74,16 @@ logger.log_dataframe(per_mask, "results/per_mask.csv")
 '''
 
 
-def write_notebook(path: Path) -> Path:
-    """The fixture run notebook (parameters cell + body) on the project's kernel."""
-    params = nbformat.v4.new_code_cell(RUN_PARAMS)
-    params.metadata["tags"] = ["parameters"]
-    nb = nbformat.v4.new_notebook(cells=[params, nbformat.v4.new_code_cell(RUN_BODY)])
-    nb.metadata["kernelspec"] = {"name": "robustemg", "display_name": "Python (robustemg)", "language": "python"}
-    nb.metadata["language_info"] = {"name": "python"}
-    nbformat.write(nb, path)
-    return path
+@pytest.fixture
+def smoke_grid(smoke_grid_file, write_stub_notebook):
+    """``smoke_grid(folder, name)``: ``params/smoke.yaml`` (4 runs) renamed, on the stub notebook."""
 
+    def make(folder: Path, name: str) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        notebook = write_stub_notebook(folder / "train_evaluate.ipynb", RUN_BODY)
+        return smoke_grid_file(folder, name=name, notebook=notebook)
 
-def smoke_grid(folder: Path, name: str) -> Path:
-    """``params/smoke.yaml`` (4 runs) renamed, on the fixture notebook in ``folder``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    settings = yaml.safe_load((REPO_ROOT / "params" / "smoke.yaml").read_text())
-    settings["name"] = name
-    settings["notebook"] = str(write_notebook(folder / "train_evaluate.ipynb"))
-    path = folder / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(settings))
-    return path
+    return make
 
 
 def children(client, experiment_id: str, parent_run_id: str) -> list:
@@ -156,7 +135,7 @@ def test_worker_threads_divide_the_workers_threads_among_concurrent_runs():
         worker_threads(worker(0))
 
 
-def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path):
+def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path, smoke_grid):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     grid = load_grid(smoke_grid(tmp_path, "t-claim"))
     client = make_client(uri)
@@ -170,7 +149,7 @@ def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path):
         run = RunTask(key=key, params_file=str(grid.path), notebook=str(grid.notebook), run_id=first,
                       tracking_uri=uri, output_dir="")
         return DistributedTask(run=run, experiment_id=experiment_id, grid_name=grid.name,
-                               output_root=None, driver_root=str(REPO_ROOT))
+                               output_root=None, driver_root=str(repo_root()))
 
     key = grid.runs[0]
     task = scheduled(key)
@@ -213,7 +192,7 @@ def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path):
     ghost = DistributedTask(run=RunTask(key=key, params_file="", notebook="", run_id="0" * 32,
                                         tracking_uri=uri, output_dir=""),
                             experiment_id=experiment_id, grid_name=grid.name, output_root=None,
-                            driver_root=str(REPO_ROOT))
+                            driver_root=str(repo_root()))
     with pytest.raises(ValueError, match="task_id = '0000"):
         claim_attempt(client, ghost)
 
@@ -242,7 +221,7 @@ def test_server_helpers_check_their_inputs(tmp_path):
     assert time.monotonic() - start < 10
 
 
-def test_cli_cluster_options_need_a_cluster(tmp_path, capsys):
+def test_cli_cluster_options_need_a_cluster(tmp_path, capsys, smoke_grid):
     grid_file = smoke_grid(tmp_path, "t-cli-cluster")
     assert main(["grid", str(grid_file), "--retries", "1"]) == 2
     assert "--retries: only with --scheduler or --workers" in capsys.readouterr().err
@@ -250,8 +229,6 @@ def test_cli_cluster_options_need_a_cluster(tmp_path, capsys):
     assert "--workers 0: expected at least 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: the two are mutually exclusive
         main(["grid", str(grid_file), "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"])
-    with pytest.raises(ValueError, match="only used with scheduler or workers"):
-        run_grid(load_grid(grid_file), cluster_options={"retries": 1}, dry_run=True)
     with pytest.raises(ValueError, match="expected exactly one"):
         run_grid_on_cluster(load_grid(grid_file), tracking_uri=f"sqlite:///{tmp_path}/m.db")
 
@@ -285,15 +262,14 @@ def cluster():
 
 
 def _grid_on_cluster(grid_file: Path, cluster, server, tmp_path: Path):
-    return run_grid(
+    return run_grid_on_cluster(
         load_grid(grid_file), scheduler=cluster.scheduler_address, tracking_uri=server.url,
-        output_root=tmp_path / "outputs", progress=False, cell_timeout_s=120,
-        cluster_options={"timeout_s": 300},
+        output_root=tmp_path / "outputs", progress=False, cell_timeout_s=120, timeout_s=300,
     )
 
 
 @pytest.mark.slow
-def test_smoke_grid_on_two_workers_then_resume(tmp_path, cluster, mlflow_server):
+def test_smoke_grid_on_two_workers_then_resume(tmp_path, cluster, mlflow_server, smoke_grid):
     grid_file = smoke_grid(tmp_path, "t-dask-smoke")
     report = _grid_on_cluster(grid_file, cluster, mlflow_server, tmp_path)
     assert [o.status for o in report.outcomes] == ["FINISHED"] * 4, [o.error for o in report.outcomes]
@@ -322,7 +298,7 @@ def test_smoke_grid_on_two_workers_then_resume(tmp_path, cluster, mlflow_server)
 
 
 @pytest.mark.slow
-def test_worker_killed_mid_run_is_retried_once_never_duplicated(tmp_path, cluster, mlflow_server):
+def test_worker_killed_mid_run_is_retried_once_never_duplicated(tmp_path, cluster, mlflow_server, smoke_grid):
     grid_file = smoke_grid(tmp_path, "t-dask-kill")
     victim = "capsnet3d-aug0-s1"
     (tmp_path / "kill.txt").write_text(victim)
@@ -349,7 +325,7 @@ def test_worker_killed_mid_run_is_retried_once_never_duplicated(tmp_path, cluste
 
 
 @pytest.mark.slow
-def test_cli_workers_start_and_stop_a_server_on_the_sqlite_store(tmp_path, capsys):
+def test_cli_workers_start_and_stop_a_server_on_the_sqlite_store(tmp_path, capsys, smoke_grid):
     grid_file = smoke_grid(tmp_path, "t-dask-cli")
     store = tmp_path / "store"
     uri = f"sqlite:///{store / 'mlflow.db'}"

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from robustemg import experiment
-from robustemg.config import REPO_ROOT, load_run_config
+from robustemg.config import load_run_config
+from robustemg.paths import repo_root
 
 
 def test_load_run_data_keeps_only_the_prepared_arrays_unless_asked(tmp_path):
     cfg = load_run_config(
-        REPO_ROOT / "params" / "smoke.yaml",
+        repo_root() / "params" / "smoke.yaml",
         model="cnn3d",
         augmentation="0",
         subject=1,

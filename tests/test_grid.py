@@ -1,4 +1,4 @@
-"""The grid runner and CLI on tiny fixture notebooks in a temporary SQLite store.
+"""The sequential grid driver and the CLI on stub notebooks in a temporary SQLite store.
 
 Each papermill execution starts a kernel (2-4 s here), so the notebook
 executions are counted: 10 in this module (4 + 1 + 2 + 1 for the grid
@@ -15,37 +15,23 @@ import nbformat
 import pandas as pd
 import pytest
 
-from robustemg import grid as grid_mod
 from robustemg.cli import main, parse_assignments, parse_only
 from robustemg.config import RunKey, load_grid
-from robustemg.grid import (
-    NotebookError,
+from robustemg.orchestration import kernel as kernel_mod
+from robustemg.orchestration import notebook as notebook_mod
+from robustemg.orchestration import runs as runs_mod
+from robustemg.orchestration.kernel import ensure_kernel
+from robustemg.orchestration.local import run_grid
+from robustemg.orchestration.notebook import NotebookError, check_notebook, execute_notebook
+from robustemg.orchestration.runs import (
     RunTask,
-    check_notebook,
     create_child_run,
     create_parent_run,
-    execute_notebook,
     execute_run,
     plan_grid,
-    run_grid,
-    run_summary,
 )
-from robustemg.tracking import (
-    get_or_create_experiment,
-    load_grid_results,
-    make_client,
-    search_all_runs,
-)
-
-RUN_PARAMS = '''params_file = ""  # grid file
-model = "cnn3d"
-augmentation = "0"
-subject = 1
-overrides = {}
-tracking_uri = None
-run_id = None
-output_dir = "."
-'''
+from robustemg.orchestration.summary import load_grid_results, run_summary
+from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
 
 RUN_BODY = '''from pathlib import Path
 
@@ -78,7 +64,8 @@ run_id = None
 SUMMARY_BODY = '''from pathlib import Path
 
 from robustemg.config import load_grid
-from robustemg.tracking import RunLogger, load_grid_results
+from robustemg.orchestration.summary import load_grid_results
+from robustemg.tracking import RunLogger
 
 results = load_grid_results(load_grid(params_file), tracking_uri=tracking_uri)
 table = results.per_mask.groupby(["model", "rate"])["accuracy"].mean().reset_index()
@@ -86,21 +73,6 @@ Path(output_dir, "tables").mkdir()
 table.to_csv(Path(output_dir, "tables", "accuracy.csv"), index=False)
 RunLogger.open(tracking_uri=tracking_uri, run_id=run_id).set_tags({"n_missing": len(results.missing)})
 '''
-
-
-def write_notebook(path: Path, params: str | None, body: str) -> Path:
-    """A notebook with an optional ``parameters``-tagged cell and one body cell."""
-    cells = []
-    if params is not None:
-        cell = nbformat.v4.new_code_cell(params)
-        cell.metadata["tags"] = ["parameters"]
-        cells.append(cell)
-    cells.append(nbformat.v4.new_code_cell(body))
-    nb = nbformat.v4.new_notebook(cells=cells)
-    nb.metadata["kernelspec"] = {"name": "robustemg", "display_name": "Python (robustemg)", "language": "python"}
-    nb.metadata["language_info"] = {"name": "python"}
-    nbformat.write(nb, path)
-    return path
 
 
 def write_grid(folder: Path, name: str, notebook: Path, *, epochs: int = 2, summary: Path | None = None) -> Path:
@@ -149,36 +121,36 @@ def test_parse_cli_values():
         parse_assignments(["=2"], option="--set")
 
 
-def test_check_notebook_names_what_is_missing(tmp_path):
+def test_check_notebook_names_what_is_missing(tmp_path, write_stub_notebook):
     with pytest.raises(NotebookError, match="no such file"):
         check_notebook(tmp_path / "absent.ipynb")
-    untagged = write_notebook(tmp_path / "untagged.ipynb", None, "x = 1")
+    untagged = write_stub_notebook(tmp_path / "untagged.ipynb", "x = 1", params=None)
     with pytest.raises(NotebookError, match="tagged 'parameters'"):
         check_notebook(untagged)
-    partial = write_notebook(tmp_path / "partial.ipynb", "model = 'cnn3d'\nsubject: int = 1\n", "pass")
+    partial = write_stub_notebook(tmp_path / "partial.ipynb", "pass", params="model = 'cnn3d'\nsubject: int = 1\n")
     assert check_notebook(partial, ["model", "subject"]) == ["model", "subject"]
     with pytest.raises(NotebookError, match=r"\['run_id'\]"):
         check_notebook(partial, ["model", "run_id"])
 
 
-def test_cli_reports_bad_input_clearly(tmp_path, capsys):
+def test_cli_reports_bad_input_clearly(tmp_path, capsys, write_stub_notebook):
     store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
     assert main(["grid", str(tmp_path / "missing.yaml"), "--tracking-uri", store]) == 2
     assert "parameter file not found" in capsys.readouterr().err
-    notebook = write_notebook(tmp_path / "nb.ipynb", RUN_PARAMS, RUN_BODY)
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
     grid_file = write_grid(tmp_path, "t-cli-errors", notebook)
     assert main(["grid", str(grid_file), "--only", "colour=red", "--tracking-uri", store]) == 2
     err = capsys.readouterr().err
     assert "colour" in err and "valid axes: model, augmentation, subject" in err
-    write_notebook(notebook, None, RUN_BODY)  # the parameters tag is gone
+    write_stub_notebook(notebook, RUN_BODY, params=None)  # the parameters tag is gone
     assert main(["grid", str(grid_file), "--tracking-uri", store]) == 2
     assert "tagged 'parameters'" in capsys.readouterr().err
     assert not (tmp_path / "store").exists()  # nothing was created
 
 
-def test_dry_run_plans_without_creating_anything(tmp_path, capsys):
+def test_dry_run_plans_without_creating_anything(tmp_path, capsys, write_stub_notebook):
     store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
-    notebook = write_notebook(tmp_path / "nb.ipynb", RUN_PARAMS, RUN_BODY)
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
     grid_file = write_grid(tmp_path, "t-dry", notebook)
     assert main(["grid", str(grid_file), "--dry-run", "--only", "subject=2", "--tracking-uri", store]) == 0
     out = capsys.readouterr().out
@@ -220,7 +192,7 @@ def test_kernel_start_failures_are_retried_cell_errors_are_not(tmp_path, monkeyp
         Path(args[1]).write_text("{}")
 
     monkeypatch.setattr(pm, "execute_notebook", flaky)
-    monkeypatch.setattr(grid_mod.time, "sleep", lambda s: None)
+    monkeypatch.setattr(notebook_mod.time, "sleep", lambda s: None)
     assert execute_notebook("in.ipynb", output, {}, cwd=tmp_path, kernel_name="k") == 3
     assert calls == ["k", "k", "k"]
 
@@ -258,15 +230,15 @@ def test_kernel_start_failures_are_retried_cell_errors_are_not(tmp_path, monkeyp
     assert len(calls) == 1
 
 
-def test_ctrl_c_marks_running_child_and_parent_killed(tmp_path, monkeypatch):
+def test_ctrl_c_marks_running_child_and_parent_killed(tmp_path, monkeypatch, write_stub_notebook):
     store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
-    notebook = write_notebook(tmp_path / "nb.ipynb", RUN_PARAMS, RUN_BODY)
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
     grid = load_grid(write_grid(tmp_path, "t-ctrl-c", notebook))
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(grid_mod, "execute_notebook", interrupted)
+    monkeypatch.setattr(runs_mod, "execute_notebook", interrupted)
     report = run_grid(grid, tracking_uri=store, output_root=tmp_path / "out", progress=False)
     assert report.interrupted and report.status == "KILLED"
     assert [(o.key.name, o.status) for o in report.outcomes] == [("cnn3d-aug0-s1", "KILLED")]
@@ -282,10 +254,10 @@ def test_ctrl_c_marks_running_child_and_parent_killed(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_grid_failure_resume_force_and_param_change(tmp_path, capsys):
+def test_grid_failure_resume_force_and_param_change(tmp_path, capsys, write_stub_notebook):
     store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
     out = tmp_path / "out"
-    notebook = write_notebook(tmp_path / "train_evaluate.ipynb", RUN_PARAMS, RUN_BODY)
+    notebook = write_stub_notebook(tmp_path / "train_evaluate.ipynb", RUN_BODY)
     (tmp_path / "fail.txt").write_text("capsnet3d-aug0-s2\n")
     grid_file = write_grid(tmp_path, "t-grid", notebook)
     cli = ["grid", str(grid_file), "--tracking-uri", store, "--output-dir", str(out), "--no-progress"]
@@ -356,9 +328,9 @@ def test_grid_failure_resume_force_and_param_change(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path):
+def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path, write_stub_notebook):
     store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
-    notebook = write_notebook(tmp_path / "slow.ipynb", RUN_PARAMS, "import time\ntime.sleep(60)")
+    notebook = write_stub_notebook(tmp_path / "slow.ipynb", "import time\ntime.sleep(60)")
     grid = load_grid(write_grid(tmp_path, "t-timeout", notebook))
     client = make_client(store)
     experiment_id = get_or_create_experiment(grid.name, store)
@@ -379,10 +351,10 @@ def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path):
 
 
 @pytest.mark.slow
-def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys):
+def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys, write_stub_notebook):
     store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
-    notebook = write_notebook(tmp_path / "nb.ipynb", RUN_PARAMS, RUN_BODY)
-    summary = write_notebook(tmp_path / "summary.ipynb", SUMMARY_PARAMS, SUMMARY_BODY)
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
+    summary = write_stub_notebook(tmp_path / "summary.ipynb", SUMMARY_BODY, params=SUMMARY_PARAMS)
     grid = load_grid(write_grid(tmp_path, "t-summary", notebook, summary=summary))
     # Two finished runs logged by hand (no kernel needed), as the run notebook would.
     client = make_client(store)
@@ -405,7 +377,7 @@ def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys):
     assert table["accuracy"].tolist() == [pytest.approx(sum(expected) / 2)]
 
 
-def test_run_command_builds_the_config_and_prints_accuracy(tmp_path, monkeypatch, capsys):
+def test_run_command_builds_the_config_and_prints_accuracy(tmp_path, monkeypatch, capsys, write_stub_notebook):
     import robustemg.experiment as experiment
 
     seen = {}
@@ -415,7 +387,7 @@ def test_run_command_builds_the_config_and_prints_accuracy(tmp_path, monkeypatch
         return type("R", (), {"accuracy_by_rate": {0.0: 0.875, 0.5: 0.5}})()
 
     monkeypatch.setattr(experiment, "run_experiment", fake_run_experiment)
-    notebook = write_notebook(tmp_path / "nb.ipynb", RUN_PARAMS, RUN_BODY)
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
     grid_file = write_grid(tmp_path, "t-run", notebook)
     argv = ["run", "--model", "capsnet3d", "--augmentation", "0.5", "--subject", "3", "--params", str(grid_file),
             "--data", str(tmp_path / "db"), "--set", "train.epochs=5", "--set", "train.lr=0.01"]
@@ -455,9 +427,9 @@ def test_ensure_kernel_registers_this_interpreter_when_missing(monkeypatch):
         return subprocess.CompletedProcess(command, 0, "", "")
 
     monkeypatch.setattr(kernelspec.KernelSpecManager, "get_kernel_spec", get_spec)
-    monkeypatch.setattr(grid_mod.subprocess, "run", fake_run)
-    grid_mod.ensure_kernel("t-absent")
+    monkeypatch.setattr(kernel_mod.subprocess, "run", fake_run)
+    ensure_kernel("t-absent")
     assert commands == [[sys.executable, "-m", "ipykernel", "install", "--sys-prefix", "--name", "t-absent",
                          "--display-name", "t-absent"]]
-    grid_mod.ensure_kernel("t-absent")  # known now: nothing installed again
+    ensure_kernel("t-absent")  # known now: nothing installed again
     assert len(commands) == 1

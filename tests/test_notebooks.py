@@ -9,7 +9,9 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from robustemg.config import load_grid
-from robustemg.grid import run_grid, run_summary
+from robustemg.orchestration.kernel import KERNEL_NAME, ensure_kernel
+from robustemg.orchestration.local import run_grid
+from robustemg.orchestration.summary import run_summary
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
@@ -33,15 +35,11 @@ def test_notebook_suite_is_complete():
 
 
 @pytest.fixture(scope="module")
-def smoke_grid(tmp_path_factory):
+def smoke_grid(tmp_path_factory, smoke_grid_file):
     """The smoke grid run once through papermill into a temporary store."""
     tmp = tmp_path_factory.mktemp("smoke")
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    grid_file = tmp / "smoke.yaml"
-    text = (REPO / "params" / "smoke.yaml").read_text()
-    # Synthetic subjects are cached per settings; keep the test's away from the repo's data/.
-    grid_file.write_text(text.replace("source: synthetic", f"source: synthetic\n  folder: {tmp / 'data'}"))
-    grid = load_grid(grid_file)
+    grid = load_grid(smoke_grid_file(tmp))
     report = run_grid(grid, tracking_uri=uri, output_root=tmp / "outputs", progress=False)
     return grid, uri, report, tmp
 
@@ -102,14 +100,11 @@ def test_summary_builds_the_paper_tables(smoke_grid):
     assert "-" in sig
 
 
-def test_explore_notebook_runs_on_a_smoke_subject(tmp_path):
+@pytest.mark.slow
+def test_explore_notebook_runs_on_a_smoke_subject(tmp_path, smoke_grid_file):
     import papermill
 
-    from robustemg.grid import KERNEL_NAME, ensure_kernel
-
-    grid_file = tmp_path / "smoke.yaml"
-    text = (REPO / "params" / "smoke.yaml").read_text()
-    grid_file.write_text(text.replace("source: synthetic", f"source: synthetic\n  folder: {tmp_path / 'data'}"))
+    grid_file = smoke_grid_file(tmp_path)
     out = tmp_path / "explore.ipynb"
     ensure_kernel()
     papermill.execute_notebook(

@@ -274,10 +274,11 @@ def test_replay_paces_chunks_and_scores_labelled_windows():
 def test_stream_command(tmp_path, capsys):
     """``python -m robustemg stream`` on the smoke grid's subject with an untrained model."""
     from robustemg import cli
-    from robustemg.config import REPO_ROOT, load_run_config
+    from robustemg.config import load_run_config
     from robustemg.experiment import build_model, load_run_data
+    from robustemg.paths import repo_root
 
-    params = str(REPO_ROOT / "params" / "smoke.yaml")
+    params = str(repo_root() / "params" / "smoke.yaml")
     cfg = load_run_config(params, model="capsnet3d", augmentation="0", subject=1)
     state = tmp_path / "state_dict.pt"
     torch.save(build_model(cfg, load_run_data(cfg)).state_dict(), state)

@@ -10,7 +10,6 @@ import pytest
 from scipy.stats import mannwhitneyu
 from statsmodels.stats.multitest import multipletests
 
-from robustemg import stats
 from robustemg.stats import COMPARISON_COLUMNS, compare_rates, marker, rank_biserial
 
 
@@ -154,15 +153,6 @@ def test_bad_input_is_rejected(samples, message):
 def test_rank_biserial_rejects_empty_samples():
     with pytest.raises(ValueError, match="n_x and n_y"):
         rank_biserial(0.0, 0, 3)
-
-
-def test_table_builders_are_reachable_from_stats():
-    from robustemg.report import tables
-
-    assert stats.accuracy_table is tables.accuracy_table
-    assert stats.significance_table is tables.significance_table
-    with pytest.raises(AttributeError, match="no_such_thing"):
-        _ = stats.no_such_thing
 
 
 def test_result_is_a_dataframe_with_float_rate_index():

@@ -2,8 +2,8 @@
 
 Each subcommand is a small ``add_<name>(subparsers)`` function registered with
 :func:`subcommand`; it adds its parser and sets ``func`` to the function that
-runs it and returns the exit status. ``server`` (issue 7) and ``stream``
-(issue 8, :func:`add_stream`) are added the same way.
+runs it and returns the exit status. ``server`` and ``stream``
+(:func:`add_stream`) are added the same way.
 
 Exit statuses: 0 success, 1 some run failed, 2 bad input (a missing grid file,
 a bad ``--only`` key, a notebook without its parameters), 130 interrupted.
@@ -135,8 +135,8 @@ def add_grid(subparsers: Any) -> None:
     p.set_defaults(func=cmd_grid)
 
 
-def _cluster_arguments(args: argparse.Namespace) -> dict[str, Any]:
-    """``scheduler``, ``workers`` and ``cluster_options`` of run_grid from the grid options."""
+def _cluster_arguments(args: argparse.Namespace) -> dict[str, Any] | None:
+    """Keyword arguments of ``run_grid_on_cluster`` from the grid options; None: run sequentially."""
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers {args.workers}: expected at least 1")
     if args.retries is not None and args.retries < 0:
@@ -152,26 +152,33 @@ def _cluster_arguments(args: argparse.Namespace) -> dict[str, Any]:
         flags = ", ".join("--" + name.replace("_", "-") for name in options)
         raise UsageError(f"{flags}: only with --scheduler or --workers")
     if args.scheduler is None and args.workers is None:
-        return {}
-    return {"scheduler": args.scheduler, "workers": args.workers, "cluster_options": options}
+        return None
+    return {"scheduler": args.scheduler, "workers": args.workers, **options}
 
 
 def cmd_grid(args: argparse.Namespace) -> int:
     """Run a grid; print the outcome table; 1 if any run failed."""
-    from .grid import format_outcomes, run_grid
+    from .orchestration.runs import format_outcomes
 
     grid = _load_grid(args.file, parse_only(args.only))
-    report = run_grid(
-        grid,
-        tracking_uri=args.tracking_uri,
-        force=args.force,
-        dry_run=args.dry_run,
-        output_root=args.output_dir,
-        progress=not args.no_progress,
-        cell_timeout_s=args.cell_timeout_s,
-        log_output=args.log_output,
-        **_cluster_arguments(args),
-    )
+    cluster = _cluster_arguments(args)
+    options = {
+        "tracking_uri": args.tracking_uri,
+        "force": args.force,
+        "dry_run": args.dry_run,
+        "output_root": args.output_dir,
+        "progress": not args.no_progress,
+        "cell_timeout_s": args.cell_timeout_s,
+        "log_output": args.log_output,
+    }
+    if cluster is None:
+        from .orchestration.local import run_grid
+
+        report = run_grid(grid, **options)
+    else:
+        from .orchestration.cluster import run_grid_on_cluster
+
+        report = run_grid_on_cluster(grid, **options, **cluster)
     if args.dry_run:
         n_run = sum(p.action == "run" for p in report.plan)
         print(f"grid '{grid.name}' ({grid.path}): {len(report.plan)} runs, {n_run} to run (dry run)")
@@ -216,7 +223,7 @@ def add_summary(subparsers: Any) -> None:
 
 def cmd_summary(args: argparse.Namespace) -> int:
     """Execute the summary notebook; print where its outputs are."""
-    from .grid import run_summary
+    from .orchestration.summary import run_summary
 
     grid = _load_grid(args.file)
     outcome = run_summary(
@@ -261,7 +268,8 @@ def add_run(subparsers: Any) -> None:
 
 
 def _run_config(args: argparse.Namespace) -> dict:
-    from .config import REPO_ROOT, load_run_config
+    from .config import load_run_config
+    from .paths import repo_root
 
     overrides: dict[str, Any] = {}
     if args.synthetic:
@@ -269,7 +277,7 @@ def _run_config(args: argparse.Namespace) -> dict:
     if args.data:
         overrides.update({"data.source": "database", "data.folder": str(Path(args.data).resolve())})
     overrides.update(parse_assignments(args.overrides, option="--set"))
-    params = args.params or str(REPO_ROOT / "params" / "demo.yaml")
+    params = args.params or str(repo_root() / "params" / "demo.yaml")
     return load_run_config(
         params, model=args.model, augmentation=args.augmentation, subject=args.subject, overrides=overrides
     )
@@ -350,7 +358,7 @@ def cmd_server(args: argparse.Namespace) -> int:
     import socket
     import time
 
-    from .server import ServerError, start_server
+    from .orchestration.server import ServerError, start_server
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: expected 0..65535")
@@ -392,7 +400,7 @@ def cmd_server(args: argparse.Namespace) -> int:
 
 @subcommand
 def add_stream(subparsers: Any) -> None:
-    """``stream --model-state PATH [--params FILE] [--subject N] [--speed 1.0] ...`` (issue 8)."""
+    """``stream --model-state PATH [--params FILE] [--subject N] [--speed 1.0] ...``."""
     p = subparsers.add_parser(
         "stream",
         help="replay test recordings through the real-time decoder; latency and decisions",
@@ -420,8 +428,9 @@ def cmd_stream(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from .config import REPO_ROOT, load_run_config
+    from .config import load_run_config
     from .experiment import build_model, load_run_data
+    from .paths import repo_root
     from .realtime import StreamingDecoder, replay
 
     if not Path(args.model_state).is_file():
@@ -433,7 +442,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
     )
     torch.set_num_threads(args.threads)
     cfg = load_run_config(
-        args.params or str(REPO_ROOT / "params" / "demo.yaml"),
+        args.params or str(repo_root() / "params" / "demo.yaml"),
         model=name,
         augmentation="0",
         subject=args.subject,
@@ -488,7 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` and run the subcommand; returns the exit status."""
     from .config import ConfigError
-    from .grid import NotebookError
+    from .orchestration.notebook import NotebookError
 
     parser = build_parser()
     args = parser.parse_args(argv)

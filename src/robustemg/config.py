@@ -29,6 +29,8 @@ from typing import Any
 
 import yaml
 
+from .paths import repo_root
+
 __all__ = [
     "ConfigError",
     "RunKey",
@@ -48,9 +50,6 @@ __all__ = [
 MODEL_NAMES = ("cnn3d", "capsnet3d")
 #: Augmentation specs accepted by the ``augmentation`` grid axis, in table order.
 AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")
-
-PACKAGE_ROOT = Path(__file__).resolve().parent
-REPO_ROOT = PACKAGE_ROOT.parent.parent
 
 
 class ConfigError(ValueError):
@@ -444,7 +443,7 @@ def _augmentation_name(value: Any) -> str:
 
 def _resolve_repo_path(value: str | None, default: str) -> Path:
     p = Path(value or default)
-    return p if p.is_absolute() else (REPO_ROOT / p).resolve()
+    return p if p.is_absolute() else (repo_root() / p).resolve()
 
 
 def _per_model_settings(

@@ -19,10 +19,10 @@ import pandas as pd
 import torch
 
 from . import augment, datasets, models
-from .config import REPO_ROOT
 from .data import N_GESTURES, Segments, load_subject
 from .data.synthetic import ensure_subject_file
 from .evaluate import ProtocolResult, evaluate_dropout
+from .paths import repo_root
 from .preprocess import PreparedSubject, load_prepared_subject, prepare_subject
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
@@ -111,9 +111,9 @@ def subject_path(cfg: dict[str, Any]) -> Path:
     data = cfg["data"]
     subject = int(cfg["subject"])
     if data["source"] == "synthetic":
-        folder = Path(data["folder"] or REPO_ROOT / "data" / "synthetic")
+        folder = Path(data["folder"] or repo_root() / "data" / "synthetic")
         if not folder.is_absolute():
-            folder = REPO_ROOT / folder
+            folder = repo_root() / folder
         return ensure_subject_file(folder, subject, **data["synthetic"])
     folder = Path(data["folder"] or os.environ["ROBUSTEMG_DATA"]).expanduser()
     return folder / f"s{subject}.mat"

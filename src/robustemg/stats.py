@@ -6,10 +6,6 @@ two-sided Mann-Whitney-Wilcoxon test, corrects the p-values of the compared rate
 Bonferroni and prints markers ns / * / ** / *** / ****. This module is that test on
 plain arrays; building the per-mask samples from a results table is
 :mod:`robustemg.report.tables`' job.
-
-The table builders (``accuracy_table``, ``significance_table``, ...) live in
-:mod:`robustemg.report.tables`; they are also reachable as ``robustemg.stats.<name>``
-(imported lazily, because the tables import this module).
 """
 
 from __future__ import annotations
@@ -224,26 +220,3 @@ def compare_rates(acc_by_rate: Mapping[float, object], baseline: float = 0.0) ->
             index=pd.Index([], name="rate", dtype=np.float64),
         )
     return frame.loc[:, list(COMPARISON_COLUMNS)]
-
-
-# Table builders, re-exported lazily: robustemg.report.tables imports this module.
-_TABLE_NAMES = frozenset(
-    {
-        "accuracy_table",
-        "significance_table",
-        "comparison_table",
-        "bootstrap_ci_table",
-        "per_subject_table",
-        "paper_comparison",
-        "subject_average",
-        "rate_samples",
-    }
-)
-
-
-def __getattr__(name: str) -> object:
-    if name in _TABLE_NAMES:
-        from robustemg.report import tables
-
-        return getattr(tables, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""MLflow tracking: where the store is, how a run logs, and how a grid's results come back.
+"""MLflow tracking: where the store is, how to reach it, and how a run logs into it.
 
 The store is SQLite (MLflow 3 refuses a plain ``./mlruns`` file store) at
 ``<repo>/mlruns/mlflow.db`` with artifacts in ``<repo>/mlruns/artifacts/``; a URI
@@ -21,26 +21,24 @@ import re
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterable, Iterator, Mapping
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
+from .paths import repo_root
+
 if TYPE_CHECKING:  # heavy imports only for type checkers; mlflow is imported lazily
     from mlflow import MlflowClient
     from mlflow.entities import Run
 
-    from .config import Grid, RunKey
+    from .config import Grid
 
 __all__ = [
     "TERMINAL_STATUSES",
-    "PER_MASK_ARTIFACT",
-    "PER_MASK_COLUMNS",
-    "repo_root",
     "default_tracking_uri",
+    "absolute_sqlite",
     "resolve_tracking_uri",
     "artifact_root",
     "ui_command",
@@ -53,18 +51,10 @@ __all__ = [
     "flatten_params",
     "search_runs_frame",
     "RunLogger",
-    "GridResults",
-    "load_grid_results",
 ]
 
 #: Statuses MLflow treats as the end of a run.
 TERMINAL_STATUSES = ("FINISHED", "FAILED", "KILLED")
-#: Artifact of each child run with one row per (rate, mask).
-PER_MASK_ARTIFACT = "results/per_mask.csv"
-#: Columns of :attr:`GridResults.per_mask`, in order.
-PER_MASK_COLUMNS = ("model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows")
-# Columns each run's per_mask.csv must have (the key columns come from the run's tags).
-_PER_MASK_REQUIRED = ("rate", "mask", "accuracy", "n_windows")
 # MLflow pages search results; 1000 is its maximum page size for SQL stores.
 _PAGE_SIZE = 1000
 
@@ -72,25 +62,12 @@ _PAGE_SIZE = 1000
 # --------------------------------------------------------------------------- store
 
 
-def repo_root() -> Path:
-    """The repository root: ``src/robustemg/../..`` when it is a checkout, else the cwd.
-
-    An editable install runs from the checkout, so the store lands next to the
-    code whatever directory a command runs in (papermill runs notebooks from
-    ``notebooks/``); a non-editable install has no checkout and uses the cwd.
-    """
-    candidate = Path(__file__).resolve().parents[2]
-    if (candidate / "pyproject.toml").is_file() and (candidate / "src" / "robustemg").is_dir():
-        return candidate
-    return Path.cwd().resolve()
-
-
 def default_tracking_uri() -> str:
     """``sqlite:///<abs repo root>/mlruns/mlflow.db`` (an absolute URI: four slashes)."""
     return f"sqlite:///{repo_root() / 'mlruns' / 'mlflow.db'}"
 
 
-def _absolute_sqlite(uri: str) -> str:
+def absolute_sqlite(uri: str) -> str:
     """Make a relative ``sqlite:///x.db`` absolute (against the cwd).
 
     Notebooks run with their own folder as cwd, so a relative database path
@@ -122,7 +99,7 @@ def resolve_tracking_uri(explicit: str | None = None, grid: Grid | None = None) 
     """
     for candidate in (explicit, os.environ.get("MLFLOW_TRACKING_URI"), getattr(grid, "tracking_uri", None)):
         if candidate:
-            return _absolute_sqlite(str(candidate))
+            return absolute_sqlite(str(candidate))
     return default_tracking_uri()
 
 
@@ -506,7 +483,7 @@ class RunLogger:
         return f"RunLogger(run_id={self._run_id!r}, {mode}, tracking_uri={self.tracking_uri!r})"
 
 
-# --------------------------------------------------------------------------- results
+# --------------------------------------------------------------------------- search
 
 
 def search_all_runs(client: MlflowClient, experiment_ids: list[str], filter_string: str) -> list[Run]:
@@ -555,149 +532,3 @@ def search_runs_frame(runs: list[Run]) -> pd.DataFrame:
     # mlflow.search_runs order: metrics, then params, then tags.
     extra.sort(key=lambda c: ("metrics.", "params.", "tags.").index(c.split(".", 1)[0] + "."))
     return frame[base + extra]
-
-
-@dataclass(frozen=True)
-class GridResults:
-    """What a grid has produced so far, for its current parameters.
-
-    Attributes
-    ----------
-    grid_name : str
-        The experiment name.
-    tracking_uri : str
-    runs : DataFrame
-        One row per grid key that has a result: the latest FINISHED child run
-        whose ``param_hash`` matches the key's current config; columns
-        ``model, augmentation, subject, run_key`` then the ``mlflow.search_runs``
-        layout. Rows follow the grid's run order.
-    per_mask : DataFrame
-        Columns :data:`PER_MASK_COLUMNS` (plus any extra columns the runs'
-        CSVs have): the concatenated ``results/per_mask.csv`` of those runs.
-    missing : list of RunKey
-        Keys with no finished run for the current config.
-    """
-
-    grid_name: str
-    tracking_uri: str
-    runs: pd.DataFrame
-    per_mask: pd.DataFrame
-    missing: list = field(default_factory=list)
-
-    @property
-    def complete(self) -> bool:
-        """True when every key of the grid has a result."""
-        return not self.missing
-
-
-@contextmanager
-def _quiet_downloads() -> Iterator[None]:
-    """Turn off MLflow's per-download tqdm bar (one per run would flood a notebook)."""
-    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
-    before = os.environ.get(name)
-    os.environ[name] = "false"
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = before
-
-
-def _read_per_mask(client: MlflowClient, run: Run, key: RunKey, tmp: Path) -> pd.DataFrame:
-    from mlflow.exceptions import MlflowException
-
-    try:
-        with _quiet_downloads():
-            local = client.download_artifacts(run.info.run_id, PER_MASK_ARTIFACT, dst_path=str(tmp))
-    except (MlflowException, OSError) as err:
-        raise ValueError(
-            f"run {run.info.run_id} ({key.name}) is FINISHED but has no artifact "
-            f"{PER_MASK_ARTIFACT!r}: expected the run notebook to log it"
-        ) from err
-    frame = pd.read_csv(local)
-    absent = [c for c in _PER_MASK_REQUIRED if c not in frame.columns]
-    if absent:
-        raise ValueError(
-            f"run {run.info.run_id} ({key.name}): {PER_MASK_ARTIFACT} lacks columns {absent}; "
-            f"expected {list(_PER_MASK_REQUIRED)}"
-        )
-    # The run's key is the truth (its tags); the CSV need not repeat it.
-    frame = frame.drop(columns=[c for c in ("model", "augmentation", "subject") if c in frame.columns])
-    frame.insert(0, "model", key.model)
-    frame.insert(1, "augmentation", key.augmentation)
-    frame.insert(2, "subject", int(key.subject))
-    return frame
-
-
-def _empty_per_mask() -> pd.DataFrame:
-    return pd.DataFrame({c: pd.Series(dtype=t) for c, t in zip(
-        PER_MASK_COLUMNS, ("object", "object", "int64", "float64", "int64", "float64", "int64"), strict=True
-    )})
-
-
-def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridResults:
-    """Collect the finished runs of ``grid`` and their per-mask accuracies.
-
-    For each key of ``grid.runs`` the latest FINISHED child run (tag
-    ``kind=run``) with the key's tags and ``param_hash`` equal to
-    ``config_hash(grid.run_config(key))`` is chosen; runs with other
-    parameters (an older version of the grid file) are ignored.
-
-    Parameters
-    ----------
-    grid : Grid
-    tracking_uri : str, optional
-        Resolved with :func:`resolve_tracking_uri` (explicit > env > grid file > default).
-
-    Returns
-    -------
-    GridResults
-    """
-    from .config import config_hash
-
-    uri = resolve_tracking_uri(tracking_uri, grid)
-    db = sqlite_db_path(uri)
-    runs: list[Run] = []
-    client = None
-    if db is None or db.exists():  # never create an empty store just to read it
-        client = make_client(uri)
-        experiment = client.get_experiment_by_name(grid.name)
-        if experiment is not None:
-            runs = search_all_runs(
-                client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
-            )
-    # Newest first, so the first match per (key, hash) is the latest run.
-    latest: dict[tuple[str, str, str, str], Run] = {}
-    for run in runs:
-        tags = run.data.tags
-        ident = (tags.get("model"), tags.get("augmentation"), tags.get("subject"), tags.get("param_hash"))
-        latest.setdefault(ident, run)
-
-    chosen: list[tuple[RunKey, Run]] = []
-    missing: list[RunKey] = []
-    for key in grid.runs:
-        ident = (key.model, key.augmentation, str(key.subject), config_hash(grid.run_config(key)))
-        if ident in latest:
-            chosen.append((key, latest[ident]))
-        else:
-            missing.append(key)
-
-    frame = search_runs_frame([run for _, run in chosen])
-    frame.insert(0, "model", [k.model for k, _ in chosen])
-    frame.insert(1, "augmentation", [k.augmentation for k, _ in chosen])
-    frame.insert(2, "subject", pd.Series([int(k.subject) for k, _ in chosen], dtype="int64"))
-    frame.insert(3, "run_key", [k.name for k, _ in chosen])
-
-    if chosen:
-        with tempfile.TemporaryDirectory() as tmp:
-            parts = []
-            for i, (key, run) in enumerate(chosen):
-                dst = Path(tmp) / str(i)  # one folder per run: every file is named per_mask.csv
-                dst.mkdir()
-                parts.append(_read_per_mask(client, run, key, dst))
-        per_mask = pd.concat(parts, ignore_index=True)
-    else:
-        per_mask = _empty_per_mask()
-    return GridResults(grid_name=grid.name, tracking_uri=uri, runs=frame, per_mask=per_mask, missing=missing)

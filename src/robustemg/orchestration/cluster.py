@@ -1,16 +1,17 @@
-"""The grid on a ``dask.distributed`` cluster, logging through an MLflow tracking server.
+"""The cluster driver: the grid's keys as tasks on a ``dask.distributed`` cluster.
 
-:func:`run_grid_on_cluster` is :func:`robustemg.grid.run_grid` with the runs
-executed as Dask tasks: ``--scheduler tcp://HOST:8786`` connects to a running
-cluster, ``--workers N`` starts a :class:`distributed.LocalCluster` of N
+:func:`run_grid_on_cluster` does what the sequential driver
+(:func:`robustemg.orchestration.local.run_grid`) does, with the runs executed
+as Dask tasks: ``--scheduler tcp://HOST:8786`` connects to a running cluster,
+``--workers N`` starts a :class:`distributed.LocalCluster` of N
 single-threaded worker processes on this machine. Each task is
 :func:`run_task` on a picklable :class:`DistributedTask`; it calls
-:func:`robustemg.grid.execute_run` (papermill, with its kernel-start retries)
-on the worker.
+:func:`robustemg.orchestration.runs.execute_run` (papermill, with its
+kernel-start retries) on the worker.
 
 Tracking
 --------
-Concurrent runs log through an ``mlflow server`` (:mod:`robustemg.server`),
+Concurrent runs log through an ``mlflow server`` (:mod:`robustemg.orchestration.server`),
 never straight into SQLite. With a ``sqlite:///`` tracking URI the driver
 creates the experiment on the store itself (so its artifact root is the
 store's ``artifacts/`` folder, as for sequential grids), starts a server on
@@ -47,7 +48,7 @@ done the driver ends whatever is still SCHEDULED or RUNNING for a failed
 future FAILED (``lost=true``), and should two attempts of a key have finished
 (only possible if Dask ran them at once, after a network partition) ends all
 but the reported one FAILED (``duplicate=true``). So each key ends with at
-most one FINISHED child, and :func:`robustemg.grid.plan_grid` (the resume
+most one FINISHED child, and :func:`robustemg.orchestration.runs.plan_grid` (the resume
 rule, applied before submission) skips it next time.
 
 Threads
@@ -76,34 +77,31 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .config import Grid
-from .grid import (
-    KERNEL_NAME,
-    RUN_PARAMETERS,
-    GridReport,
-    RunOutcome,
-    RunTask,
-    _close_parent,
-    check_notebook,
-    create_child_run,
-    create_parent_run,
-    ensure_kernel,
-    execute_run,
-    make_run_task,
-    plan_grid,
-)
-from .server import LOOPBACK, MlflowServer, start_server
-from .tracking import (
+from ..config import Grid
+from ..paths import repo_root
+from ..tracking import (
     TERMINAL_STATUSES,
     artifact_root,
-    get_or_create_experiment,
     make_client,
-    repo_root,
-    resolve_tracking_uri,
     safe_name,
     search_all_runs,
     sqlite_db_path,
 )
+from .kernel import KERNEL_NAME
+from .runs import (
+    GridReport,
+    PlannedRun,
+    RunOutcome,
+    RunTask,
+    close_parent,
+    create_child_run,
+    create_parent_run,
+    execute_run,
+    make_run_task,
+    open_grid,
+    start_grid,
+)
+from .server import LOOPBACK, MlflowServer, start_server
 
 if TYPE_CHECKING:
     from distributed import Client, LocalCluster
@@ -349,7 +347,7 @@ def run_task(task: DistributedTask) -> RunOutcome:
     """Execute one key on the current Dask worker (or in-process, outside one).
 
     Claims an attempt (:func:`claim_attempt`), sets the thread count, runs
-    :func:`robustemg.grid.execute_run` in the attempt's run and returns its
+    :func:`robustemg.orchestration.runs.execute_run` in the attempt's run and returns its
     outcome. A key an earlier attempt already ended returns that result.
 
     Parameters
@@ -576,7 +574,7 @@ def run_grid_on_cluster(
     server_log: str | os.PathLike | None = None,
     timeout_s: float | None = None,
 ) -> GridReport:
-    """Run the grid's keys as Dask tasks; the report matches :func:`robustemg.grid.run_grid`.
+    """Run the grid's keys as Dask tasks; the report matches the sequential driver's.
 
     Parameters
     ----------
@@ -587,7 +585,7 @@ def run_grid_on_cluster(
         Start a LocalCluster with this many single-threaded worker processes
         (exactly one of ``scheduler`` and ``workers``).
     tracking_uri : str, optional
-        As for ``run_grid``; a SQLite store gets a tracking server for the
+        As for :func:`robustemg.orchestration.local.run_grid`; a SQLite store gets a tracking server for the
         duration of the grid (see the module docstring).
     force, dry_run, output_root, progress, kernel_name, cell_timeout_s, log_output
         As for ``run_grid``. ``output_root`` must be writable on every worker
@@ -613,8 +611,6 @@ def run_grid_on_cluster(
         Outcomes in grid order; the parent run is tagged ``executor=dask``,
         ``scheduler`` and ``tracking_server``.
     """
-    from tqdm.auto import tqdm
-
     if (scheduler is None) == (workers is None):
         raise ValueError(
             f"scheduler = {scheduler!r}, workers = {workers!r}: expected exactly one "
@@ -622,14 +618,12 @@ def run_grid_on_cluster(
         )
     if workers is not None and int(workers) < 1:
         raise ValueError(f"workers = {workers}: expected at least 1")
-    check_notebook(grid.notebook, RUN_PARAMETERS)
     if retries < 0:
         raise ValueError(f"retries = {retries}: expected 0 or more")
     if threads_per_task is not None and threads_per_task < 1:
         raise ValueError(f"threads_per_task = {threads_per_task}: expected at least 1")
-    uri = resolve_tracking_uri(tracking_uri, grid)
-    plan = plan_grid(grid, uri, force=force)  # the resume rule, before anything is submitted
-    report = GridReport(grid_name=grid.name, tracking_uri=uri, plan=plan)
+    report = open_grid(grid, tracking_uri, force=force)  # the resume rule, before anything is submitted
+    uri = report.tracking_uri
     if dry_run:
         return report
     if scheduler is not None and not _is_loopback_address(scheduler) and sqlite_db_path(uri) is not None \
@@ -640,11 +634,8 @@ def run_grid_on_cluster(
             "server (python -m robustemg server --host 0.0.0.0) for remote workers",
             stacklevel=2,
         )
-    ensure_kernel(kernel_name)  # once here: local workers would race to register it
-    # The experiment is created on the store itself, so a SQLite store keeps its
-    # file artifact root whether a grid runs sequentially or on a cluster.
-    report.experiment_id = get_or_create_experiment(grid.name, uri)
-    to_run = [p for p in plan if p.action == "run"]
+    start_grid(report, kernel_name)  # once here: local workers would race to register the kernel
+    to_run = [p for p in report.plan if p.action == "run"]
 
     # The server and the cluster start in parallel (each takes seconds); the
     # cluster is closed before the server stops, so no task outlives its server.
@@ -666,18 +657,18 @@ def run_grid_on_cluster(
             }.items():
                 client.set_tag(report.parent_run_id, name, value)
             try:
-                _run_tasks(
-                    report, grid, to_run, client=client, dask_client=dask_client, cluster=cluster,
-                    task_uri=task_uri, output_root=output_root, progress=progress, tqdm=tqdm,
+                _run_tasks(report, _Submission(
+                    grid=grid, to_run=to_run, client=client, dask_client=dask_client, cluster=cluster,
+                    task_uri=task_uri, output_root=output_root, progress=progress,
                     kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
                     retries=retries, threads_per_task=threads_per_task, run_resource=run_resource,
                     timeout_s=timeout_s,
-                )
+                ))
             except BaseException:
                 report.interrupted = True  # the parent ends KILLED, not FINISHED
                 raise
             finally:
-                _close_parent(client, report)
+                close_parent(client, report)
     finally:
         if server is None:  # the cluster failed first: the server may still come up
             try:
@@ -690,104 +681,109 @@ def run_grid_on_cluster(
     return report
 
 
-def _run_tasks(
-    report: GridReport,
-    grid: Grid,
-    to_run: list,
-    *,
-    client: MlflowClient,
-    dask_client: Client,
-    cluster: LocalCluster | None,
-    task_uri: str,
-    output_root: str | os.PathLike | None,
-    progress: bool,
-    tqdm: Any,
-    kernel_name: str,
-    cell_timeout_s: float | None,
-    log_output: bool,
-    retries: int,
-    threads_per_task: int | None,
-    run_resource: str | None,
-    timeout_s: float | None,
-) -> None:
+@dataclass(frozen=True)
+class _Submission:
+    """What :func:`_run_tasks` needs besides the report: the keys, the clients, the run settings."""
+
+    grid: Grid
+    to_run: list[PlannedRun]
+    client: MlflowClient
+    dask_client: Client
+    cluster: LocalCluster | None
+    task_uri: str
+    output_root: str | os.PathLike | None
+    progress: bool
+    kernel_name: str
+    cell_timeout_s: float | None
+    log_output: bool
+    retries: int
+    threads_per_task: int | None
+    run_resource: str | None
+    timeout_s: float | None
+
+
+def _run_tasks(report: GridReport, job: _Submission) -> None:
     """Create the SCHEDULED children, submit, collect outcomes, reconcile (fills ``report``)."""
     from distributed import TimeoutError as DaskTimeoutError
     from distributed import as_completed
+    from tqdm.auto import tqdm
 
     outcomes: dict[Any, RunOutcome] = {
         p.key: RunOutcome(p.key, "SKIPPED", p.previous_run_id) for p in report.plan if p.action == "skip"
     }
-    bar = tqdm(total=len(report.plan), desc=grid.name, unit="run", disable=not progress, file=sys.stderr)
+    bar = tqdm(
+        total=len(report.plan), desc=job.grid.name, unit="run", disable=not job.progress, file=sys.stderr
+    )
     bar.update(len(outcomes))
     tasks: dict[Any, DistributedTask] = {}
     futures: dict[Any, Any] = {}
-    root = str(Path(output_root).resolve()) if output_root is not None else None
+    root = str(Path(job.output_root).resolve()) if job.output_root is not None else None
     try:
-        for planned in to_run:
+        for planned in job.to_run:
             first = create_child_run(
-                client, report.experiment_id, grid, planned.key,
+                job.client, report.experiment_id, job.grid, planned.key,
                 parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
             )
-            client.set_tag(first, TASK_TAG, first)
-            client.update_run(first, status="SCHEDULED")
+            job.client.set_tag(first, TASK_TAG, first)
+            job.client.update_run(first, status="SCHEDULED")
             tasks[planned.key] = DistributedTask(
                 run=make_run_task(
-                    grid, planned.key, first, task_uri, output_root=output_root,
-                    kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
+                    job.grid, planned.key, first, job.task_uri, output_root=job.output_root,
+                    kernel_name=job.kernel_name, cell_timeout_s=job.cell_timeout_s, log_output=job.log_output,
                 ),
                 experiment_id=report.experiment_id,
-                grid_name=grid.name,
+                grid_name=job.grid.name,
                 output_root=root,
                 driver_root=str(repo_root()),
-                threads=threads_per_task,
-                run_resource=run_resource,
+                threads=job.threads_per_task,
+                run_resource=job.run_resource,
             )
         for key, task in tasks.items():
-            futures[key] = dask_client.submit(
-                run_task, task, pure=False, retries=retries,
+            futures[key] = job.dask_client.submit(
+                run_task, task, pure=False, retries=job.retries,
                 key=f"robustemg-{safe_name(key.name)}-{task.task_id[:8]}",
-                resources=None if run_resource is None else {run_resource: 1},
+                resources=None if job.run_resource is None else {job.run_resource: 1},
             )
         key_of = {future.key: key for key, future in futures.items()}
-        for future in as_completed(list(futures.values()), timeout=timeout_s):
+        for future in as_completed(list(futures.values()), timeout=job.timeout_s):
             key = key_of[future.key]
             task = tasks[key]
             if future.status == "finished":
                 outcome = future.result()
             else:  # KilledWorker after allowed-failures, or an exception after the retries
                 error = _future_error(future)
-                _end_open_attempts(client, report.experiment_id, task.task_id, "FAILED",
+                _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
                                    error.strip().splitlines()[-1][:500])
-                done = [r for r in attempts_of(client, report.experiment_id, task.task_id)
+                done = [r for r in attempts_of(job.client, report.experiment_id, task.task_id)
                         if r.info.status == "FINISHED"]
                 if done:  # an attempt finished, then its worker died before reporting
                     outcome = RunOutcome(key, "FINISHED", done[-1].info.run_id, error=None)
                 else:
                     outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
-            _drop_duplicates(client, report.experiment_id, task.task_id,
+            _drop_duplicates(job.client, report.experiment_id, task.task_id,
                              outcome.run_id if outcome.status == "FINISHED" else None)
             outcomes[key] = outcome
             bar.update(1)
-            if progress:
+            if job.progress:
                 bar.write(f"{key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
     except (KeyboardInterrupt, DaskTimeoutError, TimeoutError) as stop:
         report.interrupted = True
         pending = [f for k, f in futures.items() if k not in outcomes]
-        dask_client.cancel(pending, force=True)
-        if cluster is not None:
-            cluster.close()  # its workers exit, and their kernels with them
-        why = "interrupted" if isinstance(stop, KeyboardInterrupt) else f"grid timeout after {timeout_s} s"
+        job.dask_client.cancel(pending, force=True)
+        if job.cluster is not None:
+            job.cluster.close()  # its workers exit, and their kernels with them
+        why = "interrupted" if isinstance(stop, KeyboardInterrupt) else f"grid timeout after {job.timeout_s} s"
         for key, task in tasks.items():
             if key not in outcomes:
                 # On a cluster this driver does not own, a run already started may
                 # still finish and end itself; SCHEDULED ones never start.
-                if cluster is not None:
-                    _end_open_attempts(client, report.experiment_id, task.task_id, "KILLED", why)
+                if job.cluster is not None:
+                    _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
                 else:
-                    for run in attempts_of(client, report.experiment_id, task.task_id):
+                    for run in attempts_of(job.client, report.experiment_id, task.task_id):
                         if run.info.status == "SCHEDULED":
-                            client.set_tag(run.info.run_id, "error", why)
-                            client.set_terminated(run.info.run_id, status="KILLED")
+                            job.client.set_tag(run.info.run_id, "error", why)
+                            job.client.set_terminated(run.info.run_id, status="KILLED")
                 outcomes[key] = RunOutcome(key, "KILLED", task.task_id, error=why)
     finally:
         bar.close()

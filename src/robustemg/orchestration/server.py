@@ -32,13 +32,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
-from .tracking import (
-    _absolute_sqlite,
-    artifact_root,
-    default_tracking_uri,
-    repo_root,
-    sqlite_db_path,
-)
+from ..paths import repo_root
+from ..tracking import absolute_sqlite, artifact_root, default_tracking_uri, sqlite_db_path
 
 __all__ = [
     "LOOPBACK",
@@ -349,7 +344,7 @@ def start_server(
         If it exits or does not answer in time (the message ends with its log).
     """
     # A relative SQLite path would be read against the server's cwd (the log folder).
-    uri = _absolute_sqlite(backend_store_uri) if backend_store_uri else default_tracking_uri()
+    uri = absolute_sqlite(backend_store_uri) if backend_store_uri else default_tracking_uri()
     db = sqlite_db_path(uri)
     if db is not None:
         db.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,523 @@
+"""What every grid driver shares: plan the keys, create parent and child runs, run one key, close.
+
+A grid invocation is one MLflow parent run (tag ``kind=grid``) with one child
+run (``kind=run``) per (model, augmentation, subject) key that has no FINISHED
+run with its current parameters (:func:`plan_grid`, the resume rule). A driver
+opens the grid with :func:`open_grid` (checks the notebook, resolves the store,
+plans), creates the experiment and the parent (:func:`start_grid`,
+:func:`create_parent_run`), a child per key (:func:`create_child_run`), and
+hands each key to :func:`execute_run` as a plain, picklable :class:`RunTask`
+(so a Dask worker can run it unchanged); :func:`close_parent` ends the parent
+with the outcome table. A failing run never stops the grid.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import pandas as pd
+
+from ..config import Grid, RunKey, config_hash
+from ..paths import repo_root
+from ..tracking import (
+    get_or_create_experiment,
+    git_tags,
+    make_client,
+    resolve_tracking_uri,
+    safe_name,
+    search_all_runs,
+    sqlite_db_path,
+)
+from .kernel import KERNEL_NAME, ensure_kernel
+from .notebook import (
+    check_notebook,
+    error_summary,
+    error_text,
+    execute_notebook,
+    mark_notebook_failed,
+)
+
+if TYPE_CHECKING:
+    from mlflow import MlflowClient
+
+__all__ = [
+    "RUN_PARAMETERS",
+    "OUTCOME_STATUSES",
+    "RunTask",
+    "RunOutcome",
+    "close_run",
+    "execute_run",
+    "PlannedRun",
+    "plan_grid",
+    "GridReport",
+    "open_grid",
+    "start_grid",
+    "create_parent_run",
+    "create_child_run",
+    "output_root_path",
+    "make_run_task",
+    "outcomes_frame",
+    "format_outcomes",
+    "close_parent",
+]
+
+#: Parameters the run notebook's ``parameters`` cell must declare (papermill injects them).
+RUN_PARAMETERS = (
+    "params_file", "model", "augmentation", "subject", "overrides", "tracking_uri", "run_id", "output_dir",
+)
+#: Parameters the summary notebook must declare (``run_id`` is passed too when declared).
+SUMMARY_PARAMETERS = ("params_file", "tracking_uri", "output_dir")
+#: Outcome statuses: MLflow's terminal statuses plus SKIPPED (a finished run was reused).
+OUTCOME_STATUSES = ("FINISHED", "FAILED", "KILLED", "SKIPPED")
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """Everything one execution of the run notebook needs; plain data, picklable.
+
+    Attributes
+    ----------
+    key : RunKey
+    params_file : str
+        Absolute path of the grid file.
+    notebook : str
+        Absolute path of the run notebook.
+    run_id : str
+        The RUNNING child run the notebook logs into; :func:`execute_run` ends it.
+    tracking_uri : str
+        Absolute tracking URI (the notebook runs with another cwd).
+    output_dir : str
+        Scratch folder of the run; the executed notebook is saved there.
+    overrides : dict
+        ``{"train.epochs": 2}`` style overrides passed to the notebook.
+    kernel_name : str
+    cell_timeout_s : float or None
+    start_timeout_s : float
+    max_kernel_tries : int
+    log_output : bool
+    """
+
+    key: RunKey
+    params_file: str
+    notebook: str
+    run_id: str
+    tracking_uri: str
+    output_dir: str
+    overrides: dict = field(default_factory=dict)
+    kernel_name: str = KERNEL_NAME
+    cell_timeout_s: float | None = None
+    start_timeout_s: float = 60.0
+    max_kernel_tries: int = 3
+    log_output: bool = False
+
+    def parameters(self) -> dict[str, Any]:
+        """The papermill parameters (the names of :data:`RUN_PARAMETERS`)."""
+        return {
+            "params_file": self.params_file,
+            "model": self.key.model,
+            "augmentation": self.key.augmentation,
+            "subject": int(self.key.subject),
+            "overrides": dict(self.overrides),
+            "tracking_uri": self.tracking_uri,
+            "run_id": self.run_id,
+            "output_dir": self.output_dir,
+        }
+
+    @property
+    def output_notebook(self) -> Path:
+        """Where the executed notebook is written."""
+        return Path(self.output_dir) / Path(self.notebook).name
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How one key of the grid ended.
+
+    Attributes
+    ----------
+    key : RunKey
+    status : str
+        FINISHED, FAILED, KILLED, or SKIPPED (an earlier finished run reused).
+    run_id : str or None
+        The child run (for SKIPPED, the reused run).
+    duration_s : float
+        Wall time of the execution (0 when skipped).
+    error : str or None
+        The error report of a FAILED or KILLED run.
+    notebook_path : str or None
+        The executed notebook on local disk.
+    """
+
+    key: RunKey
+    status: str
+    run_id: str | None
+    duration_s: float = 0.0
+    error: str | None = None
+    notebook_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in OUTCOME_STATUSES:
+            raise ValueError(f"status = {self.status!r}: expected one of {list(OUTCOME_STATUSES)}")
+
+    @property
+    def minutes(self) -> float:
+        """Wall time in minutes."""
+        return self.duration_s / 60.0
+
+    @property
+    def ok(self) -> bool:
+        """FINISHED or SKIPPED."""
+        return self.status in ("FINISHED", "SKIPPED")
+
+
+def close_run(
+    client: MlflowClient, run_id: str, notebook: Path, status: str, err: BaseException | None
+) -> tuple[str, str | None]:
+    """Log the executed notebook (and the error), then end the run; returns (status, error)."""
+    from papermill import PapermillExecutionError
+
+    error = None if err is None else error_text(err)
+    problems = []
+    if err is not None and not isinstance(err, PapermillExecutionError):
+        try:
+            mark_notebook_failed(notebook, error)
+        except Exception as mark_err:  # a half-written notebook is still worth attaching
+            problems.append(f"could not mark the notebook as failed: {mark_err}")
+    try:
+        if notebook.is_file():
+            client.log_artifact(run_id, str(notebook), artifact_path="notebook")
+        if err is not None:
+            client.log_text(run_id, error, "error.txt")
+            client.set_tag(run_id, "error", error_summary(err))
+    except Exception as log_err:
+        # The notebook ran, but the run is incomplete without its notebook.
+        problems.append(f"logging the notebook to MLflow failed: {error_summary(log_err)}")
+        if status == "FINISHED":
+            status = "FAILED"
+    if problems:
+        error = "\n".join([error or "", *problems]).strip() + "\n"
+    try:
+        client.set_terminated(run_id, status=status)
+    except Exception as end_err:
+        error = (error or "") + f"ending the MLflow run failed: {error_summary(end_err)}\n"
+        if status == "FINISHED":
+            status = "FAILED"
+    return status, error
+
+
+def execute_run(task: RunTask) -> RunOutcome:
+    """Execute the run notebook for one key and end its child run.
+
+    The child run (``task.run_id``) must exist and be RUNNING. On success it
+    ends FINISHED; on any failure (an error in a cell, kernel death, a
+    timeout) it ends FAILED with the executed notebook (error cell at the
+    top) and ``error.txt`` attached, and the outcome is returned, not raised.
+    On KeyboardInterrupt the run ends KILLED and the interrupt propagates.
+
+    Parameters
+    ----------
+    task : RunTask
+
+    Returns
+    -------
+    RunOutcome
+    """
+    start = time.monotonic()
+    client = make_client(task.tracking_uri)
+    notebook = task.output_notebook
+    Path(task.output_dir).mkdir(parents=True, exist_ok=True)
+    try:
+        ensure_kernel(task.kernel_name)
+        execute_notebook(
+            task.notebook,
+            notebook,
+            task.parameters(),
+            cwd=Path(task.notebook).parent,
+            kernel_name=task.kernel_name,
+            cell_timeout_s=task.cell_timeout_s,
+            start_timeout_s=task.start_timeout_s,
+            max_tries=task.max_kernel_tries,
+            log_output=task.log_output,
+        )
+    except KeyboardInterrupt as interrupt:
+        close_run(client, task.run_id, notebook, "KILLED", interrupt)
+        raise
+    except Exception as err:
+        status, error = close_run(client, task.run_id, notebook, "FAILED", err)
+    else:
+        status, error = close_run(client, task.run_id, notebook, "FINISHED", None)
+    return RunOutcome(
+        key=task.key,
+        status=status,
+        run_id=task.run_id,
+        duration_s=time.monotonic() - start,
+        error=error,
+        notebook_path=str(notebook) if notebook.is_file() else None,
+    )
+
+
+# --------------------------------------------------------------------------- planning
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """What the grid will do with one key.
+
+    Attributes
+    ----------
+    key : RunKey
+    param_hash : str
+        ``config_hash`` of the key's resolved config.
+    action : str
+        ``"run"`` or ``"skip"``.
+    reason : str
+        Why, in words.
+    previous_run_id : str or None
+        The latest earlier run of the key with the same hash.
+    """
+
+    key: RunKey
+    param_hash: str
+    action: str
+    reason: str
+    previous_run_id: str | None = None
+
+
+def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[PlannedRun]:
+    """Decide, per key, whether to run it or reuse a finished run.
+
+    A key is skipped when its latest child run with the current
+    ``param_hash`` is FINISHED (and ``force`` is off). Its latest run being
+    FAILED, KILLED or still RUNNING (a driver that died) means run again.
+    Reading a SQLite store that does not exist yet creates nothing.
+    """
+    db = sqlite_db_path(tracking_uri)
+    runs = []
+    if db is None or db.exists():
+        client = make_client(tracking_uri)
+        experiment = client.get_experiment_by_name(grid.name)
+        if experiment is not None:
+            runs = search_all_runs(client, [experiment.experiment_id], "tags.kind = 'run'")
+    by_key: dict[tuple, list] = {}
+    for run in runs:  # newest first
+        tags = run.data.tags
+        by_key.setdefault((tags.get("model"), tags.get("augmentation"), tags.get("subject")), []).append(run)
+
+    plan = []
+    for key in grid.runs:
+        param_hash = config_hash(grid.run_config(key))
+        history = by_key.get((key.model, key.augmentation, str(key.subject)), [])
+        same = [r for r in history if r.data.tags.get("param_hash") == param_hash]
+        previous = same[0] if same else None
+        previous_id = previous.info.run_id if previous else None
+        if previous is not None and previous.info.status == "FINISHED":
+            if force:
+                plan.append(PlannedRun(key, param_hash, "run", "--force", previous_id))
+            else:
+                reason = f"finished in run {previous_id[:8]} with the same parameters"
+                plan.append(PlannedRun(key, param_hash, "skip", reason, previous_id))
+        elif previous is not None:
+            reason = f"last run {previous_id[:8]} with these parameters is {previous.info.status}"
+            plan.append(PlannedRun(key, param_hash, "run", reason, previous_id))
+        elif history:
+            plan.append(PlannedRun(key, param_hash, "run", "parameters changed since the last run"))
+        else:
+            plan.append(PlannedRun(key, param_hash, "run", "no run yet"))
+    return plan
+
+
+def create_parent_run(
+    client: MlflowClient, experiment_id: str, grid: Grid, *, force: bool = False, n_to_run: int = 0
+) -> str:
+    """Create the RUNNING parent run of one grid invocation; returns its id."""
+    tags = {
+        "kind": "grid",
+        "grid": grid.name,
+        "grid_file": str(grid.path),
+        "n_runs": str(len(grid.runs)),
+        "n_to_run": str(n_to_run),
+        "force": str(bool(force)).lower(),
+        **git_tags(),
+    }
+    run = client.create_run(experiment_id, tags=tags, run_name=f"grid {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    client.log_artifact(run.info.run_id, str(grid.path), artifact_path="grid")
+    return run.info.run_id
+
+
+def create_child_run(
+    client: MlflowClient,
+    experiment_id: str,
+    grid: Grid,
+    key: RunKey,
+    *,
+    parent_run_id: str,
+    param_hash: str | None = None,
+) -> str:
+    """Create the RUNNING child run of ``key`` under ``parent_run_id``; returns its id.
+
+    Tags: ``mlflow.parentRunId``, ``kind=run``, ``model``, ``augmentation``,
+    ``subject``, ``run_key``, ``grid``, ``grid_file``, ``param_hash`` and the
+    git tags.
+    """
+    tags = {
+        "mlflow.parentRunId": parent_run_id,
+        "kind": "run",
+        "grid": grid.name,
+        "grid_file": str(grid.path),
+        "model": key.model,
+        "augmentation": key.augmentation,
+        "subject": str(key.subject),
+        "run_key": key.name,
+        "param_hash": param_hash or config_hash(grid.run_config(key)),
+        **git_tags(),
+    }
+    return client.create_run(experiment_id, tags=tags, run_name=key.name).info.run_id
+
+
+@dataclass
+class GridReport:
+    """What one grid invocation did.
+
+    Attributes
+    ----------
+    grid_name : str
+    tracking_uri : str
+    plan : list of PlannedRun
+    outcomes : list of RunOutcome
+        One per key reached (all of them unless interrupted); empty for a dry run.
+    experiment_id, parent_run_id : str or None
+        None for a dry run.
+    interrupted : bool
+        True after Ctrl-C (the running child and the parent are KILLED).
+    """
+
+    grid_name: str
+    tracking_uri: str
+    plan: list[PlannedRun]
+    outcomes: list[RunOutcome] = field(default_factory=list)
+    experiment_id: str | None = None
+    parent_run_id: str | None = None
+    interrupted: bool = False
+
+    @property
+    def failed(self) -> list[RunOutcome]:
+        """Outcomes that are FAILED or KILLED."""
+        return [o for o in self.outcomes if not o.ok]
+
+    @property
+    def status(self) -> str:
+        """The parent run's status: KILLED if interrupted, FAILED if any run failed, else FINISHED."""
+        if self.interrupted:
+            return "KILLED"
+        return "FAILED" if self.failed else "FINISHED"
+
+
+def outcomes_frame(outcomes: Iterable[RunOutcome]) -> pd.DataFrame:
+    """The outcome table: columns key, status, minutes, run_id."""
+    return pd.DataFrame(
+        [
+            {"key": o.key.name, "status": o.status, "minutes": round(o.minutes, 2), "run_id": o.run_id or ""}
+            for o in outcomes
+        ],
+        columns=["key", "status", "minutes", "run_id"],
+    )
+
+
+def format_outcomes(outcomes: Iterable[RunOutcome]) -> str:
+    """The outcome table as text: key, status, minutes, run_id."""
+    frame = outcomes_frame(outcomes)
+    if frame.empty:
+        return "(no runs)"
+    return frame.to_string(index=False, formatters={"minutes": "{:.2f}".format})
+
+
+def output_root_path(output_root: str | Path | None) -> Path:
+    """The scratch root: ``output_root`` made absolute, default ``<repo>/outputs``."""
+    return Path(output_root).resolve() if output_root is not None else repo_root() / "outputs"
+
+
+def make_run_task(
+    grid: Grid,
+    key: RunKey,
+    run_id: str,
+    tracking_uri: str,
+    *,
+    output_root: str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    **options: Any,
+) -> RunTask:
+    """The :class:`RunTask` of ``key`` logging into child run ``run_id``.
+
+    Its scratch folder is ``<output_root>/<grid>/<key>-<run id[:8]>`` (default
+    root ``<repo>/outputs``); ``options`` are further :class:`RunTask` fields
+    (``kernel_name``, ``cell_timeout_s``, ...).
+    """
+    folder = output_root_path(output_root) / safe_name(grid.name) / f"{key.name}-{run_id[:8]}"
+    return RunTask(
+        key=key,
+        params_file=str(grid.path),
+        notebook=str(grid.notebook),
+        run_id=run_id,
+        tracking_uri=tracking_uri,
+        output_dir=str(folder),
+        overrides=dict(overrides or {}),
+        **options,
+    )
+
+
+def close_parent(client: MlflowClient, report: GridReport) -> None:
+    """Log the outcome table and ``n_<status>`` counts on the parent run, then end it."""
+    counts = {s: sum(o.status == s for o in report.outcomes) for s in OUTCOME_STATUSES}
+    client.log_text(report.parent_run_id, outcomes_frame(report.outcomes).to_csv(index=False), "outcomes.csv")
+    from mlflow.entities import Metric
+
+    now_ms = int(time.time() * 1000)
+    client.log_batch(
+        report.parent_run_id,
+        metrics=[Metric(f"n_{s.lower()}", float(n), now_ms, 0) for s, n in counts.items()],
+    )
+    client.set_terminated(report.parent_run_id, status=report.status)
+
+
+
+def open_grid(grid: Grid, tracking_uri: str | None = None, *, force: bool = False) -> GridReport:
+    """The opening every driver shares: check the run notebook, resolve the store, plan.
+
+    Nothing is created: a dry run stops here.
+
+    Parameters
+    ----------
+    grid : Grid
+    tracking_uri : str, optional
+        Resolved with :func:`robustemg.tracking.resolve_tracking_uri`.
+    force : bool
+        Rerun keys that already finished.
+
+    Returns
+    -------
+    GridReport
+        With its plan, no outcomes yet.
+
+    Raises
+    ------
+    NotebookError
+        If the run notebook is missing or its parameters cell is.
+    """
+    check_notebook(grid.notebook, RUN_PARAMETERS)
+    uri = resolve_tracking_uri(tracking_uri, grid)
+    return GridReport(grid_name=grid.name, tracking_uri=uri, plan=plan_grid(grid, uri, force=force))
+
+
+def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
+    """Register the kernel and create (or find) the grid's experiment on the store itself.
+
+    Created on the store, not through a tracking server, so a SQLite store keeps
+    its file artifact root whichever driver runs the grid. Sets
+    ``report.experiment_id``.
+    """
+    ensure_kernel(kernel_name)  # once here: concurrent runs would race to register it
+    report.experiment_id = get_or_create_experiment(report.grid_name, report.tracking_uri)
