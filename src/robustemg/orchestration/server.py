@@ -51,7 +51,7 @@ __all__ = [
 LOOPBACK = "127.0.0.1"
 # Environment the server starts with unless the caller's environment sets it:
 # MLflow 3's job runner forks about seven huey consumers the grid never uses,
-# which doubles the start time on a 2-core machine.
+# which slows the start on a small machine.
 _SERVER_ENV_DEFAULTS = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
 # What uvicorn prints when the port was taken between free_port() and bind().
 _PORT_TAKEN = ("address already in use", "errno 98", "errno 48")
@@ -323,8 +323,7 @@ def start_server(
     workers : int, optional
         See :func:`server_command`.
     startup_timeout_s : float
-        How long to wait for ``/health``; the server takes 10-30 s on a busy
-        2-core machine.
+        How long to wait for ``/health`` (a loaded machine needs tens of seconds).
     log_path : path, optional
         Server log (default: a temporary file, kept for inspection).
     env : mapping, optional
