@@ -6,12 +6,16 @@ runs it and returns the exit status. ``server`` and ``stream``
 (:func:`add_stream`) are added the same way.
 
 Exit statuses: 0 success, 1 some run failed, 2 bad input (a missing grid file,
-a bad ``--only`` key, a notebook without its parameters), 130 interrupted.
+a bad ``--only`` key, a notebook without its parameters) or a failing MLflow
+store, 128 + N stopped by signal N: 130 Ctrl-C (SIGINT), 143 SIGTERM, 129
+SIGHUP. SIGTERM and SIGHUP are handled like Ctrl-C (runs end KILLED, servers
+and clusters stop).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -179,6 +183,9 @@ def cmd_grid(args: argparse.Namespace) -> int:
         from .orchestration.cluster import run_grid_on_cluster
 
         report = run_grid_on_cluster(grid, **options, **cluster)
+    if report.stale_closed:
+        print(f"closed {len(report.stale_closed)} stale runs (RUNNING or SCHEDULED, their driver gone): KILLED",
+              file=sys.stderr)
     if args.dry_run:
         n_run = sum(p.action == "run" for p in report.plan)
         print(f"grid '{grid.name}' ({grid.path}): {len(report.plan)} runs, {n_run} to run (dry run)")
@@ -189,9 +196,13 @@ def cmd_grid(args: argparse.Namespace) -> int:
     print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status})")
     print(format_outcomes(report.outcomes))
     print("\n".join(_store_lines(report.tracking_uri)))
+    if report.store_error:
+        _error("grid", report.store_error)
+        return EXIT_USAGE
     if report.interrupted:
-        _error("grid", "interrupted; the running child is marked KILLED, rerun the same command to resume")
-        return EXIT_INTERRUPTED
+        how = "interrupted" if report.signal is None else f"terminated by {signal.Signals(report.signal).name}"
+        _error("grid", f"{how}; the running child is marked KILLED, rerun the same command to resume")
+        return 128 + (report.signal or signal.SIGINT)
     if report.failed:
         _error("grid", f"{len(report.failed)} run(s) failed:")
         for outcome in report.failed:
@@ -395,6 +406,60 @@ def cmd_server(args: argparse.Namespace) -> int:
         server.stop()
 
 
+# --------------------------------------------------------------------------- runs
+
+
+@subcommand
+def add_runs(subparsers: Any) -> None:
+    """``runs [FILE] [--tracking-uri URI] [--close-stale]``."""
+    p = subparsers.add_parser(
+        "runs",
+        help="list the runs still RUNNING or SCHEDULED; --close-stale ends those whose driver is gone",
+        description="List the runs of the store (or of one grid file's experiment) that have not ended, "
+        "with the state of the process that created them. --close-stale ends KILLED (tags stale=true, "
+        "error) every one whose driver ran on this machine and no longer exists, and removes the "
+        "kernel folders such drivers left in the temporary folder. Grids do the same for their own "
+        "experiment when they start.",
+    )
+    p.add_argument("file", nargs="?", help="grid file: only its experiment (default: every experiment)")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (same precedence as for grid)")
+    p.add_argument("--close-stale", action="store_true", help="end the runs whose driver is gone")
+    p.set_defaults(func=cmd_runs)
+
+
+def cmd_runs(args: argparse.Namespace) -> int:
+    """List open runs; with --close-stale end the stale ones."""
+    import time
+
+    from .orchestration.stale import close_stale_runs, open_runs, remove_stale_kernel_dirs
+    from .tracking import make_client, resolve_tracking_uri, sqlite_db_path, store_operation
+
+    grid = _load_grid(args.file) if args.file else None
+    uri = resolve_tracking_uri(args.tracking_uri, grid)
+    db = sqlite_db_path(uri)
+    if db is not None and not db.exists():
+        print(f"no store at {uri}: nothing is running")
+        return EXIT_OK
+    with store_operation(uri, "list the open runs"):
+        client = make_client(uri)
+        ids = None
+        if grid is not None:
+            experiment = client.get_experiment_by_name(grid.name)
+            ids = [experiment.experiment_id] if experiment is not None else []
+        found = open_runs(client, ids)
+    for item in found:
+        print(f"  {item.describe()}")
+    print(f"{len(found)} open runs ({sum(o.driver == 'gone' for o in found)} stale) in {uri}")
+    if args.close_stale:
+        with store_operation(uri, "close the stale runs"):
+            closed = close_stale_runs(client, ids, closed_by=f"`robustemg runs --close-stale` at "
+                                      f"{time.strftime('%Y-%m-%d %H:%M:%S')}")
+        folders = remove_stale_kernel_dirs()
+        print(f"closed {len(closed)} stale runs: KILLED" + (
+            f"; removed {len(folders)} kernel folders of dead drivers" if folders else ""))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- stream
 
 
@@ -495,17 +560,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Parse ``argv`` and run the subcommand; returns the exit status."""
+    """Parse ``argv`` and run the subcommand; returns the exit status.
+
+    SIGTERM and SIGHUP raise :class:`robustemg.orchestration.signals.Terminated`
+    (a KeyboardInterrupt) while the subcommand runs, so they clean up like Ctrl-C.
+    """
     from .config import ConfigError
     from .orchestration.notebook import NotebookError
+    from .orchestration.signals import Terminated, exit_status, terminate_as_interrupt
+    from .tracking import StoreError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
-    except (ConfigError, NotebookError, UsageError) as err:
+        with terminate_as_interrupt():
+            return args.func(args)
+    except (ConfigError, NotebookError, UsageError, StoreError) as err:
         _error(args.command, str(err))
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        _error(args.command, "interrupted")
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as interrupt:
+        _error(args.command, str(interrupt) if isinstance(interrupt, Terminated) else "interrupted")
+        return exit_status(interrupt)

@@ -21,7 +21,8 @@ import re
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +38,9 @@ if TYPE_CHECKING:  # heavy imports only for type checkers; mlflow is imported la
 
 __all__ = [
     "TERMINAL_STATUSES",
+    "StoreError",
+    "store_operation",
+    "store_advice",
     "default_tracking_uri",
     "absolute_sqlite",
     "resolve_tracking_uri",
@@ -57,6 +61,16 @@ __all__ = [
 TERMINAL_STATUSES = ("FINISHED", "FAILED", "KILLED")
 # MLflow pages search results; 1000 is its maximum page size for SQL stores.
 _PAGE_SIZE = 1000
+# SQLite stores this process has opened once under the creation lock (see make_client).
+_OPENED: set[str] = set()
+_CAUSE_CHARS = 200
+
+
+class StoreError(RuntimeError):
+    """An MLflow store operation failed (read-only, full, corrupt or unreachable store).
+
+    The message is one line: the store, what failed, the cause and what to do.
+    """
 
 
 # --------------------------------------------------------------------------- store
@@ -134,13 +148,82 @@ def ui_command(tracking_uri: str) -> str:
 
 
 def make_client(tracking_uri: str) -> MlflowClient:
-    """An :class:`mlflow.MlflowClient` on ``tracking_uri``, creating a SQLite store's folder."""
+    """An :class:`mlflow.MlflowClient` on ``tracking_uri``, creating a SQLite store if needed.
+
+    The first connection to a SQLite store creates (or migrates) its schema.
+    Two processes doing that at once on a new store collide (``duplicate column
+    name``), so each process makes its first connection to a store under a
+    file lock beside the database (``mlflow.db.lock``); later clients skip it.
+    """
     from mlflow import MlflowClient
 
+    client = MlflowClient(tracking_uri=tracking_uri)
+    db = sqlite_db_path(tracking_uri)
+    if db is not None and tracking_uri not in _OPENED:
+        db.parent.mkdir(parents=True, exist_ok=True)
+        with _file_lock(db.with_name(db.name + ".lock")):
+            client.search_experiments(max_results=1)  # creates the tables, one process at a time
+        _OPENED.add(tracking_uri)
+    return client
+
+
+@contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``path``; no lock where the file cannot be written (a read-only store)."""
+    try:
+        import fcntl
+
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _root_cause(err: BaseException) -> str:
+    """The innermost error's message, first line, cut to a readable length."""
+    seen = err
+    while seen.__cause__ is not None or seen.__context__ is not None:
+        seen = seen.__cause__ or seen.__context__
+    if type(seen).__module__.startswith("sqlalchemy"):  # "(sqlite3.OperationalError) msg [SQL: ...]"
+        seen = getattr(seen, "orig", None) or seen
+    text = str(seen).strip().splitlines()[0] if str(seen).strip() else type(seen).__name__
+    text = re.sub(r"^\([\w.]+\)\s*", "", text)
+    return text if len(text) <= _CAUSE_CHARS else text[: _CAUSE_CHARS - 3] + "..."
+
+
+def store_advice(tracking_uri: str) -> str:
+    """What to do about a failing store, in words."""
     db = sqlite_db_path(tracking_uri)
     if db is not None:
-        db.parent.mkdir(parents=True, exist_ok=True)
-    return MlflowClient(tracking_uri=tracking_uri)
+        return (f"check that {db.parent} is writable and has free space (or give another --tracking-uri), "
+                "then rerun the same command: finished runs are kept")
+    return f"check that the tracking server or database at {tracking_uri} is up and writable, then rerun"
+
+
+@contextmanager
+def store_operation(tracking_uri: str, what: str) -> Iterator[None]:
+    """Turn any failure of the MLflow calls inside into a one-line :class:`StoreError`.
+
+    Parameters
+    ----------
+    tracking_uri : str
+        The store, named in the message.
+    what : str
+        What the block does, e.g. "create the parent run".
+    """
+    try:
+        yield
+    except StoreError:
+        raise
+    except Exception as err:
+        raise StoreError(
+            f"the MLflow store {tracking_uri} could not {what}: {_root_cause(err)}; {store_advice(tracking_uri)}"
+        ) from err
 
 
 def safe_name(name: str) -> str:

@@ -86,7 +86,9 @@ from ..tracking import (
     safe_name,
     search_all_runs,
     sqlite_db_path,
+    store_operation,
 )
+from .claims import KeyClaims
 from .kernel import KERNEL_NAME
 from .runs import (
     GridReport,
@@ -97,11 +99,13 @@ from .runs import (
     create_child_run,
     create_parent_run,
     execute_run,
+    finished_run,
     make_run_task,
     open_grid,
     start_grid,
 )
 from .server import LOOPBACK, MlflowServer, start_server
+from .signals import Terminated
 
 if TYPE_CHECKING:
     from distributed import Client, LocalCluster
@@ -622,7 +626,8 @@ def run_grid_on_cluster(
         raise ValueError(f"retries = {retries}: expected 0 or more")
     if threads_per_task is not None and threads_per_task < 1:
         raise ValueError(f"threads_per_task = {threads_per_task}: expected at least 1")
-    report = open_grid(grid, tracking_uri, force=force)  # the resume rule, before anything is submitted
+    # The resume rule and the stale sweep, before anything is submitted.
+    report = open_grid(grid, tracking_uri, force=force, dry_run=dry_run)
     uri = report.tracking_uri
     if dry_run:
         return report
@@ -635,7 +640,50 @@ def run_grid_on_cluster(
             stacklevel=2,
         )
     start_grid(report, kernel_name)  # once here: local workers would race to register the kernel
-    to_run = [p for p in report.plan if p.action == "run"]
+    claims = KeyClaims(uri, report.experiment_id)
+    try:
+        to_run = _claim_keys(report, claims, since_ms=int(time.time() * 1000) if force else None)
+        _run_on_cluster(report, grid, to_run, scheduler=scheduler, workers=workers, force=force,
+                        server_host=server_host, server_log=server_log, submission=dict(
+                            output_root=output_root, progress=progress, kernel_name=kernel_name,
+                            cell_timeout_s=cell_timeout_s, log_output=log_output, retries=retries,
+                            threads_per_task=threads_per_task, run_resource=run_resource,
+                            timeout_s=timeout_s))
+    finally:
+        claims.close()
+    return report
+
+
+def _claim_keys(report: GridReport, claims: KeyClaims, *, since_ms: int | None) -> list[PlannedRun]:
+    """Claim every key to run, waiting for those another driver holds; returns the keys still to run.
+
+    A key the other driver finished meanwhile becomes a skip in ``report.plan``.
+    """
+    to_run = []
+    client = None
+    for i, planned in enumerate(report.plan):
+        if planned.action != "run":
+            continue
+        if not claims.claim(planned.key, planned.param_hash):
+            print(f"{planned.key.name}: claimed by {claims.holder(planned.key, planned.param_hash)}; waiting",
+                  file=sys.stderr, flush=True)
+            claims.claim(planned.key, planned.param_hash, wait=True)
+        with store_operation(report.tracking_uri, f"read the runs of {planned.key.name}"):
+            client = client or make_client(report.tracking_uri)
+            done = finished_run(client, report.experiment_id, planned, since_ms=since_ms)
+        if done is None:
+            to_run.append(planned)
+        else:
+            report.plan[i] = PlannedRun(planned.key, planned.param_hash, "skip",
+                                        "finished meanwhile by another driver", done.info.run_id)
+    return to_run
+
+
+def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *, scheduler: str | None,
+                    workers: int | None, force: bool, server_host: str, server_log: str | os.PathLike | None,
+                    submission: dict[str, Any]) -> None:
+    """Start the server and the cluster, create the parent, run the tasks, stop everything."""
+    uri = report.tracking_uri
 
     # The server and the cluster start in parallel (each takes seconds); the
     # cluster is closed before the server stops, so no task outlives its server.
@@ -645,30 +693,29 @@ def run_grid_on_cluster(
     try:
         with _environment(_QUIET_MLFLOW), open_cluster(scheduler, workers) as (dask_client, cluster):
             task_uri, server = starting.result()
-            client = make_client(task_uri)
-            report.parent_run_id = create_parent_run(
-                client, report.experiment_id, grid, force=force, n_to_run=len(to_run)
-            )
-            for name, value in {
-                "executor": "dask",
-                "scheduler": str(dask_client.scheduler.address),
-                "n_workers": str(len(dask_client.scheduler_info().get("workers", {}))),
-                "tracking_server": task_uri,
-            }.items():
-                client.set_tag(report.parent_run_id, name, value)
+            with store_operation(task_uri, "create the parent run"):
+                client = make_client(task_uri)
+                report.parent_run_id = create_parent_run(
+                    client, report.experiment_id, grid, force=force, n_to_run=len(to_run)
+                )
+                for name, value in {
+                    "executor": "dask",
+                    "scheduler": str(dask_client.scheduler.address),
+                    "n_workers": str(len(dask_client.scheduler_info().get("workers", {}))),
+                    "tracking_server": task_uri,
+                }.items():
+                    client.set_tag(report.parent_run_id, name, value)
             try:
                 _run_tasks(report, _Submission(
                     grid=grid, to_run=to_run, client=client, dask_client=dask_client, cluster=cluster,
-                    task_uri=task_uri, output_root=output_root, progress=progress,
-                    kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
-                    retries=retries, threads_per_task=threads_per_task, run_resource=run_resource,
-                    timeout_s=timeout_s,
+                    task_uri=task_uri, **submission,
                 ))
             except BaseException:
                 report.interrupted = True  # the parent ends KILLED, not FINISHED
                 raise
             finally:
-                close_parent(client, report)
+                problem = close_parent(client, report, best_effort=True)
+                report.store_error = report.store_error or problem
     finally:
         if server is None:  # the cluster failed first: the server may still come up
             try:
@@ -678,7 +725,6 @@ def run_grid_on_cluster(
         if server is not None:
             server.stop()
         pool.shutdown(wait=False)
-    return report
 
 
 @dataclass(frozen=True)
@@ -768,11 +814,13 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
                 bar.write(f"{key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
     except (KeyboardInterrupt, DaskTimeoutError, TimeoutError) as stop:
         report.interrupted = True
+        report.signal = stop.signum if isinstance(stop, Terminated) else None
         pending = [f for k, f in futures.items() if k not in outcomes]
         job.dask_client.cancel(pending, force=True)
         if job.cluster is not None:
             job.cluster.close()  # its workers exit, and their kernels with them
-        why = "interrupted" if isinstance(stop, KeyboardInterrupt) else f"grid timeout after {job.timeout_s} s"
+        why = (f"interrupted ({stop!r})" if isinstance(stop, KeyboardInterrupt)
+               else f"grid timeout after {job.timeout_s} s")
         for key, task in tasks.items():
             if key not in outcomes:
                 # On a cluster this driver does not own, a run already started may

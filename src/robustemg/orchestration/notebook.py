@@ -9,7 +9,10 @@ turn a failure into the report a run keeps.
 from __future__ import annotations
 
 import ast
+import os
 import re
+import shutil
+import tempfile
 import time
 import traceback
 from collections.abc import Iterable, Mapping
@@ -19,6 +22,7 @@ from typing import Any
 from .kernel import KERNEL_NAME, kernel_extra_arguments
 
 __all__ = [
+    "KERNEL_DIR_PREFIX",
     "NotebookError",
     "notebook_parameters",
     "check_notebook",
@@ -35,6 +39,8 @@ _KERNEL_START_ERRORS = (
     "Kernel didn't respond",
     "Kernel died before replying to kernel_info",
 )
+#: Prefix of the temporary folder that holds a kernel's connection file: ``<prefix><driver pid>-``.
+KERNEL_DIR_PREFIX = "robustemg-kernel-"
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 _ERROR_TAG_CHARS = 500
 
@@ -142,7 +148,11 @@ def execute_notebook(
 
     A kernel start is retried (up to ``max_tries`` in all) on ZMQ "Address
     already in use", "Kernel didn't respond" or a kernel that died before its
-    first cell; an error inside a cell is never retried.
+    first cell; an error inside a cell is never retried. The kernel's
+    connection file (it holds the kernel's signing key) lives in a private
+    temporary folder named after this process, removed when the notebook
+    ends however it ends; one a killed process left is removed by
+    :func:`robustemg.orchestration.stale.remove_stale_kernel_dirs`.
 
     Parameters
     ----------
@@ -174,11 +184,39 @@ def execute_notebook(
         Kernel death, a cell timeout, or the last kernel start failure.
     """
     import papermill as pm
+    from traitlets.config import Config
 
     if max_tries < 1:
         raise ValueError(f"max_tries = {max_tries}: expected at least 1")
     output_path = Path(output_path)
     extra_arguments = kernel_extra_arguments(kernel_name)
+    _absolute_pythonpath()
+    folder = tempfile.mkdtemp(prefix=f"{KERNEL_DIR_PREFIX}{os.getpid()}-")
+    config = Config({"KernelManager": {"connection_file": os.path.join(folder, "kernel.json")}})
+    try:
+        return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
+                        start_timeout_s, max_tries, log_output, extra_arguments, config)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _absolute_pythonpath() -> None:
+    """Make this process's ``PYTHONPATH`` entries absolute, for the kernels it starts.
+
+    A kernel runs in the notebook's folder: a relative entry (``PYTHONPATH=src``)
+    would point at another folder there, and the kernel would import another
+    copy of the package than the driver.
+    """
+    value = os.environ.get("PYTHONPATH")
+    if value:
+        os.environ["PYTHONPATH"] = os.pathsep.join(
+            os.path.abspath(entry) if entry else entry for entry in value.split(os.pathsep)
+        )
+
+
+def _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
+             start_timeout_s, max_tries, log_output, extra_arguments, config) -> int:
+    """The retry loop of :func:`execute_notebook`; returns the tries used."""
     for attempt in range(1, max_tries + 1):
         output_path.unlink(missing_ok=True)  # a stale copy would fool _cells_started
         try:
@@ -193,6 +231,7 @@ def execute_notebook(
                 start_timeout=int(start_timeout_s),
                 execution_timeout=None if cell_timeout_s is None else int(cell_timeout_s),
                 extra_arguments=extra_arguments,
+                config=config,
             )
             return attempt
         except pm.PapermillExecutionError:

@@ -24,6 +24,7 @@ import pandas as pd
 from ..config import Grid, RunKey, config_hash
 from ..paths import repo_root
 from ..tracking import (
+    StoreError,
     get_or_create_experiment,
     git_tags,
     make_client,
@@ -31,6 +32,7 @@ from ..tracking import (
     safe_name,
     search_all_runs,
     sqlite_db_path,
+    store_operation,
 )
 from .kernel import KERNEL_NAME, ensure_kernel
 from .notebook import (
@@ -40,18 +42,23 @@ from .notebook import (
     execute_notebook,
     mark_notebook_failed,
 )
+from .stale import close_stale_runs, driver_tags, remove_stale_kernel_dirs
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
+    from mlflow.entities import Run
 
 __all__ = [
     "RUN_PARAMETERS",
+    "RESULT_ARTIFACT",
     "OUTCOME_STATUSES",
     "RunTask",
     "RunOutcome",
     "close_run",
     "execute_run",
     "PlannedRun",
+    "has_result",
+    "finished_run",
     "plan_grid",
     "GridReport",
     "open_grid",
@@ -71,6 +78,8 @@ RUN_PARAMETERS = (
 )
 #: Parameters the summary notebook must declare (``run_id`` is passed too when declared).
 SUMMARY_PARAMETERS = ("params_file", "tracking_uri", "output_dir")
+#: The artifact every finished run must have: one row per (rate, mask), what the summary reads.
+RESULT_ARTIFACT = "results/per_mask.csv"
 #: Outcome statuses: MLflow's terminal statuses plus SKIPPED (a finished run was reused).
 OUTCOME_STATUSES = ("FINISHED", "FAILED", "KILLED", "SKIPPED")
 
@@ -287,21 +296,38 @@ class PlannedRun:
     previous_run_id: str | None = None
 
 
+def has_result(client: MlflowClient, run_id: str) -> bool:
+    """Whether run ``run_id`` has its :data:`RESULT_ARTIFACT` (an artifacts folder may be deleted)."""
+    folder = RESULT_ARTIFACT.rpartition("/")[0]
+    try:
+        return any(f.path == RESULT_ARTIFACT for f in client.list_artifacts(run_id, folder))
+    except Exception:  # a missing artifact folder raises on some artifact stores
+        return False
+
+
 def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[PlannedRun]:
     """Decide, per key, whether to run it or reuse a finished run.
 
     A key is skipped when its latest child run with the current
-    ``param_hash`` is FINISHED (and ``force`` is off). Its latest run being
-    FAILED, KILLED or still RUNNING (a driver that died) means run again.
-    Reading a SQLite store that does not exist yet creates nothing.
+    ``param_hash`` is FINISHED, still has its :data:`RESULT_ARTIFACT` (and
+    ``force`` is off). Its latest run being FAILED, KILLED or still RUNNING
+    (a driver that died, or another driver now) means run again. Reading a
+    SQLite store that does not exist yet creates nothing.
+
+    Raises
+    ------
+    StoreError
+        If the store cannot be read.
     """
     db = sqlite_db_path(tracking_uri)
     runs = []
+    client = None
     if db is None or db.exists():
-        client = make_client(tracking_uri)
-        experiment = client.get_experiment_by_name(grid.name)
-        if experiment is not None:
-            runs = search_all_runs(client, [experiment.experiment_id], "tags.kind = 'run'")
+        with store_operation(tracking_uri, "read the grid's runs"):
+            client = make_client(tracking_uri)
+            experiment = client.get_experiment_by_name(grid.name)
+            if experiment is not None:
+                runs = search_all_runs(client, [experiment.experiment_id], "tags.kind = 'run'")
     by_key: dict[tuple, list] = {}
     for run in runs:  # newest first
         tags = run.data.tags
@@ -317,6 +343,10 @@ def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[Pla
         if previous is not None and previous.info.status == "FINISHED":
             if force:
                 plan.append(PlannedRun(key, param_hash, "run", "--force", previous_id))
+            elif not has_result(client, previous_id):
+                reason = (f"finished run {previous_id[:8]} has no {RESULT_ARTIFACT} "
+                          "(its artifacts are gone): run again")
+                plan.append(PlannedRun(key, param_hash, "run", reason, previous_id))
             else:
                 reason = f"finished in run {previous_id[:8]} with the same parameters"
                 plan.append(PlannedRun(key, param_hash, "skip", reason, previous_id))
@@ -330,10 +360,35 @@ def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[Pla
     return plan
 
 
+def finished_run(
+    client: MlflowClient, experiment_id: str, planned: PlannedRun, *, since_ms: int | None = None
+) -> Run | None:
+    """The latest FINISHED run of ``planned``'s key and hash that has its result, or None.
+
+    With ``since_ms``, only a run started at or after that time counts (another
+    driver's ``--force`` rerun, not the run this one was asked to replace).
+    Used after a claim is taken: another driver may have finished the key
+    between this driver's plan and its claim.
+    """
+    key = planned.key
+    query = (f"tags.kind = 'run' and attributes.status = 'FINISHED' and tags.model = '{key.model}' "
+             f"and tags.augmentation = '{key.augmentation}' and tags.subject = '{key.subject}' "
+             f"and tags.param_hash = '{planned.param_hash}'")
+    for run in search_all_runs(client, [experiment_id], query):  # newest first
+        if since_ms is not None and (run.info.start_time or 0) < since_ms:
+            return None
+        if has_result(client, run.info.run_id):
+            return run
+    return None
+
+
 def create_parent_run(
     client: MlflowClient, experiment_id: str, grid: Grid, *, force: bool = False, n_to_run: int = 0
 ) -> str:
-    """Create the RUNNING parent run of one grid invocation; returns its id."""
+    """Create the RUNNING parent run of one grid invocation; returns its id.
+
+    Tagged ``kind=grid`` with the grid, the git tags and the driver's identity.
+    """
     tags = {
         "kind": "grid",
         "grid": grid.name,
@@ -342,6 +397,7 @@ def create_parent_run(
         "n_to_run": str(n_to_run),
         "force": str(bool(force)).lower(),
         **git_tags(),
+        **driver_tags(),
     }
     run = client.create_run(experiment_id, tags=tags, run_name=f"grid {time.strftime('%Y-%m-%d %H:%M:%S')}")
     client.log_artifact(run.info.run_id, str(grid.path), artifact_path="grid")
@@ -360,8 +416,8 @@ def create_child_run(
     """Create the RUNNING child run of ``key`` under ``parent_run_id``; returns its id.
 
     Tags: ``mlflow.parentRunId``, ``kind=run``, ``model``, ``augmentation``,
-    ``subject``, ``run_key``, ``grid``, ``grid_file``, ``param_hash`` and the
-    git tags.
+    ``subject``, ``run_key``, ``grid``, ``grid_file``, ``param_hash``, the
+    git tags and the driver's identity (:func:`robustemg.orchestration.stale.driver_tags`).
     """
     tags = {
         "mlflow.parentRunId": parent_run_id,
@@ -374,6 +430,7 @@ def create_child_run(
         "run_key": key.name,
         "param_hash": param_hash or config_hash(grid.run_config(key)),
         **git_tags(),
+        **driver_tags(),
     }
     return client.create_run(experiment_id, tags=tags, run_name=key.name).info.run_id
 
@@ -392,7 +449,15 @@ class GridReport:
     experiment_id, parent_run_id : str or None
         None for a dry run.
     interrupted : bool
-        True after Ctrl-C (the running child and the parent are KILLED).
+        True after Ctrl-C or a terminate signal (the running child and the
+        parent are KILLED).
+    signal : int or None
+        The terminate signal that stopped the grid (None: Ctrl-C, or not stopped).
+    store_error : str or None
+        Why the grid stopped early when the store failed (one line); the runs
+        it left open are closed by the next grid's stale sweep.
+    stale_closed : list of str
+        Runs of dead drivers this invocation ended KILLED before planning.
     """
 
     grid_name: str
@@ -402,6 +467,9 @@ class GridReport:
     experiment_id: str | None = None
     parent_run_id: str | None = None
     interrupted: bool = False
+    signal: int | None = None
+    store_error: str | None = None
+    stale_closed: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -410,10 +478,10 @@ class GridReport:
 
     @property
     def status(self) -> str:
-        """The parent run's status: KILLED if interrupted, FAILED if any run failed, else FINISHED."""
+        """The parent run's status: KILLED if interrupted, FAILED if any run or the store failed."""
         if self.interrupted:
             return "KILLED"
-        return "FAILED" if self.failed else "FINISHED"
+        return "FAILED" if self.failed or self.store_error else "FINISHED"
 
 
 def outcomes_frame(outcomes: Iterable[RunOutcome]) -> pd.DataFrame:
@@ -469,25 +537,42 @@ def make_run_task(
     )
 
 
-def close_parent(client: MlflowClient, report: GridReport) -> None:
-    """Log the outcome table and ``n_<status>`` counts on the parent run, then end it."""
-    counts = {s: sum(o.status == s for o in report.outcomes) for s in OUTCOME_STATUSES}
-    client.log_text(report.parent_run_id, outcomes_frame(report.outcomes).to_csv(index=False), "outcomes.csv")
+def close_parent(client: MlflowClient, report: GridReport, *, best_effort: bool = False) -> str | None:
+    """Log the outcome table and ``n_<status>`` counts on the parent run, then end it.
+
+    Returns None, or with ``best_effort`` the :class:`StoreError` message
+    instead of raising it (the stale sweep of the next grid then ends the parent).
+    """
     from mlflow.entities import Metric
 
-    now_ms = int(time.time() * 1000)
-    client.log_batch(
-        report.parent_run_id,
-        metrics=[Metric(f"n_{s.lower()}", float(n), now_ms, 0) for s, n in counts.items()],
-    )
-    client.set_terminated(report.parent_run_id, status=report.status)
+    if report.parent_run_id is None:
+        return None
+    try:
+        with store_operation(report.tracking_uri, "end the parent run"):
+            counts = {s: sum(o.status == s for o in report.outcomes) for s in OUTCOME_STATUSES}
+            client.log_text(report.parent_run_id, outcomes_frame(report.outcomes).to_csv(index=False),
+                            "outcomes.csv")
+            now_ms = int(time.time() * 1000)
+            client.log_batch(
+                report.parent_run_id,
+                metrics=[Metric(f"n_{s.lower()}", float(n), now_ms, 0) for s, n in counts.items()],
+            )
+            client.set_terminated(report.parent_run_id, status=report.status)
+    except StoreError as err:
+        if not best_effort:
+            raise
+        return str(err)
+    return None
 
 
+def open_grid(
+    grid: Grid, tracking_uri: str | None = None, *, force: bool = False, dry_run: bool = False
+) -> GridReport:
+    """The opening every driver shares: check the run notebook, resolve the store, sweep, plan.
 
-def open_grid(grid: Grid, tracking_uri: str | None = None, *, force: bool = False) -> GridReport:
-    """The opening every driver shares: check the run notebook, resolve the store, plan.
-
-    Nothing is created: a dry run stops here.
+    Unless ``dry_run``, runs of this grid left open by drivers that no longer
+    exist are ended KILLED first (:func:`robustemg.orchestration.stale.close_stale_runs`),
+    with the kernel folders such drivers left. A dry run creates and changes nothing.
 
     Parameters
     ----------
@@ -496,20 +581,37 @@ def open_grid(grid: Grid, tracking_uri: str | None = None, *, force: bool = Fals
         Resolved with :func:`robustemg.tracking.resolve_tracking_uri`.
     force : bool
         Rerun keys that already finished.
+    dry_run : bool
+        Only plan.
 
     Returns
     -------
     GridReport
-        With its plan, no outcomes yet.
+        With its plan and ``stale_closed``, no outcomes yet.
 
     Raises
     ------
     NotebookError
         If the run notebook is missing or its parameters cell is.
+    StoreError
+        If the store cannot be read or the sweep cannot write.
     """
     check_notebook(grid.notebook, RUN_PARAMETERS)
     uri = resolve_tracking_uri(tracking_uri, grid)
-    return GridReport(grid_name=grid.name, tracking_uri=uri, plan=plan_grid(grid, uri, force=force))
+    stale: list[str] = []
+    db = sqlite_db_path(uri)
+    if not dry_run and (db is None or db.exists()):
+        remove_stale_kernel_dirs()
+        with store_operation(uri, "close the runs of drivers that no longer exist"):
+            client = make_client(uri)
+            experiment = client.get_experiment_by_name(grid.name)
+            if experiment is not None:
+                closed_by = f"the grid started at {time.strftime('%Y-%m-%d %H:%M:%S')}"
+                stale = [o.run.info.run_id for o in
+                         close_stale_runs(client, [experiment.experiment_id], closed_by=closed_by)]
+    report = GridReport(grid_name=grid.name, tracking_uri=uri, plan=plan_grid(grid, uri, force=force))
+    report.stale_closed = stale
+    return report
 
 
 def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
@@ -518,6 +620,12 @@ def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
     Created on the store, not through a tracking server, so a SQLite store keeps
     its file artifact root whichever driver runs the grid. Sets
     ``report.experiment_id``.
+
+    Raises
+    ------
+    StoreError
+        If the store cannot create the experiment.
     """
     ensure_kernel(kernel_name)  # once here: concurrent runs would race to register it
-    report.experiment_id = get_or_create_experiment(report.grid_name, report.tracking_uri)
+    with store_operation(report.tracking_uri, f"create the experiment {report.grid_name!r}"):
+        report.experiment_id = get_or_create_experiment(report.grid_name, report.tracking_uri)

@@ -14,7 +14,11 @@ earlier straight on the SQLite store keep their ``file://`` artifact root,
 which only processes on the machine that holds the store can write.
 
 The server runs in its own process group (``start_new_session``) so that
-:meth:`MlflowServer.stop` ends the uvicorn worker it forks as well.
+:meth:`MlflowServer.stop` ends the uvicorn worker it forks as well. The group
+is led by a guard (:mod:`robustemg.orchestration.guard`) that ends it when the
+process that started the server is gone, even after a SIGKILL no handler sees:
+a server never outlives its starter, nor holds its port afterwards. A server
+log in the temporary folder is removed when the server stops.
 """
 
 from __future__ import annotations
@@ -34,11 +38,13 @@ from typing import IO
 
 from ..paths import repo_root
 from ..tracking import absolute_sqlite, artifact_root, default_tracking_uri, sqlite_db_path
+from .guard import guard_command
 
 __all__ = [
     "LOOPBACK",
     "ServerError",
     "free_port",
+    "port_in_use",
     "default_artifacts_destination",
     "server_command",
     "is_healthy",
@@ -80,6 +86,17 @@ def free_port(host: str = LOOPBACK) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind((host, 0))
         return int(sock.getsockname()[1])
+
+
+def port_in_use(host: str, port: int) -> bool:
+    """Whether something listens on ``host:port`` now (a socket in TIME_WAIT does not count)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            sock.bind((LOOPBACK if host in ("0.0.0.0", "") else host, int(port)))
+        except OSError:
+            return True
+    return False
 
 
 def default_artifacts_destination(backend_store_uri: str) -> Path:
@@ -214,6 +231,8 @@ class MlflowServer:
         The server's stdout and stderr.
     startup_s : float
         Seconds from start until ``/health`` answered.
+    remove_log : bool
+        Whether :meth:`stop` removes the log (a temporary file).
     """
 
     def __init__(
@@ -227,6 +246,7 @@ class MlflowServer:
         log_path: Path,
         log_file: IO[bytes] | None = None,
         startup_s: float = 0.0,
+        remove_log: bool = False,
     ):
         self.backend_store_uri = backend_store_uri
         self.host = host
@@ -235,6 +255,7 @@ class MlflowServer:
         self.process = process
         self.log_path = log_path
         self.startup_s = startup_s
+        self.remove_log = remove_log
         self._log_file = log_file
 
     @property
@@ -259,7 +280,8 @@ class MlflowServer:
         """Stop the server and its worker processes; returns the exit status.
 
         SIGTERM goes to the whole process group (uvicorn's worker too); what is
-        still alive after ``timeout_s`` gets SIGKILL. Stopping twice is harmless.
+        still alive after ``timeout_s`` gets SIGKILL. A temporary log is removed.
+        Stopping twice is harmless.
         """
         if self.process.poll() is None:
             _signal_group(self.process.pid, signal.SIGTERM)
@@ -273,6 +295,8 @@ class MlflowServer:
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
+        if self.remove_log:
+            self.log_path.unlink(missing_ok=True)
         return self.process.returncode
 
     def __enter__(self) -> MlflowServer:
@@ -317,7 +341,9 @@ def start_server(
         Interface to bind (default loopback).
     port : int, optional
         Default: a free port (retried up to ``max_port_tries`` times if another
-        process takes it first). An explicit port that is busy raises.
+        process takes it first). An explicit port that something already
+        listens on raises at once (its ``/health`` might answer for a server
+        that is not this one).
     artifacts_destination : path or URI, optional
         See :func:`server_command`.
     workers : int, optional
@@ -325,7 +351,8 @@ def start_server(
     startup_timeout_s : float
         How long to wait for ``/health`` (a loaded machine needs tens of seconds).
     log_path : path, optional
-        Server log (default: a temporary file, kept for inspection).
+        Server log (default: a temporary file, removed when the server stops;
+        a failed start quotes its end in the error).
     env : mapping, optional
         Extra environment variables of the server process.
     extra_args : sequence of str
@@ -340,7 +367,8 @@ def start_server(
     Raises
     ------
     ServerError
-        If it exits or does not answer in time (the message ends with its log).
+        If the port is taken, or the server exits or does not answer in time
+        (the message ends with its log).
     """
     # A relative SQLite path would be read against the server's cwd (the log folder).
     uri = absolute_sqlite(backend_store_uri) if backend_store_uri else default_tracking_uri()
@@ -350,6 +378,11 @@ def start_server(
     destination = artifacts_destination or default_artifacts_destination(uri)
     if "://" not in str(destination):
         Path(destination).mkdir(parents=True, exist_ok=True)
+    if port is not None and port_in_use(host, port):
+        raise ServerError(
+            f"port {port} on {host} is already in use (another server, perhaps one left running); "
+            "stop it or choose another --port"
+        )
     tries = 1 if port is not None else max(1, int(max_port_tries))
     last_error: ServerError | None = None
     for _ in range(tries):
@@ -359,9 +392,10 @@ def start_server(
             server.startup_s = wait_until_healthy(server.url, startup_timeout_s, process=server.process)
             return server
         except ServerError as err:
-            server.stop()
             tail = server.log_tail()
-            last_error = ServerError(f"{err}; backend {uri}; log {server.log_path}:\n{tail}")
+            where = "" if server.remove_log else f" {server.log_path}"
+            server.stop()
+            last_error = ServerError(f"{err}; backend {uri}; log{where}:\n{tail}")
             if port is None and any(m in tail.lower() for m in _PORT_TAKEN):
                 continue  # someone took the free port first: try another
             raise last_error from None
@@ -382,7 +416,8 @@ def _launch(
     command = server_command(
         uri, host=host, port=port, artifacts_destination=destination, workers=workers, extra_args=extra_args
     )
-    if log_path is None:
+    temporary = log_path is None
+    if temporary:
         handle, name = tempfile.mkstemp(prefix=f"mlflow-server-{port}-", suffix=".log")
         os.close(handle)
         path = Path(name)
@@ -391,8 +426,10 @@ def _launch(
         path.parent.mkdir(parents=True, exist_ok=True)
     full_env = {**_SERVER_ENV_DEFAULTS, **os.environ, **dict(env or {})}
     log_file = path.open("ab")
+    # The guard leads the group and ends it if this process dies without stopping it.
+    remove = [str(path)] if temporary else []
     process = subprocess.Popen(
-        command,
+        guard_command(os.getpid(), command, remove=remove),
         stdout=log_file,
         stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL,
@@ -408,4 +445,5 @@ def _launch(
         process=process,
         log_path=path,
         log_file=log_file,
+        remove_log=temporary,
     )

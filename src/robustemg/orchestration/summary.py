@@ -30,10 +30,12 @@ from ..tracking import (
     search_all_runs,
     search_runs_frame,
     sqlite_db_path,
+    store_operation,
 )
 from .kernel import KERNEL_NAME, ensure_kernel
 from .notebook import check_notebook, execute_notebook
-from .runs import close_run, output_root_path
+from .runs import RESULT_ARTIFACT, close_run, output_root_path
+from .stale import driver_tags
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
@@ -49,7 +51,7 @@ __all__ = [
 ]
 
 #: Artifact of each child run with one row per (rate, mask).
-PER_MASK_ARTIFACT = "results/per_mask.csv"
+PER_MASK_ARTIFACT = RESULT_ARTIFACT
 # Columns each run's per_mask.csv must have (the key columns come from the run's tags).
 _PER_MASK_REQUIRED = ("rate", "mask", "accuracy", "n_windows")
 #: Parameters the summary notebook must declare (``run_id`` is passed too when declared).
@@ -261,10 +263,11 @@ def run_summary(
     declared = check_notebook(grid.summary_notebook, SUMMARY_PARAMETERS)
     uri = resolve_tracking_uri(tracking_uri, grid)
     ensure_kernel(kernel_name)
-    client = make_client(uri)
-    experiment_id = get_or_create_experiment(grid.name, uri)
-    tags = {"kind": "summary", "grid": grid.name, "grid_file": str(grid.path), **git_tags()}
-    run = client.create_run(experiment_id, tags=tags, run_name=f"summary {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    with store_operation(uri, "create the summary run"):
+        client = make_client(uri)
+        experiment_id = get_or_create_experiment(grid.name, uri)
+        tags = {"kind": "summary", "grid": grid.name, "grid_file": str(grid.path), **git_tags(), **driver_tags()}
+        run = client.create_run(experiment_id, tags=tags, run_name=f"summary {time.strftime('%Y-%m-%d %H:%M:%S')}")
     run_id = run.info.run_id
     out_dir = output_root_path(output_root) / safe_name(grid.name) / f"summary-{run_id[:8]}"
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,353 @@
+"""Operating the grid as a job: terminate signals, stale runs, two drivers on one store, store faults.
+
+Every test starts real processes (``python -m robustemg ...`` drivers, an
+``mlflow server``, Jupyter kernels), sends real signals and reads the store
+afterwards; everything a test started is killed by process group in a
+``finally``. The run notebook is a stub (a few MLflow calls, or a sleep), not
+a training.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import psutil
+import pytest
+
+from robustemg.config import load_grid
+from robustemg.orchestration.notebook import KERNEL_DIR_PREFIX
+from robustemg.orchestration.server import free_port, is_healthy
+from robustemg.orchestration.summary import load_grid_results
+from robustemg.paths import repo_root
+from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
+
+pytestmark = pytest.mark.slow
+
+# Logs what a run must (a metric, the per-mask CSV); a key listed in sleep.txt sleeps
+# first (a run to interrupt), one listed in freeze.txt makes the store read-only
+# before it logs (a store that fails mid-grid).
+RUN_BODY = '''import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from robustemg.tracking import RunLogger
+
+key = f"{model}-aug{augmentation}-s{subject}"
+if Path("sleep.txt").exists() and key in Path("sleep.txt").read_text().split():
+    time.sleep(300)
+if Path("freeze.txt").exists() and key in Path("freeze.txt").read_text().split()[1:]:
+    subprocess.run([sys.executable, "freeze.py", Path("freeze.txt").read_text().split()[0]], check=True)
+logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)
+logger.log_metric("acc_0", 0.5)
+frame = pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [4]})
+logger.log_dataframe(frame, "results/per_mask.csv")
+'''
+
+# Makes a folder and its files read-only: chmod for a normal user; root ignores
+# permissions, so the immutable attribute (chattr +i) for root. "thaw" undoes it.
+FREEZE_SCRIPT = '''import os
+import subprocess
+import sys
+from pathlib import Path
+
+folder, thaw = Path(sys.argv[1]), len(sys.argv) > 2
+paths = [p for p in folder.iterdir() if p.is_file()] + [folder]
+if os.geteuid() == 0:
+    subprocess.run(["chattr", "-i" if thaw else "+i", *map(str, paths)], check=True)
+else:
+    for p in paths:
+        p.chmod(0o755 if thaw and p.is_dir() else 0o644 if thaw else 0o555 if p.is_dir() else 0o444)
+'''
+
+
+def env() -> dict[str, str]:
+    """This checkout's sources first on the path, for the drivers and their kernels."""
+    src = str(repo_root() / "src")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+
+
+def spawn(args: list[str], cwd: Path, name: str) -> subprocess.Popen:
+    """``python -m robustemg ARGS`` in its own process group, output to ``cwd/name.out|err``."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "robustemg", *args], cwd=cwd, env=env(), start_new_session=True,
+        stdout=(cwd / f"{name}.out").open("w"), stderr=(cwd / f"{name}.err").open("w"),
+    )
+
+
+def descendants(proc: subprocess.Popen) -> list[psutil.Process]:
+    try:
+        return psutil.Process(proc.pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def kill_groups(procs: list[subprocess.Popen], extra: list[psutil.Process] = ()) -> None:
+    """SIGKILL the process group of every process started here and of their descendants."""
+    groups = set()
+    for proc in [*(psutil.Process(p.pid) for p in procs if p.poll() is None), *extra]:
+        for member in [proc, *descendants_of(proc)]:
+            try:
+                groups.add(os.getpgid(member.pid))
+            except ProcessLookupError:
+                pass
+    groups.update(p.pid for p in procs)  # each was started as its group's leader
+    for group in groups:
+        try:
+            os.killpg(group, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+    for proc in procs:
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def descendants_of(proc: psutil.Process) -> list[psutil.Process]:
+    try:
+        return proc.children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def wait_for(condition: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.5):
+    """Poll until ``condition()`` is truthy; returns its value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+def all_gone(processes: list[psutil.Process]) -> bool:
+    alive = []
+    for p in processes:
+        try:
+            if p.status() != psutil.STATUS_ZOMBIE:
+                alive.append(p)
+        except psutil.NoSuchProcess:
+            pass
+    return not alive
+
+
+def port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def kernel_dirs(pid: int) -> list[Path]:
+    return list(Path(tempfile.gettempdir()).glob(f"{KERNEL_DIR_PREFIX}{pid}-*"))
+
+
+def runs_of(uri: str, grid_name: str, kind: str = "run") -> list:
+    client = make_client(uri)
+    experiment = client.get_experiment_by_name(grid_name)
+    if experiment is None:
+        return []
+    return search_all_runs(client, [experiment.experiment_id], f"tags.kind = '{kind}'")
+
+
+@pytest.fixture
+def stub_grid(tmp_path, smoke_grid_file, write_stub_notebook):
+    """The smoke grid (4 keys) renamed, on the stub notebook, and its store URI."""
+    notebook = write_stub_notebook(tmp_path / "train_evaluate.ipynb", RUN_BODY)
+    (tmp_path / "freeze.py").write_text(FREEZE_SCRIPT)
+    grid_file = smoke_grid_file(tmp_path, name=f"t-ops-{tmp_path.name[-12:]}", notebook=notebook)
+    return grid_file, f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+
+
+def grid_args(grid_file: Path, uri: str, tmp_path: Path) -> list[str]:
+    return ["grid", str(grid_file), "--tracking-uri", uri, "--output-dir", str(tmp_path / "outputs"),
+            "--no-progress", "--cell-timeout-s", "280"]
+
+
+# --------------------------------------------------------------------------- 1. signals
+
+
+def test_server_stops_on_sigterm_and_dies_with_its_starter_on_sigkill(tmp_path):
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+    command = ["server", "--port", str(port), "--backend-store-uri", store, "--startup-timeout-s", "240"]
+    started: list[subprocess.Popen] = []
+    family: list[psutil.Process] = []
+    try:
+        for signum in (signal.SIGTERM, signal.SIGKILL):
+            proc = spawn(command, tmp_path, f"server-{signum}")
+            started.append(proc)
+            wait_for(lambda p=proc: p.poll() is not None or is_healthy(url), 240, "the server to answer /health")
+            assert proc.poll() is None, (tmp_path / f"server-{signum}.err").read_text()
+            out = (tmp_path / f"server-{signum}.out").read_text()
+            log = Path(re.search(r"log:\s+(\S+)", out).group(1))
+            family[:] = descendants(proc)
+            assert len(family) >= 2, "expected the guard and the mlflow server under the command"
+            os.kill(proc.pid, signum)
+            status = proc.wait(timeout=60)
+            assert status == (0 if signum == signal.SIGTERM else -signal.SIGKILL)
+            wait_for(lambda: all_gone(family), 30, f"the server's processes to exit after {signum!r}")
+            assert not is_healthy(url, timeout_s=1.0)
+            assert port_free(port)
+            assert not log.exists(), f"the temporary server log {log} was left behind"
+
+        # A port that something else holds is refused at once, not taken for our server.
+        with socket.create_server(("127.0.0.1", port)):
+            busy = spawn(command, tmp_path, "server-busy")
+            started.append(busy)
+            assert busy.wait(timeout=60) == 1
+        err = (tmp_path / "server-busy.err").read_text()
+        assert "already in use" in err and "up in" not in (tmp_path / "server-busy.out").read_text()
+    finally:
+        kill_groups(started, family)
+
+
+def test_grid_driver_sigterm_ends_runs_killed_sigkill_leaves_them_to_the_sweep(stub_grid, tmp_path):
+    grid_file, uri = stub_grid
+    grid = load_grid(grid_file)
+    (tmp_path / "sleep.txt").write_text(grid.runs[1].name)  # the second key sleeps
+    started: list[subprocess.Popen] = []
+    family: list[psutil.Process] = []
+    try:
+        for signum in (signal.SIGTERM, signal.SIGKILL):
+            proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, f"grid-{signum}")
+            started.append(proc)
+
+            def sleeping(proc=proc):
+                runs = [r for r in runs_of(uri, grid.name) if r.info.status == "RUNNING"
+                        and r.data.tags.get("driver_pid") == str(proc.pid)
+                        and r.data.tags["run_key"] == grid.runs[1].name]
+                return runs and kernel_dirs(proc.pid)
+
+            wait_for(sleeping, 240, "the second key's run to be RUNNING")
+            family[:] = descendants(proc)  # the kernel
+            os.kill(proc.pid, signum)
+            status = proc.wait(timeout=120)
+            mine = [r for r in runs_of(uri, grid.name) if r.data.tags.get("driver_pid") == str(proc.pid)]
+            parent = [r for r in runs_of(uri, grid.name, "grid") if r.data.tags["driver_pid"] == str(proc.pid)]
+            if signum == signal.SIGTERM:
+                assert status == 128 + signal.SIGTERM
+                assert "SIGTERM" in (tmp_path / f"grid-{signum}.err").read_text()
+                assert {r.data.tags["run_key"]: r.info.status for r in mine} == {
+                    grid.runs[0].name: "FINISHED", grid.runs[1].name: "KILLED"}
+                assert parent[0].info.status == "KILLED"
+                assert not kernel_dirs(proc.pid)
+            else:
+                assert status == -signal.SIGKILL
+                assert {r.info.status for r in mine} == {"RUNNING"} and parent[0].info.status == "RUNNING"
+            wait_for(lambda: all_gone(family), 60, "the kernel to exit with its driver")
+
+        # The explicit sweep ends what the killed driver left, and removes its kernel folder.
+        sweep = subprocess.run([sys.executable, "-m", "robustemg", "runs", "--close-stale", "--tracking-uri", uri],
+                               env=env(), capture_output=True, text=True, timeout=120)
+        assert sweep.returncode == 0, sweep.stderr
+        assert "closed 2 stale runs" in sweep.stdout
+        killed = started[-1].pid
+        for run in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]:
+            assert run.info.status not in ("RUNNING", "SCHEDULED")
+            if run.data.tags.get("driver_pid") == str(killed):
+                assert run.info.status == "KILLED" and run.data.tags["stale"] == "true"
+                assert f"pid {killed}" in run.data.tags["error"]
+        assert not kernel_dirs(killed)
+    finally:
+        kill_groups(started, family)
+
+
+# --------------------------------------------------------------------------- 2. two drivers
+
+
+def test_two_drivers_on_one_fresh_store_run_each_key_once(stub_grid, tmp_path):
+    grid_file, uri = stub_grid
+    grid = load_grid(grid_file)
+    drivers = []
+    try:
+        drivers = [spawn(grid_args(grid_file, uri, tmp_path), tmp_path, f"driver-{i}") for i in (1, 2)]
+        statuses = [d.wait(timeout=500) for d in drivers]
+        errs = [(tmp_path / f"driver-{i}.err").read_text() for i in (1, 2)]
+        assert statuses == [0, 0], errs
+        assert not any("Traceback" in e for e in errs), errs
+        assert any("claimed by" in e for e in errs), "neither driver said it waited for the other"
+        runs = runs_of(uri, grid.name)
+        assert sorted(r.data.tags["run_key"] for r in runs) == sorted(k.name for k in grid.runs)
+        assert {r.info.status for r in runs} == {"FINISHED"}
+        for i in (1, 2):
+            out = (tmp_path / f"driver-{i}.out").read_text()
+            assert all(k.name in out for k in grid.runs)
+    finally:
+        kill_groups(drivers)
+
+
+# --------------------------------------------------------------------------- 3. store faults
+
+
+def test_store_faults_end_in_one_error_line_and_resume_checks_results(stub_grid, tmp_path):
+    grid_file, uri = stub_grid
+    grid = load_grid(grid_file)
+    store = tmp_path / "store"
+    freeze = [sys.executable, str(tmp_path / "freeze.py"), str(store)]
+    started: list[subprocess.Popen] = []
+    try:
+        # a. Read-only before the grid.
+        get_or_create_experiment("other", uri)  # the store exists
+        subprocess.run(freeze, check=True)
+        try:
+            proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, "readonly")
+            started.append(proc)
+            assert proc.wait(timeout=300) == 2
+        finally:
+            subprocess.run([*freeze, "thaw"], check=True)
+        err = (tmp_path / "readonly.err").read_text()
+        assert "Traceback" not in err
+        lines = [line for line in err.splitlines() if line.startswith("robustemg grid: error:")]
+        assert len(lines) == 1 and str(store) in lines[0] and "writable" in lines[0], err
+
+        # b. Read-only in the middle: the third key's notebook freezes the store.
+        (tmp_path / "freeze.txt").write_text(f"{store} {grid.runs[2].name}")
+        try:
+            proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, "midway")
+            started.append(proc)
+            assert proc.wait(timeout=400) == 2
+        finally:
+            subprocess.run([*freeze, "thaw"], check=True)
+            (tmp_path / "freeze.txt").unlink()
+        err, out = (tmp_path / "midway.err").read_text(), (tmp_path / "midway.out").read_text()
+        assert "Traceback" not in err
+        assert len([line for line in err.splitlines() if line.startswith("robustemg grid: error:")]) == 1, err
+        assert f"{grid.runs[0].name} FINISHED" in re.sub(r"\s+", " ", out)  # the outcome table is printed
+        # The run the store failed under is left open; the sweep at the next start ends it.
+
+        # c. A rerun completes the grid; then the artifacts vanish and the resume rule notices.
+        proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, "rerun")
+        started.append(proc)
+        assert proc.wait(timeout=400) == 0, (tmp_path / "rerun.err").read_text()
+        assert "closed 2 stale runs" in (tmp_path / "rerun.err").read_text()
+        assert load_grid_results(grid, tracking_uri=uri).complete
+        for path in sorted((store / "artifacts").rglob("*"), reverse=True):
+            path.unlink() if path.is_file() else path.rmdir()
+        dry = subprocess.run([sys.executable, "-m", "robustemg", *grid_args(grid_file, uri, tmp_path), "--dry-run"],
+                             env=env(), capture_output=True, text=True, timeout=120)
+        assert dry.stdout.count("has no results/per_mask.csv") == len(grid.runs), dry.stdout
+        proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, "after-delete")
+        started.append(proc)
+        assert proc.wait(timeout=400) == 0, (tmp_path / "after-delete.err").read_text()
+        assert load_grid_results(grid, tracking_uri=uri).complete
+    finally:
+        subprocess.run([*freeze, "thaw"], check=False, capture_output=True)
+        kill_groups(started)
