@@ -157,13 +157,14 @@ def make_client(tracking_uri: str) -> MlflowClient:
     """
     from mlflow import MlflowClient
 
-    client = MlflowClient(tracking_uri=tracking_uri)
     db = sqlite_db_path(tracking_uri)
-    if db is not None and tracking_uri not in _OPENED:
-        db.parent.mkdir(parents=True, exist_ok=True)
-        with _file_lock(db.with_name(db.name + ".lock")):
-            client.search_experiments(max_results=1)  # creates the tables, one process at a time
-        _OPENED.add(tracking_uri)
+    if db is None or tracking_uri in _OPENED:
+        return MlflowClient(tracking_uri=tracking_uri)
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with _file_lock(db.with_name(db.name + ".lock")):
+        client = MlflowClient(tracking_uri=tracking_uri)  # opens the store: creates its tables
+        client.search_experiments(max_results=1)
+    _OPENED.add(tracking_uri)
     return client
 
 

@@ -197,7 +197,34 @@ def execute_notebook(
         return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
                         start_timeout_s, max_tries, log_output, extra_arguments, config)
     finally:
+        # A kernel start cut short by an interrupt leaves a kernel running that writes its
+        # connection file when it comes up: stop it before removing the folder.
+        _stop_kernels_using(folder)
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def _stop_kernels_using(folder: str, timeout_s: float = 10.0) -> None:
+    """Terminate (then kill) this process's child processes whose command line names ``folder``."""
+    import psutil
+
+    kernels = []
+    for child in psutil.Process().children(recursive=True):
+        try:
+            if any(folder in part for part in child.cmdline()):
+                kernels.append(child)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    for kernel in kernels:
+        try:
+            kernel.terminate()
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(kernels, timeout=timeout_s)
+    for kernel in alive:
+        try:
+            kernel.kill()
+        except psutil.NoSuchProcess:
+            pass
 
 
 def _absolute_pythonpath() -> None:
