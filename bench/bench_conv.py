@@ -37,6 +37,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, repeat_times  # noqa: E402
+from robustemg._reference import conv3d_folded  # noqa: E402
 from robustemg.models import fastconv  # noqa: E402
 
 # (model, layer number, C_in, C_out, kernel time, dilation, grid side at the layer's input)
@@ -128,7 +129,7 @@ FORMS = {
             x.contiguous(memory_format=torch.channels_last_3d), w, b, dilation=(d, 1, 1)
         )
     ),
-    "conv2d": lambda x, w, b, d, conv: lambda: fastconv.conv3d_folded(x, w, b, d),
+    "conv2d": lambda x, w, b, d, conv: lambda: conv3d_folded(x, w, b, d),
     "unfold": _unfold,
     "taps": lambda x, w, b, d, conv: lambda: fastconv.conv3d_taps(x, w, b, d),
     "fft": _fft,

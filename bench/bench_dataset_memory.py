@@ -1,6 +1,6 @@
 """Peak RSS that the combined augmented dataset of a full-size subject adds to its prepared arrays.
 
-Target (issue 3): building the combined dataset (25 mask copies x 9 shift patches x
+Target: building the combined dataset (25 mask copies x 9 shift patches x
 103 windows x 195 training segments = 4.5 M items; materialised, about 530 GB) adds
 less than 50 MB to the prepared arrays.
 
@@ -13,7 +13,7 @@ resident set at its start:
 3. one batch of 256 windows (the batch itself is 256 x 2 x 410 x 6 x 6 float32 = 30 MB);
 4. iterating 20 batches of 256.
 
-The prepared arrays come from the synthetic subject and ``prepare_subject`` when
+The prepared arrays come from the synthetic subject and ``_reference.prepare_subject`` when
 those exist (``--source synthetic``), otherwise (``--source random``, the default
 when they are missing) from random float32 arrays of the prepared size: 195 train
 and 130 test segments x 2 grids x 2458 samples x 8 x 8.
@@ -96,13 +96,13 @@ def random_prepared(seed: int, fs: float = 2048.0) -> tuple[Segments, Segments]:
 
 def synthetic_prepared(seed: int) -> tuple[Segments, Segments]:
     """The full-size synthetic subject, loaded and prepared like a database file."""
-    from robustemg import preprocess
+    from robustemg._reference import prepare_subject
     from robustemg.data import load_subject, synthetic
 
     with tempfile.TemporaryDirectory() as folder:
         path = synthetic.write_subject_file(Path(folder) / "s1.mat", seed)
         segments = load_subject(path, context_s=0.25)
-    prepared = preprocess.prepare_subject(segments)
+    prepared = prepare_subject(segments)
     return prepared.train, prepared.test
 
 

@@ -33,7 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, repeat_times  # noqa: E402
-from robustemg.models import FCCaps, build_model, fastconv  # noqa: E402
+from robustemg.models import build_model, fast_paths  # noqa: E402
 from robustemg.realtime import StreamingDecoder  # noqa: E402
 from robustemg.windows import window_params  # noqa: E402
 
@@ -104,11 +104,8 @@ def measure(args, fs: float, window_samples: int, step_samples: int) -> None:
         model.eval()
         with torch.inference_mode():
             forward = repeat_times(lambda m=model: m(x), args.repeats, warmup=2)
-            fastconv.ENABLED, FCCaps.FAST_INFERENCE = False, False
-            try:
+            with fast_paths(enabled=False):
                 native = repeat_times(lambda m=model: m(x), max(3, args.repeats // 4), warmup=1)
-            finally:
-                fastconv.ENABLED, FCCaps.FAST_INFERENCE = True, True
         print(f"{name:10s} forward, one window     {percentiles(forward)}")
         print(f"{name:10s}   (fast paths off)      {percentiles(native)}")
         variants = {"": {}}

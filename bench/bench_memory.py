@@ -6,9 +6,9 @@ side in one process (1.2 s segments with ``--context-s`` of filter context on ea
 band-pass, z-score, rectify; train repetitions 1, 3, 4 and test 2, 5):
 
 - two-step: ``load_subject`` then ``prepare_subject``, the loaded segments dropped once
-  prepared (what runs did before issue 8);
+  prepared (the reference, ``robustemg._reference.prepare_subject``);
 - fused: ``load_prepared_subject``, a chunk of segments at a time into the prepared
-  arrays, what ``experiment.load_run_data`` now runs.
+  arrays, what ``experiment.load_run_data`` runs.
 
 Both results are checked identical (a digest of every array). Then the "combined"
 training datasets (25 mask copies x 9 shift patches as index tables: ``WindowDataset``
@@ -18,7 +18,7 @@ fused result.
 Prints the process's peak resident set (Linux ``VmHWM``) above its resident set before
 each path, and the wall time of each path (the best of ``--repeats``, the paths
 alternating so neither gets the warmer page cache), against the size of the prepared
-arrays (train + test ``emg``). Target (issue 8): the overall peak at most 2x the
+arrays (train + test ``emg``). Target: the overall peak at most 2x the
 prepared arrays.
 
     .venv/bin/python bench/bench_memory.py
@@ -37,6 +37,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import BENCH_DATA  # noqa: E402
+from robustemg._reference import prepare_subject  # noqa: E402
 from robustemg.augment import make_mask_banks, training_masks  # noqa: E402
 from robustemg.data import load_subject  # noqa: E402
 from robustemg.data.synthetic import ensure_subject_file  # noqa: E402
@@ -45,7 +46,6 @@ from robustemg.preprocess import (  # noqa: E402
     DEFAULT_CHUNK_SEGMENTS,
     PreparedSubject,
     load_prepared_subject,
-    prepare_subject,
 )
 from robustemg.windows import window_params  # noqa: E402
 

@@ -7,7 +7,7 @@ cost depends on shapes only; CapsNet3D's capsule weights spread so that its scor
 not all ~0): ``--segments`` test segments x one 50% test mask x the
 centre offset, through the real functions ``evaluate.evaluate_dropout`` (sequence
 mode: one trunk pass per segment, ``forward_windows``) and
-``evaluate.evaluate_dropout_reference`` (one ``forward`` per window). The window-by-
+``_reference.evaluate_dropout_reference`` (one ``forward`` per window). The window-by-
 window reference at full size would take days (CapsNet3D is ~3.4 GMAC per window),
 so the full protocol (130 test segments x 103 windows x 9 offsets x 121 distinct
 masks: 30 per rate at 10-75% plus the single empty mask of 0%) is extrapolated
@@ -18,8 +18,9 @@ head's shares of both (the head runs once per window in both paths, so it bounds
 speed-up however well the trunk's overlap is reused), whether the predictions are
 identical (per-window argmax of ``forward_windows`` vs ``forward``,
 and the two functions' confusion matrices), and the extrapolated wall time of the
-full protocol for each path. Targets (issue 8): at least 10x for CapsNet3D and 5x
-for CNN3D.
+full protocol for each path. Targets: at least 10x for CapsNet3D and 5x
+for CNN3D. With ``--native`` both paths run with the models' fast paths off
+(``robustemg.models.fast_paths(enabled=False)``).
 
     .venv/bin/python bench/bench_protocol.py
     .venv/bin/python bench/bench_protocol.py --segments 2 --source random --threads 2
@@ -43,9 +44,10 @@ from common import (  # noqa: E402
     repeat_times,
     timed,
 )
+from robustemg._reference import evaluate_dropout_reference, prepare_subject  # noqa: E402
 from robustemg.augment import MaskBanks, make_mask_banks  # noqa: E402
-from robustemg.evaluate import evaluate_dropout, evaluate_dropout_reference  # noqa: E402
-from robustemg.models import build_model  # noqa: E402
+from robustemg.evaluate import evaluate_dropout  # noqa: E402
+from robustemg.models import build_model, fast_paths  # noqa: E402
 from robustemg.windows import n_windows, window_params  # noqa: E402
 
 TARGETS = {"cnn3d": 5.0, "capsnet3d": 10.0}
@@ -56,8 +58,6 @@ def test_segments(source: str, seed: int):
     """The prepared test repetitions (2, 5) of the full-size synthetic subject, or random ones."""
     if source == "random":
         return random_prepared(seed, 130)
-    from robustemg.preprocess import prepare_subject
-
     return prepare_subject(full_size_subject(1)).test
 
 
@@ -136,11 +136,12 @@ def main() -> None:
         help="fast paths off: F.conv3d for every layer and FCCaps' autograd routing",
     )
     args = parser.parse_args()
-    if args.native:
-        from robustemg.models import FCCaps, fastconv
+    with fast_paths(enabled=not args.native):
+        run(args)
 
-        fastconv.ENABLED = False
-        FCCaps.FAST_INFERENCE = False
+
+def run(args: argparse.Namespace) -> None:
+    """Time both protocol paths for each model and print the figures."""
     torch.set_num_threads(args.threads)
     print(machine_line(args.threads) + ("; fast paths OFF (--native)" if args.native else ""))
 

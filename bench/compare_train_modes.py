@@ -56,11 +56,11 @@ def main() -> None:
         f"{'mode':>9} {'train s':>8} {'windows/s':>10} {'acc 0%':>7} {'acc 25%':>8} {'acc 50%':>8}"
     )
     for mode, mode_cfg in modes.items():
-        model = experiment.build_model(mode_cfg, run)
+        model = experiment.make_model(mode_cfg, run)
         t0 = time.perf_counter()
         history = experiment.train_model(mode_cfg, run, model, banks, progress=False)
         seconds = time.perf_counter() - t0
-        acc = experiment.test_model(mode_cfg, run, model, banks, progress=False).accuracy_by_rate
+        acc = experiment.evaluate_model(mode_cfg, run, model, banks, progress=False).accuracy_by_rate
         rate = history["n_windows"].sum() / seconds
         print(
             f"{mode:>9} {seconds:8.1f} {rate:10.0f} {acc[0.0]:7.3f} {acc[0.25]:8.3f} {acc[0.5]:8.3f}"

@@ -30,9 +30,9 @@ import numpy as np
 import scipy.signal
 from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 
+from robustemg._reference import prepare_subject
 from robustemg.data import Segments, load_subject
 from robustemg.data.synthetic import simulate_recording, write_subject_file
-from robustemg.preprocess import prepare_subject
 from robustemg.windows import window_params, window_starts
 
 SETTINGS = {

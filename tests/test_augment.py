@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
-import torch
 from scipy import stats
 
 from robustemg.augment import (
     AUGMENTATIONS,
     TEST_RATES,
     OnlineMasks,
-    apply_patch,
     center_offset,
     expand_masks,
     make_mask_banks,
@@ -21,7 +17,6 @@ from robustemg.augment import (
     parse_augmentation,
     resolve_offsets,
     ring_counts,
-    ring_mask,
     ring_masks,
     ring_sizes,
     shift_offsets,
@@ -121,17 +116,11 @@ def test_every_mask_has_the_ring_counts():
     for percent in range(100):
         rate = percent / 100
         want = reference_counts(percent, 6)
-        single = ring_mask(rate, rng)
+        single = ring_masks(rate, 1, rng)[0]
         assert single.shape == (6, 6) and single.dtype == bool
         assert per_ring(single) == want
         for mask in ring_masks(rate, 5, rng):
             assert per_ring(mask) == want
-
-
-def test_ring_mask_is_first_of_ring_masks():
-    a = ring_mask(0.5, np.random.default_rng(3))
-    b = ring_masks(0.5, 4, np.random.default_rng(3))[0]
-    np.testing.assert_array_equal(a, b)
 
 
 def test_masks_are_uniform_within_each_ring():
@@ -239,34 +228,6 @@ def test_shift_offsets_row_major():
         resolve_offsets("corners")
     with pytest.raises(ValueError, match="patch_size"):
         shift_offsets(8, 9)
-
-
-def test_apply_patch_is_plain_slicing_view():
-    emg = np.random.default_rng(0).standard_normal((3, 2, 7, 8, 8)).astype(np.float32)
-    for r, c in shift_offsets():
-        patch = apply_patch(emg, (r, c))
-        assert patch.shape == (3, 2, 7, 6, 6)
-        assert np.shares_memory(patch, emg)
-        for i, j in itertools.product(range(6), range(6)):
-            np.testing.assert_array_equal(patch[..., i, j], emg[..., r + i, c + j])
-
-
-@pytest.mark.parametrize("per_grid", [False, True])
-def test_apply_patch_masks_like_a_loop(per_grid):
-    rng = np.random.default_rng(1)
-    emg = rng.standard_normal((2, 2, 5, 8, 8)).astype(np.float32)
-    mask = rng.random((2, 6, 6) if per_grid else (6, 6)) < 0.4
-    out = apply_patch(emg, (2, 1), mask)
-    assert not np.shares_memory(out, emg)
-    want = np.empty((2, 2, 5, 6, 6), np.float32)
-    for s, g, t, i, j in itertools.product(range(2), range(2), range(5), range(6), range(6)):
-        dropped = mask[g, i, j] if per_grid else mask[i, j]
-        want[s, g, t, i, j] = 0.0 if dropped else emg[s, g, t, 2 + i, 1 + j]
-    np.testing.assert_array_equal(out, want)
-    torch_out = apply_patch(torch.from_numpy(emg), (2, 1), torch.from_numpy(mask))
-    np.testing.assert_array_equal(torch_out.numpy(), want)
-    with pytest.raises(ValueError, match="grids"):
-        apply_patch(emg, (0, 0), np.zeros((3, 6, 6), bool))
 
 
 def test_expand_masks():

@@ -5,10 +5,11 @@ import pytest
 import torch
 from torch import nn
 
+from robustemg._reference import evaluate_dropout_reference
 from robustemg.augment import make_mask_banks
 from robustemg.data import Segments
-from robustemg.evaluate import evaluate_dropout, evaluate_dropout_reference
-from robustemg.models import build_model
+from robustemg.evaluate import evaluate_dropout
+from robustemg.models import build_model, fast_paths
 
 torch.set_num_threads(1)
 
@@ -81,7 +82,8 @@ def test_fast_protocol_equals_window_by_window_reference(name, offsets):
     banks = make_mask_banks([0.0, 0.1, 0.5], n_train=2, n_test=3, seed=0)
     kwargs = dict(window_samples=window, step_samples=step, rates=[0.0, 0.1, 0.5], offsets=offsets)
     fast = evaluate_dropout(model, seg, banks, batch_size=5, **kwargs)
-    slow = evaluate_dropout_reference(model, seg, banks, **kwargs)
+    with fast_paths(enabled=False):  # the reference through PyTorch's own modules
+        slow = evaluate_dropout_reference(model, seg, banks, **kwargs)
     cols = ["rate", "mask", "accuracy", "n_windows"]
     np.testing.assert_allclose(fast.per_mask[cols].to_numpy(), slow.per_mask[cols].to_numpy())
     for rate in slow.confusion:

@@ -1,10 +1,11 @@
-"""``experiment.load_run_data``: the fused load-and-prepare by default, identical to keeping the segments."""
+"""``experiment.load_run_data``: prepared arrays from the file; the raw segments only on request."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from robustemg import experiment
+from robustemg._reference import prepare_subject
 from robustemg.config import REPO_ROOT, load_run_config
 
 
@@ -19,19 +20,31 @@ def test_load_run_data_keeps_only_the_prepared_arrays_unless_asked(tmp_path):
     lean = experiment.load_run_data(cfg)
     full = experiment.load_run_data(cfg, keep_segments=True)
     assert lean.segments is None and set(lean.seconds) == {"load_prepare"}
-    assert full.segments is not None and set(full.seconds) == {"load", "prepare"}
+    assert full.segments is not None and set(full.seconds) == {"load_prepare", "load"}
     assert full.segments.context_samples == round(cfg["data"]["context_s"] * full.fs)
-    for name in ("train", "test"):
-        a, b = getattr(lean.prepared, name), getattr(full.prepared, name)
-        np.testing.assert_array_equal(a.emg, b.emg)
-        np.testing.assert_array_equal(a.gesture, b.gesture)
-        np.testing.assert_array_equal(a.repetition, b.repetition)
-    np.testing.assert_array_equal(lean.prepared.mean, full.prepared.mean)
-    np.testing.assert_array_equal(lean.prepared.std, full.prepared.std)
+    pre = cfg["preprocess"]
+    # The kept raw segments are those the prepared arrays came from.
+    reference = prepare_subject(
+        full.segments,
+        train_repetitions=pre["train_repetitions"],
+        test_repetitions=pre["test_repetitions"],
+        low_hz=pre["low_hz"],
+        high_hz=pre["high_hz"],
+        order=pre["order"],
+    )
+    for run in (lean, full):
+        for name in ("train", "test"):
+            a, b = getattr(run.prepared, name), getattr(reference, name)
+            np.testing.assert_array_equal(a.emg, b.emg)
+            np.testing.assert_array_equal(a.gesture, b.gesture)
+            np.testing.assert_array_equal(a.repetition, b.repetition)
+        np.testing.assert_array_equal(run.prepared.mean, reference.mean)
+        np.testing.assert_array_equal(run.prepared.std, reference.std)
     for run in (lean, full):
         assert (run.fs, run.n_grids, run.skipped) == (full.segments.fs, 2, full.segments.skipped)
         assert run.n_outputs == int(full.segments.gesture.max()) + 1 == 4
         assert (run.window_samples, run.step_samples) == (full.window_samples, full.step_samples)
-    model = experiment.build_model(cfg, lean)  # sized from the prepared arrays alone
-    assert model is not None
+    model = experiment.make_model(cfg, lean)  # sized from the prepared arrays alone
+    assert (model.n_grids, model.n_times, model.n_outputs) == (2, lean.window_samples, 4)
+    assert type(model).__name__ == "CNN3D"
     assert experiment.run_tags(cfg, lean)["fs"] == f"{full.fs:g}"

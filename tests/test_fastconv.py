@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from robustemg._reference import conv3d_folded
 from robustemg.models import CNN3D, CapsNet3D, fastconv
 from robustemg.models.base import run_sequential
 
@@ -86,7 +87,7 @@ def test_folded_and_taps_equal_direct_conv(dilation, kernel):
     w, b = rand(7, 6, *kernel, seed=20), rand(7, seed=21)
     expected = F.conv3d(x, w, b, dilation=(dilation, 1, 1))
     for got in (
-        fastconv.conv3d_folded(x, w, b, dilation),
+        conv3d_folded(x, w, b, dilation),
         fastconv.conv3d_taps(x, w, b, dilation),
     ):
         assert got.shape == expected.shape

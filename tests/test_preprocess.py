@@ -7,13 +7,13 @@ import pytest
 import scipy.signal
 
 from robustemg import preprocess
+from robustemg._reference import prepare_subject
 from robustemg.data import Segments
 from robustemg.preprocess import (
     apply_zscore,
     bandpass,
     bandpass_sos,
     fit_zscore,
-    prepare_subject,
     rectify,
 )
 

@@ -14,6 +14,7 @@ from torch import nn
 from model_helpers import randomise_
 from robustemg.models import CNN3D, CapsNet3D
 from robustemg.realtime import StreamingDecoder
+from robustemg.realtime.compiler import Affine
 
 torch.set_num_threads(1)
 
@@ -207,9 +208,8 @@ def test_batch_norm_after_the_last_activation_of_the_trunk():
         block.append(nn.BatchNorm3d(block[0].out_channels))
     model = randomise_(model, seed=2).eval()
     dec = decoder(model, 10)
-    assert any(
-        type(op).__name__ == "_Affine" for op in dec._stages[-1].post
-    )  # the last block's trailing batch norm is applied, not folded
+    # The last block's trailing batch norm is applied, not folded.
+    assert any(isinstance(op, Affine) for op in dec._stages[-1].post)
     _, compared, _ = stream_and_compare(dec, model, raw_stream(205 + 40), 10)
     assert compared == 4
 
@@ -275,12 +275,12 @@ def test_stream_command(tmp_path, capsys):
     """``python -m robustemg stream`` on the smoke grid's subject with an untrained model."""
     from robustemg import cli
     from robustemg.config import REPO_ROOT, load_run_config
-    from robustemg.experiment import build_model, load_run_data
+    from robustemg.experiment import load_run_data, make_model
 
     params = str(REPO_ROOT / "params" / "smoke.yaml")
     cfg = load_run_config(params, model="capsnet3d", augmentation="0", subject=1)
     state = tmp_path / "state_dict.pt"
-    torch.save(build_model(cfg, load_run_data(cfg)).state_dict(), state)
+    torch.save(make_model(cfg, load_run_data(cfg)).state_dict(), state)
     argv = ["stream", "--model-state", str(state), "--params", params, "--speed", "0"]
     assert cli.main([*argv, "--segments", "2"]) == 0
     out = capsys.readouterr().out
@@ -295,7 +295,7 @@ def test_partial_irfft_matrix_equals_irfft(n_fft):
     # The FFT stages' inverse transform: a matrix over the spectrum's real and imaginary
     # planes whose rows are the first samples of torch.fft.irfft (oracle), including the
     # DC and Nyquist bins' imaginary parts, which irfft ignores.
-    from robustemg.realtime import _partial_irfft_matrix
+    from robustemg.realtime.compiler import partial_irfft_matrix
 
     rng = np.random.default_rng(n_fft)
     bins = n_fft // 2 + 1
@@ -305,14 +305,14 @@ def test_partial_irfft_matrix_equals_irfft(n_fft):
     n = n_fft - 3
     expected = torch.fft.irfft(spectrum, n=n_fft, dim=0)[:n]  # (n, 5)
     planes = torch.view_as_real(spectrum).permute(0, 2, 1).reshape(2 * bins, 5)  # (bin, re/im)
-    got = _partial_irfft_matrix(n_fft, n) @ planes
+    got = partial_irfft_matrix(n_fft, n) @ planes
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
 
 
 def test_ring_reads_only_the_positions_it_holds():
-    from robustemg.realtime import _Ring
+    from robustemg.realtime.ring import Ring
 
-    ring = _Ring(4, (1,), torch.float32)
+    ring = Ring(4, (1,), torch.float32)
     for start in range(0, 10, 3):  # positions 0..11 in writes of 3 (wrapping)
         ring.write(start, torch.arange(start, start + 3, dtype=torch.float32)[:, None])
     assert ring.read(8, 4)[:, 0].tolist() == [8.0, 9.0, 10.0, 11.0]  # contiguous across the wrap

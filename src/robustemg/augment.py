@@ -5,7 +5,7 @@ dropped electrode, zero along the whole recording) and a shift is a ``(row, col)
 offset of a 6x6 patch inside an 8x8 grid. The datasets in :mod:`robustemg.datasets`
 apply both at access time, so the augmented input space is never materialised.
 
-Mask rule (DESIGN.md, "dropout mask"): a ``size`` x ``size`` patch is split into
+Mask rule (docs/design.md, "Dropout masks"): a ``size`` x ``size`` patch is split into
 concentric rings (20, 12 and 4 electrodes for size 6). A mask at ``rate`` drops
 ``round-half-up(rate * size**2)`` electrodes in total; each ring first gets
 ``floor(rate * ring_size)`` and the rings with the largest remainders get one more
@@ -34,14 +34,12 @@ __all__ = [
     "ring_sizes",
     "ring_counts",
     "n_distinct_masks",
-    "ring_mask",
     "ring_masks",
     "MaskBanks",
     "make_mask_banks",
     "shift_offsets",
     "center_offset",
     "resolve_offsets",
-    "apply_patch",
     "expand_masks",
     "AugmentationSpec",
     "parse_augmentation",
@@ -193,7 +191,7 @@ def _masks_from_keys(keys: np.ndarray, counts: np.ndarray, size: int) -> np.ndar
 
 
 def ring_masks(rate: float, n: int, rng: np.random.Generator, size: int = PATCH_SIZE) -> np.ndarray:
-    """``n`` independent ring-stratified masks at ``rate`` (vectorised :func:`ring_mask`).
+    """``n`` independent ring-stratified masks at ``rate``.
 
     Parameters
     ----------
@@ -215,18 +213,6 @@ def ring_masks(rate: float, n: int, rng: np.random.Generator, size: int = PATCH_
         raise ValueError(f"n must be >= 0, got {n}")
     counts = np.asarray(ring_counts(rate, size))
     return _masks_from_keys(rng.random((n, size * size)), counts, size)
-
-
-def ring_mask(rate: float, rng: np.random.Generator, size: int = PATCH_SIZE) -> np.ndarray:
-    """One ring-stratified mask: bool ``(size, size)``, True = dropped.
-
-    Exactly ``ring_counts(rate, size)`` electrodes per ring, uniformly random
-    within each ring. Same draws as ``ring_masks(rate, 1, rng, size)[0]``.
-    """
-    return ring_masks(rate, 1, rng, size)[0]
-
-
-# ----------------------------------------------------------------------------- banks
 
 
 def _check_mask_grids(mask_grids: str, n_grids: int) -> None:
@@ -468,60 +454,6 @@ def resolve_offsets(
             f"{grid_size}x{grid_size} grid; valid offsets are {valid}"
         )
     return resolved
-
-
-def _is_torch(x: object) -> bool:
-    return type(x).__module__.startswith("torch")
-
-
-def apply_patch(emg, offset: tuple[int, int], mask=None, patch_size: int = PATCH_SIZE):
-    """Crop a patch at ``offset`` from every grid and zero the dropped electrodes.
-
-    Parameters
-    ----------
-    emg : ndarray or torch.Tensor, shape (..., n_grids, n_times, grid, grid)
-        Signal with the electrode grid in the last two axes.
-    offset : (int, int)
-        Row and column of the patch's top-left electrode.
-    mask : None or bool array / tensor, shape (size, size), (n_grids, size, size) or (..., n_grids, size, size)
-        True = dropped. A 2-D mask covers every grid; leading axes broadcast
-        against ``emg``'s leading axes.
-    patch_size : int
-
-    Returns
-    -------
-    ndarray or torch.Tensor, shape (..., n_grids, n_times, patch_size, patch_size)
-        A view of ``emg`` when ``mask`` is None, else a new masked array
-        (``patch * ~mask``, the dropped electrodes zero for the whole recording).
-    """
-    if emg.ndim < 4:
-        raise ValueError(
-            f"emg: expected shape (..., n_grids, n_times, grid, grid), got {tuple(emg.shape)}"
-        )
-    grid_rows, grid_cols = emg.shape[-2], emg.shape[-1]
-    if grid_rows != grid_cols:
-        raise ValueError(f"emg: expected square grids in the last two axes, got {tuple(emg.shape)}")
-    r, c = resolve_offsets([offset], int(grid_rows), patch_size)[0]
-    patch = emg[..., r : r + patch_size, c : c + patch_size]
-    if mask is None:
-        return patch
-    if _is_torch(emg):
-        import torch
-
-        keep = ~torch.as_tensor(mask, dtype=torch.bool, device=emg.device)
-    else:
-        keep = ~np.asarray(mask, dtype=bool)
-    if tuple(keep.shape[-2:]) != (patch_size, patch_size):
-        raise ValueError(
-            f"mask: expected shape (..., {patch_size}, {patch_size}), got {tuple(keep.shape)}"
-        )
-    if keep.ndim >= 3:
-        if keep.shape[-3] not in (1, emg.shape[-4]):
-            raise ValueError(f"mask: {keep.shape[-3]} grids along axis -3, emg has {emg.shape[-4]}")
-        keep = keep[
-            ..., None, :, :
-        ]  # (..., n_grids, s, s) -> (..., n_grids, 1, s, s): every time sample
-    return patch * keep
 
 
 def expand_masks(masks: np.ndarray, n_grids: int) -> np.ndarray:

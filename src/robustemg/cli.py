@@ -421,7 +421,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
     import torch
 
     from .config import REPO_ROOT, load_run_config
-    from .experiment import build_model, load_run_data
+    from .experiment import load_run_data, make_model
     from .realtime import StreamingDecoder, replay
 
     if not Path(args.model_state).is_file():
@@ -440,7 +440,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         overrides=parse_assignments(args.overrides, option="--set"),
     )
     run = load_run_data(cfg, keep_segments=True)  # the raw test segments are replayed
-    model = build_model(cfg, run)
+    model = make_model(cfg, run)
     model.load_state_dict(state)
     pre = cfg["preprocess"]
     decoder = StreamingDecoder(

@@ -29,6 +29,8 @@ from typing import Any
 
 import yaml
 
+from .augment import AUGMENTATIONS, MASK_GRIDS
+
 __all__ = [
     "ConfigError",
     "RunKey",
@@ -44,10 +46,10 @@ __all__ = [
     "load_run_config",
 ]
 
-#: Model names accepted by the ``model`` grid axis (see :func:`robustemg.models.build_model`).
+#: Model names accepted by the ``model`` grid axis, the keys of
+#: :data:`robustemg.models.MODELS` (defined here so that grid files are checked
+#: without importing torch).
 MODEL_NAMES = ("cnn3d", "capsnet3d")
-#: Augmentation specs accepted by the ``augmentation`` grid axis, in table order.
-AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
 REPO_ROOT = PACKAGE_ROOT.parent.parent
@@ -143,7 +145,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "mask_seed": Field((int,), 0, "seed of the mask banks (the same for every model)"),
         "mask_grids": Field(
             (str,), "shared", "'shared': one mask covers both grids; 'independent'",
-            _one_of("shared", "independent"),
+            _one_of(*MASK_GRIDS),
         ),
         "train_offsets": Field((str,), "all", "shift patches used in training", _offsets),
     },

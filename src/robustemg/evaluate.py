@@ -17,14 +17,11 @@ import pandas as pd
 import torch
 from torch import nn
 
-from .augment import TEST_RATES, MaskBanks, resolve_offsets
+from .augment import PATCH_SIZE, TEST_RATES, MaskBanks, resolve_offsets
 from .data import Segments
 from .windows import n_windows
 
-__all__ = ["ProtocolResult", "evaluate_dropout", "evaluate_dropout_reference"]
-
-PATCH = 6
-
+__all__ = ["ProtocolResult", "evaluate_dropout"]
 
 @dataclass
 class ProtocolResult:
@@ -53,7 +50,7 @@ def _check_inputs(model: nn.Module, test: Segments, window_samples: int) -> None
     if test.context_samples != 0:
         raise ValueError(
             f"test segments still carry {test.context_samples} context samples: "
-            "evaluate prepared data (robustemg.preprocess.prepare_subject)"
+            "evaluate prepared data (robustemg.preprocess.load_prepared_subject)"
         )
     n_outputs = getattr(model, "n_outputs", None)
     if n_outputs is not None and test.gesture.max() >= n_outputs:
@@ -152,7 +149,7 @@ def evaluate_dropout(
         for m0 in range(0, len(masks), masks_per_pass):
             keep_chunk = keep[m0 : m0 + masks_per_pass]  # (m, G, 6, 6)
             for r, c in offsets:
-                patch = emg[..., r : r + PATCH, c : c + PATCH]  # (S, G, T, 6, 6) view
+                patch = emg[..., r : r + PATCH_SIZE, c : c + PATCH_SIZE]  # (S, G, T, 6, 6) view
                 for s0 in range(0, n_seg, max(1, batch_size)):
                     seg = patch[s0 : s0 + batch_size]  # (s, G, T, 6, 6)
                     # (m, s, G, T, 6, 6): every mask of the chunk on every segment of the chunk
@@ -186,63 +183,5 @@ def evaluate_dropout(
             for i, a in enumerate(acc)
         )
     bar.close()
-    model.train(was_training)
-    return ProtocolResult(per_mask=pd.DataFrame(rows), confusion=confusion)
-
-
-@torch.inference_mode()
-def evaluate_dropout_reference(
-    model: nn.Module,
-    test: Segments,
-    banks: MaskBanks,
-    *,
-    window_samples: int,
-    step_samples: int,
-    rates: Sequence[float] = TEST_RATES,
-    offsets: str | Sequence[tuple[int, int]] = "all",
-) -> ProtocolResult:
-    """The protocol window by window through ``model.forward``: slow, the reference.
-
-    Every mask is evaluated, 0% included (no shortcut), masks are applied in
-    numpy on the 8x8 crop, and each window is a separate forward pass. Tests and
-    benchmarks compare :func:`evaluate_dropout` against it.
-    """
-    _check_inputs(model, test, window_samples)
-    device = _model_device(model)
-    was_training = model.training
-    model.eval()
-    offsets = resolve_offsets(offsets)
-    n_out = int(getattr(model, "n_outputs", int(test.gesture.max()) + 1))
-    n_win = n_windows(test.n_samples, window_samples, step_samples)
-    rows = []
-    confusion = {}
-    for rate in rates:
-        rate = float(rate)
-        cm = np.zeros((n_out, n_out), dtype=np.int64)
-        for i, mask in enumerate(np.asarray(banks.test[rate], dtype=bool)):
-            correct = 0
-            scored = 0
-            for r, c in offsets:
-                x_all = test.emg[..., r : r + PATCH, c : c + PATCH] * ~mask[:, None]  # (S, G, T, 6, 6)
-                for s in range(test.n_segments):
-                    for w in range(n_win):
-                        start = w * step_samples
-                        x = x_all[s : s + 1, :, start : start + window_samples]
-                        x = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(device)
-                        pred = int(model(x).argmax(-1))
-                        truth = int(test.gesture[s])
-                        correct += pred == truth
-                        cm[truth, pred] += 1
-                        scored += 1
-            rows.append(
-                {
-                    "subject": test.subject,
-                    "rate": rate,
-                    "mask": i,
-                    "accuracy": correct / scored,
-                    "n_windows": scored,
-                }
-            )
-        confusion[rate] = cm
     model.train(was_training)
     return ProtocolResult(per_mask=pd.DataFrame(rows), confusion=confusion)

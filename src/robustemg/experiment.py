@@ -23,7 +23,7 @@ from .config import REPO_ROOT
 from .data import N_GESTURES, Segments, load_subject
 from .data.synthetic import ensure_subject_file
 from .evaluate import ProtocolResult, evaluate_dropout
-from .preprocess import PreparedSubject, load_prepared_subject, prepare_subject
+from .preprocess import PreparedSubject, load_prepared_subject
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
 
@@ -33,10 +33,10 @@ __all__ = [
     "subject_path",
     "load_run_data",
     "make_banks",
-    "build_model",
+    "make_model",
     "build_loaders",
     "train_model",
-    "test_model",
+    "evaluate_model",
     "run_experiment",
     "log_run",
 ]
@@ -56,8 +56,8 @@ class RunData:
     n_outputs : int
         Classes the model predicts (65 for the database).
     seconds : dict
-        Wall time of loading and preparing (``load_prepare``, or ``load`` and
-        ``prepare`` when the loaded segments are kept).
+        Wall time of loading and preparing (``load_prepare``), and of loading the
+        raw segments (``load``) when they are kept.
     segments : Segments or None
         As loaded (with context), shape ``(n_segments, n_grids, n_samples, 8,
         8)``; only with ``load_run_data(cfg, keep_segments=True)`` (raw traces,
@@ -127,12 +127,12 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
     cfg : dict
         A resolved run config.
     keep_segments : bool
-        Also keep the loaded segments (with context) as ``RunData.segments``:
-        loads with :func:`robustemg.data.load_subject` and prepares with
-        :func:`robustemg.preprocess.prepare_subject`. By default the subject goes
-        through :func:`robustemg.preprocess.load_prepared_subject` (the same
-        prepared arrays, a chunk of segments at a time), so the run never holds
-        the loaded segments: its peak memory is about the prepared arrays.
+        Also load the raw segments (with context) with
+        :func:`robustemg.data.load_subject` into ``RunData.segments`` (raw traces,
+        streaming replay). The prepared arrays always come from
+        :func:`robustemg.preprocess.load_prepared_subject` (a chunk of segments at
+        a time), so a run that does not keep the segments never holds them: its
+        peak memory is about the prepared arrays.
 
     Returns
     -------
@@ -153,15 +153,13 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "high_hz": pre["high_hz"],
         "order": pre["order"],
     }
+    prepared = load_prepared_subject(path, **load, **prepare)
+    seconds = {"load_prepare": time.perf_counter() - t0}
     segments = None
     if keep_segments:
-        segments = load_subject(path, **load)
         t1 = time.perf_counter()
-        prepared = prepare_subject(segments, **prepare)
-        seconds = {"load": t1 - t0, "prepare": time.perf_counter() - t1}
-    else:
-        prepared = load_prepared_subject(path, **load, **prepare)
-        seconds = {"load_prepare": time.perf_counter() - t0}
+        segments = load_subject(path, **load)
+        seconds["load"] = time.perf_counter() - t1
     fs = prepared.train.fs
     window_samples, step_samples = window_params(
         fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"]
@@ -197,8 +195,13 @@ def make_banks(cfg: dict[str, Any], n_grids: int) -> augment.MaskBanks:
     )
 
 
-def build_model(cfg: dict[str, Any], run: RunData) -> torch.nn.Module:
-    """The run's model, sized for its data; ``time_scale`` follows fs unless given."""
+def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
+    """The run's model (``cfg["model"]``), sized for its data; ``time_scale`` follows fs unless given.
+
+    Unlike :func:`robustemg.models.build_model` (a model by name and keyword
+    arguments), this reads the name and options from a run config and the
+    geometry (grids, window, classes) from the run's data.
+    """
     options = dict(cfg["model_options"][cfg["model"]])
     if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
         options["time_scale"] = models.time_scale_for(run.fs)
@@ -299,7 +302,7 @@ def train_model(
     return trainer.fit(train_loader, val_loader)
 
 
-def test_model(
+def evaluate_model(
     cfg: dict[str, Any],
     run: RunData,
     model: torch.nn.Module,
@@ -307,7 +310,7 @@ def test_model(
     *,
     progress: bool = True,
 ) -> ProtocolResult:
-    """The dropout protocol on the run's test repetitions."""
+    """The dropout protocol (:func:`robustemg.evaluate.evaluate_dropout`) on the run's test repetitions."""
     return evaluate_dropout(
         model,
         run.prepared.test,
@@ -416,7 +419,7 @@ def run_experiment(
     t0 = time.perf_counter()
     run = load_run_data(cfg)
     banks = make_banks(cfg, run.n_grids)
-    model = build_model(cfg, run)
+    model = make_model(cfg, run)
     if logger is not None:
         logger.log_params(cfg)
         logger.set_tags(run_tags(cfg, run))
@@ -427,7 +430,7 @@ def run_experiment(
             cfg, run, model, banks, logger=logger, checkpoint_path=ckpt, progress=progress
         )
     t2 = time.perf_counter()
-    protocol = test_model(cfg, run, model, banks, progress=progress)
+    protocol = evaluate_model(cfg, run, model, banks, progress=progress)
     t3 = time.perf_counter()
     seconds = {**run.seconds, "setup": t1 - t0, "train": t2 - t1, "test": t3 - t2}
     if logger is not None:

@@ -11,15 +11,13 @@ The pieces (:func:`bandpass_sos`, :func:`bandpass`, :func:`fit_zscore`,
 ``(..., n_grids, n_times, 8, 8)``, so a streaming decoder can reuse them on
 chunks ``(n_grids, n_times, 8, 8)``.
 
-:func:`prepare_subject` works on loaded :class:`Segments`;
-:func:`load_prepared_subject` gives the identical result straight from a
-subject file, reading and filtering a chunk of segments at a time into the
-prepared arrays, so the loaded segments (with context) never exist whole.
+:func:`load_prepared_subject` prepares a subject straight from its file,
+reading and filtering a chunk of segments at a time into the prepared arrays,
+so the loaded segments (with context) never exist whole.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -39,7 +37,6 @@ __all__ = [
     "bandpass_sos",
     "fit_zscore",
     "load_prepared_subject",
-    "prepare_subject",
     "rectify",
 ]
 
@@ -48,10 +45,10 @@ __all__ = [
 _BLOCK_VALUES = 1 << 22
 # A channel whose training std is below this is flat (a dead electrode).
 _FLAT_STD = 1e-12
-#: Segments :func:`load_prepared_subject` reads and filters at a time: a 29 MB
-#: buffer at 2048 Hz with 0.25 s context, small beside a subject's prepared
-#: arrays (390 MB). On the full-size subject 1 segment per chunk took 6.6 s,
-#: 16 took 5.5 s and 64 took 5.3 s for 70 MB more peak.
+#: Segments :func:`load_prepared_subject` reads and filters at a time: a buffer
+#: small beside a subject's prepared arrays, yet enough segments per read that
+#: the per-read overhead is amortised (larger chunks buy little speed for
+#: their memory; bench/bench_memory.py measures it).
 DEFAULT_CHUNK_SEGMENTS = 16
 
 
@@ -339,72 +336,6 @@ def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: float) -
     return out
 
 
-def prepare_subject(
-    segments: Segments,
-    *,
-    train_repetitions: Iterable[int] = (1, 3, 4),
-    test_repetitions: Iterable[int] = (2, 5),
-    low_hz: float = 10.0,
-    high_hz: float = 500.0,
-    order: int = 4,
-) -> PreparedSubject:
-    """Band-pass, crop the context, z-score with training statistics, rectify.
-
-    Parameters
-    ----------
-    segments : Segments
-        A subject as loaded (with or without context samples).
-    train_repetitions, test_repetitions : iterable of int
-        The paper's split: train on 1, 3, 4 and test on 2, 5. Must not
-        overlap; a repetition absent from ``segments`` (reported by the
-        loader) simply contributes no segments. ``test_repetitions`` may be
-        empty.
-    low_hz, high_hz, order
-        The band-pass, see :func:`bandpass_sos`.
-
-    Returns
-    -------
-    PreparedSubject
-
-    Raises
-    ------
-    ValueError
-        If the band does not fit below ``segments.fs / 2`` (naming fs and the
-        band), the splits overlap, or no segment has a training repetition.
-
-    See Also
-    --------
-    load_prepared_subject : the same result straight from a file, without
-        holding the loaded segments (the memory-lean path runs use).
-    """
-    bandpass_sos(segments.fs, low_hz, high_hz, order)  # validate before any work
-    train_reps, test_reps = _splits(train_repetitions, test_repetitions)
-    train_idx, test_idx = _split_index(segments.repetition, train_reps, test_reps, segments.subject)
-    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
-    train_emg = _filtered(segments, train_idx, segments.fs, **band)
-    test_emg = _filtered(segments, test_idx, segments.fs, **band)
-    mean, std = _normalise_in_place(train_emg, test_emg)
-
-    def split(index: np.ndarray, emg: np.ndarray) -> Segments:
-        return dataclasses.replace(
-            segments,
-            emg=emg,
-            gesture=segments.gesture[index],
-            repetition=segments.repetition[index],
-            context_samples=0,
-        )
-
-    return PreparedSubject(
-        train=split(train_idx, train_emg),
-        test=split(test_idx, test_emg),
-        mean=mean,
-        std=std,
-        low_hz=float(low_hz),
-        high_hz=float(high_hz),
-        order=int(order),
-    )
-
-
 def load_prepared_subject(
     path: str | Path,
     *,
@@ -420,25 +351,28 @@ def load_prepared_subject(
     order: int = 4,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
 ) -> PreparedSubject:
-    """``prepare_subject(load_subject(path, ...), ...)`` without holding the loaded segments.
+    """Band-pass, crop the context, z-score with training statistics, rectify: a subject file.
 
     Reads the segment table once, allocates the prepared train and test
     arrays, then reads ``chunk_segments`` segments at a time (in file order,
     so compressed chunks are decompressed once) and band-passes each into its
     rows of the output; the z-score is then fitted on the training output and
     applied, with the rectification, in place. Peak memory is the prepared
-    arrays plus one chunk and the filter's scratch, instead of the loaded
-    segments (with context) plus the prepared arrays. The result is identical
-    to the two-step path, to the bit: the same filter per channel and the
-    same z-score arithmetic on an identical training array.
+    arrays plus one chunk and the filter's scratch: the loaded segments (with
+    context) never exist whole. The result equals, to the bit, preprocessing
+    the whole loaded subject at once (``robustemg._reference.prepare_subject``,
+    which the tests compare against): the same filter per channel and the same
+    z-score arithmetic on an identical training array.
 
     Parameters
     ----------
     path : str or Path
         A subject file, see :func:`robustemg.data.load_subject`.
-    train_repetitions, test_repetitions
-        See :func:`prepare_subject`. Segments of repetitions in neither split
-        are never read (so not checked for NaN/Inf).
+    train_repetitions, test_repetitions : iterable of int
+        The paper's split: train on 1, 3, 4 and test on 2, 5. Must not
+        overlap; a repetition absent from the file simply contributes no
+        segments; ``test_repetitions`` may be empty. Segments of repetitions
+        in neither split are never read (so not checked for NaN/Inf).
     duration_s, context_s, labels, fs, subject
         See :func:`robustemg.data.load_subject`.
     low_hz, high_hz, order
@@ -459,8 +393,9 @@ def load_prepared_subject(
     DatabaseError
         As :func:`robustemg.data.load_subject`.
     ValueError
-        As :func:`prepare_subject` and :func:`robustemg.data.load_subject`, or
-        for ``chunk_segments`` below 1.
+        If the band does not fit below the file's ``fs / 2`` (naming fs and the
+        band), the splits overlap, no segment has a training repetition, or
+        ``chunk_segments`` is below 1; and as :func:`robustemg.data.load_subject`.
 
     Warns
     -----

@@ -3,17 +3,21 @@
 ``CNN3D`` (the conventional baseline) and ``CapsNet3D`` (the proposed 3D Dilated
 Efficient CapsNet) take windows ``(batch, n_grids, n_times, 6, 6)`` and return scores
 ``(batch, n_outputs)``; ``forward_windows`` scores every sliding window of whole
-segments from one trunk pass. ``build_model(name, **kwargs)`` builds one by name.
+segments from one trunk pass. ``build_model(name, **kwargs)`` builds one by name;
+``fast_paths(enabled=False)`` runs them through PyTorch's own modules instead of the
+exact fast formulations (the reference that tests and benchmarks compare against).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from ..config import MODEL_NAMES
 from .base import PATCH_SIZE, WindowModel, time_scale_for
 from .capsnet3d import CapsNet3D
 from .capsules import FCCaps, margin_loss, squash
 from .cnn3d import CNN3D
+from .switches import fast_paths, fast_paths_enabled
 
 __all__ = [
     "MODELS",
@@ -23,13 +27,15 @@ __all__ = [
     "FCCaps",
     "WindowModel",
     "build_model",
+    "fast_paths",
+    "fast_paths_enabled",
     "margin_loss",
     "squash",
     "time_scale_for",
 ]
 
-#: Model classes by the names grid files and the CLI use.
-MODELS: dict[str, type[WindowModel]] = {"cnn3d": CNN3D, "capsnet3d": CapsNet3D}
+#: Model classes by the names grid files and the CLI use (:data:`robustemg.config.MODEL_NAMES`).
+MODELS: dict[str, type[WindowModel]] = dict(zip(MODEL_NAMES, (CNN3D, CapsNet3D), strict=True))
 
 
 def build_model(name: str, **kwargs: Any) -> WindowModel:

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..augment import PATCH_SIZE
 from ..windows import n_windows
 from . import fastconv
 
@@ -32,9 +33,6 @@ __all__ = [
     "Dropout",
     "run_sequential",
 ]
-
-#: Side of the square electrode patch a model sees (6x6 crops of the 8x8 grids).
-PATCH_SIZE = 6
 
 #: Windows per head call in ``forward_windows`` without autograd (evaluation).
 HEAD_CHUNK_WINDOWS = 64

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .switches import fast_paths_enabled
+
 __all__ = ["squash", "capsule_lengths", "FCCaps", "margin_loss", "he_normal_"]
 
 #: Efficient-CapsNet's squash epsilon (written ``10e-21`` in its code).
@@ -245,7 +247,7 @@ class FCCaps(nn.Module):
             )
         batch = u.shape[0]
         if (
-            self.FAST_INFERENCE
+            fast_paths_enabled()
             and u.device.type == "cpu"
             and not (torch.is_grad_enabled() and (u.requires_grad or self.W.requires_grad))
         ):
@@ -257,10 +259,6 @@ class FCCaps(nn.Module):
         u_hat = u_hat.view(self.n_in, batch, self.n_out, self.d_out)  # (i, batch, k, z)
         s = _SelfAttentionRouting.apply(u_hat, self.b[:, :, 0])  # (batch, k, z)
         return squash(s, self.eps)
-
-    #: Route without autograd by :meth:`_route_without_grad` (CPU); False keeps the
-    #: autograd path everywhere (the benchmarks' "fast paths off" baseline).
-    FAST_INFERENCE = True
 
     #: Samples per chunk of :meth:`_route_without_grad`: small enough that a chunk's
     #: ``u_hat`` (2 x 1904 x 65 x 8 floats at paper size) stays in cache; 2 was the

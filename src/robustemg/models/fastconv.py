@@ -38,12 +38,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .switches import fast_paths_enabled
+
 __all__ = [
     "FFT_MIN_KERNEL",
     "FFT_MAX_BLOCK",
     "conv3d",
     "conv3d_fft",
-    "conv3d_folded",
     "conv3d_im2col",
     "conv3d_taps",
     "fft_block_samples",
@@ -53,10 +54,6 @@ __all__ = [
     "uses_fft",
     "uses_im2col",
 ]
-
-#: False sends every layer to its own ``Conv3d.forward`` (the benchmarks' "fast paths
-#: off" baseline).
-ENABLED = True
 
 #: Temporal kernels at least this long go through the FFT. Measured on the 2-core
 #: Xeon (bench/bench_conv.py): at 100 taps the FFT beats every direct form (the best
@@ -328,38 +325,6 @@ def uses_taps(conv: nn.Conv3d) -> bool:
     )
 
 
-def conv3d_folded(
-    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, dilation: int = 1
-) -> torch.Tensor:
-    """Valid, stride-1 ``F.conv3d`` with temporal ``dilation`` as a ``Conv2d`` over (time, position).
-
-    The ``kh x kw`` spatial taps are folded into the channels (one copy of the input,
-    ``kh * kw * h_out * w_out / (H * W)`` times its size), so that the layer is a
-    ``Conv2d`` with kernel ``(k, 1)`` whose second axis runs over the output positions.
-
-    Parameters
-    ----------
-    x : torch.Tensor, shape (batch, C_in, T, H, W)
-    weight : torch.Tensor, shape (C_out, C_in, k, kh, kw)
-    bias : torch.Tensor, shape (C_out,), optional
-    dilation : int
-        Temporal dilation.
-
-    Returns
-    -------
-    torch.Tensor, shape (batch, C_out, T - dilation * (k - 1), H - kh + 1, W - kw + 1)
-    """
-    batch, c_in, n_samples, height, width = x.shape
-    c_out, _, k, kh, kw = weight.shape
-    h_out, w_out = height - kh + 1, width - kw + 1
-    taps = [x[..., dy : dy + h_out, dx : dx + w_out] for dy in range(kh) for dx in range(kw)]
-    folded = torch.stack(taps, dim=2)  # (batch, C_in, kh*kw, T, h_out, w_out)
-    folded = folded.reshape(batch, c_in * kh * kw, n_samples, h_out * w_out)  # (B, C*kh*kw, T, P)
-    kernel = weight.permute(0, 1, 3, 4, 2).reshape(c_out, c_in * kh * kw, k, 1)  # same order
-    y = F.conv2d(folded, kernel, bias, dilation=(dilation, 1))  # (B, C_out, T', P)
-    return y.reshape(batch, c_out, -1, h_out, w_out)  # (B, C_out, T', h_out, w_out)
-
-
 def conv3d_taps(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, dilation: int = 1
 ) -> torch.Tensor:
@@ -418,7 +383,7 @@ def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     (:func:`uses_taps`); ``conv`` itself otherwise (channels-first), and on devices
     other than the CPU (cuDNN, not measured here).
     """
-    if x.device.type != "cpu" or not ENABLED:
+    if x.device.type != "cpu" or not fast_paths_enabled():
         return conv(x)
     weight = conv.weight
     grad = torch.is_grad_enabled() and (weight.requires_grad or x.requires_grad)
