@@ -197,3 +197,37 @@ def test_fccaps_without_grad_equals_the_autograd_path(batch):
         again = layer(u)
     torch.testing.assert_close(again, layer(u.clone().requires_grad_()).detach(), rtol=0, atol=1e-6)
     assert not torch.allclose(again, fast)
+
+
+def test_fast_paths_off_runs_the_modules_and_restores_on_exit(monkeypatch):
+    """Inside fast_paths(enabled=False) no fast formulation runs; the state comes back, also on error."""
+    from robustemg.models import FCCaps, fast_paths, fast_paths_enabled
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a fast path ran inside fast_paths(enabled=False)")
+
+    model = CNN3D(n_times=205, n_outputs=5, width=0.25, time_scale=0.5, seed=0).eval()
+    caps = FCCaps(6, 8, 3, 8)
+    x = rand(1, 2, 205, 6, 6, seed=22, dtype=torch.float32).abs()
+    u = rand(2, 6, 8, seed=23, dtype=torch.float32)
+    with torch.no_grad():
+        fast_scores, fast_caps = model(x), caps(u)
+        for name in ("conv3d_fft", "conv3d_im2col", "conv3d_taps"):
+            monkeypatch.setattr(fastconv, name, forbidden)
+        monkeypatch.setattr(FCCaps, "_route_without_grad", forbidden)
+        with fast_paths(enabled=False):
+            assert not fast_paths_enabled()
+            native_scores, native_caps = model(x), caps(u)
+            with fast_paths(enabled=True):  # nested: restores the outer state
+                assert fast_paths_enabled()
+            assert not fast_paths_enabled()
+    torch.testing.assert_close(native_scores, fast_scores, rtol=0, atol=1e-5)
+    torch.testing.assert_close(native_caps, fast_caps, rtol=0, atol=1e-6)
+    assert fast_paths_enabled()
+    with pytest.raises(RuntimeError, match="inside"):
+        with fast_paths(enabled=False):
+            raise RuntimeError("inside")
+    assert fast_paths_enabled()
+    with pytest.raises(TypeError, match="expected True or False"):
+        with fast_paths(enabled=0):
+            pass

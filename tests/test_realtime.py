@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -266,8 +267,13 @@ def test_replay_paces_chunks_and_scores_labelled_windows():
         assert row["n_steps"] == len(predictions) == (labelled - 205) // 10 + 1
         assert row["decision"] == np.bincount(predictions[-5:]).argmax()
         assert row["step_accuracy"] == np.mean(np.equal(predictions, segments.gesture[index]))
+        assert row["dropped_chunks"] == 0  # clean signal: no electrode dropped
     with pytest.raises(ValueError, match="speed=-1"):
         replay(dec, segments, speed=-1)
+    # A NaN sample in one chunk of the second segment's stream is reported there.
+    emg[1, 0, 100, 3, 3] = np.nan
+    report = replay(dec, segments, speed=0)
+    assert report.segments["dropped_chunks"].tolist() == [0, 1]
 
 
 @pytest.mark.slow
@@ -278,10 +284,12 @@ def test_stream_command(tmp_path, capsys):
     from robustemg.experiment import load_run_data, make_model
 
     params = str(REPO_ROOT / "params" / "smoke.yaml")
-    cfg = load_run_config(params, model="capsnet3d", augmentation="0", subject=1)
+    folder = {"data.folder": str(tmp_path / "data")}  # the generated subject stays in tmp_path
+    cfg = load_run_config(params, model="capsnet3d", augmentation="0", subject=1, overrides=folder)
     state = tmp_path / "state_dict.pt"
     torch.save(make_model(cfg, load_run_data(cfg)).state_dict(), state)
-    argv = ["stream", "--model-state", str(state), "--params", params, "--speed", "0"]
+    argv = ["stream", "--model-state", str(state), "--params", params, "--speed", "0",
+            "--set", f"data.folder={folder['data.folder']}"]
     assert cli.main([*argv, "--segments", "2"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("capsnet3d from") and "2 raw test segments" in out
@@ -325,3 +333,129 @@ def test_ring_reads_only_the_positions_it_holds():
     ring.clear()
     with pytest.raises(RuntimeError):
         ring.read(0, 1)
+
+
+# ----------------------------------------------------------------------------- bad samples
+
+OFFSET = (1, 1)  # the centre patch
+BAD = (1, 2, 3)  # grid, patch row, patch col of the electrode the tests corrupt
+
+
+def oracle_preprocess(signal, bad_chunks, step, start_late=False):
+    """Causal preprocessing of ``signal`` with electrode BAD withheld in ``bad_chunks``.
+
+    In a bad chunk the electrode's filter input holds its last good raw sample and its
+    output is zero; with ``start_late`` the electrode's filter starts (at steady state)
+    with its first good chunk, as if the stream began there.
+    """
+    mean, std = stats()
+    sos = scipy.signal.butter(4, [10.0, 500.0], btype="band", fs=FS, output="sos")
+    r, c = OFFSET
+    patch = signal[:, :, r : r + 6, c : c + 6].astype(np.float64).copy()  # (G, n, 6, 6)
+    g, i, j = BAD
+    for k in sorted(bad_chunks):
+        if k > 0:
+            patch[g, k * step : (k + 1) * step, i, j] = patch[g, k * step - 1, i, j]
+    out = np.empty_like(patch)
+    for gg, ii, jj in np.ndindex(2, 6, 6):
+        x = patch[gg, :, ii, jj]
+        first = 0
+        if start_late and (gg, ii, jj) == BAD:
+            first = (max(bad_chunks) + 1) * step
+        y = np.zeros_like(x)
+        zi = scipy.signal.sosfilt_zi(sos) * x[first]
+        y[first:], _ = scipy.signal.sosfilt(sos, x[first:], zi=zi)
+        out[gg, :, ii, jj] = np.abs((y - mean[gg, r + ii, c + jj]) / std[gg, r + ii, c + jj])
+    for k in bad_chunks:
+        out[g, k * step : (k + 1) * step, i, j] = 0.0
+    return out
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf, 1e300])
+def test_bad_samples_drop_their_electrode_and_never_reach_the_filter(value):
+    model = small_model("cnn3d")
+    step = 10
+    signal = raw_stream(205 + 15 * step, seed=8)
+    bad_chunks = {21, 22, 25}  # after the first window (21 chunks) is full
+    g, i, j = BAD
+    corrupted = signal.copy()
+    for k in bad_chunks:
+        corrupted[g, k * step + 3, OFFSET[0] + i, OFFSET[1] + j] = value  # one sample per chunk
+    corrupted[0, 5, 0, 0] = value  # outside the patch: never read
+    dec = decoder(model, step)
+    got, dropped = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow or invalid-value warnings either
+        for k in range(signal.shape[1] // step):
+            chunk = corrupted[:, k * step : (k + 1) * step]
+            out = dec.push(chunk)
+            if out is not None:
+                assert np.isfinite(out).all()
+                with torch.no_grad():
+                    expected = model(torch.from_numpy(dec.window())[None])[0].numpy()
+                np.testing.assert_allclose(out, expected, rtol=0, atol=1e-5)
+            got.append(dec.window()[:, -step:] if out is not None else None)
+            dropped.append(dec.dropped.copy())
+    expected = oracle_preprocess(signal, bad_chunks, step)
+    for k, frames in enumerate(got):
+        if frames is not None:
+            np.testing.assert_allclose(
+                frames, expected[:, k * step : (k + 1) * step], rtol=1e-5, atol=1e-5
+            )
+    for k, flags in enumerate(dropped):
+        want = np.zeros((2, 6, 6), bool)
+        want[BAD] = k in bad_chunks
+        np.testing.assert_array_equal(flags, want)
+    assert dec.dropped_chunks[BAD] == len(bad_chunks) and dec.dropped_chunks.sum() == 3
+    # The electrode is back after the bad chunks, and the other electrodes never moved.
+    assert (np.asarray(got[-1])[BAD] > 0).any()
+    dec.reset()
+    assert not dec.dropped_chunks.any()
+
+
+def test_an_electrode_bad_from_the_start_starts_its_filter_when_good():
+    model = small_model("cnn3d")
+    signal = raw_stream(300, seed=9)
+    corrupted = signal.copy()
+    g, i, j = BAD
+    corrupted[g, 0:20, OFFSET[0] + i, OFFSET[1] + j] = np.nan  # the first two chunks
+    dec = decoder(model, 10)
+    got = np.concatenate(
+        [dec.preprocess(corrupted[:, k : k + 10]) for k in range(0, 300, 10)], axis=1
+    )
+    expected = oracle_preprocess(signal, {0, 1}, 10, start_late=True)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert dec.dropped_chunks[BAD] == 2 and dec.dropped_chunks.sum() == 2
+
+
+def test_non_real_chunks_and_bad_max_abs_z_are_refused():
+    model = small_model("cnn3d")
+    dec = decoder(model, 10)
+    chunk = raw_stream(10)
+    for bad in (chunk.astype(np.complex128), chunk > 0, chunk.astype(object), chunk.astype(str)):
+        with pytest.raises(TypeError, match=f"chunk has dtype {bad.dtype}; expected real samples"):
+            dec.push(bad)
+        with pytest.raises(TypeError, match="expected real samples"):
+            dec.preprocess(bad)
+    assert dec.n_received == 0  # nothing was consumed
+    dec.push(chunk.astype(np.int16))  # integer samples are real numbers
+    for value in (0, -1.0, float("nan"), True, "1e6"):
+        with pytest.raises(ValueError, match="max_abs_z"):
+            decoder(model, 10, max_abs_z=value)
+    broken = CNN3D(**SMALL, seed=0)
+    with torch.no_grad():
+        broken.features[0][0].weight[0, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite values in features\.block1\.0\.weight"):
+        decoder(broken, 10)
+
+
+def test_max_abs_z_marks_out_of_range_values():
+    model = small_model("cnn3d")
+    signal = raw_stream(100, seed=10)
+    spiky = signal.copy()
+    spiky[0, 50, 3, 3] += 1e3  # about 1e3 raw units: a few hundred standard deviations
+    lenient, strict = decoder(model, 10), decoder(model, 10, max_abs_z=50.0)
+    for k in range(0, 100, 10):
+        a, b = lenient.preprocess(spiky[:, k : k + 10]), strict.preprocess(spiky[:, k : k + 10])
+    assert lenient.dropped_chunks.sum() == 0 and strict.dropped_chunks[0, 2, 2] == 1
+    assert a.max() < 50 and b.max() < 50  # the spike has decayed by the last chunk
