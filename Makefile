@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 KERNEL := robustemg
 
-.PHONY: install demo test bench lint ui lab clean-runs
+.PHONY: install demo test test-fast bench lint ui lab clean-runs
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,8 +22,13 @@ demo: $(STAMP)
 	$(PY) -m robustemg grid params/demo.yaml
 	$(PY) -m robustemg summary params/demo.yaml
 
+## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included.
 test: $(STAMP)
 	$(PY) -m pytest
+
+## The tests not marked slow: the quick check while editing.
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow"
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

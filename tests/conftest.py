@@ -107,3 +107,17 @@ SMALL_SYNTHETIC = {
 def synthetic_subject_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small synthetic subject written once per session (read-only for tests)."""
     return write_subject_file(tmp_path_factory.mktemp("synthetic") / "s1.mat", 7, **SMALL_SYNTHETIC)
+
+
+# ----------------------------------------------------------------------------- torch threads
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    """Every test runs torch on one thread (the machine's cores are shared), restored after."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

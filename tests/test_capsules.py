@@ -17,8 +17,6 @@ from robustemg.models.capsules import (
     squash,
 )
 
-torch.set_num_threads(1)
-
 
 def squash_loop(s: np.ndarray, eps: float) -> np.ndarray:
     """Reference squash, one capsule at a time."""

@@ -11,8 +11,6 @@ from robustemg.data import Segments
 from robustemg.evaluate import evaluate_dropout
 from robustemg.models import build_model, fast_paths
 
-torch.set_num_threads(1)
-
 
 def prepared_segments(n_per_class=2, n_classes=3, n_samples=40, seed=0):
     rng = np.random.default_rng(seed)

@@ -11,8 +11,6 @@ from robustemg._reference import conv3d_folded
 from robustemg.models import CNN3D, CapsNet3D, fastconv
 from robustemg.models.base import run_sequential
 
-torch.set_num_threads(1)
-
 
 def rand(*shape, seed=0, dtype=torch.float64):
     return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)

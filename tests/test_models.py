@@ -15,14 +15,11 @@ from robustemg.models import (
     CNN3D,
     MODELS,
     CapsNet3D,
-    FCCaps,
     build_model,
     margin_loss,
     time_scale_for,
 )
 from robustemg.models.base import Dropout
-
-torch.set_num_threads(1)
 
 # Small presets: 1024 Hz-like (time_scale 0.5) at reduced width, and a tiny one for fitting.
 CNN_SMALL = dict(n_grids=2, n_times=205, n_outputs=12, width=0.25, time_scale=0.5)
@@ -104,7 +101,11 @@ def test_paper_sizes_and_geometry():
     assert (cnn.min_times, cnn.feature_times, cnn.trunk_stride) == (400, 11, 1)
     assert (caps.min_times, caps.feature_times, caps.trunk_stride) == (173, 119, 2)
     assert caps.n_primary_capsules == 4 * 119 * 2 * 2
-    assert isinstance(caps.final_layer, FCCaps) and isinstance(cnn.final_layer, nn.Linear)
+    # The scoring layers are wired to the trunk's sizes: every primary capsule routes to
+    # the 65 class capsules; CNN3D's last dense layer maps the 96 hidden units to 65.
+    fc = caps.final_layer
+    assert (fc.n_in, fc.d_in, fc.n_out, fc.d_out) == (4 * 119 * 2 * 2, 8, 65, 8)
+    assert (cnn.final_layer.in_features, cnn.final_layer.out_features) == (96, 65)
 
 
 def test_time_scale_and_width_rounding():

@@ -17,8 +17,6 @@ from robustemg.models import CNN3D, CapsNet3D
 from robustemg.realtime import StreamingDecoder
 from robustemg.realtime.compiler import Affine
 
-torch.set_num_threads(1)
-
 SMALL = dict(n_grids=2, n_times=205, n_outputs=12, width=0.25, time_scale=0.5)
 FS = 1024.0
 

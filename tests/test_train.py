@@ -9,8 +9,6 @@ from robustemg.datasets import BatchLoader, SegmentDataset, WindowDataset
 from robustemg.models import build_model
 from robustemg.train import TrainConfig, Trainer
 
-torch.set_num_threads(1)
-
 WINDOW, STEP, N_SAMPLES = 24, 4, 48
 
 
