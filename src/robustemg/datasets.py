@@ -457,7 +457,7 @@ class BatchLoader:
             # A small subset of a huge space: numpy's set-based sampler, O(n_used) memory.
             return rng.choice(n_items, size=n_used, replace=False, shuffle=True).astype(np.int64)
         # Shuffle compact indices in place: 4 bytes per item rather than
-        # permutation()'s 8 (18 MB instead of 36 MB for a combined subject).
+        # permutation()'s 8, half the memory of an epoch's order.
         dtype = np.int32 if n_items < 2**31 else np.int64
         order = np.arange(n_items, dtype=dtype)
         rng.shuffle(order)

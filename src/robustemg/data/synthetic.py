@@ -92,9 +92,9 @@ def _one_blas_thread() -> contextlib.AbstractContextManager:
     """Run the mixing matmuls on one BLAS thread.
 
     They are small (64 x ~200 x a few thousand): a multi-threaded BLAS gains
-    nothing there and, on a busy 2-core machine, was measured 10x slower
-    than one thread. threadpoolctl ships with scikit-learn; without it the
-    BLAS default stays.
+    nothing there and, on a machine whose cores are busy, is much slower than
+    one thread. threadpoolctl ships with scikit-learn; without it the BLAS
+    default stays.
     """
     try:
         from threadpoolctl import threadpool_limits
@@ -570,7 +570,7 @@ def simulate_recording(
     default (65 gestures x 5 repetitions at 2048 Hz) is 1630 s, 3.3 M samples;
     the real sessions are longer, the defaults keep a synthetic subject at
     1.7 GB of float32 in memory. For the demo on a small CPU,
-    ``n_gestures=12, fs=1024`` simulates in about a second.
+    ``n_gestures=12, fs=1024`` keeps the simulation short.
 
     Parameters
     ----------

@@ -367,8 +367,8 @@ class WindowModel(nn.Module):
         """Temporal-conv trunk: (batch, n_grids, T, 6, 6) -> (batch, C, T', h, w).
 
         The same computation as ``self.features(x)``, but each ``Conv3d`` goes through
-        :func:`robustemg.models.fastconv.conv3d` (FFT for long temporal kernels), which
-        is 3-40x faster on CPU for CNN3D's 100-sample kernels.
+        :func:`robustemg.models.fastconv.conv3d` (FFT for long temporal kernels), much
+        faster on CPU than ``Conv3d.forward`` for CNN3D's 100-sample kernels.
         """
         return run_sequential(self.features, x)
 
@@ -458,8 +458,8 @@ class WindowModel(nn.Module):
             scores = self.head(slices)  # (batch * n_win, n_outputs)
         else:
             # Without autograd, chunks bound the head's temporaries (CapsNet3D's routing
-            # holds n_windows x 1904 x 65 x 8 floats: 6.5 GB for 16 paper-size segments)
-            # at no cost in speed (measured: 64-window chunks as fast as one call).
+            # holds n_windows x 1904 x 65 x 8 floats, gigabytes for a batch of
+            # paper-size segments); chunks of this size cost no speed.
             scores = torch.cat(
                 [
                     self.head(slices[i : i + HEAD_CHUNK_WINDOWS])

@@ -115,9 +115,8 @@ def _dot_each(u_hat: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
 def _softmax_over_outputs(logits: torch.Tensor) -> torch.Tensor:
     """``torch.softmax(logits, dim=1)`` for (n, k, i) logits, in place, without autograd.
 
-    torch's softmax over a middle axis takes a slow path on CPU once n > 1 (1.1 ms
-    against 0.4 here for 2 x 65 x 1904 logits); max, exp and sum over the axis are
-    each vectorised along the contiguous i.
+    torch's softmax over a middle axis takes a slow path on CPU once n > 1; max, exp
+    and sum over the axis are each vectorised along the contiguous i.
     """
     logits.sub_(logits.amax(dim=1, keepdim=True)).exp_()
     return logits.div_(logits.sum(dim=1, keepdim=True))
@@ -261,15 +260,16 @@ class FCCaps(nn.Module):
         return squash(s, self.eps)
 
     #: Samples per chunk of :meth:`_route_without_grad`: small enough that a chunk's
-    #: ``u_hat`` (2 x 1904 x 65 x 8 floats at paper size) stays in cache; 2 was the
-    #: fastest of 1, 2, 4, 8 at paper size.
+    #: ``u_hat`` (chunk x 1904 x 65 x 8 floats at paper size) stays in cache, large
+    #: enough to amortise the per-chunk calls.
     INFERENCE_CHUNK = 2
 
     def _inference_weight(self) -> torch.Tensor:
         """``W`` as (n_in, d_in, n_out * d_out), cached while ``W`` is unchanged (no grad).
 
-        The permuted copy is 32 MB at paper size: rebuilding it for every window of a
-        window-by-window evaluation would cost more than the routing itself.
+        The permuted copy is as large as ``W`` (tens of MB at paper size): rebuilding it
+        for every window of a window-by-window evaluation would cost more than the
+        routing itself.
         """
         stamp = (self.W._version, self.W.data_ptr(), self.W.device, self.W.dtype)
         cached = getattr(self, "_weight_cache", None)
@@ -285,8 +285,7 @@ class FCCaps(nn.Module):
         Evaluation scores thousands of windows per call; in chunks of
         :attr:`INFERENCE_CHUNK` samples each pass over ``u_hat`` runs in cache instead
         of memory, and the per-capsule loop of the autograd path (a fixed cost per
-        call) is replaced by ``bmm``: at paper size 2.5 ms per window instead of 13.5
-        (103 windows) and 40 (one window).
+        call) is replaced by ``bmm``.
 
         Parameters
         ----------

@@ -1,14 +1,13 @@
 """Exact fast formulations of the models' valid ``Conv3d`` layers, chosen per layer.
 
 CNN3D's temporal kernels are 100 samples long. On CPU, ``F.conv3d`` falls back to
-``slow_conv3d`` (im2col + GEMM) for them and is memory bound; we measured the
-alternatives (``bench/bench_conv.py``: mkldnn/``slow_conv3d`` as-is, ``channels_last_3d``,
-unfold + matmul, the spatial taps folded into channels so that the layer becomes a
-``Conv1d``/``Conv2d`` over time, and FFT) and the FFT wins for every layer with a
-long kernel, by 6-40x on a window and 3-20x on a segment, while being *more*
-accurate than the direct float32 sum (2e-7 to 5e-7 against a float64 reference
-instead of up to 6e-6: the FFT's error grows with log n, a direct sum's with the
-kernel length).
+``slow_conv3d`` (im2col + GEMM) for them and is memory bound. Of the alternatives
+(``bench/bench_conv.py`` compares them: mkldnn/``slow_conv3d`` as-is,
+``channels_last_3d``, unfold + matmul, the spatial taps folded into channels so that
+the layer becomes a ``Conv2d`` over time, and FFT) the FFT wins for every layer with
+a long kernel, on a window and on a segment, while being *more* accurate than the
+direct float32 sum (the FFT's error grows with log n, a direct sum's with the kernel
+length).
 
 The FFT formulation is overlap-save: the input is cut into overlapping blocks of
 ``n_fft`` samples; in the frequency domain the layer is, per frequency bin, one
@@ -16,13 +15,11 @@ complex matrix product ``(C_out, C_in * kh * kw) @ (C_in * kh * kw, batch * bloc
 h_out * w_out)`` (the spatial taps folded into the contraction), and each block gives
 ``n_fft - k + 1`` valid outputs. Short kernels (CapsNet3D's 3 taps, CNN3D's last layer)
 gain nothing from an FFT. CNN3D's last layer (4 taps, 64 channels, 2x2 -> 1x1) is
-one GEMM over a channels-last im2col (``conv3d_im2col``), 2-3x faster than
+one GEMM over a channels-last im2col (``conv3d_im2col``), faster than
 ``F.conv3d``, which sends batch-1 inputs of this size to ``slow_conv3d``; CapsNet3D's
 dilated 3-tap layers use oneDNN's ``F.conv3d`` on ``channels_last_3d`` input for
 dilations 4 and 16, and three accumulating GEMMs over a time-major, spatially folded
-copy of the input (``conv3d_taps``) for dilation 64; the folded ``Conv2d`` form
-(``conv3d_folded``, spatial taps as channels, kernel ``(3, 1)``) is kept for the
-benchmark.
+copy of the input (``conv3d_taps``) for dilation 64.
 
 Everything here is differentiable (``torch.fft`` and ``matmul``), so training uses the
 same formulation. In inference (no grad) the kernel spectra are cached per weight
@@ -55,15 +52,13 @@ __all__ = [
     "uses_im2col",
 ]
 
-#: Temporal kernels at least this long go through the FFT. Measured on the 2-core
-#: Xeon (bench/bench_conv.py): at 100 taps the FFT beats every direct form (the best
-#: of them by 2-9x); at 3-4 taps it is slower.
+#: Temporal kernels at least this long go through the FFT: at 100 taps it beats every
+#: direct form, at 3-4 taps it is slower (bench/bench_conv.py).
 FFT_MIN_KERNEL = 16
 
 #: Longest FFT block. Long segments are cut into overlapping blocks of this size:
 #: kernel spectra stay small (cheap to compute when training) and the per-bin
-#: matrix products get more columns. 512 was the fastest of 256/512/1024/whole
-#: segment for a 2458-sample segment.
+#: matrix products get more columns (bench/bench_conv.py compares block sizes).
 FFT_MAX_BLOCK = 512
 
 
@@ -291,8 +286,8 @@ def conv3d_im2col(
 
 
 #: Dilated short kernels over many channels with at most this temporal dilation run on
-#: channels_last_3d input (oneDNN): 20-30% faster than channels-first for CapsNet3D's
-#: dilation-4 and -16 layers, but twice slower at dilation 64 (bench/bench_conv.py).
+#: channels_last_3d input (oneDNN): faster than channels-first for CapsNet3D's
+#: dilation-4 and -16 layers, but slower at dilation 64 (bench/bench_conv.py).
 CHANNELS_LAST_MAX_DILATION = 16
 
 
@@ -310,8 +305,8 @@ def uses_taps(conv: nn.Conv3d) -> bool:
     """True when :func:`conv3d` runs ``conv`` as one GEMM per tap (inference only).
 
     Dilations above :data:`CHANNELS_LAST_MAX_DILATION` (CapsNet3D's 64): there
-    :func:`conv3d_taps` beat ``F.conv3d`` by 1.5x at window and segment length, and the
-    folded ``Conv2d`` too (bench/bench_conv.py); at dilation 4 its copies make it lose.
+    :func:`conv3d_taps` beats ``F.conv3d`` at window and segment length
+    (bench/bench_conv.py); at dilation 4 its copies make it lose.
     """
     return (
         not uses_fft(conv)
@@ -381,7 +376,7 @@ def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     (:func:`uses_im2col`), channels_last_3d input for moderately dilated ones
     (:func:`uses_channels_last`) and one GEMM per tap for strongly dilated ones
     (:func:`uses_taps`); ``conv`` itself otherwise (channels-first), and on devices
-    other than the CPU (cuDNN, not measured here).
+    other than the CPU (cuDNN chooses there).
     """
     if x.device.type != "cpu" or not fast_paths_enabled():
         return conv(x)
