@@ -439,11 +439,6 @@ def run_experiment(
     return RunResult(config=cfg, history=history, protocol=protocol, model=model, seconds=seconds)
 
 
-def offsets_for(cfg: dict[str, Any]) -> list[tuple[int, int]]:
-    """The evaluation offsets of a config, resolved (for display)."""
-    return augment.resolve_offsets(cfg["evaluate"]["offsets"])
-
-
 def masks_for_figure(banks: augment.MaskBanks) -> dict[float, np.ndarray]:
     """The first test mask of each rate, grid 0: the paper's Figure 1."""
     return {rate: np.asarray(banks.test[rate])[0, 0] for rate in sorted(banks.test)}
