@@ -1,6 +1,6 @@
 """Time to build a training batch from the lazy datasets vs one model training step.
 
-Issue 3 asks that building a batch of 256 windows cost well under the model's step
+Building a batch of 256 windows should cost well under the model's step
 time. Prints, on full-size prepared arrays (195 training segments x 2 grids x 2458
 samples x 8 x 8 float32, random: the batch cost depends on shapes only):
 

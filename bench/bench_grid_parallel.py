@@ -1,6 +1,6 @@
 """Wall time of a grid run sequentially vs on a local Dask cluster, and lock errors.
 
-Issue 7 asks for the wall time of the 4-run smoke grid (``params/smoke.yaml``,
+Measures the wall time of the 4-run smoke grid (``params/smoke.yaml``,
 the real run notebook) one run after another in-process vs with
 ``--workers 2`` (a LocalCluster of 2 single-threaded worker processes that log
 through an ``mlflow server`` the driver starts on the SQLite store), and

@@ -14,7 +14,7 @@ seeded untrained models: the cost depends on shapes only):
 Everything is measured with one torch thread and then with two (both cores of the
 2-core CPU the targets name), side by side in one run.
 
-Targets (issue 8): at most 2 ms per step for CNN3D and 5 ms for CapsNet3D; a step
+Targets: at most 2 ms per step for CNN3D and 5 ms for CapsNet3D; a step
 must also fit its 10 ms of signal to keep up in real time.
 
     .venv/bin/python bench/bench_latency.py

@@ -11,7 +11,7 @@ mask copies x 9 shift patches) of prepared training segments, in both modes:
 Throughput is windows (training examples) per second. The pipeline overhead is the
 epoch time through the lazy datasets and ``BatchLoader`` minus the same Trainer
 epoch over the same batches built beforehand (ready tensors), relative to the
-latter. Target (issue 8): at most 10%.
+latter. Target: at most 10%.
 
 Presets: ``paper`` (2048 Hz, 2458-sample segments, 410/20 windows, 65 gestures,
 full-width models; CPU steps take seconds) and ``demo`` (params/demo.yaml: 1024 Hz,

@@ -4,9 +4,7 @@ Each script runs in its own Python process (so that one's peak memory or thread
 settings cannot leak into the next), with the arguments below, under a time limit;
 its output is printed as it finishes, then a summary of exit statuses and wall
 times. Scripts found in bench/ that the table does not list run with no arguments.
-The issue-8 figures come from bench_protocol, bench_training, bench_memory,
-bench_latency and bench_conv; the others are the data, dataset, report and grid
-engineers' benches.
+bench/README.md lists what each script measures and holds reference figures.
 
     .venv/bin/python bench/run_all.py
     .venv/bin/python bench/run_all.py --only bench_protocol bench_latency
@@ -24,7 +22,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-#: (script stem, arguments, time limit in s), in running order: issue 8 first.
+#: (script stem, arguments, time limit in s), in running order: the protocol, training, memory and latency figures first.
 SCRIPTS: list[tuple[str, list[str], int]] = [
     ("bench_protocol", [], 400),
     ("bench_training", [], 400),
