@@ -16,6 +16,7 @@ from robustemg.models import (
     MODELS,
     CapsNet3D,
     build_model,
+    fast_paths,
     margin_loss,
     time_scale_for,
 )
@@ -149,10 +150,11 @@ def test_capsnet_block_order_and_walkable_trunk():
 
 
 def per_window_loop(model, x_seq, window_samples, step_samples):
-    """Reference: ``forward`` on each window, one at a time."""
+    """Reference: ``forward`` on each window, one at a time, through PyTorch's own modules."""
     outputs = []
-    for start in range(0, x_seq.shape[2] - window_samples + 1, step_samples):
-        outputs.append(model(x_seq[:, :, start : start + window_samples]))
+    with fast_paths(enabled=False):
+        for start in range(0, x_seq.shape[2] - window_samples + 1, step_samples):
+            outputs.append(model(x_seq[:, :, start : start + window_samples]))
     return torch.stack(outputs, dim=1)  # (batch, n_windows, n_outputs)
 
 

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from model_helpers import randomise_
-from robustemg.models import CNN3D, CapsNet3D
+from robustemg.models import CNN3D, CapsNet3D, fast_paths
 from robustemg.realtime import StreamingDecoder
 from robustemg.realtime.compiler import Affine
 
@@ -62,14 +62,17 @@ def decoder(model, step_samples, **kwargs) -> StreamingDecoder:
 
 
 def stream_and_compare(dec, model, signal, step_samples, atol=1e-5):
-    """Push ``signal`` chunk by chunk; every score must equal ``forward`` on ``dec.window()``."""
+    """Push ``signal`` chunk by chunk; every score must equal ``forward`` on ``dec.window()``.
+
+    The reference runs through the model's own PyTorch modules (fast paths off).
+    """
     n_none, compared, scores = 0, 0, []
     for start in range(0, signal.shape[1] - step_samples + 1, step_samples):
         out = dec.push(signal[:, start : start + step_samples])
         if out is None:
             n_none += 1
             continue
-        with torch.no_grad():
+        with torch.no_grad(), fast_paths(enabled=False):
             expected = model(torch.from_numpy(dec.window())[None])[0].numpy()
         assert out.shape == (model.n_outputs,) and out.dtype == np.float32
         np.testing.assert_allclose(out, expected, rtol=0, atol=atol)
