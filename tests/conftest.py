@@ -174,3 +174,17 @@ def _smoke_grid_file(folder: Path, *, name: str | None = None, notebook: Path | 
 def smoke_grid_file() -> Callable[..., Path]:
     """``smoke_grid_file(folder, name=None, notebook=None)``: a copy of the smoke grid in ``folder``."""
     return _smoke_grid_file
+
+
+# ----------------------------------------------------------------------------- torch threads
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    """Every test runs torch on one thread (the machine's cores are shared), restored after."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
