@@ -12,7 +12,12 @@
 # - CNN3D trains in windows mode (batches of 128 single windows): in sequence mode
 #   (8 whole segments a batch) its batch-norm statistics come from 8 segments and it
 #   reached 0.35 instead of 0.64 accuracy for the same steps
-#   (bench/compare_train_modes.py); CapsNet3D keeps the 10x cheaper sequence mode.
+#   (bench/compare_train_modes.py); CapsNet3D keeps the 10x cheaper sequence mode;
+# - significance at the per-mask unit (stats.unit: mask): with one subject there is
+#   no between-subject sample, so each rate's 30 test masks are compared with 0%,
+#   where every mask is the empty mask and the sample is one value repeated: any
+#   consistent drop is significant however small (the summary says so under each
+#   table). The paper's unit is the subject (params/paper.yaml).
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
@@ -31,6 +36,7 @@ model_options:
   capsnet3d: {width: 0.0625}
 train: {mode: sequence, epochs: 10, batch_size: 8, max_batches_per_epoch: 25, lr: 0.004}
 evaluate: {offsets: center, batch_size: 32}
+stats: {unit: mask}
 per_model:
   cnn3d:
     train: {mode: windows, batch_size: 128}

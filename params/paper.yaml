@@ -3,6 +3,9 @@
 # Point data.folder (or $ROBUSTEMG_DATA) at the folder with s1.mat..s20.mat.
 # Settings the paper does not state (epochs, batch size, learning-rate schedule)
 # are our choices and are logged with every run.
+# Significance at the paper's unit, the subject: each subject's 0% accuracy against
+# its 30-mask mean at each rate (n = 19 per side), Mann-Whitney U as the paper, and
+# the paired Wilcoxon signed-rank test beside it.
 name: paper
 description: Tyacke et al. grid on the Malesevic et al. 2021 HD-sEMG database.
 grid:
@@ -24,3 +27,4 @@ model_options:
   scale_time_with_fs: true
 train: {mode: sequence, epochs: 30, batch_size: 8, lr: 0.001, lr_decay: 0.95, device: auto}
 evaluate: {offsets: all, batch_size: 8}
+stats: {unit: subject}

@@ -10,6 +10,10 @@ and ``subject``, each a list) and setting sections that every run shares::
       subject: [1]
     data: {source: synthetic, synthetic: {n_gestures: 12, fs: 1024}}
     train: {epochs: 8, batch_size: 16}
+    stats: {unit: mask}
+
+The ``stats`` section configures the summary's significance tables only; it is not
+part of any run's config, so changing it never invalidates finished runs.
 
 Everything is checked before anything runs: an unknown key, a wrong type or an
 impossible value raises :class:`ConfigError` naming the file, the key and what
@@ -29,10 +33,13 @@ from typing import Any
 
 import yaml
 
+from .stats import UNIT_MASK, UNIT_SUBJECT, UNITS
+
 __all__ = [
     "ConfigError",
     "RunKey",
     "Grid",
+    "StatsSettings",
     "SCHEMA",
     "AUGMENTATIONS",
     "MODEL_NAMES",
@@ -193,6 +200,7 @@ _TOP_LEVEL = {
     "tracking_uri": "MLflow tracking URI (default: the project's SQLite store)",
     "grid": "axes: model, augmentation, subject (lists)",
     "per_model": "settings that differ by model, e.g. {cnn3d: {train: {mode: windows}}}",
+    "stats": "significance tables of the summary (unit: 'subject' or 'mask')",
     **{section: f"settings section ({', '.join(fields)})" for section, fields in SCHEMA.items()},
 }
 _GRID_AXES = ("model", "augmentation", "subject")
@@ -357,6 +365,50 @@ class RunKey:
 
 
 @dataclass(frozen=True)
+class StatsSettings:
+    """How the summary tests the accuracy drop (the grid file's ``stats`` section).
+
+    Attributes
+    ----------
+    unit : str
+        ``"subject"``: one value per subject (the mean over its test masks), the
+        paper's unit; ``"mask"``: one value per test mask averaged over subjects.
+    unit_from_file : bool
+        True when the grid file sets ``stats.unit``; False when it is the default
+        (``"subject"`` for 2 or more subjects, ``"mask"`` for one).
+    """
+
+    unit: str
+    unit_from_file: bool
+
+
+#: Keys of the ``stats`` section.
+_STATS_KEYS = {"unit": f"statistical unit, one of {list(UNITS)}"}
+
+
+def _stats_settings(raw: Any, subjects: list, path: Path) -> StatsSettings:
+    """The validated ``stats`` section; ``subjects`` is the file's subject axis."""
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: 'stats' must be a mapping such as {{unit: subject}}")
+    unknown = sorted(set(raw) - set(_STATS_KEYS))
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {['stats.' + k for k in unknown]}; valid keys: {', '.join(_STATS_KEYS)}")
+    unit = raw.get("unit")
+    if unit is None:
+        return StatsSettings(UNIT_SUBJECT if len(subjects) >= 2 else UNIT_MASK, unit_from_file=False)
+    if unit not in UNITS:
+        raise ConfigError(f"{path}: 'stats.unit' = {unit!r}: expected one of {list(UNITS)}")
+    if unit == UNIT_SUBJECT and len(subjects) < 2:
+        raise ConfigError(
+            f"{path}: 'stats.unit' = 'subject' needs at least 2 subjects per side, but "
+            f"'grid.subject' has {len(subjects)} ({subjects}); use 'stats.unit: mask' for a "
+            "single-subject grid"
+        )
+    return StatsSettings(unit, unit_from_file=True)
+
+
+@dataclass(frozen=True)
 class Grid:
     """A validated grid file.
 
@@ -370,6 +422,8 @@ class Grid:
         The expanded grid (after ``only`` filters), model-major order.
     settings : dict
         The shared settings sections, defaults filled in.
+    stats : StatsSettings
+        How the summary tests significance (not part of any run's config).
     """
 
     name: str
@@ -382,6 +436,7 @@ class Grid:
     runs: list[RunKey]
     settings: dict[str, dict[str, Any]]
     per_model: dict[str, dict[str, dict[str, Any]]]
+    stats: StatsSettings = StatsSettings(UNIT_MASK, unit_from_file=False)
 
     def run_config(self, key: RunKey) -> dict[str, Any]:
         """The fully resolved, JSON-able config of one run (``per_model`` settings applied)."""
@@ -504,6 +559,8 @@ def load_grid(
     if extra_axes:
         raise ConfigError(f"{path}: unknown grid axis {sorted(extra_axes)}; valid axes: {', '.join(_GRID_AXES)}")
     axes = {axis: _axis(raw_grid, axis, path) for axis in _GRID_AXES}
+    # From the file's subjects, before --only: the summary reads the whole grid.
+    stats = _stats_settings(raw.get("stats"), axes["subject"], path)
 
     if only:
         for axis, wanted in only.items():
@@ -542,6 +599,7 @@ def load_grid(
         runs=runs,
         settings=settings,
         per_model=per_model,
+        stats=stats,
     )
 
 
