@@ -113,10 +113,10 @@ def test_tables_survive_a_csv_round_trip():
     )
 
 
-def test_subject_average_and_rate_samples():
+def test_subject_average_and_rate_samples_at_the_mask_unit():
     averaged = tables.subject_average(_per_mask(), "cnn3d")
     assert set(averaged["n_subjects"]) == {3}
-    samples = tables.rate_samples(_per_mask(), "cnn3d", "combined")
+    samples = tables.rate_samples(_per_mask(), "cnn3d", "combined", unit="mask")
     assert list(samples) == RATES
     for rate in RATES:
         np.testing.assert_allclose(
@@ -124,13 +124,43 @@ def test_subject_average_and_rate_samples():
         )
 
 
+def test_rate_samples_at_the_subject_unit_are_per_subject_means_in_natural_order():
+    samples = tables.rate_samples(_per_mask(), "cnn3d", "combined")  # 3 subjects: subject by default
+    explicit = tables.rate_samples(_per_mask(), "cnn3d", "combined", unit="subject")
+    assert list(explicit) == list(samples)
+    for rate in samples:
+        np.testing.assert_array_equal(samples[rate], explicit[rate])
+    # Natural order s1, s2, s10 = indices 2, 1, 0 of SUBJECTS.
+    for rate in RATES:
+        expected = [np.mean([_accuracy("combined", i, rate, m) for m in range(N_MASKS)]) for i in (2, 1, 0)]
+        np.testing.assert_allclose(samples[rate], expected)
+    means = tables.subject_means(_per_mask(), "cnn3d")
+    assert set(means["n_masks"]) == {N_MASKS}
+    assert list(means["subject"][:3]) == ["s1", "s2", "s10"]
+
+
+def test_unit_defaults_and_refusals():
+    one = _per_mask()[lambda f: f["subject"] == "s1"]
+    assert tables.resolve_unit(_per_mask(), "cnn3d", None) == "subject"
+    assert tables.resolve_unit(one, "cnn3d", None) == "mask"
+    with pytest.raises(ValueError, match="unit 'subject' needs at least 2 subjects, but per_mask has 1"):
+        tables.significance_table(one, "cnn3d", unit="subject")
+    with pytest.raises(ValueError, match="unit must be one of"):
+        tables.significance_table(_per_mask(), "cnn3d", unit="window")
+    with pytest.raises(ValueError, match="needs unit 'subject'"):
+        tables.significance_table(_per_mask(), "cnn3d", unit="mask", test="wilcoxon")
+    with pytest.raises(ValueError, match="lack some subjects"):
+        tables.subject_means(_per_mask()[lambda f: ~((f["subject"] == "s2") & (f["rate"] == 0.5))])
+
+
 def test_significance_table_matches_scipy_and_statsmodels():
-    table = tables.significance_table(_per_mask(), "cnn3d")
+    table = tables.significance_table(_per_mask(), "cnn3d", unit="mask")
+    assert table.attrs == {"unit": "mask", "test": "mann-whitney"}
     assert table.shape == (3, 3)
     assert list(table.index) == ROW_LABELS
     assert list(table.columns) == COLUMN_LABELS
     assert list(table["0%"]) == ["-"] * 3
-    details = tables.comparison_table(_per_mask(), "cnn3d")
+    details = tables.comparison_table(_per_mask(), "cnn3d", unit="mask")
     assert details.shape == (3 * 2, 9)
     for label, aug in zip(ROW_LABELS, ORDERED, strict=True):
         base = [_subject_mean(aug, 0.0, m) for m in range(N_MASKS)]
@@ -180,7 +210,8 @@ def test_bootstrap_means_equal_a_loop_over_explicit_resamples():
 
 def test_bootstrap_ci_is_the_percentile_interval_of_explicit_resamples():
     n_boot, seed = 400, 3
-    ci = tables.bootstrap_ci_table(_per_mask(), "cnn3d", n_boot=n_boot, seed=seed, level=0.9)
+    ci = tables.bootstrap_ci_table(_per_mask(), "cnn3d", n_boot=n_boot, seed=seed, level=0.9, unit="mask")
+    assert ci.attrs["unit"] == "mask"
     # Every cell has 4 masks, so all share one set of draws from default_rng(seed).
     counts = np.random.default_rng(seed).multinomial(N_MASKS, np.full(N_MASKS, 1 / N_MASKS), size=n_boot)
     for label, aug in zip(ROW_LABELS, ORDERED, strict=True):
@@ -192,8 +223,26 @@ def test_bootstrap_ci_is_the_percentile_interval_of_explicit_resamples():
             assert ci.loc[label, (column, "high")] == pytest.approx(high)
 
 
+def test_bootstrap_ci_at_the_subject_unit_resamples_subjects():
+    n_boot, seed = 300, 4
+    ci = tables.bootstrap_ci_table(_per_mask(), "cnn3d", n_boot=n_boot, seed=seed, level=0.9)
+    assert ci.attrs["unit"] == "subject"
+    n = len(SUBJECTS)
+    counts = np.random.default_rng(seed).multinomial(n, np.full(n, 1 / n), size=n_boot)
+    for label, aug in zip(ROW_LABELS, ORDERED, strict=True):
+        for column, rate in zip(COLUMN_LABELS, RATES, strict=True):
+            # Subjects in natural order (s1, s2, s10), each its mean over masks.
+            sample = np.array([np.mean([_accuracy(aug, i, rate, m) for m in range(N_MASKS)]) for i in (2, 1, 0)])
+            replicates = [np.repeat(sample, c).mean() for c in counts]
+            low, high = np.quantile(replicates, [0.05, 0.95])
+            assert ci.loc[label, (column, "low")] == pytest.approx(low)
+            assert ci.loc[label, (column, "high")] == pytest.approx(high)
+    # Subjects differ at 0% too: unlike the mask unit, the 0% interval has a width.
+    assert (ci[("0%", "high")] - ci[("0%", "low")] > 0.005).all()
+
+
 def test_bootstrap_ci_contains_the_mean_and_shrinks_with_more_masks():
-    ci = tables.bootstrap_ci_table(_per_mask(), "cnn3d", n_boot=500, seed=1)
+    ci = tables.bootstrap_ci_table(_per_mask(), "cnn3d", n_boot=500, seed=1, unit="mask")
     table = tables.accuracy_table(_per_mask(), "cnn3d")
     assert list(ci.index) == ROW_LABELS
     assert list(ci.columns.get_level_values(0).unique()) == COLUMN_LABELS
@@ -345,19 +394,31 @@ def test_plot_accuracy_lines_one_line_and_band_per_augmentation():
     fig = plots.plot_accuracy_lines(_two_models(), "capsnet3d", n_boot=100)
     assert isinstance(fig, Figure)
     (ax,) = fig.axes
+    assert "over subjects" in ax.get_ylabel()
     assert [line.get_label() for line in ax.lines] == ROW_LABELS
     assert len(ax.collections) == 3
     np.testing.assert_allclose(ax.lines[2].get_ydata(), [_cell("combined", r) for r in RATES])
     np.testing.assert_allclose(ax.lines[2].get_xdata(), [0.0, 25.0, 50.0])
 
 
-def test_plot_rate_boxes_draws_a_box_and_marker_per_rate():
+def _box_quartiles(ax) -> list[tuple[float, float]]:
+    # Each box patch spans the first to the third quartile of its values.
+    boxes = [p for p in ax.patches if isinstance(p, PathPatch)]
+    return [(float(p.get_path().vertices[:, 1].min()), float(p.get_path().vertices[:, 1].max())) for p in boxes]
+
+
+@pytest.mark.parametrize(("unit", "test"), [("mask", "mann-whitney"), ("subject", "mann-whitney"), ("subject", "wilcoxon")])
+def test_plot_rate_boxes_draws_the_units_values_and_the_tests_markers(unit, test):
     frame = _two_models()
-    fig = plots.plot_rate_boxes(frame, "cnn3d", "combined")
+    fig = plots.plot_rate_boxes(frame, "cnn3d", "combined", unit=unit, test=test)
     (ax,) = fig.axes
     assert sum(isinstance(p, PathPatch) for p in ax.patches) == len(RATES)
-    expected = tables.significance_table(frame, "cnn3d").loc["Combined", ["25%", "50%"]]
+    expected = tables.significance_table(frame, "cnn3d", unit=unit, test=test).loc["Combined", ["25%", "50%"]]
     assert [t.get_text() for t in ax.texts] == list(expected)
+    samples = tables.rate_samples(frame, "cnn3d", "combined", unit=unit)
+    np.testing.assert_allclose(_box_quartiles(ax), [np.percentile(samples[r], [25, 75]) for r in RATES])
+    assert f"unit {unit}" in ax.get_title()
+    assert ("per subject" if unit == "subject" else "per test mask") in ax.get_ylabel()
 
 
 def test_plot_dropout_masks_marks_the_dropped_electrodes():

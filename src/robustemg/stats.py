@@ -417,7 +417,7 @@ def wilcoxon_min_p(n: int, method: str = METHOD_EXACT) -> float:
     Reached when every unit changes in the same direction. Exact (and the
     permutation method, which enumerates the same 2**n sign assignments): 2 of the
     2**n are that extreme, p = 2 / 2**n. Asymptotic (no continuity correction, as
-    scipy's default): p = 2 sf(sqrt(3 n (n + 1) / (2 n + 1))).
+    scipy's default): p = 2 sf(sqrt(3 n (n + 1) / (2 (2 n + 1)))).
 
     Returns
     -------
@@ -429,7 +429,7 @@ def wilcoxon_min_p(n: int, method: str = METHOD_EXACT) -> float:
         return min(1.0, 2.0 / 2.0**n)
     if method == METHOD_ASYMPTOTIC:
         # (n(n+1)/2 - n(n+1)/4) / sqrt(n(n+1)(2n+1)/24), simplified.
-        z = math.sqrt(3.0 * n * (n + 1) / (2.0 * n + 1))
+        z = math.sqrt(3.0 * n * (n + 1) / (2.0 * (2.0 * n + 1)))
         return min(1.0, 2.0 * float(norm.sf(z)))
     raise ValueError(
         f"method must be {METHOD_EXACT!r}, {METHOD_PERMUTATION!r} or {METHOD_ASYMPTOTIC!r}, got {method!r}"

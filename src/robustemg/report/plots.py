@@ -28,8 +28,16 @@ from robustemg.report.tables import (
     bootstrap_ci_table,
     rate_label,
     rate_samples,
+    resolve_unit,
 )
-from robustemg.stats import compare_rates
+from robustemg.stats import (
+    TEST_MANN_WHITNEY,
+    TEST_WILCOXON,
+    TESTS,
+    UNIT_SUBJECT,
+    compare_rates,
+    compare_rates_paired,
+)
 
 __all__ = [
     "plot_accuracy_lines",
@@ -86,12 +94,13 @@ def plot_accuracy_lines(
     n_boot: int = 2000,
     seed: int = 0,
     level: float = 0.95,
+    unit: str | None = None,
 ) -> Figure:
     """Accuracy against test dropout rate, one line per augmentation (paper Figs. 3, 5).
 
-    Each point is the mean over test masks of the subject-averaged accuracy (the
-    accuracy table), the band its percentile bootstrap interval over masks
-    (:func:`robustemg.report.tables.bootstrap_ci_table`).
+    Each point is the mean over subjects and test masks (the accuracy table), the
+    band its percentile bootstrap interval resampling ``unit``, the unit of the
+    significance tests (:func:`robustemg.report.tables.bootstrap_ci_table`).
 
     Parameters
     ----------
@@ -99,15 +108,16 @@ def plot_accuracy_lines(
         Per-mask results (see :mod:`robustemg.report.tables`).
     model : str
     ax : matplotlib Axes, optional
-    n_boot, seed, level
-        Passed to :func:`~robustemg.report.tables.bootstrap_ci_table`.
+    n_boot, seed, level, unit
+        Passed to :func:`~robustemg.report.tables.bootstrap_ci_table` (``unit``
+        None: subject with 2 or more subjects, else mask).
 
     Returns
     -------
     matplotlib.figure.Figure
         One line (and one band) per augmentation, in table order.
     """
-    ci = bootstrap_ci_table(per_mask, model, n_boot=n_boot, seed=seed, level=level)
+    ci = bootstrap_ci_table(per_mask, model, n_boot=n_boot, seed=seed, level=level, unit=unit)
     fig, ax = _single_ax(ax, (6.0, 4.0))
     rates = list(dict.fromkeys(ci.columns.get_level_values(0)))
     x = np.array([_rate_from_label(r) for r in rates])  # (n_rates,) in percent
@@ -119,7 +129,7 @@ def plot_accuracy_lines(
         ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
     ax.set_xticks(x, rates)
     ax.set_xlabel("test dropout rate")
-    ax.set_ylabel(f"accuracy (mean over masks, {level:.0%} CI)")
+    ax.set_ylabel(f"accuracy ({level:.0%} bootstrap CI over {ci.attrs['unit']}s)")
     ax.set_ylim(0.0, 1.0)
     ax.set_title(model)
     ax.grid(alpha=0.3)
@@ -134,20 +144,38 @@ def plot_rate_boxes(
     *,
     ax: Axes | None = None,
     baseline: float = 0.0,
+    unit: str | None = None,
+    test: str = TEST_MANN_WHITNEY,
 ) -> Figure:
-    """Per-mask accuracy distribution at each test rate, with significance markers (Figs. 4, 6).
+    """Accuracy distribution at each test rate, with significance markers (Figs. 4, 6).
 
-    A box per rate holds the subject-averaged accuracies of the test masks; above
-    each non-baseline box is the marker of its Bonferroni-corrected Mann-Whitney test
-    against the baseline (:func:`robustemg.stats.compare_rates`).
+    A box per rate holds the values of the statistical unit the test uses: one per
+    subject (its mean over test masks) or one per test mask (averaged over
+    subjects). Above each non-baseline box is the marker of its Bonferroni-corrected
+    test against the baseline (:func:`robustemg.stats.compare_rates`, or
+    :func:`robustemg.stats.compare_rates_paired` for ``test="wilcoxon"``).
+
+    Parameters
+    ----------
+    unit : {"subject", "mask"} or None
+        None: subject with 2 or more subjects, else mask.
+    test : {"mann-whitney", "wilcoxon"}
+        The signed-rank test needs the subject unit.
 
     Returns
     -------
     matplotlib.figure.Figure
-        One box (a patch) per rate and one marker text per compared rate.
+        One box (a patch) per rate and one marker text per compared rate; the title
+        names the unit and the test.
     """
-    samples = rate_samples(per_mask, model, augmentation)
-    comparisons = compare_rates(samples, baseline=baseline)
+    unit = resolve_unit(per_mask, model, unit)
+    if test not in TESTS:
+        raise ValueError(f"test must be one of {list(TESTS)}, got {test!r}")
+    if test == TEST_WILCOXON and unit != UNIT_SUBJECT:
+        raise ValueError(f"the paired signed-rank test needs unit 'subject', got unit {unit!r}")
+    samples = rate_samples(per_mask, model, augmentation, unit=unit)
+    compare = compare_rates_paired if test == TEST_WILCOXON else compare_rates
+    comparisons = compare(samples, baseline=baseline)
     fig, ax = _single_ax(ax, (6.0, 4.0))
     rates = list(samples)
     positions = np.arange(len(rates))
@@ -165,9 +193,13 @@ def plot_rate_boxes(
             ax.text(position, top + 0.02, comparisons.loc[rate, "marker"], ha="center", va="bottom")
     ax.set_xticks(positions, [rate_label(r) for r in rates])
     ax.set_xlabel("test dropout rate")
-    ax.set_ylabel("accuracy per test mask (mean over subjects)")
+    if unit == UNIT_SUBJECT:
+        ax.set_ylabel("accuracy per subject (mean over test masks)")
+    else:
+        ax.set_ylabel("accuracy per test mask (mean over subjects)")
     ax.set_ylim(0.0, 1.08)
-    ax.set_title(f"{model}, {augmentation_label(augmentation_key(augmentation))}")
+    label = augmentation_label(augmentation_key(augmentation))
+    ax.set_title(f"{model}, {label}: unit {unit}, {TESTS[test]}", fontsize="medium")
     ax.grid(axis="y", alpha=0.3)
     return fig
 

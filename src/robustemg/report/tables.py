@@ -7,10 +7,16 @@ rate, test mask) with columns ``model`` (``"cnn3d"``/``"capsnet3d"``),
 (0..29), ``accuracy`` and ``n_windows``. Values read back from CSV (``augmentation``
 0 or 0.1 as numbers, ``subject`` as int) are normalised by :func:`check_per_mask`.
 
-The statistical unit is the paper's: for one (model, augmentation), the accuracy of
-each test mask averaged over subjects (:func:`subject_average`); a table cell is the
-mean of those over the masks, and the significance test compares their distribution
-at each rate with the one at 0%.
+A table cell is the mean over subjects and test masks (every subject weighted
+equally). The significance tests, box plots and bootstrap intervals work on one
+statistical unit (``unit``, :data:`robustemg.stats.UNITS`):
+
+- ``"subject"`` (the paper's, the default with 2 or more subjects): one value per
+  subject, the mean over its test masks at that rate (:func:`subject_means`); the 0%
+  sample is each subject's 0% accuracy, and subjects pair across rates;
+- ``"mask"`` (single-subject grids): one value per test mask averaged over subjects
+  (:func:`subject_average`). At 0% every mask is the empty mask, so that sample is
+  one value repeated.
 """
 
 from __future__ import annotations
@@ -22,7 +28,18 @@ import numpy as np
 import pandas as pd
 
 from robustemg.report.paper import paper_accuracy
-from robustemg.stats import COMPARISON_COLUMNS, compare_rates
+from robustemg.stats import (
+    COMPARISON_COLUMNS,
+    PAIRED_COLUMNS,
+    TEST_MANN_WHITNEY,
+    TEST_WILCOXON,
+    TESTS,
+    UNIT_MASK,
+    UNIT_SUBJECT,
+    UNITS,
+    compare_rates,
+    compare_rates_paired,
+)
 
 __all__ = [
     "PER_MASK_COLUMNS",
@@ -32,10 +49,14 @@ __all__ = [
     "augmentation_order",
     "rate_label",
     "check_per_mask",
+    "resolve_unit",
     "subject_average",
+    "subject_means",
+    "unit_values",
     "rate_samples",
     "accuracy_table",
     "comparison_table",
+    "paired_comparison_table",
     "significance_table",
     "bootstrap_means",
     "bootstrap_ci_table",
@@ -51,6 +72,8 @@ __all__ = [
 PER_MASK_COLUMNS = ("model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows")
 #: Cell of the significance table at the baseline rate (nothing is compared there).
 BASELINE_MARK = "-"
+#: Prefix of the signed-rank columns :func:`comparison_table` adds at the subject unit.
+WILCOXON_PREFIX = "wilcoxon_"
 # Rates are keys: rounding makes 0.1 read back from CSV equal to 0.1 computed.
 _RATE_DECIMALS = 9
 
@@ -216,27 +239,137 @@ def subject_average(per_mask: pd.DataFrame, model: str | None = None) -> pd.Data
     return averaged
 
 
-def rate_samples(per_mask: pd.DataFrame, model: str, augmentation: object) -> dict[float, np.ndarray]:
-    """The subject-averaged per-mask accuracies of one (model, augmentation) by rate.
+def resolve_unit(per_mask: pd.DataFrame, model: str | None, unit: str | None) -> str:
+    """The statistical unit to use: ``unit`` checked, or the default for the data.
+
+    Parameters
+    ----------
+    per_mask : pandas.DataFrame
+    model : str, optional
+        Count the subjects of this model only.
+    unit : {"subject", "mask"} or None
+        None: ``"subject"`` when there are 2 or more subjects, else ``"mask"``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown unit, or ``"subject"`` with fewer than 2 subjects (one value
+        per side cannot show a difference).
+    """
+    frame = check_per_mask(per_mask)
+    if model is not None:
+        frame = _select_model(frame, model)
+    n_subjects = frame["subject"].nunique()
+    if unit is None:
+        return UNIT_SUBJECT if n_subjects >= 2 else UNIT_MASK
+    if unit not in UNITS:
+        raise ValueError(f"unit must be one of {list(UNITS)}, got {unit!r}")
+    if unit == UNIT_SUBJECT and n_subjects < 2:
+        raise ValueError(
+            f"unit 'subject' needs at least 2 subjects, but per_mask has {n_subjects}"
+            + (f" for model {model!r}" if model is not None else "")
+            + "; use unit 'mask'"
+        )
+    return unit
+
+
+def subject_means(per_mask: pd.DataFrame, model: str | None = None) -> pd.DataFrame:
+    """Accuracy of each subject at each rate, averaged over its test masks.
+
+    The sample of the ``"subject"`` unit: at 0% it is each subject's 0% accuracy
+    (all its masks are the empty mask).
 
     Returns
     -------
-    dict float -> ndarray of float64, shape (n_masks,)
-        Rates ascending; values ordered by mask index. The input of
-        :func:`robustemg.stats.compare_rates`.
+    pandas.DataFrame
+        Columns ``model``, ``augmentation``, ``subject``, ``rate``, ``accuracy``
+        (mean over masks) and ``n_masks``; sorted by model, augmentation, rate, then
+        subject in natural order ("s2" before "s10"), the order that pairs subjects
+        across rates.
+
+    Raises
+    ------
+    ValueError
+        If, within one (model, augmentation), a rate lacks a subject that another
+        rate has: its subjects could not be paired.
     """
-    averaged = subject_average(per_mask, model)
+    frame = check_per_mask(per_mask)
+    if model is not None:
+        frame = _select_model(frame, model)
+    means = (
+        frame.groupby(["model", "augmentation", "subject", "rate"], sort=False)
+        .agg(accuracy=("accuracy", "mean"), n_masks=("mask", "nunique"))
+        .reset_index()
+    )
+    counts = means.groupby(["model", "augmentation", "rate"])["subject"].nunique().rename("n")
+    expected = means.groupby(["model", "augmentation"])["subject"].nunique().rename("expected")
+    check = counts.reset_index().join(expected, on=["model", "augmentation"])
+    incomplete = check[check["n"] != check["expected"]]
+    if not incomplete.empty:
+        raise ValueError(
+            f"per_mask is incomplete: {len(incomplete)} (model, augmentation, rate) cells lack "
+            f"some subjects of their (model, augmentation), e.g. "
+            f"{incomplete.head(3).to_dict('records')}"
+        )
+    order = {s: i for i, s in enumerate(sorted(means["subject"].unique(), key=_subject_sort_key))}
+    means = means.assign(_order=means["subject"].map(order))
+    means = means.sort_values(["model", "augmentation", "rate", "_order"]).drop(columns="_order")
+    return means.reset_index(drop=True)
+
+
+def unit_values(per_mask: pd.DataFrame, model: str, unit: str | None = None) -> pd.DataFrame:
+    """The values the tests, boxes and bootstrap intervals use, for one model.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``augmentation``, ``rate``, ``item`` (the subject at the subject
+        unit, the mask index at the mask unit) and ``accuracy``; within each
+        (augmentation, rate) the items are in the same order (subjects in natural
+        order, masks ascending). ``attrs["unit"]`` holds the unit used.
+    """
+    unit = resolve_unit(per_mask, model, unit)
+    if unit == UNIT_SUBJECT:
+        values = subject_means(per_mask, model).rename(columns={"subject": "item"})
+    else:
+        values = subject_average(per_mask, model).rename(columns={"mask": "item"})
+    values = values.loc[:, ["augmentation", "rate", "item", "accuracy"]].reset_index(drop=True)
+    values.attrs["unit"] = unit
+    return values
+
+
+def _by_rate(rows: pd.DataFrame) -> dict[float, np.ndarray]:
+    """rate -> accuracies (float64, shape (n_items,)) of one augmentation, items in order."""
+    return {float(rate): group["accuracy"].to_numpy() for rate, group in rows.groupby("rate", sort=True)}
+
+
+def rate_samples(
+    per_mask: pd.DataFrame, model: str, augmentation: object, unit: str | None = None
+) -> dict[float, np.ndarray]:
+    """The sample of each rate for one (model, augmentation) at one statistical unit.
+
+    Parameters
+    ----------
+    unit : {"subject", "mask"} or None
+        See :func:`resolve_unit`.
+
+    Returns
+    -------
+    dict float -> ndarray of float64, shape (n_items,)
+        Rates ascending; values one per subject (natural order, the same at every
+        rate) or one per test mask (mask order). The input of
+        :func:`robustemg.stats.compare_rates` and
+        :func:`robustemg.stats.compare_rates_paired`.
+    """
+    values = unit_values(per_mask, model, unit)
     key = augmentation_key(augmentation)
-    rows = averaged[averaged["augmentation"] == key]
+    rows = values[values["augmentation"] == key]
     if rows.empty:
         raise ValueError(
             f"augmentation {augmentation!r} not in per_mask for model {model!r}; "
-            f"augmentations: {augmentation_order(averaged['augmentation'])}"
+            f"augmentations: {augmentation_order(values['augmentation'])}"
         )
-    return {
-        float(rate): group.sort_values("mask")["accuracy"].to_numpy()
-        for rate, group in rows.groupby("rate", sort=True)
-    }
+    return _by_rate(rows)
 
 
 def _cells(averaged: pd.DataFrame, values: str = "accuracy", aggfunc: str = "mean") -> pd.DataFrame:
@@ -259,6 +392,9 @@ def _label(table: pd.DataFrame) -> pd.DataFrame:
 def accuracy_table(per_mask: pd.DataFrame, model: str) -> pd.DataFrame:
     """Tables I and III: mean over masks of the subject-averaged accuracy.
 
+    With every subject tested on the same masks this is also the mean over subjects
+    of :func:`subject_means`, so it is the same at either statistical unit.
+
     Returns
     -------
     pandas.DataFrame, shape (n_augmentations, n_rates)
@@ -268,64 +404,130 @@ def accuracy_table(per_mask: pd.DataFrame, model: str) -> pd.DataFrame:
     return _cells(subject_average(per_mask, model))
 
 
+def _check_test(test: str, unit: str) -> None:
+    if test not in TESTS:
+        raise ValueError(f"test must be one of {list(TESTS)}, got {test!r}")
+    if test == TEST_WILCOXON and unit != UNIT_SUBJECT:
+        raise ValueError(
+            f"the paired signed-rank test needs unit 'subject' (subjects pair across rates), got unit {unit!r}"
+        )
+
+
 def _comparisons(
-    averaged: pd.DataFrame, model: str, baseline: float
+    values: pd.DataFrame, model: str, baseline: float, test: str
 ) -> list[tuple[str, pd.DataFrame]]:
-    """:func:`compare_rates` for each augmentation of a subject-averaged frame, in table order."""
+    """One test per augmentation of a :func:`unit_values` frame, in table order."""
+    compare = compare_rates_paired if test == TEST_WILCOXON else compare_rates
     results = []
-    for key in augmentation_order(averaged["augmentation"]):
-        rows = averaged[averaged["augmentation"] == key]
-        samples = {
-            float(rate): group.sort_values("mask")["accuracy"].to_numpy()
-            for rate, group in rows.groupby("rate", sort=True)
-        }
+    for key in augmentation_order(values["augmentation"]):
+        samples = _by_rate(values[values["augmentation"] == key])
         try:
-            results.append((key, compare_rates(samples, baseline=baseline)))
+            results.append((key, compare(samples, baseline=baseline)))
         except ValueError as error:
             raise ValueError(f"model {model!r}, augmentation {key!r}: {error}") from error
     return results
 
 
-def comparison_table(per_mask: pd.DataFrame, model: str, baseline: float = 0.0) -> pd.DataFrame:
-    """Every Mann-Whitney comparison behind the significance table, in long form.
-
-    Returns
-    -------
-    pandas.DataFrame
-        Index (augmentation label, rate), columns
-        :data:`robustemg.stats.COMPARISON_COLUMNS`; one row per augmentation and
-        compared rate, Bonferroni within each augmentation (the paper's 4 tests per
-        row).
-    """
+def _long_form(results: list[tuple[str, pd.DataFrame]], columns: tuple[str, ...]) -> pd.DataFrame:
     parts = []
-    for key, result in _comparisons(subject_average(per_mask, model), model, baseline):
+    for key, result in results:
         result.index = pd.MultiIndex.from_arrays(
             [[augmentation_label(key)] * len(result), result.index],
             names=["augmentation", "rate"],
         )
         parts.append(result)
-    return pd.concat(parts).loc[:, list(COMPARISON_COLUMNS)]
+    return pd.concat(parts).loc[:, list(columns)]
 
 
-def significance_table(per_mask: pd.DataFrame, model: str, baseline: float = 0.0) -> pd.DataFrame:
-    """Tables II and IV: Bonferroni-corrected Mann-Whitney markers against 0%.
+def comparison_table(
+    per_mask: pd.DataFrame, model: str, baseline: float = 0.0, unit: str | None = None
+) -> pd.DataFrame:
+    """Every comparison behind the significance tables, in long form.
+
+    Parameters
+    ----------
+    unit : {"subject", "mask"} or None
+        See :func:`resolve_unit`; stored in ``attrs["unit"]``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Index (augmentation label, rate), columns
+        :data:`robustemg.stats.COMPARISON_COLUMNS` (the Mann-Whitney test); at the
+        subject unit also the paired signed-rank test's own columns, each
+        :data:`robustemg.stats.PAIRED_COLUMNS` name but ``n`` prefixed with
+        ``"wilcoxon_"`` (``wilcoxon_p_bonferroni``, ``wilcoxon_marker``, ...). One row
+        per augmentation and compared rate, Bonferroni within each augmentation (the
+        paper's 4 tests per row).
+    """
+    values = unit_values(per_mask, model, unit)
+    unit = values.attrs["unit"]
+    table = _long_form(_comparisons(values, model, baseline, TEST_MANN_WHITNEY), COMPARISON_COLUMNS)
+    if unit == UNIT_SUBJECT:
+        paired = _long_form(_comparisons(values, model, baseline, TEST_WILCOXON), PAIRED_COLUMNS)
+        paired = paired.drop(columns="n").add_prefix(WILCOXON_PREFIX)
+        table = table.join(paired)
+    table.attrs["unit"] = unit
+    return table
+
+
+def paired_comparison_table(per_mask: pd.DataFrame, model: str, baseline: float = 0.0) -> pd.DataFrame:
+    """The paired signed-rank test of each subject's drop, in long form (subject unit).
+
+    Returns
+    -------
+    pandas.DataFrame
+        Index (augmentation label, rate), columns :data:`robustemg.stats.PAIRED_COLUMNS`.
+
+    Raises
+    ------
+    ValueError
+        With fewer than 2 subjects.
+    """
+    values = unit_values(per_mask, model, UNIT_SUBJECT)
+    table = _long_form(_comparisons(values, model, baseline, TEST_WILCOXON), PAIRED_COLUMNS)
+    table.attrs["unit"] = UNIT_SUBJECT
+    return table
+
+
+def significance_table(
+    per_mask: pd.DataFrame,
+    model: str,
+    baseline: float = 0.0,
+    unit: str | None = None,
+    test: str = TEST_MANN_WHITNEY,
+) -> pd.DataFrame:
+    """Tables II and IV: Bonferroni-corrected markers of each rate against 0%.
+
+    Parameters
+    ----------
+    unit : {"subject", "mask"} or None
+        See :func:`resolve_unit`.
+    test : {"mann-whitney", "wilcoxon"}
+        The paper's unpaired Mann-Whitney U, or the paired signed-rank test (subject
+        unit only).
 
     Returns
     -------
     pandas.DataFrame, shape (n_augmentations, n_rates)
         Same labels as :func:`accuracy_table`; str cells: ``"-"`` at the baseline
         rate, else :func:`robustemg.stats.marker` of the corrected p-value; ``""``
-        for a rate an augmentation has no results at.
+        for a rate an augmentation has no results at. ``attrs`` holds ``unit`` and
+        ``test``.
     """
-    averaged = subject_average(per_mask, model)
-    rates = sorted(averaged["rate"].unique())
-    table = pd.DataFrame("", index=augmentation_order(averaged["augmentation"]), columns=rates, dtype=object)
-    for key, result in _comparisons(averaged, model, baseline):
-        base = [r for r in rates if math.isclose(r, baseline, rel_tol=0.0, abs_tol=1e-9)]
+    values = unit_values(per_mask, model, unit)
+    unit = values.attrs["unit"]
+    _check_test(test, unit)
+    rates = sorted(values["rate"].unique())
+    table = pd.DataFrame("", index=augmentation_order(values["augmentation"]), columns=rates, dtype=object)
+    base = [r for r in rates if math.isclose(r, baseline, rel_tol=0.0, abs_tol=1e-9)]
+    for key, result in _comparisons(values, model, baseline, test):
         table.loc[key, base] = BASELINE_MARK
         for rate, mark in result["marker"].items():
             table.loc[key, rate] = mark
-    return _label(table)
+    table = _label(table)
+    table.attrs.update(unit=unit, test=test)
+    return table
 
 
 def bootstrap_means(values: np.ndarray, n_boot: int, rng: np.random.Generator) -> np.ndarray:
@@ -338,7 +540,7 @@ def bootstrap_means(values: np.ndarray, n_boot: int, rng: np.random.Generator) -
     Parameters
     ----------
     values : ndarray, shape (n_rows, n)
-        One sample per row (for the tables: the per-mask accuracies of a cell).
+        One sample per row (for the tables: a cell's values at one unit).
     n_boot : int
         Number of replicates.
     rng : numpy.random.Generator
@@ -364,13 +566,16 @@ def bootstrap_ci_table(
     n_boot: int = 2000,
     seed: int = 0,
     level: float = 0.95,
+    unit: str | None = None,
 ) -> pd.DataFrame:
-    """Percentile bootstrap interval of each accuracy-table cell, over test masks.
+    """Percentile bootstrap interval of each accuracy-table cell, resampling one unit.
 
-    Each cell's sample is its subject-averaged per-mask accuracies (30 in the paper);
-    the interval covers the variation due to which masks were drawn, not the
-    variation between subjects. At 0% every mask is the empty mask, so the interval
-    has zero width there.
+    At the subject unit each cell's sample is its subjects' mean accuracies and the
+    interval covers the variation between subjects; cells of one model share the
+    resampled subjects, so a resample keeps each subject's values at every rate
+    together. At the mask unit the sample is the subject-averaged accuracy of each
+    test mask and the interval covers only which masks were drawn: at 0% every mask
+    is the empty mask, so the interval has zero width there.
 
     Parameters
     ----------
@@ -379,10 +584,12 @@ def bootstrap_ci_table(
     n_boot : int, default 2000
         Bootstrap replicates per cell.
     seed : int, default 0
-        Seed of ``numpy.random.default_rng``; cells with the same number of masks
-        share the resamples (drawn once per mask count, ascending).
+        Seed of ``numpy.random.default_rng``; cells with the same number of values
+        share the resamples (drawn once per sample size, ascending).
     level : float, default 0.95
         Coverage of the interval, in (0, 1).
+    unit : {"subject", "mask"} or None
+        See :func:`resolve_unit`; stored in ``attrs["unit"]``.
 
     Returns
     -------
@@ -392,10 +599,10 @@ def bootstrap_ci_table(
     """
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must be in (0, 1), got {level}")
-    averaged = subject_average(per_mask, model)
+    values = unit_values(per_mask, model, unit)
     cells = [
-        (aug, rate, group.sort_values("mask")["accuracy"].to_numpy())
-        for (aug, rate), group in averaged.groupby(["augmentation", "rate"], sort=True)
+        (aug, rate, group["accuracy"].to_numpy())
+        for (aug, rate), group in values.groupby(["augmentation", "rate"], sort=True)
     ]
     rng = np.random.default_rng(seed)
     alpha = 1.0 - level
@@ -414,6 +621,7 @@ def bootstrap_ci_table(
     order = [(rate, stat) for rate in parts["mean"].columns for stat in ("mean", "low", "high")]
     table = table.loc[:, order]
     table.columns = pd.MultiIndex.from_tuples(order, names=["test dropout rate", "stat"])
+    table.attrs["unit"] = values.attrs["unit"]
     return table
 
 
