@@ -14,11 +14,11 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, PathPatch, Rectangle
-from scipy.stats import mannwhitneyu
+from scipy.stats import mannwhitneyu, wilcoxon
 from statsmodels.stats.multitest import multipletests
 
 from robustemg.data import Segments
-from robustemg.report import paper, plots, tables
+from robustemg.report import paper, plots, significance, tables
 from robustemg.stats import marker
 
 SUBJECTS = ["s10", "s2", "s1"]
@@ -181,6 +181,129 @@ def test_significance_table_of_a_30_mask_collapse_is_all_stars():
     frame = pd.DataFrame(rows, columns=list(tables.PER_MASK_COLUMNS))
     table = tables.significance_table(frame, "cnn3d")
     assert table.loc["0% Augmentation", "50%"] == "****"
+
+
+# ------------------------------------------------------------- the statistical unit
+
+
+def _hand_table() -> pd.DataFrame:
+    """3 subjects x 2 rates (0%, 50%) x 30 masks, one model and augmentation, by hand."""
+    rng = np.random.default_rng(11)
+    rows = []
+    for subject, level in (("s1", 0.9), ("s2", 0.7), ("s3", 0.8)):
+        for mask in range(30):
+            rows.append(("cnn3d", "combined", subject, 0.0, mask, level, 20))
+            rows.append(("cnn3d", "combined", subject, 0.5, mask, float(level - rng.uniform(0.0, 0.2)), 20))
+    return pd.DataFrame(rows, columns=list(tables.PER_MASK_COLUMNS))
+
+
+def test_subject_unit_tests_per_subject_means_against_scipy():
+    frame = _hand_table()
+    # The per-subject samples by a loop over the rows.
+    means = {}
+    for subject in ("s1", "s2", "s3"):
+        for rate in (0.0, 0.5):
+            picked = [a for s, r, a in zip(frame["subject"], frame["rate"], frame["accuracy"], strict=True) if s == subject and r == rate]
+            assert len(picked) == 30
+            means[subject, rate] = sum(picked) / len(picked)
+    base = [means[s, 0.0] for s in ("s1", "s2", "s3")]
+    drop = [means[s, 0.5] for s in ("s1", "s2", "s3")]
+    samples = tables.rate_samples(frame, "cnn3d", "combined", unit="subject")
+    np.testing.assert_allclose(samples[0.0], base)
+    np.testing.assert_allclose(samples[0.5], drop)
+
+    details = tables.comparison_table(frame, "cnn3d", unit="subject")
+    assert details.attrs["unit"] == "subject"
+    row = details.loc[("Combined", 0.5)]
+    unpaired = mannwhitneyu(drop, base, alternative="two-sided", method="exact")
+    assert (row["U"], row["n"], row["method"]) == (unpaired.statistic, 3, "exact")
+    assert row["p"] == pytest.approx(unpaired.pvalue, rel=1e-12)
+    paired = wilcoxon(drop, base, alternative="two-sided")
+    assert row["wilcoxon_W"] == paired.statistic
+    assert row["wilcoxon_p"] == pytest.approx(paired.pvalue, rel=1e-12)
+    assert row["wilcoxon_p"] == pytest.approx(2 / 2**3)  # all three subjects dropped
+    assert row["wilcoxon_mean_drop"] == pytest.approx(np.mean(np.array(base) - np.array(drop)))
+    # One compared rate: Bonferroni leaves p as it is.
+    assert row["wilcoxon_p_bonferroni"] == row["wilcoxon_p"]
+    assert tables.significance_table(frame, "cnn3d", test="wilcoxon").loc["Combined", "50%"] == "ns"
+    long = tables.paired_comparison_table(frame, "cnn3d")
+    assert long.loc[("Combined", 0.5), "p"] == row["wilcoxon_p"]
+
+
+def _level_and_drop(unit_of_noise: float = 0.002) -> pd.DataFrame:
+    """8 subjects 0.1 apart in level; each rate 0.04 below 0%; small mask-to-mask noise."""
+    rng = np.random.default_rng(5)
+    rows = []
+    for i in range(8):
+        level = 0.25 + 0.1 * i
+        for rate in (0.0, 0.1, 0.25, 0.5, 0.75):
+            for mask in range(30):
+                value = level if rate == 0.0 else level - 0.04 + rng.normal(0.0, unit_of_noise)
+                rows.append(("capsnet3d", "combined", f"s{i + 1}", rate, mask, value, 100))
+    return pd.DataFrame(rows, columns=list(tables.PER_MASK_COLUMNS))
+
+
+def test_the_unit_decides_whether_a_small_drop_is_significant():
+    frame = _level_and_drop()
+    by_subject = tables.significance_table(frame, "capsnet3d", unit="subject")
+    by_mask = tables.significance_table(frame, "capsnet3d", unit="mask")
+    # Subjects spread by 0.7 in level: a 0.04 drop hides in that spread.
+    assert list(by_subject.loc["Combined", ["10%", "25%", "50%", "75%"]]) == ["ns"] * 4
+    # Against one 0% value repeated 30 times, every consistent drop is "****".
+    assert list(by_mask.loc["Combined", ["10%", "25%", "50%", "75%"]]) == ["****"] * 4
+    # The paired test sees that all 8 subjects dropped: 2/2^8 x 4 = 0.031, "*".
+    by_pairs = tables.significance_table(frame, "capsnet3d", unit="subject", test="wilcoxon")
+    assert list(by_pairs.loc["Combined", ["10%", "25%", "50%", "75%"]]) == ["*"] * 4
+
+
+def test_significance_report_names_unit_and_test_and_explains_itself():
+    frame = _level_and_drop()
+    mask = significance.significance_report(frame, "capsnet3d", unit="mask")
+    assert mask.caption == (
+        "capsnet3d: significance against 0%, two-sided Mann-Whitney U, unit: test mask (each mask's "
+        "accuracy averaged over 8 subjects; 30 masks per side), Bonferroni over 4 rates per row"
+    )
+    resolution, caveat = mask.notes
+    assert resolution.startswith("Resolution: with 30 masks per side,")
+    assert caveat.startswith("Caveat: 0% is one value repeated in every row")
+    assert "any consistent drop is significant" in caveat
+    subject = significance.significance_report(frame, "capsnet3d")
+    assert subject.unit == "subject" and "unit: subject" in subject.caption
+    assert "each subject's accuracy averaged over its 30 test masks; 8 subjects per side" in subject.caption
+    (line,) = subject.notes  # subjects differ at 0%: no caveat
+    assert line == (
+        "Resolution: with 8 subjects per side, the smallest two-sided Mann-Whitney p is 2/C(16, 8) = "
+        "0.000155 (exact test); after Bonferroni over 4 rates the smallest attainable p is 0.000622, so "
+        "the strongest reachable marker is *** (for samples without ties)."
+    )
+    paired = significance.significance_report(frame, "capsnet3d", test="wilcoxon")
+    assert "Wilcoxon signed-rank" in paired.caption
+    assert paired.notes[0].startswith("Resolution: with 8 paired subjects, the smallest two-sided signed-rank p is 2/2^8 = 0.00781")
+    text = subject.to_markdown()
+    assert text.startswith("**capsnet3d: significance against 0%")
+    assert "| Combined | - | ns | ns | ns | ns |" in text and text.rstrip().endswith("(for samples without ties).")
+
+
+@pytest.mark.parametrize(
+    ("n", "marker_text"),
+    [(3, "0.1 (exact test); after Bonferroni over 4 rates the smallest attainable p is 0.4, so the strongest reachable marker is ns"),
+     (19, "is 1.48e-07 with the normal approximation used above 8 values per side (the exact bound 2/C(38, 19) is 5.66e-11)")],
+)
+def test_resolution_note_for_few_and_many_subjects(n, marker_text):
+    assert marker_text in significance.resolution_note("mann-whitney", n, n, 4)
+
+
+def test_paper_significance_comparison_shows_both_units_beside_the_paper():
+    frame = _level_and_drop()
+    table = significance.paper_significance_comparison(frame, "capsnet3d")
+    assert list(table.columns[:3]) == [("0%", "paper"), ("0%", "subject"), ("0%", "mask")]
+    row = table.loc["Combined"]
+    assert (row[("25%", "paper")], row[("25%", "subject")], row[("25%", "mask")]) == ("ns", "ns", "****")
+    # Paper rows we have no runs for keep the paper's markers and empty cells for ours.
+    assert table.loc["0% Augmentation", ("10%", "paper")] == "****"
+    assert table.loc["0% Augmentation", ("10%", "subject")] == ""
+    one = frame[frame["subject"] == "s1"]
+    assert {source for _, source in significance.paper_significance_comparison(one, "capsnet3d").columns} == {"paper", "mask"}
 
 
 def test_incomplete_duplicated_or_invalid_results_are_rejected():

@@ -45,6 +45,7 @@ from robustemg.stats import (
 )
 
 __all__ = [
+    "WHICH_TEST",
     "SignificanceReport",
     "significance_report",
     "significance_caption",
@@ -52,6 +53,16 @@ __all__ = [
     "constant_side_note",
     "paper_significance_comparison",
 ]
+
+
+#: Which of the two subject-unit tests to read, for the summary.
+WHICH_TEST = (
+    "The paper used the unpaired two-sided Mann-Whitney U test (the first significance table, "
+    "comparable with its Tables II and IV). Every subject is tested at every rate, so the samples "
+    "are paired by design: the Wilcoxon signed-rank test of each subject's own drop (the second "
+    "table) is the one to trust, because the spread of accuracy between subjects, which the "
+    "unpaired test must overcome, does not enter it."
+)
 
 
 @dataclass(frozen=True)

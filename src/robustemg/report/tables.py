@@ -740,6 +740,13 @@ def to_markdown(df: pd.DataFrame, digits: int = 3, na_rep: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+# Characters LaTeX reads as commands, and their escaped forms.
+_LATEX_SPECIAL = {
+    "\\": r"\textbackslash{}", "%": r"\%", "&": r"\&", "_": r"\_", "#": r"\#", "$": r"\$",
+    "{": r"\{", "}": r"\}", "^": r"\^{}", "~": r"\textasciitilde{}",
+}
+
+
 def to_latex(
     df: pd.DataFrame,
     digits: int = 3,
@@ -750,9 +757,12 @@ def to_latex(
     """A booktabs LaTeX tabular (``DataFrame.to_latex``, special characters escaped: ``0\\%``).
 
     Index columns are left-aligned, value columns right-aligned; ``caption`` and
-    ``label`` wrap it in a ``table`` environment.
+    ``label`` wrap it in a ``table`` environment. The caption is escaped too (pandas
+    passes it through, and "0%" would comment out the rest of the line).
     """
     column_format = "l" * df.index.nlevels + "r" * df.shape[1]
+    if caption is not None:
+        caption = "".join(_LATEX_SPECIAL.get(ch, ch) for ch in caption)
     return _as_text(df, digits, na_rep).to_latex(
         escape=True, column_format=column_format, caption=caption, label=label
     )
