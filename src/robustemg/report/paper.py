@@ -4,7 +4,9 @@ Source: Tyacke et al., "From Unstable Contacts to Stable Control", section IV
 (/work/shared/000_e52f4274f11f0e2b.txt): Table I (3D CNN accuracy), Table II (3D CNN
 significance), Table III (3D CapsNet accuracy), Table IV (3D CapsNet significance).
 Accuracy is the mean over 30 test masks of the accuracy averaged over 19 subjects;
-markers are Bonferroni-corrected two-sided Mann-Whitney U tests against 0% dropout.
+markers are Bonferroni-corrected two-sided Mann-Whitney U tests against 0% dropout,
+consistent only with the subject as the statistical unit (n = 19 per side; see
+:mod:`robustemg.report.significance`).
 Row and column labels are those :mod:`robustemg.report.tables` produces, so the
 frames line up with ours.
 """

@@ -196,7 +196,7 @@ def _select_model(frame: pd.DataFrame, model: str) -> pd.DataFrame:
 
 
 def subject_average(per_mask: pd.DataFrame, model: str | None = None) -> pd.DataFrame:
-    """Accuracy of each test mask averaged over subjects.
+    """Accuracy of each test mask averaged over subjects (the sample of the ``"mask"`` unit).
 
     Parameters
     ----------
