@@ -2,7 +2,9 @@
 # Wilcoxon signed-rank test) on a few seconds of training per run. With 3 subjects per
 # side no test can reach significance after Bonferroni over 4 rates (Mann-Whitney's
 # smallest two-sided p is 2/C(6,3) = 0.1, the signed-rank test's 2/2^3 = 0.25): the
-# resolution line under each table says so.
+# resolution line under each table says so. CNN3D with batch normalisation in windows
+# mode: the smoke grid's plain narrow CNN stays at chance for this step budget, and
+# constant samples would test nothing.
 name: smoke3
 description: Subject-unit significance tables on three tiny synthetic subjects.
 grid:
@@ -17,7 +19,7 @@ data:
 windows: {window_s: 0.2, step_s: 0.02}
 augment: {n_train_masks: 2, n_test_masks: 3}
 model_options:
-  cnn3d: {width: 0.125}
-train: {mode: sequence, epochs: 2, batch_size: 8, max_batches_per_epoch: 3, lr: 0.003}
+  cnn3d: {width: 0.25, batch_norm: true}
+train: {mode: windows, epochs: 4, batch_size: 64, max_batches_per_epoch: 6, lr: 0.004}
 evaluate: {offsets: center, batch_size: 16}
 stats: {unit: subject}

@@ -284,6 +284,19 @@ def test_significance_report_names_unit_and_test_and_explains_itself():
     assert "| Combined | - | ns | ns | ns | ns |" in text and text.rstrip().endswith("(for samples without ties).")
 
 
+def test_constant_side_note_names_the_cause_at_each_unit():
+    assert significance.constant_side_note([], n_rows=2) is None
+    mask = significance.constant_side_note([("Combined", 0.0)], n_rows=2, unit="mask")
+    assert mask == (
+        "Caveat: 0% is one value repeated in Combined (every test mask at 0% is the empty mask): any "
+        "consistent drop is significant, however small, so these markers say how consistent the drop "
+        "is across masks, not how large it is."
+    )
+    subject = significance.constant_side_note([("Combined", 0.0), ("Combined", 0.5)], n_rows=1, unit="subject")
+    assert "0% is one value repeated in every row (every subject has the same accuracy)" in subject
+    assert subject.endswith("also in: Combined at 50%.")
+
+
 @pytest.mark.parametrize(
     ("n", "marker_text"),
     [(3, "0.1 (exact test); after Bonferroni over 4 rates the smallest attainable p is 0.4, so the strongest reachable marker is ns"),

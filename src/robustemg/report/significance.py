@@ -194,7 +194,9 @@ def resolution_note(test: str, n_x: int, n_y: int, n_comparisons: int, unit: str
     )
 
 
-def constant_side_note(constant: list[tuple[str, float]], n_rows: int, baseline: float = 0.0) -> str | None:
+def constant_side_note(
+    constant: list[tuple[str, float]], n_rows: int, unit: str = UNIT_MASK, baseline: float = 0.0
+) -> str | None:
     """The caveat for samples that are one value repeated, or None when there are none.
 
     Parameters
@@ -203,23 +205,34 @@ def constant_side_note(constant: list[tuple[str, float]], n_rows: int, baseline:
         The samples (with more than one value) whose values are all equal.
     n_rows : int
         Rows of the table, to say "every row" when the baseline is constant in all.
+    unit : {"subject", "mask"}
+        Why a sample can be constant: at the mask unit the 0% masks are all the
+        empty mask; at the subject unit every subject scored the same.
     baseline : float
     """
     if not constant:
         return None
+    base = rate_label(baseline)
     at_baseline = [label for label, rate in constant if math.isclose(rate, baseline, abs_tol=1e-9)]
     others = [(label, rate) for label, rate in constant if not math.isclose(rate, baseline, abs_tol=1e-9)]
     parts = []
     if at_baseline:
         where = "in every row" if len(at_baseline) == n_rows else "in " + ", ".join(at_baseline)
+        why = (
+            f"every test mask at {base} is the empty mask"
+            if unit == UNIT_MASK
+            else "every subject has the same accuracy"
+        )
+        across = "masks" if unit == UNIT_MASK else "subjects"
         parts.append(
-            f"{rate_label(baseline)} is one value repeated {where} (every test mask at "
-            f"{rate_label(baseline)} is the empty mask): any consistent drop is significant, however "
-            "small, so these markers say how consistent the drop is across masks, not how large it is."
+            f"{base} is one value repeated {where} ({why}): any consistent drop is significant, "
+            f"however small, so these markers say how consistent the drop is across {across}, "
+            "not how large it is."
         )
     if others:
         cells = ", ".join(f"{label} at {rate_label(rate)}" for label, rate in others)
-        parts.append(f"Also one value repeated: {cells}.")
+        who = "every mask" if unit == UNIT_MASK else "every subject"
+        parts.append(f"One value repeated ({who} scored the same, e.g. at chance) also in: {cells}.")
     return "Caveat: " + " ".join(parts)
 
 
@@ -273,7 +286,7 @@ def significance_report(
     notes = []
     if n_comparisons:
         notes.append(resolution_note(test, n_items, n_items, n_comparisons, unit=unit))
-    caveat = constant_side_note(_constant_samples(values), n_rows=len(table), baseline=baseline)
+    caveat = constant_side_note(_constant_samples(values), n_rows=len(table), unit=unit, baseline=baseline)
     if caveat is not None:
         notes.append(caveat)
     return SignificanceReport(
