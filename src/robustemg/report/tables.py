@@ -43,6 +43,7 @@ from robustemg.stats import (
 
 __all__ = [
     "PER_MASK_COLUMNS",
+    "WILCOXON_PREFIX",
     "BASELINE_MARK",
     "augmentation_key",
     "augmentation_label",
