@@ -44,8 +44,10 @@ __all__ = [
     "load_run_config",
 ]
 
-#: Model names accepted by the ``model`` grid axis (see :func:`robustemg.models.build_model`).
-MODEL_NAMES = ("cnn3d", "capsnet3d")
+#: Model names accepted by the ``model`` grid axis: the networks of
+#: :func:`robustemg.models.build_model` and the classic baseline ``lda``
+#: (:class:`robustemg.models.lda.LDADecoder`).
+MODEL_NAMES = ("cnn3d", "capsnet3d", "lda")
 #: Augmentation specs accepted by the ``augmentation`` grid axis, in table order.
 AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")
 
@@ -150,6 +152,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "model_options": {
         "cnn3d": Field((dict,), {}, "keyword arguments of CNN3D"),
         "capsnet3d": Field((dict,), {}, "keyword arguments of CapsNet3D"),
+        "lda": Field(
+            (dict,), {}, "keyword arguments of LDADecoder (zc_threshold, ssc_threshold, shrinkage)"
+        ),
         "scale_time_with_fs": Field(
             (bool,), True, "set time_scale = fs / 2048 unless model options give one"
         ),

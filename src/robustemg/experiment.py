@@ -18,16 +18,22 @@ import numpy as np
 import pandas as pd
 import torch
 
-from . import augment, datasets, models
+from . import augment, datasets, lda_training, models
 from .config import REPO_ROOT
 from .data import N_GESTURES, Segments, load_subject
 from .data.synthetic import ensure_subject_file
 from .evaluate import ProtocolResult, evaluate_dropout
+from .lda_protocol import evaluate_dropout_lda
+from .models.lda import LDADecoder
 from .preprocess import PreparedSubject, load_prepared_subject, prepare_subject
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
 
+#: The grid's name of the classic baseline (time-domain features + LDA), not a network.
+LDA = "lda"
+
 __all__ = [
+    "LDA",
     "RunData",
     "RunResult",
     "subject_path",
@@ -152,6 +158,9 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "low_hz": pre["low_hz"],
         "high_hz": pre["high_hz"],
         "order": pre["order"],
+        # Zero crossings and slope-sign changes need the signed signal; zeroing an
+        # electrode is the same dropout either way.
+        "rectified": cfg.get("model") != LDA,
     }
     segments = None
     if keep_segments:
@@ -200,6 +209,10 @@ def make_banks(cfg: dict[str, Any], n_grids: int) -> augment.MaskBanks:
 def build_model(cfg: dict[str, Any], run: RunData) -> torch.nn.Module:
     """The run's model, sized for its data; ``time_scale`` follows fs unless given."""
     options = dict(cfg["model_options"][cfg["model"]])
+    if cfg["model"] == LDA:
+        return LDADecoder(
+            n_grids=run.n_grids, n_times=run.window_samples, n_outputs=run.n_outputs, **options
+        )
     if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
         options["time_scale"] = models.time_scale_for(run.fs)
     options.setdefault("seed", cfg["train"]["seed"])
@@ -272,6 +285,8 @@ def train_model(
     """Train ``model`` in place; per-epoch metrics go to ``logger`` as they come."""
     if cfg["train"]["num_threads"]:
         torch.set_num_threads(cfg["train"]["num_threads"])
+    if isinstance(model, LDADecoder):
+        return _fit_lda(cfg, run, model, banks, logger=logger, progress=progress)
     train_loader, val_loader = build_loaders(cfg, run, banks)
 
     def log_epoch(m: EpochMetrics) -> None:
@@ -299,6 +314,41 @@ def train_model(
     return trainer.fit(train_loader, val_loader)
 
 
+def _fit_lda(
+    cfg: dict[str, Any],
+    run: RunData,
+    model: LDADecoder,
+    banks: augment.MaskBanks,
+    *,
+    logger: Any | None,
+    progress: bool,
+) -> pd.DataFrame:
+    """The LDA's closed-form fit on the networks' training space (same masks, offsets, repetitions)."""
+    spec = augment.parse_augmentation(cfg["augmentation"])
+    if spec.online:
+        raise ValueError(
+            f"augmentation {cfg['augmentation']!r}: the lda model fits a fixed augmented space "
+            "(a rate or 'combined'); online masks have no fixed space"
+        )
+    fit, _ = _split_validation(cfg, run.prepared.train)
+    history = lda_training.fit_lda(
+        model,
+        fit,
+        masks=augment.training_masks(spec, banks),
+        offsets=cfg["augment"]["train_offsets"],
+        window_samples=run.window_samples,
+        step_samples=run.step_samples,
+        progress=progress,
+    )
+    if logger is not None:
+        row = history.iloc[0]
+        logger.log_metrics(
+            {"train_loss": row["train_loss"], "train_acc": row["train_acc"], "epoch_seconds": row["seconds"]},
+            step=int(row["epoch"]),
+        )
+    return history
+
+
 def test_model(
     cfg: dict[str, Any],
     run: RunData,
@@ -308,6 +358,17 @@ def test_model(
     progress: bool = True,
 ) -> ProtocolResult:
     """The dropout protocol on the run's test repetitions."""
+    if isinstance(model, LDADecoder):
+        return evaluate_dropout_lda(
+            model,
+            run.prepared.test,
+            banks,
+            window_samples=run.window_samples,
+            step_samples=run.step_samples,
+            rates=cfg["evaluate"]["rates"],
+            offsets=cfg["evaluate"]["offsets"],
+            progress=progress,
+        )
     return evaluate_dropout(
         model,
         run.prepared.test,
@@ -340,7 +401,8 @@ def log_run(
 
     Per-epoch metrics were logged during training; this adds ``acc_<rate>``,
     ``results/per_mask.csv`` (columns model, augmentation, subject, rate, mask,
-    accuracy, n_windows), confusion matrices, the history, and the state_dict.
+    accuracy, n_windows), confusion matrices, the history, and the state_dict
+    (``model/lda.npz`` for the LDA).
     """
     per_mask = protocol.per_mask.assign(model=cfg["model"], augmentation=cfg["augmentation"])
     per_mask = per_mask[["model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows"]]
@@ -356,7 +418,12 @@ def log_run(
     logger.log_dataframe(history, "results/history.csv")
     for rate, cm in protocol.confusion.items():
         logger.log_dataframe(pd.DataFrame(cm), f"results/confusion_{rate_metric_name(rate)}.csv")
-    logger.log_state_dict(model, "model/state_dict.pt")
+    if isinstance(model, LDADecoder):
+        # Plain arrays (numpy.savez, no pickle): coef, intercept, feature_scale, hyper-parameters.
+        with tempfile.TemporaryDirectory() as tmp:
+            logger.log_artifact(model.save_npz(Path(tmp) / "lda.npz"), "model")
+    else:
+        logger.log_state_dict(model, "model/state_dict.pt")
     if figures:
         import matplotlib
 

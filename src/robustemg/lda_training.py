@@ -177,7 +177,8 @@ def fit_lda(
     for offset in offsets:
         f = patch_features(grid, offset)  # (S*W, p)
         sum_squares += np.einsum("ij,ij->j", f, f)
-        np.add.at(class_sums, class_of, f)
+        for i in range(classes.size):
+            class_sums[i] += f[class_of == i].sum(axis=0)
         bar.update()
     counts = np.bincount(class_of, minlength=classes.size) * len(offsets)  # clean items per class
     n_clean = int(counts.sum())

@@ -257,7 +257,7 @@ class PreparedSubject:
     ----------
     train, test : Segments
         Filtered, context cropped, z-scored with the training statistics and
-        rectified; ``emg`` float32 C-contiguous ``(n, n_grids, n_samples, 8,
+        rectified (unless prepared with ``rectified=False``); ``emg`` float32 C-contiguous ``(n, n_grids, n_samples, 8,
         8)``; ``context_samples`` 0.
     mean, std : ndarray of float32, shape (n_grids, 8, 8)
         The z-score statistics, fitted on ``train`` (after filtering).
@@ -312,13 +312,14 @@ def _split_index(
 
 
 def _normalise_in_place(
-    train_emg: np.ndarray, test_emg: np.ndarray
+    train_emg: np.ndarray, test_emg: np.ndarray, rectified: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Fit the z-score on the filtered training emg, then z-score and rectify both splits in place."""
+    """Fit the z-score on the filtered training emg, then z-score (and rectify) both splits in place."""
     mean, std = fit_zscore(train_emg)
     for emg in (train_emg, test_emg):
         apply_zscore(emg, mean, std, out=emg)
-        rectify(emg, out=emg)
+        if rectified:
+            rectify(emg, out=emg)
     return mean, std
 
 
@@ -347,6 +348,7 @@ def prepare_subject(
     low_hz: float = 10.0,
     high_hz: float = 500.0,
     order: int = 4,
+    rectified: bool = True,
 ) -> PreparedSubject:
     """Band-pass, crop the context, z-score with training statistics, rectify.
 
@@ -361,6 +363,9 @@ def prepare_subject(
         empty.
     low_hz, high_hz, order
         The band-pass, see :func:`bandpass_sos`.
+    rectified : bool
+        Rectify after the z-score (the networks' input); False keeps the signed
+        signal that time-domain features such as zero crossings need.
 
     Returns
     -------
@@ -383,7 +388,7 @@ def prepare_subject(
     band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
     train_emg = _filtered(segments, train_idx, segments.fs, **band)
     test_emg = _filtered(segments, test_idx, segments.fs, **band)
-    mean, std = _normalise_in_place(train_emg, test_emg)
+    mean, std = _normalise_in_place(train_emg, test_emg, rectified)
 
     def split(index: np.ndarray, emg: np.ndarray) -> Segments:
         return dataclasses.replace(
@@ -419,6 +424,7 @@ def load_prepared_subject(
     high_hz: float = 500.0,
     order: int = 4,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    rectified: bool = True,
 ) -> PreparedSubject:
     """``prepare_subject(load_subject(path, ...), ...)`` without holding the loaded segments.
 
@@ -448,6 +454,8 @@ def load_prepared_subject(
         Segments read and filtered at a time: a buffer of ``chunk_segments x
         n_grids x n_samples x 64`` float32 (about 1.8 MB per segment at 2048 Hz
         with 0.25 s context).
+    rectified : bool
+        As :func:`prepare_subject`.
 
     Returns
     -------
@@ -517,7 +525,7 @@ def load_prepared_subject(
     if table.skipped:
         warnings.warn(f"{path}: " + "; ".join(table.skipped), DatabaseWarning, stacklevel=2)
     train_emg, test_emg = outputs
-    mean, std = _normalise_in_place(train_emg, test_emg)
+    mean, std = _normalise_in_place(train_emg, test_emg, rectified)
 
     def split(index: np.ndarray, emg: np.ndarray) -> Segments:
         return Segments(
