@@ -16,7 +16,7 @@
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
-  model: [cnn3d, capsnet3d]
+  model: [cnn3d, capsnet3d, lda]
   augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
   subject: [1]
 data:

@@ -6,7 +6,7 @@
 name: paper
 description: Tyacke et al. grid on the Malesevic et al. 2021 HD-sEMG database.
 grid:
-  model: [cnn3d, capsnet3d]
+  model: [cnn3d, capsnet3d, lda]
   augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
   subject: [1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20]
 data:
