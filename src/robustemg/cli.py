@@ -245,7 +245,7 @@ def cmd_summary(args: argparse.Namespace) -> int:
 def add_run(subparsers: Any) -> None:
     """``run --model M --augmentation A --subject N [--params FILE] [--synthetic | --data DIR] [--set K=V ...]``."""
     p = subparsers.add_parser("run", help="train and evaluate one (model, augmentation, subject) in-process")
-    p.add_argument("--model", required=True, help="cnn3d or capsnet3d")
+    p.add_argument("--model", required=True, help="cnn3d, capsnet3d or lda")
     p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
     p.add_argument("--subject", required=True, type=int, help="subject number (1-based)")
     p.add_argument("--params", help="grid file whose settings to use (default params/demo.yaml)")

@@ -33,6 +33,7 @@ from robustemg.stats import compare_rates
 
 __all__ = [
     "plot_accuracy_lines",
+    "plot_model_lines",
     "plot_rate_boxes",
     "plot_dropout_masks",
     "plot_confusion",
@@ -598,4 +599,63 @@ def plot_shift_patches(
         panel.set_xticks([])
         panel.set_yticks([])
         panel.set_title(f"offset ({r0}, {c0})", fontsize="small")
+    return fig
+
+
+def plot_model_lines(
+    per_mask: pd.DataFrame,
+    augmentation: object,
+    models: Sequence[str] | None = None,
+    *,
+    ax: Axes | None = None,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> Figure:
+    """Accuracy against test dropout rate, one line per model, for one training augmentation.
+
+    The points and bands of :func:`plot_accuracy_lines`, with the models (the networks
+    and the LDA baseline) side by side instead of the augmentations.
+
+    Parameters
+    ----------
+    per_mask : pandas.DataFrame
+        Per-mask results (see :mod:`robustemg.report.tables`).
+    augmentation : object
+        Training augmentation ("0", "combined", ...).
+    models : sequence of str, optional
+        Default: every model of ``per_mask`` trained with ``augmentation``, sorted.
+    ax : matplotlib Axes, optional
+    n_boot, seed, level
+        Passed to :func:`~robustemg.report.tables.bootstrap_ci_table`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One line (and one band) per model.
+    """
+    key = augmentation_key(augmentation)
+    label = augmentation_label(key)
+    if models is None:
+        models = sorted(set(per_mask.loc[[augmentation_key(a) == key for a in per_mask["augmentation"]], "model"]))
+    if not models:
+        raise ValueError(f"augmentation {augmentation!r}: no model in per_mask was trained with it")
+    fig, ax = _single_ax(ax, (6.0, 4.0))
+    for model in models:
+        ci = bootstrap_ci_table(per_mask, model, n_boot=n_boot, seed=seed, level=level)
+        if label not in ci.index:
+            raise ValueError(f"model {model!r} has no results for augmentation {augmentation!r}")
+        rates = list(dict.fromkeys(ci.columns.get_level_values(0)))
+        x = np.array([_rate_from_label(r) for r in rates])  # (n_rates,) in percent
+        row = ci.loc[label]
+        mean, low, high = (row[[(r, stat) for r in rates]].to_numpy(dtype=float) for stat in ("mean", "low", "high"))
+        (line,) = ax.plot(x, mean, marker="o", label=model)
+        ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xticks(x, rates)
+    ax.set_xlabel("test dropout rate")
+    ax.set_ylabel(f"accuracy (mean over masks, {level:.0%} CI)")
+    ax.set_ylim(0.0, 1.0)
+    ax.set_title(f"models trained with {label}")
+    ax.grid(alpha=0.3)
+    ax.legend(title="model", fontsize="small")
     return fig

@@ -41,6 +41,7 @@ __all__ = [
     "bootstrap_ci_table",
     "format_ci_table",
     "per_subject_table",
+    "model_comparison_table",
     "paper_comparison",
     "to_markdown",
     "to_latex",
@@ -553,3 +554,50 @@ def to_latex(
 def to_html(df: pd.DataFrame, digits: int = 3, na_rep: str = "") -> str:
     """An HTML ``<table>`` (``DataFrame.to_html``, cells escaped) for notebooks and MLflow artifacts."""
     return _as_text(df, digits, na_rep).to_html(escape=True)
+
+
+# ------------------------------------------------------------------ models side by side
+
+
+def model_comparison_table(
+    per_mask: pd.DataFrame,
+    augmentation: object,
+    models: list[str] | None = None,
+    *,
+    significance: bool = False,
+) -> pd.DataFrame:
+    """One Table I/II row per model for one training augmentation: the models side by side.
+
+    Parameters
+    ----------
+    per_mask : pandas.DataFrame
+        See the module docstring.
+    augmentation : object
+        The training augmentation whose rows are compared ("0", "combined", ...).
+    models : list of str, optional
+        Row order; default every model of ``per_mask`` that has ``augmentation``, sorted.
+    significance : bool
+        Markers of :func:`significance_table` instead of :func:`accuracy_table` values.
+
+    Returns
+    -------
+    pandas.DataFrame, shape (n_models, n_rates)
+        Index ``model``; columns "0%", "10%", ... as the per-model tables; each row is
+        that model's row of its own table.
+    """
+    frame = check_per_mask(per_mask)
+    key = augmentation_key(augmentation)
+    having = sorted(frame.loc[frame["augmentation"] == key, "model"].unique())
+    models = having if models is None else list(models)
+    missing = [m for m in models if m not in having]
+    if missing or not models:
+        raise ValueError(
+            f"augmentation {augmentation!r}: no results for models {missing or models}; "
+            f"models with it: {having}"
+        )
+    table_of = significance_table if significance else accuracy_table
+    rows = [table_of(frame, m).loc[augmentation_label(key)].rename(m) for m in models]
+    table = pd.DataFrame(rows)
+    table.index.name = "model"
+    table.columns.name = "test dropout rate"
+    return table
