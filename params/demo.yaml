@@ -13,6 +13,8 @@
 #   (8 whole segments a batch) its batch-norm statistics come from 8 segments and it
 #   reached 0.35 instead of 0.64 accuracy for the same steps
 #   (bench/compare_train_modes.py); CapsNet3D keeps the 10x cheaper sequence mode.
+# - lda: the classic baseline (Hudgins time-domain features + RMS per electrode, LDA),
+#   fitted in closed form on the same augmented space: seconds per run (bench/bench_lda.py).
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
@@ -29,6 +31,7 @@ augment: {n_train_masks: 6, n_test_masks: 30, mask_seed: 0}
 model_options:
   cnn3d: {width: 0.25, batch_norm: true}
   capsnet3d: {width: 0.0625}
+  lda: {zc_threshold: 0.01, ssc_threshold: 0.01, shrinkage: 0.1}
 train: {mode: sequence, epochs: 10, batch_size: 8, max_batches_per_epoch: 25, lr: 0.004}
 evaluate: {offsets: center, batch_size: 32}
 per_model:

@@ -1,5 +1,6 @@
 # The paper's grid on the real database (Malesevic et al. 2021), for a GPU:
-# 19 subjects (subject 5 is corrupt) x 2 models x 6 augmentations = 228 runs.
+# 19 subjects (subject 5 is corrupt) x 3 models x 6 augmentations = 342 runs
+# (the networks and the LDA baseline, which costs seconds per run).
 # Point data.folder (or $ROBUSTEMG_DATA) at the folder with s1.mat..s20.mat.
 # Settings the paper does not state (epochs, batch size, learning-rate schedule)
 # are our choices and are logged with every run.
@@ -21,6 +22,7 @@ augment: {n_train_masks: 6, n_test_masks: 30, mask_seed: 0, mask_grids: shared, 
 model_options:
   cnn3d: {width: 1.0}
   capsnet3d: {width: 1.0}
+  lda: {zc_threshold: 0.01, ssc_threshold: 0.01, shrinkage: 0.1}
   scale_time_with_fs: true
 train: {mode: sequence, epochs: 30, batch_size: 8, lr: 0.001, lr_decay: 0.95, device: auto}
 evaluate: {offsets: all, batch_size: 8}

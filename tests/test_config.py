@@ -128,8 +128,8 @@ def test_hash_is_stable_and_sensitive(tmp_path):
 def test_shipped_grid_files_validate(monkeypatch, tmp_path):
     monkeypatch.setenv("ROBUSTEMG_DATA", str(tmp_path))
     sizes = {p.stem: len(load_grid(p)) for p in sorted((REPO / "params").glob("*.yaml"))}
-    assert sizes["demo"] == 12
-    assert sizes["paper"] == 19 * 2 * 6
+    assert sizes["demo"] == 3 * 6  # cnn3d, capsnet3d, lda x 6 augmentations
+    assert sizes["paper"] == 19 * 3 * 6
     assert 5 not in load_grid(REPO / "params" / "paper.yaml").axes["subject"]
     assert sizes["smoke"] >= 2
 
