@@ -218,3 +218,16 @@ def test_augmented_lda_is_more_robust_than_clean_on_the_smoke_subject(tmp_path):
         assert experiment.load_run_data(cfg).prepared.train.emg.min() < 0
         accuracy[augmentation] = result.accuracy_by_rate
     assert accuracy["combined"][0.25] > accuracy["0"][0.25]
+
+
+def test_unrectified_preparation_is_the_signed_signal_of_the_rectified_one(synthetic_subject_file):
+    from robustemg.preprocess import load_prepared_subject
+
+    kwargs = {"duration_s": 0.6, "context_s": 0.1}
+    rectified = load_prepared_subject(synthetic_subject_file, **kwargs)
+    signed = load_prepared_subject(synthetic_subject_file, rectified=False, **kwargs)
+    for split in ("train", "test"):
+        a, b = getattr(rectified, split).emg, getattr(signed, split).emg
+        assert b.min() < 0
+        np.testing.assert_array_equal(np.abs(b), a)
+    np.testing.assert_array_equal(signed.mean, rectified.mean)
