@@ -18,13 +18,15 @@ Per-process CPU time (``time.process_time``) is printed beside wall time: on a s
 loaded machine it is the steadier figure.
 
     PYTHONPATH=src .venv/bin/python bench/bench_lda.py
-    PYTHONPATH=src .venv/bin/python bench/bench_lda.py --params params/paper.yaml --repeats 3
+    PYTHONPATH=src .venv/bin/python bench/bench_lda.py --params params/paper.yaml --repeats 1 --networks
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -71,14 +73,19 @@ def main() -> None:
     parser.add_argument("--params", default=str(REPO_ROOT / "params" / "demo.yaml"))
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per figure (median)")
     parser.add_argument("--window-repeats", type=int, default=200, help="calls per one-window figure")
+    parser.add_argument("--networks", nargs="*", default=sorted(models.MODELS),
+                        help="networks timed beside the LDA (none: the LDA alone)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    cfg = load_run_config(args.params, model="lda", augmentation="combined", subject=1)
+    # Random signals of the grid's shapes: a database grid is read as the database's
+    # (2048 Hz, 65 gestures) without needing its files.
+    synthetic = {"data.source": "synthetic"}
+    os.environ.setdefault("ROBUSTEMG_DATA", tempfile.gettempdir())  # validated, never read
+    cfg = load_run_config(args.params, model="lda", augmentation="combined", subject=1, overrides=synthetic)
     data = cfg["data"]
-    synthetic = data["source"] == "synthetic"
-    fs = float(data["synthetic"].get("fs", 2048.0)) if synthetic else 2048.0
-    n_classes = int(data["synthetic"].get("n_gestures", 65)) if synthetic else 65
+    fs = float(data["synthetic"].get("fs", 2048.0))
+    n_classes = int(data["synthetic"].get("n_gestures", 65))
     n_samples = seconds_to_samples(data["duration_s"], fs)
     window, step = window_params(fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"])
     n_train = n_classes * len(cfg["preprocess"]["train_repetitions"])
@@ -118,8 +125,9 @@ def main() -> None:
               f"{test_wall:.2f} s wall, {test_cpu:.2f} s CPU")
         rows.append(("lda", sum(p.numel() for p in lda.parameters()), fit_cpu, None, dec_wall, dec_cpu))
 
-        for name in sorted(models.MODELS):
-            net_cfg = load_run_config(args.params, model=name, augmentation="combined", subject=1)
+        for name in args.networks:
+            net_cfg = load_run_config(args.params, model=name, augmentation="combined", subject=1,
+                                      overrides=synthetic)
             options = dict(net_cfg["model_options"][name])
             options.setdefault("time_scale", models.time_scale_for(fs))
             net = models.build_model(name, n_grids=2, n_times=window, n_outputs=n_classes, seed=0, **options)
