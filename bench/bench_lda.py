@@ -45,9 +45,10 @@ from robustemg.models.lda import LDADecoder  # noqa: E402
 from robustemg.windows import n_windows, seconds_to_samples, window_params  # noqa: E402
 
 
-def timed(function, repeats: int) -> tuple[float, float]:
-    """Median wall and CPU seconds of ``repeats`` calls after one warm-up call."""
-    function()
+def timed(function, repeats: int, warmup: bool = True) -> tuple[float, float]:
+    """Median wall and CPU seconds of ``repeats`` calls (after one warm-up call by default)."""
+    if warmup:
+        function()
     wall, cpu = [], []
     for _ in range(repeats):
         w0, c0 = time.perf_counter(), time.process_time()
@@ -113,11 +114,13 @@ def main() -> None:
             lambda: fit_lda(lda, train, masks=masks, offsets=offsets, window_samples=window,
                             step_samples=step),
             args.repeats,
+            warmup=False,  # seconds-long calls: a warm-up would only double the bench's time
         )
         test_wall, test_cpu = timed(
             lambda: evaluate_dropout_lda(lda, test, banks, window_samples=window, step_samples=step,
                                          offsets=cfg["evaluate"]["offsets"]),
             args.repeats,
+            warmup=False,
         )
         with torch.no_grad():
             dec_wall, dec_cpu = timed(lambda: lda(x_window), args.window_repeats)
