@@ -18,10 +18,12 @@
 #   where every mask is the empty mask and the sample is one value repeated: any
 #   consistent drop is significant however small (the summary says so under each
 #   table). The paper's unit is the subject (params/paper.yaml).
+# - lda: the classic baseline (Hudgins time-domain features + RMS per electrode, LDA),
+#   fitted in closed form on the same augmented space: seconds per run (bench/bench_lda.py).
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
-  model: [cnn3d, capsnet3d]
+  model: [cnn3d, capsnet3d, lda]
   augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
   subject: [1]
 data:
@@ -34,6 +36,7 @@ augment: {n_train_masks: 6, n_test_masks: 30, mask_seed: 0}
 model_options:
   cnn3d: {width: 0.25, batch_norm: true}
   capsnet3d: {width: 0.0625}
+  lda: {zc_threshold: 0.01, ssc_threshold: 0.01, shrinkage: 0.1}
 train: {mode: sequence, epochs: 10, batch_size: 8, max_batches_per_epoch: 25, lr: 0.004}
 evaluate: {offsets: center, batch_size: 32}
 stats: {unit: mask}

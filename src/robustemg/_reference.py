@@ -48,6 +48,7 @@ def prepare_subject(
     low_hz: float = 10.0,
     high_hz: float = 500.0,
     order: int = 4,
+    rectified: bool = True,
 ) -> PreparedSubject:
     """Band-pass, crop the context, z-score with training statistics, rectify.
 
@@ -62,6 +63,9 @@ def prepare_subject(
         empty.
     low_hz, high_hz, order
         The band-pass, see :func:`robustemg.preprocess.bandpass_sos`.
+    rectified : bool
+        Rectify after the z-score (the networks' input); False keeps the signed
+        signal that time-domain features such as zero crossings need.
 
     Returns
     -------
@@ -84,7 +88,7 @@ def prepare_subject(
     band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
     train_emg = _filtered(segments, train_idx, segments.fs, **band)
     test_emg = _filtered(segments, test_idx, segments.fs, **band)
-    mean, std = _normalise_in_place(train_emg, test_emg)
+    mean, std = _normalise_in_place(train_emg, test_emg, rectified)
 
     def split(index: np.ndarray, emg: np.ndarray) -> Segments:
         return dataclasses.replace(

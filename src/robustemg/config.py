@@ -45,6 +45,7 @@ __all__ = [
     "SCHEMA",
     "AUGMENTATIONS",
     "MODEL_NAMES",
+    "NETWORK_NAMES",
     "default_config",
     "validate_config",
     "apply_overrides",
@@ -53,10 +54,12 @@ __all__ = [
     "load_run_config",
 ]
 
-#: Model names accepted by the ``model`` grid axis, the keys of
-#: :data:`robustemg.models.MODELS` (defined here so that grid files are checked
-#: without importing torch).
-MODEL_NAMES = ("cnn3d", "capsnet3d")
+#: The networks' names, the keys of :data:`robustemg.models.MODELS` (defined here so
+#: that grid files are checked without importing torch).
+NETWORK_NAMES = ("cnn3d", "capsnet3d")
+#: Model names accepted by the ``model`` grid axis: the networks and the classic
+#: baseline ``lda`` (:class:`robustemg.models.lda.LDADecoder`).
+MODEL_NAMES = (*NETWORK_NAMES, "lda")
 
 
 class ConfigError(ValueError):
@@ -156,6 +159,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "model_options": {
         "cnn3d": Field((dict,), {}, "keyword arguments of CNN3D"),
         "capsnet3d": Field((dict,), {}, "keyword arguments of CapsNet3D"),
+        "lda": Field(
+            (dict,), {}, "keyword arguments of LDADecoder (zc_threshold, ssc_threshold, shrinkage)"
+        ),
         "scale_time_with_fs": Field(
             (bool,), True, "set time_scale = fs / 2048 unless model options give one"
         ),
