@@ -14,7 +14,11 @@ The signal is built from physiology rather than labelled noise:
   shape change of a propagating potential). Its amplitude decays with
   distance to each electrode, ``(h_ref / h) * (1 + rho**2 / h**2) ** -0.75``
   with ``h`` the depth and ``rho`` the anisotropic surface distance (potentials
-  spread twice as far along the fibres as across).
+  spread 1.8 times as far along the fibres as across). Fat (1-4 mm) and
+  compartment depths (0.5-5 mm below it) are calibrated so that the
+  monopolar contacts' band-passed neighbour correlations match a real
+  monopolar HD-sEMG array (``bench/synthetic_realism.py``): about 0.92 / 0.80
+  one / two electrodes apart along the fibres and 0.88 / 0.71 across them.
 * **Firing.** Gestures are combinations of a few muscle synergies: each
   gesture activates the compartments of both grids to its own levels, with
   realistic overlap between gestures. A compartment's drive recruits its MUs
@@ -28,11 +32,17 @@ The signal is built from physiology rather than labelled noise:
   gesture-specific delays, so the first 1.2 s is a transient, and ramp down
   at the end. Each repetition varies in effort, per-compartment gain (by a
   subject-specific amount), timing and a 1 mm grid shift; subjects also
-  differ in fat thickness (2-7 mm), anatomy and gesture patterns, so
+  differ in fat thickness (1-4 mm), anatomy and gesture patterns, so
   decoding accuracy differs between seeds.
 * **Recording.** Additive electrode noise (per-channel level) and a weak 50 Hz
-  interference, rest (label 0) between movements, and a force signal (5
-  channels) following the drive.
+  interference at each contact, rest (label 0) between movements, and a
+  force signal (5 channels) following the drive. The file holds what the
+  database holds, single differences of neighbouring contacts along the
+  channel index (``recording="differential"``, see
+  :mod:`robustemg.data.derivation`), or the contacts themselves
+  (``recording="monopolar"``); :func:`monopolar_contacts` and
+  :func:`monopolar_segments` give the contacts of any stretch of a
+  subject, for faults injected before the derivation.
 
 Everything is drawn from ``numpy.random.default_rng`` streams derived from the
 seed, one for the subject's anatomy and one per block of the recording, so a
@@ -55,6 +65,7 @@ import h5py
 import numpy as np
 
 from ..windows import seconds_to_samples
+from .derivation import CHANNEL_ORDERS, differentiate
 from .loader import EMG_VARIABLES, N_REPETITIONS
 from .matfile import USERBLOCK_BYTES, write_mat73_header
 from .segments import N_GESTURES
@@ -63,14 +74,19 @@ __all__ = [
     "SIMULATOR_VERSION",
     "SETTINGS_ATTRIBUTE",
     "default_seed",
+    "RECORDINGS",
     "ensure_subject_file",
+    "monopolar_contacts",
+    "monopolar_segments",
     "recording_settings",
     "simulate_recording",
     "write_subject_file",
 ]
 
 #: Bump whenever the generated signal changes, so cached files are rewritten.
-SIMULATOR_VERSION = 2
+SIMULATOR_VERSION = 3
+#: What a subject file holds: the database's single-differential channels or the contacts.
+RECORDINGS = ("differential", "monopolar")
 #: HDF5 root attribute holding the JSON settings a synthetic file was written with.
 SETTINGS_ATTRIBUTE = "robustemg_synthetic"
 
@@ -78,8 +94,11 @@ IED_MM = 10.0  # inter-electrode distance of the 8 x 8 grids
 N_FORCE = 5  # force channels
 _N_GRIDS = len(EMG_VARIABLES)
 _H_REF_MM = 5.0  # depth at which a MU's amplitude factor is 1
-_ANISOTROPY = 2.0  # potentials spread this much further along the fibres (rows)
+_ANISOTROPY = 1.8  # potentials spread this much further along the fibres (rows)
 _DECAY_POWER = 1.5  # amplitude ~ (1 + rho^2/h^2)^(-p/2)
+_FAT_MM = (1.0, 4.0)  # range of the subject's fat layer
+_COMP_DEPTH_MM = (0.5, 5.0)  # range of the compartments' depth below the fat
+_BIPHASIC = 0.5  # peak share of the biphasic (propagation) component
 _RATE_MIN_HZ = 8.0
 _ISI_CV = 0.15
 _REACTION_S = (0.12, 0.3)
@@ -129,6 +148,8 @@ class _Settings:
     variability: float
     repeat_gesture: int | None
     omit: tuple[tuple[int, int], ...]
+    recording: str
+    channel_order: str
 
     def __post_init__(self) -> None:
         def fail(name: str, expected: str) -> None:
@@ -157,6 +178,10 @@ class _Settings:
         for name in ("noise_rms", "powerline_rms", "powerline_hz", "variability"):
             if not getattr(self, name) >= 0:
                 fail(name, "a non-negative number")
+        if self.recording not in RECORDINGS:
+            fail("recording", f"one of {RECORDINGS}")
+        if self.channel_order not in CHANNEL_ORDERS:
+            fail("channel_order", f"one of {CHANNEL_ORDERS}")
         if self.repeat_gesture is not None and not 1 <= self.repeat_gesture <= self.n_gestures:
             fail("repeat_gesture", f"None or a class label in 1..{self.n_gestures}")
         for pair in self.omit:
@@ -238,12 +263,12 @@ class _Anatomy:
 def _draw_anatomy(s: _Settings) -> _Anatomy:
     rng = np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(0,)))
     n_comp = _N_GRIDS * s.n_compartments
-    fat_mm = rng.uniform(2.0, 7.0)
+    fat_mm = rng.uniform(*_FAT_MM)
     # Compartments side by side across the forearm (x), anywhere along it (y).
     across = np.tile(np.linspace(0.0, 7 * IED_MM, s.n_compartments), _N_GRIDS)
     comp_x = across + rng.normal(0.0, 4.0, n_comp)
     comp_y = rng.uniform(1.5 * IED_MM, 5.5 * IED_MM, n_comp)
-    comp_depth = rng.uniform(1.0, 10.0, n_comp)
+    comp_depth = rng.uniform(*_COMP_DEPTH_MM, n_comp)
 
     mu_comp = np.repeat(np.arange(n_comp), s.motor_units)
     n_mu = mu_comp.size
@@ -418,7 +443,7 @@ def _spatial_maps(a: _Anatomy, shift_mm: np.ndarray) -> tuple[np.ndarray, np.nda
     main = a.mu_amp[:, None] * (_H_REF_MM / h) * (1.0 + rho2 / h**2) ** (-_DECAY_POWER / 2)
     # The biphasic share flips sign across the MU along the fibres: the
     # potential travels away from the end-plate in both directions.
-    shape = 0.5 * main * np.tanh(dy / (_ANISOTROPY * h))
+    shape = _BIPHASIC * main * np.tanh(dy / (_ANISOTROPY * h))
     return main.astype(np.float32), shape.astype(np.float32)
 
 
@@ -526,19 +551,45 @@ def _rest(s: _Settings, a: _Anatomy, start: int, n: int, rng: np.random.Generato
     )
 
 
-def _blocks(s: _Settings) -> Iterator[_Block]:
-    """The recording block by block: a lead-in rest, then one block per movement."""
+def _block_rng(s: _Settings, i: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(1, i)))
+
+
+def _block_start(s: _Settings, i: int) -> int:
+    """First sample of block ``i`` (0: the lead-in rest, i >= 1: movement i with its rest)."""
+    return 0 if i == 0 else s.rest_samples + (i - 1) * (s.movement_samples + s.rest_samples)
+
+
+def _contact_blocks(s: _Settings, which: Sequence[int] | None = None) -> Iterator[_Block]:
+    """The contacts' (monopolar) recording block by block.
+
+    A lead-in rest, then one block per movement; each block has its own
+    random stream, so ``which`` (block numbers, increasing) regenerates any
+    of them alone, identical to the whole recording's.
+    """
     a = _draw_anatomy(s)
+    schedule = s.schedule()
+    for i in range(len(schedule) + 1) if which is None else which:
+        if i == 0:
+            yield _rest(s, a, 0, s.rest_samples, _block_rng(s, 0))
+        else:
+            cls, rep = schedule[i - 1]
+            yield _movement(s, a, cls, rep, _block_start(s, i), _block_rng(s, i))
 
-    def block_rng(i: int) -> np.random.Generator:
-        return np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(1, i)))
 
-    yield _rest(s, a, 0, s.rest_samples, block_rng(0))
-    start = s.rest_samples
-    for i, (cls, rep) in enumerate(s.schedule(), start=1):
-        block = _movement(s, a, cls, rep, start, block_rng(i))
-        yield block
-        start += block.n
+def _derive(s: _Settings, block: _Block) -> _Block:
+    """The block as the file records it: contacts differentiated unless ``recording`` is monopolar."""
+    if s.recording == "monopolar":
+        return block
+    # (grids, 8c, 8r, n) -> the derivation's (grids, n, 8r, 8c) and back.
+    emg = differentiate(block.emg.transpose(0, 3, 2, 1), s.channel_order).transpose(0, 3, 2, 1)
+    return _Block(start=block.start, emg=emg, labels=block.labels, force=block.force)
+
+
+def _blocks(s: _Settings) -> Iterator[_Block]:
+    """The recording as written, block by block."""
+    for block in _contact_blocks(s):
+        yield _derive(s, block)
 
 
 def _n_total(s: _Settings) -> int:
@@ -555,12 +606,14 @@ def simulate_recording(
     rest_s: float = 2.0,
     n_compartments: int = 8,
     motor_units: int = 12,
-    noise_rms: float = 0.004,
+    noise_rms: float = 0.003,
     powerline_rms: float = 0.002,
     powerline_hz: float = 50.0,
     variability: float = 1.0,
     repeat_gesture: int | None = None,
     omit: Sequence[tuple[int, int]] = (),
+    recording: str = "differential",
+    channel_order: str = "column-major",
 ) -> dict[str, np.ndarray]:
     """Simulate one subject's session in the database's variables and h5py layout.
 
@@ -602,6 +655,16 @@ def simulate_recording(
     omit : sequence of (int, int)
         (class, repetition) pairs left out of the session, like the pairs
         missing from some database files.
+    recording : {"differential", "monopolar"}
+        What the EMG variables hold. ``"differential"`` (the database's
+        recording): single differences of neighbouring contacts along the
+        channel index, see :mod:`robustemg.data.derivation`;
+        ``"monopolar"``: the contacts' potentials themselves (what
+        :func:`monopolar_contacts` returns).
+    channel_order : {"column-major", "row-major"}
+        Where channel index k sits on the grid for the derivation (see
+        :func:`robustemg.data.derivation.channel_order_table`); the default is
+        MATLAB's column-major reshape, an assumption about the database.
 
     Returns
     -------
@@ -637,6 +700,97 @@ def _collect(s: _Settings) -> dict[str, np.ndarray]:
             for k, name in enumerate(label_names):
                 out[name][0, a:b] = block.labels[k]
             out["force"][:, a:b] = block.force
+    return out
+
+
+def monopolar_contacts(seed: int, start: int, stop: int, **kwargs: object) -> np.ndarray:
+    """The contacts' monopolar potentials over samples ``start:stop`` of a subject's recording.
+
+    What the electrodes see before the derivation, for the same seed and
+    settings as the subject file (``recording`` and ``channel_order`` do not
+    change the contacts). A fault injected here and differentiated with
+    :func:`robustemg.data.derivation.differentiate` reaches the channels the
+    database would show it on. Only the blocks (movements) overlapping the
+    range are simulated.
+
+    Parameters
+    ----------
+    seed : int
+        Subject seed, as given to :func:`write_subject_file`.
+    start, stop : int
+        Sample range of the recording, ``0 <= start < stop <= N``.
+    **kwargs
+        Settings of :func:`simulate_recording`.
+
+    Returns
+    -------
+    ndarray of float32, shape (n_grids, stop - start, 8, 8)
+        The loader's layout ``[grid, t, r, c]`` (grid 0 extensors), in mV.
+
+    Raises
+    ------
+    ValueError
+        For a range outside the recording, or a bad setting.
+    """
+    s = _make_settings(seed, kwargs)
+    n_total = _n_total(s)
+    start, stop = int(start), int(stop)
+    if not 0 <= start < stop <= n_total:
+        raise ValueError(
+            f"start={start}, stop={stop}: expected 0 <= start < stop <= {n_total} "
+            "(the recording's samples)"
+        )
+    n_blocks = len(s.schedule()) + 1
+    starts = np.array([_block_start(s, i) for i in range(n_blocks)] + [n_total])
+    first = int(np.searchsorted(starts, start, side="right")) - 1
+    last = int(np.searchsorted(starts, stop, side="left")) - 1
+    out = np.empty((_N_GRIDS, stop - start, 8, 8), dtype=np.float32)
+    with _one_blas_thread():
+        for block in _contact_blocks(s, range(first, last + 1)):
+            a, b = max(start, block.start), min(stop, block.start + block.n)
+            # (grids, 8c, 8r, n) -> (grids, n, 8r, 8c)
+            out[:, a - start : b - start] = block.emg[
+                ..., a - block.start : b - block.start
+            ].transpose(0, 3, 2, 1)
+    return out
+
+
+def monopolar_segments(
+    seed: int, first: Sequence[int] | np.ndarray, n_samples: int, **kwargs: object
+) -> np.ndarray:
+    """The contacts under each segment a loader table describes, padded like the loader.
+
+    Parameters
+    ----------
+    seed : int
+        Subject seed.
+    first : sequence of int, shape (n_segments,)
+        First sample of each segment, context included
+        (:attr:`robustemg.data.SegmentTable.first`; may be negative).
+    n_samples : int
+        Samples per segment (:attr:`SegmentTable.n_samples`).
+    **kwargs
+        Settings of :func:`simulate_recording`.
+
+    Returns
+    -------
+    ndarray of float32, shape (n_segments, n_grids, n_samples, 8, 8)
+        Monopolar contacts in the layout of :meth:`SubjectReader.read`;
+        samples past the recording's edges reflect the segment about its
+        edge, as the loader pads them, so differentiating this array gives
+        exactly what the loader reads from the differential file.
+    """
+    s = _make_settings(seed, kwargs)
+    n_total = _n_total(s)
+    first = np.asarray(first, dtype=np.int64).reshape(-1)
+    out = np.empty((first.size, _N_GRIDS, int(n_samples), 8, 8), dtype=np.float32)
+    for k, lo in enumerate(first.tolist()):
+        hi = lo + int(n_samples)
+        a, b = max(lo, 0), min(hi, n_total)
+        contacts = monopolar_contacts(seed, a, b, **kwargs)
+        if lo < 0 or hi > n_total:
+            contacts = np.pad(contacts, ((0, 0), (a - lo, hi - b), (0, 0), (0, 0)), mode="reflect")
+        out[k] = contacts
     return out
 
 
