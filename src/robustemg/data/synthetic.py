@@ -75,6 +75,7 @@ __all__ = [
     "SETTINGS_ATTRIBUTE",
     "default_seed",
     "RECORDINGS",
+    "VOLUME_CONDUCTORS",
     "ensure_subject_file",
     "monopolar_contacts",
     "monopolar_segments",
@@ -94,11 +95,27 @@ IED_MM = 10.0  # inter-electrode distance of the 8 x 8 grids
 N_FORCE = 5  # force channels
 _N_GRIDS = len(EMG_VARIABLES)
 _H_REF_MM = 5.0  # depth at which a MU's amplitude factor is 1
-_ANISOTROPY = 1.8  # potentials spread this much further along the fibres (rows)
 _DECAY_POWER = 1.5  # amplitude ~ (1 + rho^2/h^2)^(-p/2)
-_FAT_MM = (1.0, 4.0)  # range of the subject's fat layer
-_COMP_DEPTH_MM = (0.5, 5.0)  # range of the compartments' depth below the fat
 _BIPHASIC = 0.5  # peak share of the biphasic (propagation) component
+
+
+@dataclass(frozen=True)
+class _Conductor:
+    """Volume-conductor geometry: how far a motor unit's potential spreads over the skin."""
+
+    fat_mm: tuple[float, float]  # range of the subject's fat layer
+    depth_mm: tuple[float, float]  # range of the compartments' depth below the fat
+    anisotropy: float  # potentials spread this much further along the fibres (rows)
+
+
+#: ``volume_conductor`` presets. "calibrated" matches the neighbour correlations
+#: of a real monopolar array (bench/synthetic_realism.py); "smooth" is the
+#: earlier, deeper and more diffuse field (simulator version 2, which used
+#: noise_rms=0.004), kept for the dropout-sensitivity ablation.
+VOLUME_CONDUCTORS = {
+    "calibrated": _Conductor(fat_mm=(1.0, 4.0), depth_mm=(0.5, 5.0), anisotropy=1.8),
+    "smooth": _Conductor(fat_mm=(2.0, 7.0), depth_mm=(1.0, 10.0), anisotropy=2.0),
+}
 _RATE_MIN_HZ = 8.0
 _ISI_CV = 0.15
 _REACTION_S = (0.12, 0.3)
@@ -150,6 +167,7 @@ class _Settings:
     omit: tuple[tuple[int, int], ...]
     recording: str
     channel_order: str
+    volume_conductor: str
 
     def __post_init__(self) -> None:
         def fail(name: str, expected: str) -> None:
@@ -180,6 +198,8 @@ class _Settings:
                 fail(name, "a non-negative number")
         if self.recording not in RECORDINGS:
             fail("recording", f"one of {RECORDINGS}")
+        if self.volume_conductor not in VOLUME_CONDUCTORS:
+            fail("volume_conductor", f"one of {tuple(VOLUME_CONDUCTORS)}")
         if self.channel_order not in CHANNEL_ORDERS:
             fail("channel_order", f"one of {CHANNEL_ORDERS}")
         if self.repeat_gesture is not None and not 1 <= self.repeat_gesture <= self.n_gestures:
@@ -258,17 +278,19 @@ class _Anatomy:
     line_amp: np.ndarray  # (n_grids*64,) 50 Hz amplitude, mV
     line_phase: np.ndarray  # (n_grids*64,) rad
     comp_sigma: float  # per-repetition log-gain spread of each compartment
+    volume_conductor: str  # key of VOLUME_CONDUCTORS
 
 
 def _draw_anatomy(s: _Settings) -> _Anatomy:
     rng = np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(0,)))
     n_comp = _N_GRIDS * s.n_compartments
-    fat_mm = rng.uniform(*_FAT_MM)
+    conductor = VOLUME_CONDUCTORS[s.volume_conductor]
+    fat_mm = rng.uniform(*conductor.fat_mm)
     # Compartments side by side across the forearm (x), anywhere along it (y).
     across = np.tile(np.linspace(0.0, 7 * IED_MM, s.n_compartments), _N_GRIDS)
     comp_x = across + rng.normal(0.0, 4.0, n_comp)
     comp_y = rng.uniform(1.5 * IED_MM, 5.5 * IED_MM, n_comp)
-    comp_depth = rng.uniform(*_COMP_DEPTH_MM, n_comp)
+    comp_depth = rng.uniform(*conductor.depth_mm, n_comp)
 
     mu_comp = np.repeat(np.arange(n_comp), s.motor_units)
     n_mu = mu_comp.size
@@ -318,6 +340,7 @@ def _draw_anatomy(s: _Settings) -> _Anatomy:
         line_amp=line_amp,
         line_phase=line_phase,
         comp_sigma=float(rng.uniform(0.08, 0.25)),
+        volume_conductor=s.volume_conductor,
     )
 
 
@@ -439,11 +462,12 @@ def _spatial_maps(a: _Anatomy, shift_mm: np.ndarray) -> tuple[np.ndarray, np.nda
     dx = ex[None, :] + shift_mm[a.mu_grid, 0:1] - a.mu_xy[:, 0:1]
     dy = ey[None, :] + shift_mm[a.mu_grid, 1:2] - a.mu_xy[:, 1:2]
     h = a.mu_depth[:, None]
-    rho2 = dx**2 + (dy / _ANISOTROPY) ** 2
+    anisotropy = VOLUME_CONDUCTORS[a.volume_conductor].anisotropy
+    rho2 = dx**2 + (dy / anisotropy) ** 2
     main = a.mu_amp[:, None] * (_H_REF_MM / h) * (1.0 + rho2 / h**2) ** (-_DECAY_POWER / 2)
     # The biphasic share flips sign across the MU along the fibres: the
     # potential travels away from the end-plate in both directions.
-    shape = _BIPHASIC * main * np.tanh(dy / (_ANISOTROPY * h))
+    shape = _BIPHASIC * main * np.tanh(dy / (anisotropy * h))
     return main.astype(np.float32), shape.astype(np.float32)
 
 
@@ -614,6 +638,7 @@ def simulate_recording(
     omit: Sequence[tuple[int, int]] = (),
     recording: str = "differential",
     channel_order: str = "column-major",
+    volume_conductor: str = "calibrated",
 ) -> dict[str, np.ndarray]:
     """Simulate one subject's session in the database's variables and h5py layout.
 
@@ -665,6 +690,11 @@ def simulate_recording(
         Where channel index k sits on the grid for the derivation (see
         :func:`robustemg.data.derivation.channel_order_table`); the default is
         MATLAB's column-major reshape, an assumption about the database.
+    volume_conductor : {"calibrated", "smooth"}
+        Spread of the potentials (fat, source depths, anisotropy):
+        ``"calibrated"`` matches a real array's neighbour correlations,
+        ``"smooth"`` is the earlier, more redundant field (with
+        ``noise_rms=0.004`` it is simulator version 2's signal).
 
     Returns
     -------
