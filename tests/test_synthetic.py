@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -12,8 +13,15 @@ import pytest
 import scipy.signal
 
 from conftest import SMALL_SYNTHETIC
-from robustemg.data import DatabaseWarning, load_subject, synthetic
+from robustemg.data import DatabaseWarning, load_subject, open_subject, synthetic
+from robustemg.data.derivation import differentiate
 from robustemg.data.matfile import mat_format
+from robustemg.data.realism import (
+    contact_problems,
+    flexemg_folder,
+    neighbour_correlations,
+    read_flexemg,
+)
 
 TINY = {"n_gestures": 2, "n_repetitions": 2, "fs": 512.0, "movement_s": 0.8, "rest_s": 0.5}
 VARIABLES = (
@@ -248,3 +256,138 @@ def test_written_files_get_ordinary_permissions(tmp_path):
     finally:
         os.umask(umask)
     assert path.stat().st_mode & 0o777 == 0o644  # readable by others, like any file the user writes
+
+
+# --- the differential recording and the contacts behind it -------------------------------
+
+
+def test_differential_file_reads_back_exactly_the_derived_contacts(tmp_path):
+    mono_path = synthetic.write_subject_file(tmp_path / "m.mat", 3, recording="monopolar", **TINY)
+    diff_path = synthetic.write_subject_file(tmp_path / "d.mat", 3, **TINY)  # the default
+    mono = load_subject(mono_path, duration_s=0.5, context_s=0.1)
+    diff = load_subject(diff_path, duration_s=0.5, context_s=0.1)
+    np.testing.assert_array_equal(diff.emg, differentiate(mono.emg))
+    assert not np.array_equal(diff.emg, mono.emg)
+    with h5py.File(diff_path, "r") as f:
+        meta = json.loads(f.attrs[synthetic.SETTINGS_ATTRIBUTE])
+    assert meta["settings"]["recording"] == "differential"
+    assert meta["version"] == synthetic.SIMULATOR_VERSION
+
+
+def test_monopolar_contacts_are_the_monopolar_recording_anywhere(tmp_path):
+    whole = synthetic.simulate_recording(3, recording="monopolar", **TINY)
+    grids = np.stack([whole["emg_extensors"], whole["emg_flexors"]])  # (g, 8c, 8r, N)
+    n = whole["class"].shape[1]
+    for start, stop in ((0, n), (10, 700), (600, 601), (n - 300, n)):  # across block edges
+        part = synthetic.monopolar_contacts(3, start, stop, **TINY)
+        assert part.shape == (2, stop - start, 8, 8) and part.dtype == np.float32
+        np.testing.assert_array_equal(part, grids[..., start:stop].transpose(0, 3, 2, 1))
+    with pytest.raises(ValueError, match="start=0, stop=0"):
+        synthetic.monopolar_contacts(3, 0, 0, **TINY)
+
+
+def test_monopolar_segments_differentiate_to_the_loaders_segments(tmp_path):
+    path = synthetic.write_subject_file(tmp_path / "d.mat", 4, **TINY)
+    # Context past the recording's ends: the loader reflects there, so must the contacts.
+    with open_subject(path, duration_s=0.5, context_s=0.7) as reader:
+        table = reader.table
+        loaded = reader.read(np.arange(table.n_segments))
+        n_file = reader.n_file_samples
+    assert table.first.min() < 0 and table.first.max() + table.n_samples > n_file
+    contacts = synthetic.monopolar_segments(4, table.first, table.n_samples, **TINY)
+    np.testing.assert_array_equal(differentiate(contacts), loaded)
+
+
+def test_recording_settings_are_validated():
+    with pytest.raises(ValueError, match="^recording='bipolar'"):
+        synthetic.simulate_recording(1, recording="bipolar", **TINY)
+    with pytest.raises(ValueError, match="^channel_order='snake'"):
+        synthetic.simulate_recording(1, channel_order="snake", **TINY)
+    with pytest.raises(ValueError, match="^volume_conductor='x'"):
+        synthetic.simulate_recording(1, volume_conductor="x", **TINY)
+
+
+def test_older_simulator_version_is_rewritten(tmp_path):
+    path = synthetic.ensure_subject_file(tmp_path, 1, **TINY)
+    with h5py.File(path, "r+") as f:
+        meta = json.loads(f.attrs[synthetic.SETTINGS_ATTRIBUTE])
+        meta["version"] = synthetic.SIMULATOR_VERSION - 1
+        f.attrs[synthetic.SETTINGS_ATTRIBUTE] = json.dumps(meta, sort_keys=True)
+    mtime = os.stat(path).st_mtime_ns
+    synthetic.ensure_subject_file(tmp_path, 1, **TINY)
+    assert os.stat(path).st_mtime_ns != mtime
+    with h5py.File(path, "r") as f:
+        assert (
+            json.loads(f.attrs[synthetic.SETTINGS_ATTRIBUTE])["version"]
+            == synthetic.SIMULATOR_VERSION
+        )
+
+
+def test_differential_channels_decorrelate_along_the_channel_index():
+    """The check a user can run on real files: the derivation's direction shows in the correlations."""
+    rec = synthetic.simulate_recording(
+        2, n_gestures=3, n_repetitions=2, fs=1024.0, movement_s=1.5, rest_s=0.5
+    )
+    cls = rec["adjusted_class"][0]
+    moving = np.flatnonzero(cls > 0)
+    emg = rec["emg_extensors"][..., moving].transpose(2, 1, 0)[None]  # (1, t, 8r, 8c)
+    corr = neighbour_correlations(emg, 1024.0, offsets=((1, 0), (0, 1)))
+    # Column-major: [r, c] and [r + 1, c] share a contact with opposite signs.
+    assert corr[(1, 0)] < corr[(0, 1)] - 0.1
+
+
+# --- the spatial statistic and the real array -------------------------------------------
+
+
+def test_neighbour_correlation_of_a_field_with_known_correlation():
+    # A Gauss-Markov field down the rows: corr(r, r + d) = rho**d; columns independent.
+    rng = np.random.default_rng(0)
+    rho, n = 0.8, 40_000
+    x = np.empty((2, n, 8, 8))
+    x[:, :, 0] = rng.standard_normal((2, n, 8))
+    for r in range(1, 8):
+        x[:, :, r] = rho * x[:, :, r - 1] + np.sqrt(1 - rho**2) * rng.standard_normal((2, n, 8))
+    corr = neighbour_correlations(x, 1000.0)  # band-passed: the same filter on every channel
+    assert corr[(1, 0)] == pytest.approx(rho, abs=0.01)
+    assert corr[(2, 0)] == pytest.approx(rho**2, abs=0.01)
+    assert abs(corr[(0, 1)]) < 0.01 and abs(corr[(0, 2)]) < 0.01
+    # Electrodes left out drop their pairs: one valid column has no (0, 1) neighbour.
+    valid = np.zeros((8, 8), dtype=bool)
+    valid[:, 3] = True
+    sub = neighbour_correlations(x, 1000.0, valid=valid, band=None)
+    assert np.isnan(sub[(0, 1)]) and sub[(1, 0)] == pytest.approx(rho, abs=0.015)
+
+
+REAL = flexemg_folder(Path(__file__).resolve().parents[1])
+needs_real = pytest.mark.skipif(
+    not REAL.is_dir(), reason=f"real recordings not found at {REAL} (<repo>/../shared/real/flexemg)"
+)
+
+
+@pytest.fixture(scope="module")
+def real_array():
+    return read_flexemg(REAL)
+
+
+@needs_real
+def test_real_contact_problems_are_found(real_array):
+    bad = contact_problems(real_array.raw, 1000.0)
+    # Channels 23 and 24 (1-based) drift in almost every trial.
+    assert {22, 23} <= set(bad) and len(bad) <= 6
+
+
+@needs_real
+def test_calibrated_contacts_match_the_real_arrays_neighbour_correlations(real_array):
+    bad = contact_problems(real_array.raw, 1000.0)
+    move, _ = real_array.gesture_periods()
+    valid = ~np.isin(real_array.arraymap, list(bad))
+    # The real array's 4-electrode axis against the simulator's rows (along the fibres).
+    real = neighbour_correlations(move.transpose(0, 1, 3, 2), 1000.0, valid=valid.T)
+    rec = synthetic.simulate_recording(
+        0, n_gestures=8, n_repetitions=2, recording="monopolar", fs=2048.0
+    )
+    moving = np.flatnonzero(rec["adjusted_class"][0] > 0)
+    grids = [rec[name][..., moving].transpose(2, 1, 0) for name in ("emg_extensors", "emg_flexors")]
+    sim = neighbour_correlations(np.stack(grids), 2048.0)  # (2, t, 8r, 8c)
+    for offset in ((1, 0), (2, 0), (0, 1), (0, 2)):
+        assert sim[offset] == pytest.approx(real[offset], abs=0.05), offset

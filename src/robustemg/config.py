@@ -105,6 +105,17 @@ def _offsets(v: Any) -> str | None:
     return None if v in ("all", "center") else "'all' (the 9 shift patches) or 'center'"
 
 
+def _synthetic_settings(v: Any) -> str | None:
+    """Check ``data.synthetic`` against the simulator (``recording``, ``n_gestures``, ...)."""
+    from .data.synthetic import recording_settings  # the simulator imports nothing from config
+
+    try:
+        recording_settings(0, **v)
+    except (TypeError, ValueError) as error:
+        return f"settings of simulate_recording ({error})"
+    return None
+
+
 _NUM = (int, float)
 
 #: The schema: section -> key -> Field. ``data.synthetic`` and ``model_options.*``
@@ -124,7 +135,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
             _NUM, 0.25, "context read on each side for zero-phase filtering, seconds", _non_negative
         ),
         "labels": Field((str,), "adjusted", "'adjusted' or 'cue' label vectors", _one_of("adjusted", "cue")),
-        "synthetic": Field((dict,), {}, "keyword arguments of simulate_recording"),
+        "synthetic": Field(
+            (dict,),
+            {},
+            "keyword arguments of simulate_recording, e.g. recording: differential | monopolar",
+            _synthetic_settings,
+        ),
     },
     "preprocess": {
         "low_hz": Field(_NUM, 10.0, "band-pass low edge, Hz", _positive),
