@@ -13,7 +13,7 @@ dropout (30 masks per rate, centre shift patch), the paper's measure
 * ``24 gestures``, ``65 gestures``: more classes (65 is the paper's);
 * ``wider, no batch norm``: width 0.5 without batch norm (the paper's CNN has
   none; the full width 1.0 is beyond a CPU bench);
-* ``3x steps``: three times the training steps.
+* ``2x steps``: twice the training steps.
 
 Every run uses the same seeds (subject, training, masks). To fit a loaded
 2-core CPU, every training is shortened from the demo's 250 steps to
@@ -49,13 +49,13 @@ FACTORS: dict[str, tuple[str, dict]] = {
         "smooth",
         {"data.synthetic.volume_conductor": "smooth", "data.synthetic.noise_rms": 0.004},
     ),
-    "24 gestures": ("g24", {"data.synthetic.n_gestures": 24}),
-    "65 gestures": ("g65", {"data.synthetic.n_gestures": 65}),
     "wider, no batch norm": (
         "baseline",
         {"model_options.cnn3d.width": 0.5, "model_options.cnn3d.batch_norm": False},
     ),
-    "3x steps": ("baseline", {"__steps_factor__": 3}),
+    "24 gestures": ("g24", {"data.synthetic.n_gestures": 24}),
+    "2x steps": ("baseline", {"__steps_factor__": 2}),
+    "65 gestures": ("g65", {"data.synthetic.n_gestures": 65}),
 }
 
 
