@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     kwargs = SETTINGS[args.settings]
     real_folder = Path(args.real) if args.real else flexemg_folder(REPO_ROOT)
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     columns, headers = [], []
     if real_folder.is_dir():
         real, problems = real_column(real_folder, np.random.default_rng(args.seed))
@@ -269,7 +269,10 @@ def main(argv: list[str] | None = None) -> None:
             values.append(f"{100 * v:26.1f}" if key.startswith("lda") else f"{v:26.3g}")
         label = f"{key} (%)" if key.startswith("lda") else key
         print(f"{label:{width}}  " + "  ".join(values))
-    print(f"total {time.perf_counter() - t_start:.0f} s")
+    print(
+        f"total {time.perf_counter() - t_start:.0f} s wall, "
+        f"{time.process_time() - cpu_start:.0f} s CPU (this process)"
+    )
 
 
 if __name__ == "__main__":
