@@ -89,6 +89,18 @@ def _store_lines(tracking_uri: str) -> list[str]:
     return lines
 
 
+def _runs_table_lines(report: Any) -> list[str]:
+    """Where to see the grid in the MLflow UI: the runs table link and the one-grid filter."""
+    from .tracking import get_or_create_experiment, runs_table_url
+
+    experiment_id = report.experiment_id or get_or_create_experiment(report.grid_name, report.tracking_uri)
+    return [
+        f"  runs table:   {runs_table_url(report.tracking_uri, experiment_id)}",
+        f"                (search tags.grid = '{report.grid_name}'; Columns: add acc_0..acc_75; "
+        "expand a parent row to see its runs)",
+    ]
+
+
 # --------------------------------------------------------------------------- grid
 
 
@@ -115,8 +127,13 @@ def add_grid(subparsers: Any) -> None:
     p.add_argument("--cell-timeout-s", type=float, help="per-cell time limit in seconds (default none)")
     p.add_argument("--log-output", action="store_true", help="echo the notebooks' output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .orchestration.failstop import DEFAULT_STOP_AFTER
+
+    p.add_argument("--stop-after", type=int, metavar="N", default=None,
+                   help=f"stop when the first N runs all fail with the same error (default "
+                   f"{DEFAULT_STOP_AFTER}; 0: run every key regardless; sequential grids)")
     cluster = p.add_argument_group(
-        "scaling out (issue 7)",
+        "scaling out",
         "run each run's notebook as a task on a Dask cluster; runs log through an MLflow server "
         "(started on 127.0.0.1 for the SQLite store, or give --tracking-uri http://HOST:PORT)",
     )
@@ -162,6 +179,8 @@ def cmd_grid(args: argparse.Namespace) -> int:
 
     grid = _load_grid(args.file, parse_only(args.only))
     cluster = _cluster_arguments(args)
+    if args.stop_after is not None and args.stop_after < 0:
+        raise UsageError(f"--stop-after {args.stop_after}: expected 0 (never stop) or more")
     options = {
         "tracking_uri": args.tracking_uri,
         "force": args.force,
@@ -174,6 +193,8 @@ def cmd_grid(args: argparse.Namespace) -> int:
     if cluster is None:
         from .orchestration.local import run_grid
 
+        if args.stop_after is not None:
+            options["stop_after"] = args.stop_after
         report = run_grid(grid, **options)
     else:
         from .orchestration.cluster import run_grid_on_cluster
@@ -186,9 +207,17 @@ def cmd_grid(args: argparse.Namespace) -> int:
             print(f"  {planned.action:4}  {planned.key.name:28}  {planned.reason}")
         print("\n".join(_store_lines(report.tracking_uri)))
         return EXIT_OK
-    print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status})")
+    if report.parent_run_id is None:
+        print(f"\ngrid '{grid.name}': all {len(report.plan)} runs already finished with these "
+              "parameters; nothing to run (no parent run added; --force reruns them)")
+    else:
+        print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status})")
     print(format_outcomes(report.outcomes))
     print("\n".join(_store_lines(report.tracking_uri)))
+    print("\n".join(_runs_table_lines(report)))
+    if report.stopped:
+        _error("grid", report.stopped)
+        return EXIT_FAILED
     if report.interrupted:
         _error("grid", "interrupted; the running child is marked KILLED, rerun the same command to resume")
         return EXIT_INTERRUPTED

@@ -47,6 +47,9 @@ __all__ = [
     "safe_name",
     "search_all_runs",
     "get_or_create_experiment",
+    "runs_table_url",
+    "EXPERIMENT_KIND_TAG",
+    "EXPERIMENT_KIND",
     "git_tags",
     "flatten_params",
     "search_runs_frame",
@@ -60,6 +63,13 @@ _PAGE_SIZE = 1000
 
 
 # --------------------------------------------------------------------------- store
+
+
+#: The experiment tag the MLflow UI reads to open an experiment on its runs (not its GenAI pages).
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+#: Where ``make ui`` serves the MLflow UI.
+DEFAULT_UI_URL = "http://127.0.0.1:5000"
 
 
 def default_tracking_uri() -> str:
@@ -164,17 +174,31 @@ def get_or_create_experiment(name: str, tracking_uri: str) -> str:
     if experiment is not None:
         if experiment.lifecycle_stage == "deleted":
             client.restore_experiment(experiment.experiment_id)
+        if experiment.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:
+            client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         return experiment.experiment_id
     root = artifact_root(tracking_uri)
     location = None if root is None else (root / safe_name(name)).as_uri()
     try:
-        return client.create_experiment(name, artifact_location=location)
+        return client.create_experiment(
+            name, artifact_location=location, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}
+        )
     except MlflowException:
         # Another process (a parallel grid, a Dask worker) created it meanwhile.
         experiment = client.get_experiment_by_name(name)
         if experiment is None:
             raise
         return experiment.experiment_id
+
+
+def runs_table_url(tracking_uri: str, experiment_id: str, ui_url: str = DEFAULT_UI_URL) -> str:
+    """The MLflow UI's runs table of an experiment: ``<ui>/#/experiments/<id>/runs``.
+
+    An http(s) tracking URI is itself the UI; a SQLite store is seen through
+    ``make ui`` at ``ui_url``.
+    """
+    base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else ui_url
+    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs"
 
 
 def git_tags(path: str | os.PathLike | None = None) -> dict[str, str]:

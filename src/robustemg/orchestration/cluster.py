@@ -93,6 +93,7 @@ from .runs import (
     PlannedRun,
     RunOutcome,
     RunTask,
+    all_skipped,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -636,6 +637,8 @@ def run_grid_on_cluster(
         )
     start_grid(report, kernel_name)  # once here: local workers would race to register the kernel
     to_run = [p for p in report.plan if p.action == "run"]
+    if not to_run:
+        return all_skipped(report)
 
     # The server and the cluster start in parallel (each takes seconds); the
     # cluster is closed before the server stops, so no task outlives its server.
@@ -730,6 +733,7 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
                 run=make_run_task(
                     job.grid, planned.key, first, job.task_uri, output_root=job.output_root,
                     kernel_name=job.kernel_name, cell_timeout_s=job.cell_timeout_s, log_output=job.log_output,
+                    previous_run_id=planned.previous_run_id,
                 ),
                 experiment_id=report.experiment_id,
                 grid_name=job.grid.name,

@@ -18,10 +18,12 @@ from pathlib import Path
 
 from ..config import Grid
 from ..tracking import make_client
+from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
 from .runs import (
     GridReport,
     RunOutcome,
+    all_skipped,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -46,6 +48,7 @@ def run_grid(
     kernel_name: str = KERNEL_NAME,
     cell_timeout_s: float | None = None,
     log_output: bool = False,
+    stop_after: int = DEFAULT_STOP_AFTER,
 ) -> GridReport:
     """Run every key of ``grid`` that has no finished run with its current parameters.
 
@@ -66,6 +69,9 @@ def run_grid(
         A tqdm bar over runs (on stderr).
     kernel_name, cell_timeout_s, log_output
         Passed to :func:`robustemg.orchestration.notebook.execute_notebook`.
+    stop_after : int
+        Stop when the first this many runs all fail with the same error
+        (:class:`~robustemg.orchestration.failstop.FailureStreak`); 0 never stops.
 
     Returns
     -------
@@ -89,6 +95,9 @@ def run_grid(
     start_grid(report, kernel_name)
     client = make_client(uri)
     n_to_run = sum(p.action == "run" for p in plan)
+    if n_to_run == 0:
+        return all_skipped(report)
+    streak = FailureStreak(stop_after)
     report.parent_run_id = create_parent_run(client, report.experiment_id, grid, force=force, n_to_run=n_to_run)
     root = output_root_path(output_root)
     child_id, child_start = None, 0.0  # the child that is RUNNING right now, for Ctrl-C
@@ -113,12 +122,16 @@ def run_grid(
             task = make_run_task(
                 grid, planned.key, child_id, uri, output_root=root,
                 kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
+                previous_run_id=planned.previous_run_id,
             )
             outcome = execute_run(task)
             child_id = None
             report.outcomes.append(outcome)
             if progress:
                 bar.write(f"{outcome.key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
+            if streak.add(outcome.status, outcome.error):
+                report.stopped = streak.message()
+                break
     except KeyboardInterrupt:
         report.interrupted = True
         if child_id is not None:

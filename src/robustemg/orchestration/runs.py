@@ -33,6 +33,7 @@ from ..tracking import (
     sqlite_db_path,
 )
 from .kernel import KERNEL_NAME, ensure_kernel
+from .notebook_html import log_notebook_html
 from .notebook import (
     check_notebook,
     error_summary,
@@ -40,6 +41,8 @@ from .notebook import (
     execute_notebook,
     mark_notebook_failed,
 )
+from .preflight import check_grid_data
+from .resume import carry_checkpoint
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
@@ -63,6 +66,7 @@ __all__ = [
     "outcomes_frame",
     "format_outcomes",
     "close_parent",
+    "all_skipped",
 ]
 
 #: Parameters the run notebook's ``parameters`` cell must declare (papermill injects them).
@@ -113,6 +117,7 @@ class RunTask:
     start_timeout_s: float = 60.0
     max_kernel_tries: int = 3
     log_output: bool = False
+    previous_run_id: str | None = None
 
     def parameters(self) -> dict[str, Any]:
         """The papermill parameters (the names of :data:`RUN_PARAMETERS`)."""
@@ -190,6 +195,7 @@ def close_run(
     try:
         if notebook.is_file():
             client.log_artifact(run_id, str(notebook), artifact_path="notebook")
+            log_notebook_html(client, run_id, notebook)
         if err is not None:
             client.log_text(run_id, error, "error.txt")
             client.set_tag(run_id, "error", error_summary(err))
@@ -231,6 +237,7 @@ def execute_run(task: RunTask) -> RunOutcome:
     notebook = task.output_notebook
     Path(task.output_dir).mkdir(parents=True, exist_ok=True)
     try:
+        carry_checkpoint(client, task)
         ensure_kernel(task.kernel_name)
         execute_notebook(
             task.notebook,
@@ -393,6 +400,8 @@ class GridReport:
         None for a dry run.
     interrupted : bool
         True after Ctrl-C (the running child and the parent are KILLED).
+    stopped : str or None
+        Why the grid stopped early (its first runs all failed the same way).
     """
 
     grid_name: str
@@ -402,6 +411,7 @@ class GridReport:
     experiment_id: str | None = None
     parent_run_id: str | None = None
     interrupted: bool = False
+    stopped: str | None = None
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -508,6 +518,7 @@ def open_grid(grid: Grid, tracking_uri: str | None = None, *, force: bool = Fals
         If the run notebook is missing or its parameters cell is.
     """
     check_notebook(grid.notebook, RUN_PARAMETERS)
+    check_grid_data(grid)
     uri = resolve_tracking_uri(tracking_uri, grid)
     return GridReport(grid_name=grid.name, tracking_uri=uri, plan=plan_grid(grid, uri, force=force))
 
@@ -521,3 +532,13 @@ def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
     """
     ensure_kernel(kernel_name)  # once here: concurrent runs would race to register it
     report.experiment_id = get_or_create_experiment(report.grid_name, report.tracking_uri)
+
+
+def all_skipped(report: GridReport) -> GridReport:
+    """End a grid with nothing to run: every key SKIPPED, and no parent run created.
+
+    A rerun that only confirms a finished grid would otherwise add an empty
+    parent run to the experiment each time.
+    """
+    report.outcomes = [RunOutcome(p.key, "SKIPPED", p.previous_run_id) for p in report.plan]
+    return report
