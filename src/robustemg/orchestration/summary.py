@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from ..config import Grid, RunKey, config_hash
+from ..config import ConfigError, Grid, RunKey, config_hash
 from ..tracking import (
     get_or_create_experiment,
     git_tags,
@@ -46,6 +46,8 @@ __all__ = [
     "load_grid_results",
     "SummaryOutcome",
     "run_summary",
+    "NothingToSummarise",
+    "finished_run_ids",
 ]
 
 #: Artifact of each child run with one row per (rate, mask).
@@ -204,6 +206,33 @@ def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridRes
     return GridResults(grid_name=grid.name, tracking_uri=uri, runs=frame, per_mask=per_mask, missing=missing)
 
 
+class NothingToSummarise(ConfigError):
+    """The grid has no finished run to summarise (checked before a summary run is created)."""
+
+
+def finished_run_ids(grid: Grid, tracking_uri: str) -> list[str]:
+    """Ids of the FINISHED runs (``kind=run``) that match a key of ``grid`` with its current ``param_hash``.
+
+    Reads tags only (no artifacts), so it is cheap enough to call before
+    opening anything; never creates a store.
+    """
+    db = sqlite_db_path(tracking_uri)
+    if db is not None and not db.exists():
+        return []
+    client = make_client(tracking_uri)
+    experiment = client.get_experiment_by_name(grid.name)
+    if experiment is None:
+        return []
+    wanted = {(k.model, k.augmentation, str(k.subject), config_hash(grid.run_config(k))) for k in grid.runs}
+    runs = search_all_runs(
+        client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
+    )
+    return [
+        r.info.run_id for r in runs
+        if tuple(r.data.tags.get(t) for t in ("model", "augmentation", "subject", "param_hash")) in wanted
+    ]
+
+
 @dataclass(frozen=True)
 class SummaryOutcome:
     """How the summary notebook ended.
@@ -260,6 +289,11 @@ def run_summary(
     """
     declared = check_notebook(grid.summary_notebook, SUMMARY_PARAMETERS)
     uri = resolve_tracking_uri(tracking_uri, grid)
+    if not finished_run_ids(grid, uri):
+        raise NothingToSummarise(
+            f"{grid.path}: grid '{grid.name}' has no finished run with its current parameters in "
+            f"{uri}, so there is nothing to summarise; run `python -m robustemg grid {grid.path}` first"
+        )
     ensure_kernel(kernel_name)
     client = make_client(uri)
     experiment_id = get_or_create_experiment(grid.name, uri)
