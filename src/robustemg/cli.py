@@ -277,28 +277,62 @@ def cmd_summary(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- run
 
 
+#: The one logging rule, shown by ``run --help`` (and the README).
+LOGGING_RULE = (
+    "Every training run is logged to MLflow the same way, whatever starts it: in the experiment "
+    "named by its grid file's `name` (demo for params/demo.yaml), as a run named "
+    "MODEL-augA-sN with the tags kind=run, param_hash, run_key and launcher. `grid` makes them "
+    "children of one parent run per invocation; papermill, JupyterLab and `run --track` make "
+    "standalone runs that `summary` and the grid's resume rule count the same. `run` without "
+    "--track logs nothing (it says so)."
+)
+
+
+def _subject_number(text: str) -> int:
+    """argparse type of ``--subject``: subjects are numbered from 1 (s1.mat)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a subject number >= 1") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: subjects are numbered from 1 (s1.mat ... s20.mat)")
+    return value
+
+
 @subcommand
 def add_run(subparsers: Any) -> None:
     """``run --model M --augmentation A --subject N [--params FILE] [--synthetic | --data DIR] [--set K=V ...]``."""
-    p = subparsers.add_parser("run", help="train and evaluate one (model, augmentation, subject) in-process")
+    p = subparsers.add_parser(
+        "run",
+        help="train and evaluate one (model, augmentation, subject) in this process",
+        description="Train one model on one subject with the grid file's settings, test it under "
+        "0/10/25/50/75%% electrode dropout, and print its accuracy row; no notebook, no kernel. "
+        + LOGGING_RULE.replace("%", "%%"),
+    )
     p.add_argument("--model", required=True, help="cnn3d or capsnet3d")
     p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
-    p.add_argument("--subject", required=True, type=int, help="subject number (1-based)")
+    p.add_argument("--subject", required=True, type=_subject_number, help="subject number (1-based: s1.mat)")
     p.add_argument("--params", help="grid file whose settings to use (default params/demo.yaml)")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--synthetic", action="store_true", help="use synthetic data")
     source.add_argument("--data", metavar="DIR", help="database folder with s1.mat..s20.mat")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
                    help="override a setting, e.g. train.epochs=2; repeatable")
-    p.add_argument("--track", action="store_true", help="log the run to MLflow (a new run)")
-    p.add_argument("--experiment", default="interactive", help="experiment of a tracked run")
-    p.add_argument("--tracking-uri", help="MLflow tracking URI of a tracked run")
+    p.add_argument("--track", action="store_true",
+                   help="log the run to MLflow, in the grid file's experiment like a grid run")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI of a tracked run (same precedence as for grid)")
     p.set_defaults(func=cmd_run)
+
+
+def _params_file(path: str | None) -> Path:
+    from .orchestration.standalone import resolve_params_file
+    from .paths import repo_root
+
+    return resolve_params_file(path or str(repo_root() / "params" / "demo.yaml"))
 
 
 def _run_config(args: argparse.Namespace) -> dict:
     from .config import load_run_config
-    from .paths import repo_root
 
     overrides: dict[str, Any] = {}
     if args.synthetic:
@@ -306,9 +340,9 @@ def _run_config(args: argparse.Namespace) -> dict:
     if args.data:
         overrides.update({"data.source": "database", "data.folder": str(Path(args.data).resolve())})
     overrides.update(parse_assignments(args.overrides, option="--set"))
-    params = args.params or str(repo_root() / "params" / "demo.yaml")
     return load_run_config(
-        params, model=args.model, augmentation=args.augmentation, subject=args.subject, overrides=overrides
+        _params_file(args.params), model=args.model, augmentation=args.augmentation,
+        subject=args.subject, overrides=overrides,
     )
 
 
@@ -323,33 +357,48 @@ def _accuracy_table(cfg: dict, accuracy_by_rate: dict) -> str:
     return f"accuracy (%) by test dropout rate\n{line}\n{values}"
 
 
+def _input_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean bad input to ``run``/``stream`` (data, weights, settings): one line, exit 2."""
+    import pickle
+    import zipfile
+
+    from .data.segments import DatabaseError
+
+    return (DatabaseError, FileNotFoundError, IsADirectoryError, PermissionError,
+            pickle.UnpicklingError, zipfile.BadZipFile, EOFError)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run one experiment in this process and print its accuracy row."""
+    from .experiment import run_experiment
+
     cfg = _run_config(args)
-    try:
-        from .experiment import run_experiment
-    except ImportError as err:
-        _error("run", f"robustemg.experiment is not available ({err})")
-        return EXIT_USAGE
     logger = None
     if args.track:
-        from .tracking import RunLogger
+        from .orchestration.standalone import open_standalone_run
 
-        run_name = f"{cfg['model']}-aug{cfg['augmentation']}-s{cfg['subject']}"
-        logger = RunLogger.open(args.tracking_uri, experiment_name=args.experiment, run_name=run_name)
+        logger = open_standalone_run(cfg, _params_file(args.params), tracking_uri=args.tracking_uri,
+                                     launcher="run")
     try:
         result = run_experiment(cfg, logger=logger, progress=True)
     except KeyboardInterrupt:
         if logger is not None:
             logger.close("KILLED")
         raise
+    except _input_errors() as err:
+        if logger is not None:
+            logger.close("FAILED")
+        _error("run", f"{type(err).__name__}: {err}")
+        return EXIT_USAGE
     except Exception:
         if logger is not None:
             logger.close("FAILED")
         raise
     if logger is not None:
         logger.close("FINISHED")
-        print(f"MLflow run {logger.run_id} in experiment '{args.experiment}' ({logger.tracking_uri})")
+        print(f"MLflow run {logger.run_id} in experiment '{cfg['grid']}' ({logger.tracking_uri})")
+    else:
+        print(f"not logged to MLflow (add --track to log it as a run of experiment '{cfg['grid']}')")
     print(_accuracy_table(cfg, result.accuracy_by_rate))
     return EXIT_OK
 
@@ -429,57 +478,127 @@ def cmd_server(args: argparse.Namespace) -> int:
 
 @subcommand
 def add_stream(subparsers: Any) -> None:
-    """``stream --model-state PATH [--params FILE] [--subject N] [--speed 1.0] ...``."""
+    """``stream (--run ID|runs:/ID | --model-state PATH) [--params FILE] [--subject N] [--speed 1.0] ...``."""
     p = subparsers.add_parser(
         "stream",
         help="replay test recordings through the real-time decoder; latency and decisions",
-        description="Load a trained model (a state_dict, e.g. a run's model/state_dict.pt artifact; "
-        "its architecture comes from the grid file's settings), replay the subject's raw test "
-        "segments chunk by chunk through robustemg.realtime.StreamingDecoder (causal filter, "
-        "cached trunk) and print the latency of each step and the decisions.",
+        description="Load a trained model, replay the subject's raw test segments chunk by chunk "
+        "through robustemg.realtime.StreamingDecoder (causal filter, cached trunk) and print the "
+        "latency of each step and the decisions. Give a run (--run ID or runs:/ID): its model, "
+        "settings, subject and weights come from MLflow. Or give a state_dict file with "
+        "--model-state and the grid file it was trained with (--params).",
     )
-    p.add_argument("--model-state", required=True, metavar="PATH", help="state_dict file (.pt)")
-    p.add_argument("--params", help="grid file the model was trained with (default params/demo.yaml)")
-    p.add_argument("--model", help="cnn3d or capsnet3d (default: read from the state_dict)")
-    p.add_argument("--subject", type=int, default=1, help="subject whose test repetitions to replay")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", "--run-id", dest="run", metavar="ID|runs:/ID",
+                       help="a training run: its id or a runs:/<id>[/path to the state_dict] URI")
+    which.add_argument("--model-state", metavar="PATH", help="state_dict file (.pt)")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI of --run (same precedence as for grid)")
+    p.add_argument("--params", help="with --model-state: grid file the model was trained with "
+                   "(default params/demo.yaml)")
+    p.add_argument("--model", help="with --model-state: cnn3d or capsnet3d (default: read from the state_dict)")
+    p.add_argument("--subject", type=_subject_number,
+                   help="subject whose test repetitions to replay (default: the run's, else 1)")
     p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
     p.add_argument("--segments", type=int, help="replay only the first N test segments")
     p.add_argument("--vote-steps", type=int, default=10, help="steps in the majority decision")
     p.add_argument("--offset", default="center", help="patch offset ROW,COL (default center)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
-                   help="override a setting of the grid file; repeatable")
+                   help="with --model-state: override a setting of the grid file; repeatable")
     p.set_defaults(func=cmd_stream)
+
+
+def _stream_model(args: argparse.Namespace) -> tuple[dict, dict, str]:
+    """(config, state_dict, where the weights came from) for ``stream``."""
+    import torch
+
+    from .config import load_run_config
+
+    if args.run is not None:
+        from .orchestration.run_lookup import (
+            download_state_dict,
+            get_run,
+            parse_run_reference,
+            run_config,
+        )
+        from .tracking import make_client, resolve_tracking_uri
+
+        if args.params or args.model or args.overrides:
+            raise UsageError("--params, --model, --set: only with --model-state (a run brings its own settings)")
+        run_id, artifact = parse_run_reference(args.run)
+        uri = resolve_tracking_uri(args.tracking_uri)
+        client = make_client(uri)
+        cfg = run_config(get_run(client, run_id, uri))
+        if args.subject is not None:
+            cfg["subject"] = args.subject
+        path = download_state_dict(client, run_id, artifact)
+        source = f"run {run_id} ({cfg['model']}-aug{cfg['augmentation']}, grid '{cfg['grid']}')"
+    else:
+        path = Path(args.model_state)
+        if not path.is_file():
+            raise UsageError(f"--model-state {args.model_state}: file not found")
+        source = str(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError for bad files
+        first = str(err).split(". ")[0].splitlines()[0] if str(err).strip() else ""
+        raise UsageError(f"{path}: not a state_dict saved with torch.save ({type(err).__name__}: "
+                         f"{_clip(first)})") from err
+    if not isinstance(state, dict) or not all(hasattr(v, "shape") for v in state.values()):
+        raise UsageError(f"{path}: expected a state_dict (a mapping of parameter names to tensors), "
+                         f"found {type(state).__name__}")
+    if args.run is None:
+        name = args.model or ("capsnet3d" if "final_layer.W" in state else "cnn3d")
+        cfg = load_run_config(
+            _params_file(args.params), model=name, augmentation="0", subject=args.subject or 1,
+            overrides=parse_assignments(args.overrides, option="--set"),
+        )
+    return cfg, state, source
+
+
+def _clip(text: str, limit: int = 160) -> str:
+    """One error detail kept to a readable length (state_dict key lists run to pages)."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _load_weights(model: Any, state: dict, source: str) -> None:
+    """Load ``state`` into ``model``; a mismatch is bad input, named in one line."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        detail = lines[1] if len(lines) > 1 else (lines[0] if lines else "")
+        raise UsageError(
+            f"{source}: the weights do not fit a {type(model).__name__} built with these settings "
+            f"({_clip(detail)}); give the grid file and --set values the model was trained with, or use --run"
+        ) from err
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
     """Replay a subject's test segments through the streaming decoder and print the figures."""
+    try:
+        return _stream(args)
+    except _input_errors() as err:
+        _error("stream", f"{type(err).__name__}: {err}")
+        return EXIT_USAGE
+
+
+def _stream(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from .config import load_run_config
     from .experiment import build_model, load_run_data
-    from .paths import repo_root
     from .realtime import StreamingDecoder, replay
 
-    if not Path(args.model_state).is_file():
-        raise UsageError(f"--model-state {args.model_state}: file not found")
-    state = torch.load(args.model_state, map_location="cpu", weights_only=True)
-    name = args.model or ("capsnet3d" if "final_layer.W" in state else "cnn3d")
+    cfg, state, source = _stream_model(args)
     offset = args.offset if args.offset in ("center", "centre") else tuple(
         int(v) for v in args.offset.split(",")
     )
     torch.set_num_threads(args.threads)
-    cfg = load_run_config(
-        args.params or str(repo_root() / "params" / "demo.yaml"),
-        model=name,
-        augmentation="0",
-        subject=args.subject,
-        overrides=parse_assignments(args.overrides, option="--set"),
-    )
+    name = cfg["model"]
     run = load_run_data(cfg, keep_segments=True)  # the raw test segments are replayed
     model = build_model(cfg, run)
-    model.load_state_dict(state)
+    _load_weights(model, state, source)
     pre = cfg["preprocess"]
     decoder = StreamingDecoder(
         model, fs=run.segments.fs, mean=run.prepared.mean, std=run.prepared.std, offset=offset,
@@ -490,7 +609,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
     if args.segments:
         test = test.select(np.arange(min(args.segments, test.n_segments)))
     period_ms = 1e3 * run.step_samples / run.segments.fs
-    print(f"{name} from {args.model_state}; subject {args.subject}: {test.n_segments} raw test "
+    print(f"{name} from {source}; subject {cfg['subject']}: {test.n_segments} raw test "
           f"segments of {test.n_samples} samples at {run.segments.fs:g} Hz; window "
           f"{run.window_samples}, step {run.step_samples} ({period_ms:.2f} ms); speed {args.speed:g}")
     report = replay(decoder, test, speed=args.speed, vote_steps=args.vote_steps)

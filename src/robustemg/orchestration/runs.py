@@ -33,7 +33,6 @@ from ..tracking import (
     sqlite_db_path,
 )
 from .kernel import KERNEL_NAME, ensure_kernel
-from .notebook_html import log_notebook_html
 from .notebook import (
     check_notebook,
     error_summary,
@@ -41,6 +40,7 @@ from .notebook import (
     execute_notebook,
     mark_notebook_failed,
 )
+from .notebook_html import log_notebook_html
 from .preflight import check_grid_data
 from .resume import carry_checkpoint
 
