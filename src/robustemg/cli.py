@@ -177,11 +177,25 @@ def _cluster_arguments(args: argparse.Namespace) -> dict[str, Any] | None:
     return {"scheduler": args.scheduler, "workers": args.workers, **options}
 
 
+def _check_tracking_option(uri: str | None) -> None:
+    """Refuse a ``file:`` store from ``--tracking-uri`` or ``$MLFLOW_TRACKING_URI`` before anything runs."""
+    import os
+
+    from .grid_checks import GridFileError, check_tracking_uri
+
+    for value, name in ((uri, "--tracking-uri"), (os.environ.get("MLFLOW_TRACKING_URI"), "$MLFLOW_TRACKING_URI")):
+        try:
+            check_tracking_uri(value, name)
+        except GridFileError as err:
+            raise UsageError(str(err).replace(f"'{name}'", name, 1)) from err
+
+
 def cmd_grid(args: argparse.Namespace) -> int:
     """Run a grid; print the outcome table; 1 if any run failed."""
     from .orchestration.runs import format_outcomes
 
     grid = _load_grid(args.file, parse_only(args.only))
+    _check_tracking_option(args.tracking_uri)
     cluster = _cluster_arguments(args)
     if args.stop_after is not None and args.stop_after < 0:
         raise UsageError(f"--stop-after {args.stop_after}: expected 0 (never stop) or more")

@@ -29,6 +29,7 @@ from typing import Any
 
 import yaml
 
+from .grid_checks import GridFileError, check_grid, load_grid_yaml
 from .paths import repo_root
 
 __all__ = [
@@ -397,7 +398,9 @@ def _read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: parameter file not found")
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
+        raw = load_grid_yaml(path.read_text()) or {}
+    except GridFileError as err:
+        raise ConfigError(f"{path}: {err}") from err
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML ({err})") from err
     if not isinstance(raw, dict):
@@ -530,7 +533,7 @@ def load_grid(
     runs = [
         RunKey(m, a, s) for m in axes["model"] for a in axes["augmentation"] for s in axes["subject"]
     ]
-    return Grid(
+    grid = Grid(
         name=str(raw.get("name") or path.stem),
         path=path,
         description=str(raw.get("description") or ""),
@@ -542,6 +545,11 @@ def load_grid(
         settings=settings,
         per_model=per_model,
     )
+    try:
+        check_grid(raw, grid)
+    except GridFileError as err:
+        raise ConfigError(f"{path}: {err}") from err
+    return grid
 
 
 def load_run_config(
