@@ -31,13 +31,13 @@ bench: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests bench
 
+## The MLflow UI on 127.0.0.1:5000; prints each experiment's runs-table link once it answers.
 ui: $(STAMP)
-	$(VENV)/bin/mlflow ui --host 127.0.0.1 --port 5000 \
-		--backend-store-uri sqlite:///$(CURDIR)/mlruns/mlflow.db \
-		--default-artifact-root $(CURDIR)/mlruns/artifacts
+	$(PY) -m robustemg ui
 
+## JupyterLab on the repository: notebooks/ and the executed run notebooks under outputs/.
 lab: $(STAMP)
-	$(VENV)/bin/jupyter lab --notebook-dir=$(CURDIR)/notebooks
+	$(VENV)/bin/jupyter lab --notebook-dir=$(CURDIR)
 
 clean-runs:
 	rm -rf mlruns/mlflow.db mlruns/artifacts outputs

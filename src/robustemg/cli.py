@@ -89,7 +89,8 @@ def _store_lines(tracking_uri: str) -> list[str]:
     root = artifact_root(tracking_uri)
     if root is not None:
         lines.append(f"  artifacts:    {root}")
-    lines.append(f"  look:         {ui_command(tracking_uri)}; make lab (JupyterLab on notebooks/)")
+    lines.append(f"  look:         {ui_command(tracking_uri)}; make lab (JupyterLab on the repository: "
+                 "notebooks/ and the executed runs in outputs/)")
     return lines
 
 
@@ -703,6 +704,33 @@ def _stream(args: argparse.Namespace) -> int:
           f"{report.segments['correct'].mean():.1%} correct; per-step accuracy "
           f"{report.segments['step_accuracy'].mean():.1%}")
     return EXIT_OK
+
+
+# --------------------------------------------------------------------------- ui
+
+
+@subcommand
+def add_ui(subparsers: Any) -> None:
+    """``ui [--tracking-uri URI] [--port 5000] [--workers N]``."""
+    p = subparsers.add_parser(
+        "ui", help="the MLflow UI on the project's store (what `make ui` runs)",
+        description="Start `mlflow ui` on 127.0.0.1 with workers sized to this machine's cores, and "
+        "print the address and each experiment's runs-table link once it answers. Ctrl-C stops it.",
+    )
+    p.add_argument("--tracking-uri", help="store to show (same precedence as for grid)")
+    p.add_argument("--host", default="127.0.0.1", help="interface (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=5000, help="port (default 5000)")
+    p.add_argument("--workers", type=int, help="uvicorn workers (default: one per two cores, 1 to 4)")
+    p.set_defaults(func=cmd_ui)
+
+
+def cmd_ui(args: argparse.Namespace) -> int:
+    """Serve the MLflow UI until Ctrl-C."""
+    from .ui import main as ui_main
+
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: expected at least 1")
+    return ui_main(args.tracking_uri, host=args.host, port=args.port, workers=args.workers)
 
 
 # --------------------------------------------------------------------------- main

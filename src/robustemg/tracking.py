@@ -151,10 +151,7 @@ def ui_command(tracking_uri: str) -> str:
     root = artifact_root(tracking_uri)
     if root is None:
         return f"open the MLflow server at {tracking_uri}"
-    return (
-        f"mlflow ui --host 127.0.0.1 --port 5000 --backend-store-uri {tracking_uri} "
-        f"--default-artifact-root {root}"
-    )
+    return f"python -m robustemg ui --tracking-uri {tracking_uri}   (MLflow UI on http://127.0.0.1:5000)"
 
 
 def make_client(tracking_uri: str) -> MlflowClient:
