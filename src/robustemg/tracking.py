@@ -273,13 +273,14 @@ def get_or_create_experiment(name: str, tracking_uri: str) -> str:
 
 
 def runs_table_url(tracking_uri: str, experiment_id: str, ui_url: str = DEFAULT_UI_URL) -> str:
-    """The MLflow UI's runs table of an experiment: ``<ui>/#/experiments/<id>/runs``.
+    """The MLflow UI's runs table of an experiment: ``<ui>/#/experiments/<id>/runs?workflowType=machine_learning``.
 
     An http(s) tracking URI is itself the UI; a SQLite store is seen through
     ``make ui`` at ``ui_url``.
     """
     base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else ui_url
-    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs"
+    # workflowType picks the UI's "Model training" mode; without it MLflow 3 opens its GenAI pages.
+    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
 
 
 def git_tags(path: str | os.PathLike | None = None) -> dict[str, str]:
