@@ -77,7 +77,10 @@ def test_papermill_cli_from_notebooks_with_a_parameters_file(tmp_path):
         f"params_file: ../params/smoke.yaml\nmodel: cnn3d\naugmentation: '0'\nsubject: 1\n"
         f"output_dir: {tmp_path / 'scratch'}\n"
     )
-    env = {**os.environ, "MLFLOW_TRACKING_URI": uri}
+    # Absolute, so the kernel started in notebooks/ imports these sources (a relative
+    # PYTHONPATH=src would resolve against notebooks/).
+    pythonpath = os.pathsep.join(str(Path(p).resolve()) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "PYTHONPATH": pythonpath}
     papermill = Path(sys.executable).parent / "papermill"
     done = subprocess.run(
         [str(papermill), "train_evaluate.ipynb", str(tmp_path / "out.ipynb"), "-k", "robustemg", "-f", str(params)],

@@ -75,8 +75,17 @@ def main(tracking_uri: str | None = None, host: str = "127.0.0.1", port: int = 5
     root = artifact_root(uri)
     n = workers or ui_workers()
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    process = subprocess.Popen(ui_command(uri, None if root is None else str(root), host, port, n), env=env)
+    from .orchestration.signals import terminate_as_interrupt
+
+    # Its own process group: `mlflow ui` starts uvicorn workers, which must stop with it.
+    process = subprocess.Popen(ui_command(uri, None if root is None else str(root), host, port, n), env=env,
+                               start_new_session=True)
     url = f"http://{host}:{port}"
+    with terminate_as_interrupt():
+        return _serve(process, uri, url, n)
+
+
+def _serve(process: subprocess.Popen, uri: str, url: str, n: int) -> int:
     try:
         seconds = wait_until_up(url, process)
         print(f"MLflow UI up on {url} after {seconds:.0f} s ({n} worker(s), store {uri})")
@@ -92,9 +101,20 @@ def main(tracking_uri: str | None = None, host: str = "127.0.0.1", port: int = 5
         print(f"robustemg ui: error: {err}", file=sys.stderr)
         return 1
     finally:
-        if process.poll() is None:
-            process.terminate()
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        _stop_group(process)
+
+
+def _stop_group(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM the server's process group, then SIGKILL what is left after ``timeout_s``."""
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(process.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            process.wait(timeout=timeout_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
