@@ -15,6 +15,7 @@ and clusters stop).
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -572,6 +573,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    # MLflow logs every failed SQL statement with its 100-line traceback before raising;
+    # the commands report a failing store in one line (tracking.StoreError) instead.
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
     try:
         with terminate_as_interrupt():
             return args.func(args)
