@@ -332,8 +332,8 @@ def add_run(subparsers: Any) -> None:
         "run",
         help="train and evaluate one (model, augmentation, subject) in this process",
         description="Train one model on one subject with the grid file's settings, test it under "
-        "0/10/25/50/75%% electrode dropout, and print its accuracy row; no notebook, no kernel. "
-        + LOGGING_RULE.replace("%", "%%"),
+        "0/10/25/50/75% electrode dropout, and print its accuracy row; no notebook, no kernel. "
+        + LOGGING_RULE,
     )
     p.add_argument("--model", required=True, help="cnn3d or capsnet3d")
     p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
