@@ -352,3 +352,40 @@ def test_notebook_html_renders_cells(tmp_path, write_stub_notebook):
     nb = write_stub_notebook(tmp_path / "n.ipynb", "print('hello from the cell')")
     page = notebook_to_html(nb, tmp_path / "n.html").read_text()
     assert page.lstrip().lower().startswith("<!doctype html") and "hello from the cell" in page
+
+
+# --------------------------------------------------------------------------- items 1 and 5 with real kernels
+
+_FAIL_BODY = 'raise RuntimeError(f"/data/s{subject}.mat: file not found")\n'
+_OK_BODY = '''import pandas as pd
+from robustemg.tracking import RunLogger
+logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)
+logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [1]}),
+                     "results/per_mask.csv")
+'''
+
+
+@pytest.mark.slow
+def test_grid_stops_after_identical_failures_and_a_finished_rerun_adds_no_parent(
+    tmp_path, smoke_grid_file, write_stub_notebook
+):
+    from robustemg.orchestration.local import run_grid
+    from robustemg.tracking import make_client
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    failing = write_stub_notebook(tmp_path / "fail.ipynb", _FAIL_BODY)
+    grid = load_grid(smoke_grid_file(tmp_path / "a", notebook=failing))  # 4 keys
+    report = run_grid(grid, tracking_uri=uri, output_root=tmp_path / "out", progress=False, stop_after=2)
+    assert [o.status for o in report.outcomes] == ["FAILED", "FAILED"]
+    assert report.stopped and "first 2 runs" in report.stopped
+
+    ok = write_stub_notebook(tmp_path / "ok.ipynb", _OK_BODY)
+    grid = load_grid(smoke_grid_file(tmp_path / "b", notebook=ok), only={"model": ["cnn3d"]})
+    first = run_grid(grid, tracking_uri=uri, output_root=tmp_path / "out", progress=False)
+    assert [o.status for o in first.outcomes] == ["FINISHED", "FINISHED"]
+    again = run_grid(grid, tracking_uri=uri, output_root=tmp_path / "out", progress=False)
+    assert again.parent_run_id is None and {o.status for o in again.outcomes} == {"SKIPPED"}
+    client = make_client(uri)
+    experiment = client.get_experiment_by_name(grid.name)
+    parents = client.search_runs([experiment.experiment_id], "tags.kind = 'grid'")
+    assert len(parents) == 2  # the stopped grid and the first full one; the rerun added none

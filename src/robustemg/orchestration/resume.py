@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
-
-    from .runs import RunTask
 
 __all__ = ["CHECKPOINT_NAME", "RESUMABLE_STATUSES", "previous_folder", "checkpoint_epoch", "carry_checkpoint"]
 
@@ -44,8 +42,11 @@ def checkpoint_epoch(path: str | Path) -> int | None:
         return None
 
 
-def carry_checkpoint(client: MlflowClient, task: RunTask) -> int | None:
+def carry_checkpoint(client: MlflowClient, task: Any) -> int | None:
     """Copy the previous attempt's checkpoint into ``task.output_dir`` when it did not finish.
+
+    ``task`` is a :class:`robustemg.orchestration.runs.RunTask` (not imported:
+    ``runs`` imports this module).
 
     Tags the run ``resumed_from_run`` (the previous run id) and
     ``resumed_from_epoch`` (epochs already done) when it does. Nothing happens
