@@ -95,6 +95,7 @@ from .runs import (
     PlannedRun,
     RunOutcome,
     RunTask,
+    all_skipped,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -643,6 +644,8 @@ def run_grid_on_cluster(
     claims = KeyClaims(uri, report.experiment_id)
     try:
         to_run = _claim_keys(report, claims, since_ms=int(time.time() * 1000) if force else None)
+        if not to_run:
+            return all_skipped(report)
         _run_on_cluster(report, grid, to_run, scheduler=scheduler, workers=workers, force=force,
                         server_host=server_host, server_log=server_log, submission=dict(
                             output_root=output_root, progress=progress, kernel_name=kernel_name,
@@ -776,6 +779,7 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
                 run=make_run_task(
                     job.grid, planned.key, first, job.task_uri, output_root=job.output_root,
                     kernel_name=job.kernel_name, cell_timeout_s=job.cell_timeout_s, log_output=job.log_output,
+                    previous_run_id=planned.previous_run_id,
                 ),
                 experiment_id=report.experiment_id,
                 grid_name=job.grid.name,

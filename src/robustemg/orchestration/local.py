@@ -22,11 +22,13 @@ from pathlib import Path
 from ..config import Grid
 from ..tracking import StoreError, make_client, store_operation
 from .claims import KeyClaims
+from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
 from .runs import (
     GridReport,
     PlannedRun,
     RunOutcome,
+    all_skipped,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -53,6 +55,7 @@ def run_grid(
     kernel_name: str = KERNEL_NAME,
     cell_timeout_s: float | None = None,
     log_output: bool = False,
+    stop_after: int = DEFAULT_STOP_AFTER,
 ) -> GridReport:
     """Run every key of ``grid`` that has no finished run with its current parameters.
 
@@ -73,6 +76,10 @@ def run_grid(
         A tqdm bar over runs (on stderr).
     kernel_name, cell_timeout_s, log_output
         Passed to :func:`robustemg.orchestration.notebook.execute_notebook`.
+    stop_after : int
+        Stop when the first this many runs all fail with the same error
+        (:class:`~robustemg.orchestration.failstop.FailureStreak`; ``report.stopped``
+        says so); 0 never stops.
 
     Returns
     -------
@@ -99,6 +106,9 @@ def run_grid(
 
     start_grid(report, kernel_name)
     n_to_run = sum(p.action == "run" for p in plan)
+    if n_to_run == 0:
+        return all_skipped(report)
+    streak = FailureStreak(stop_after)
     with store_operation(uri, "create the parent run"):
         client = make_client(uri)
         report.parent_run_id = create_parent_run(
@@ -134,6 +144,7 @@ def run_grid(
         task = make_run_task(
             grid, planned.key, running[1], uri, output_root=root,
             kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
+            previous_run_id=planned.previous_run_id,
         )
         outcome = execute_run(task)
         running.clear()
@@ -141,11 +152,15 @@ def run_grid(
         outcomes[planned.key] = outcome
         if progress:
             bar.write(f"{outcome.key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
+        if streak.add(outcome.status, outcome.error):
+            report.stopped = streak.message()
 
     try:
         with KeyClaims(uri, report.experiment_id) as claims:
             deferred = []
             for planned in plan:
+                if report.stopped:
+                    break
                 if planned.action == "skip":
                     outcomes[planned.key] = RunOutcome(planned.key, "SKIPPED", planned.previous_run_id)
                 elif claims.claim(planned.key, planned.param_hash):
@@ -157,6 +172,8 @@ def run_grid(
                 if planned.key in outcomes:
                     bar.update(1)
             for planned in deferred:
+                if report.stopped:
+                    break
                 claims.claim(planned.key, planned.param_hash, wait=True)
                 run_key(planned, claims)
                 bar.update(1)

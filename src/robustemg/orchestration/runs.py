@@ -42,6 +42,9 @@ from .notebook import (
     execute_notebook,
     mark_notebook_failed,
 )
+from .notebook_html import log_notebook_html
+from .preflight import check_grid_data
+from .resume import carry_checkpoint
 from .stale import close_stale_runs, driver_tags, remove_stale_kernel_dirs
 
 if TYPE_CHECKING:
@@ -70,6 +73,7 @@ __all__ = [
     "outcomes_frame",
     "format_outcomes",
     "close_parent",
+    "all_skipped",
 ]
 
 #: Parameters the run notebook's ``parameters`` cell must declare (papermill injects them).
@@ -122,6 +126,7 @@ class RunTask:
     start_timeout_s: float = 60.0
     max_kernel_tries: int = 3
     log_output: bool = False
+    previous_run_id: str | None = None
 
     def parameters(self) -> dict[str, Any]:
         """The papermill parameters (the names of :data:`RUN_PARAMETERS`)."""
@@ -199,6 +204,7 @@ def close_run(
     try:
         if notebook.is_file():
             client.log_artifact(run_id, str(notebook), artifact_path="notebook")
+            log_notebook_html(client, run_id, notebook)
         if err is not None:
             client.log_text(run_id, error, "error.txt")
             client.set_tag(run_id, "error", error_summary(err))
@@ -240,6 +246,7 @@ def execute_run(task: RunTask) -> RunOutcome:
     notebook = task.output_notebook
     Path(task.output_dir).mkdir(parents=True, exist_ok=True)
     try:
+        carry_checkpoint(client, task)
         ensure_kernel(task.kernel_name)
         execute_notebook(
             task.notebook,
@@ -458,6 +465,8 @@ class GridReport:
         it left open are closed by the next grid's stale sweep.
     stale_closed : list of str
         Runs of dead drivers this invocation ended KILLED before planning.
+    stopped : str or None
+        Why the grid stopped early (its first runs all failed the same way).
     """
 
     grid_name: str
@@ -470,6 +479,7 @@ class GridReport:
     signal: int | None = None
     store_error: str | None = None
     stale_closed: list[str] = field(default_factory=list)
+    stopped: str | None = None
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -597,6 +607,7 @@ def open_grid(
         If the store cannot be read or the sweep cannot write.
     """
     check_notebook(grid.notebook, RUN_PARAMETERS)
+    check_grid_data(grid)
     uri = resolve_tracking_uri(tracking_uri, grid)
     stale: list[str] = []
     db = sqlite_db_path(uri)
@@ -629,3 +640,13 @@ def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
     ensure_kernel(kernel_name)  # once here: concurrent runs would race to register it
     with store_operation(report.tracking_uri, f"create the experiment {report.grid_name!r}"):
         report.experiment_id = get_or_create_experiment(report.grid_name, report.tracking_uri)
+
+
+def all_skipped(report: GridReport) -> GridReport:
+    """End a grid with nothing to run: every key SKIPPED, and no parent run created.
+
+    A rerun that only confirms a finished grid would otherwise add an empty
+    parent run to the experiment each time.
+    """
+    report.outcomes = [RunOutcome(p.key, "SKIPPED", p.previous_run_id) for p in report.plan]
+    return report
