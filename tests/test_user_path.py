@@ -124,7 +124,7 @@ _PROBES = {
     "unknown model option": (lambda t: t.replace("cnn3d: {width: 0.125}", "cnn3d: {width: 0.125, widht: 2}"),
                              "'model_options.cnn3d' has unknown option(s) ['widht']"),
     "unknown synthetic key": (lambda t: t.replace("rest_s: 0.6}", "rest_s: 0.6, n_gesture: 3}"),
-                              "'data.synthetic' has unknown option(s) ['n_gesture']"),
+                              "unexpected keyword argument 'n_gesture'"),
     "duration longer than a movement": (lambda t: t.replace("duration_s: 0.6", "duration_s: 2.0"), "'data.duration_s'"),
     "file tracking uri": (lambda t: t.replace("name: smoke", "name: smoke\ntracking_uri: file:///tmp/mlruns"),
                           "'tracking_uri'"),

@@ -35,6 +35,7 @@ import yaml
 
 from .augment import AUGMENTATIONS, MASK_GRIDS
 from .grid_checks import GridFileError, check_grid, load_grid_yaml
+from .names import MODEL_NAMES, NETWORK_NAMES
 from .paths import repo_root
 from .stats import UNIT_MASK, UNIT_SUBJECT, UNITS
 
@@ -55,12 +56,6 @@ __all__ = [
     "load_run_config",
 ]
 
-#: The networks' names, the keys of :data:`robustemg.models.MODELS` (defined here so
-#: that grid files are checked without importing torch).
-NETWORK_NAMES = ("cnn3d", "capsnet3d")
-#: Model names accepted by the ``model`` grid axis: the networks and the classic
-#: baseline ``lda`` (:class:`robustemg.models.lda.LDADecoder`).
-MODEL_NAMES = (*NETWORK_NAMES, "lda")
 
 
 class ConfigError(ValueError):

@@ -24,13 +24,11 @@ from .data.synthetic import ensure_subject_file
 from .evaluate import ProtocolResult, evaluate_dropout
 from .lda_protocol import evaluate_dropout_lda
 from .models.lda import LDADecoder
+from .names import LDA
 from .paths import repo_root
 from .preprocess import PreparedSubject, load_prepared_subject
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
-
-#: The grid's name of the classic baseline (time-domain features + LDA), not a network.
-LDA = "lda"
 
 __all__ = [
     "LDA",

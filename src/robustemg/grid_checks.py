@@ -213,9 +213,9 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
     if data.get("source") == "synthetic":
         from .data.synthetic import simulate_recording
 
+        # Unknown or invalid simulator keys are refused by config's own check of
+        # data.synthetic (against the simulator); here only the cross-field rule.
         options = data.get("synthetic") or {}
-        _check_options(options, _keyword_names(simulate_recording) - {"seed"}, "data.synthetic",
-                       "simulate_recording")
         movement = float(options.get("movement_s", inspect.signature(simulate_recording).parameters["movement_s"].default))
         if "duration_s" in data and data["duration_s"] > movement:
             raise GridFileError(

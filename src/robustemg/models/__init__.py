@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..config import NETWORK_NAMES
+from ..names import NETWORK_NAMES
 from .base import PATCH_SIZE, WindowModel, time_scale_for
 from .capsnet3d import CapsNet3D
 from .capsules import FCCaps, margin_loss, squash
@@ -34,7 +34,7 @@ __all__ = [
     "time_scale_for",
 ]
 
-#: Model classes by the names grid files and the CLI use (:data:`robustemg.config.NETWORK_NAMES`).
+#: Model classes by the names grid files and the CLI use (:data:`robustemg.names.NETWORK_NAMES`).
 MODELS: dict[str, type[WindowModel]] = dict(zip(NETWORK_NAMES, (CNN3D, CapsNet3D), strict=True))
 
 
