@@ -155,9 +155,18 @@ SCHEMA: dict[str, dict[str, Field]] = {
         ),
     },
     "train": {
-        "mode": Field((str,), "sequence", "'sequence' or 'windows'", _one_of("sequence", "windows")),
+        "mode": Field(
+            (str,), "sequence", "'sequence', 'windows' or 'span'",
+            _one_of("sequence", "windows", "span"),
+        ),
+        "span_windows": Field(
+            (int,), None, "consecutive windows per batch item in span mode (1..windows per segment)",
+            _positive, nullable=True,
+        ),
         "epochs": Field((int,), 30, "maximum epochs", _positive),
-        "batch_size": Field((int,), 32, "segments (sequence mode) or windows per batch", _positive),
+        "batch_size": Field(
+            (int,), 32, "segments (sequence mode), windows or spans (span mode) per batch", _positive
+        ),
         "max_batches_per_epoch": Field(
             (int,), None, "cap on batches per epoch (the combined space is 25x larger)",
             _positive, nullable=True,
@@ -261,6 +270,8 @@ def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
         raise ConfigError(f"{where}'train.validation_repetitions' = {val} leaves no training data")
     if train["patience"] is not None and not val:
         raise ConfigError(f"{where}'train.patience' needs 'train.validation_repetitions'")
+    if train["mode"] == "span" and train["span_windows"] is None:
+        raise ConfigError(f"{where}'train.mode' is 'span' but 'train.span_windows' is not set")
     data = cfg["data"]
     if data["source"] == "database" and not (data["folder"] or os.environ.get("ROBUSTEMG_DATA")):
         raise ConfigError(

@@ -14,6 +14,10 @@ Item order
 copy form one contiguous block, so per-mask accuracies are block means.
 
 ``SegmentDataset``: ``item = (copy * n_segments + segment) * n_offsets + offset``.
+
+``SpanDataset``: ``item = ((copy * n_segments + segment) * n_offsets + offset)
+* n_spans + span``; with one window per span it is ``WindowDataset``'s order, with
+every window in one span ``SegmentDataset``'s.
 """
 
 from __future__ import annotations
@@ -32,13 +36,22 @@ from .data.segments import Segments
 from .windows import n_windows
 
 # OnlineMasks lives in augment (a pure function of seeds); re-exported for dataset users.
-__all__ = ["ItemIndex", "WindowDataset", "SegmentDataset", "BatchLoader", "OnlineMasks"]
+__all__ = [
+    "ItemIndex",
+    "WindowDataset",
+    "SegmentDataset",
+    "SpanDataset",
+    "span_starts",
+    "BatchLoader",
+    "OnlineMasks",
+]
 
 
 class ItemIndex(NamedTuple):
     """Coordinates of dataset items, each an int64 array of shape (n_items,).
 
-    ``window`` is all zeros for :class:`SegmentDataset` (an item is a whole segment).
+    ``window`` is all zeros for :class:`SegmentDataset` (an item is a whole segment)
+    and the span number for :class:`SpanDataset`.
     """
 
     copy: np.ndarray
@@ -374,6 +387,124 @@ class SegmentDataset(_PatchDataset):
     def _labels(self, where: ItemIndex) -> np.ndarray:
         gesture = self.segments.gesture[where.segment].astype(np.int64)  # (B,)
         return np.repeat(gesture[:, None], self.n_windows, axis=1)  # (B, n_windows)
+
+
+def span_starts(n_windows: int, span_windows: int) -> np.ndarray:
+    """First window of each span when ``n_windows`` windows are tiled by spans of ``span_windows``.
+
+    Spans start every ``span_windows`` windows; the last one is moved back so that it
+    ends at the last window (every span has the same length, every window is in a
+    span, and the windows of the last, overlapping span are counted twice per epoch
+    when ``span_windows`` does not divide ``n_windows``).
+
+    Returns
+    -------
+    numpy.ndarray, int64, shape (ceil(n_windows / span_windows),)
+    """
+    if isinstance(span_windows, bool) or not isinstance(span_windows, int | np.integer):
+        raise ValueError(f"span_windows must be an int, got {span_windows!r}")
+    if not 1 <= span_windows <= n_windows:
+        raise ValueError(
+            f"span_windows={span_windows}: expected 1..{n_windows} (the windows of a segment)"
+        )
+    count = -(-n_windows // span_windows)
+    return np.minimum(np.arange(count, dtype=np.int64) * span_windows, n_windows - span_windows)
+
+
+class SpanDataset(_PatchDataset):
+    """Every (mask copy, segment, shift offset, span): runs of consecutive windows.
+
+    A span is ``span_windows`` consecutive windows of one segment under one patch and
+    one mask, as one stretch of samples, so that a model's ``forward_windows`` scores
+    all of them from one trunk pass while a batch holds many distinct (segment,
+    patch, mask) items. ``span_windows=1`` gives :class:`WindowDataset`'s items and
+    batches, ``span_windows=n_windows`` :class:`SegmentDataset`'s (the span is then
+    the whole segment, trailing samples included).
+
+    Parameters
+    ----------
+    segments : Segments
+    window_samples, step_samples : int
+    span_windows : int
+        Windows per span, 1..n_windows; spans tile each segment as
+        :func:`span_starts` says.
+    masks, offsets, online, patch_size
+        As for :class:`WindowDataset`.
+
+    Notes
+    -----
+    ``get_batch`` returns ``x`` float32 ``(B, n_grids, span_samples, s, s)`` with
+    ``span_samples = (span_windows - 1) * step_samples + window_samples`` (or
+    ``n_samples`` when a span is the whole segment) and ``y`` int64 ``(B,
+    span_windows)``.
+    """
+
+    def __init__(
+        self,
+        segments: Segments,
+        *,
+        window_samples: int,
+        step_samples: int,
+        span_windows: int,
+        masks: np.ndarray | None = None,
+        offsets: str | Sequence[tuple[int, int]] = "all",
+        online: OnlineMasks | None = None,
+        patch_size: int = PATCH_SIZE,
+    ) -> None:
+        super().__init__(
+            segments,
+            window_samples,
+            step_samples,
+            masks=masks,
+            offsets=offsets,
+            online=online,
+            patch_size=patch_size,
+        )
+        self.starts = span_starts(self.n_windows, span_windows)  # (n_spans,) first windows
+        self.span_windows = int(span_windows)
+        if self.span_windows == self.n_windows:
+            self.span_samples = segments.n_samples  # the whole segment, as sequence mode sees it
+        else:
+            self.span_samples = (self.span_windows - 1) * self.step_samples + self.window_samples
+        self._radix = (self.n_copies, self.n_segments, self.n_offsets, self.n_spans)
+        emg = segments.emg
+        s_seg, s_grid, s_time, s_row, s_col = emg.strides
+        p = self.patch_size
+        n_positions = self.n_windows - self.span_windows + 1  # possible first windows
+        # view[segment, first, row0, col0, grid, t, i, j]
+        #   = emg[segment, grid, first * step + t, row0 + i, col0 + j]
+        self._view = as_strided(
+            emg,
+            shape=(
+                self.n_segments,
+                n_positions,
+                self._span,
+                self._span,
+                self.n_grids,
+                self.span_samples,
+                p,
+                p,
+            ),
+            strides=(s_seg, self.step_samples * s_time, s_row, s_col, s_grid, s_time, s_row, s_col),
+            writeable=False,
+        )
+
+    @property
+    def n_spans(self) -> int:
+        """Spans per (copy, segment, offset)."""
+        return len(self.starts)
+
+    def _gather(self, where: ItemIndex) -> np.ndarray:
+        row, col = self._offset_row[where.offset], self._offset_col[where.offset]
+        first = self.starts[where.window]  # the span number's first window
+        return self._view[where.segment, first, row, col]  # (B, G, span_samples, s, s)
+
+    def _labels(self, where: ItemIndex) -> np.ndarray:
+        gesture = self.segments.gesture[where.segment].astype(np.int64)  # (B,)
+        return np.repeat(gesture[:, None], self.span_windows, axis=1)  # (B, span_windows)
+
+    def __repr__(self) -> str:
+        return super().__repr__()[:-1] + f", span_windows={self.span_windows})"
 
 
 class BatchLoader:

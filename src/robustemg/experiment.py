@@ -243,6 +243,11 @@ def build_loaders(
     geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples}
     if train_cfg["mode"] == "sequence":
         train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
+    elif train_cfg["mode"] == "span":
+        train_ds = datasets.SpanDataset(
+            fit, masks=masks, offsets=offsets, online=online,
+            span_windows=train_cfg["span_windows"], **geometry,
+        )
     else:
         train_ds = datasets.WindowDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
     train_loader = datasets.BatchLoader(

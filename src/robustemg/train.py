@@ -9,6 +9,10 @@ batch composition:
   through ``model.forward_windows``: every window of a segment is scored from one
   pass of the convolutional trunk, so the 95% overlap between windows is computed
   once. Each batch holds all windows of ``batch`` segments.
+- ``"span"``: batches of ``batch`` spans of ``span_windows`` consecutive windows,
+  each of one (segment, patch, mask) item, through ``forward_windows``: the trunk
+  is shared within a span, and a batch holds ``batch`` distinct items. One window
+  per span is windows mode, every window of a segment sequence mode.
 
 Determinism: the batch order and online masks are functions of ``(seed, epoch)``
 (see :class:`robustemg.datasets.BatchLoader`), and the torch generator that
@@ -55,12 +59,12 @@ class TrainConfig:
 
     Parameters
     ----------
-    mode : {"sequence", "windows"}
+    mode : {"sequence", "windows", "span"}
         Batch composition, see the module docstring.
     epochs : int
         Maximum number of epochs.
     batch_size : int
-        Segments (sequence mode) or windows (windows mode) per batch.
+        Segments (sequence mode), windows (windows mode) or spans (span mode) per batch.
     max_batches_per_epoch : int or None
         Cap on batches per epoch: an epoch then sees a random subset (without
         replacement) of the augmented space, so augmentations of different
@@ -77,6 +81,9 @@ class TrainConfig:
         ``"auto"``, ``"cpu"``, ``"cuda"``...
     amp : bool or None
         Mixed precision (bfloat16 autocast); None = on for CUDA only.
+    span_windows : int or None
+        Windows per span in span mode (required there, ignored otherwise); the
+        loader's :class:`robustemg.datasets.SpanDataset` must have the same.
     """
 
     mode: str = "sequence"
@@ -90,10 +97,21 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     amp: bool | None = None
+    span_windows: int | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in ("sequence", "windows"):
-            raise ValueError(f"TrainConfig.mode={self.mode!r}: expected 'sequence' or 'windows'")
+        if self.mode not in ("sequence", "windows", "span"):
+            raise ValueError(
+                f"TrainConfig.mode={self.mode!r}: expected 'sequence', 'windows' or 'span'"
+            )
+        if self.mode == "span" and (
+            isinstance(self.span_windows, bool)
+            or not isinstance(self.span_windows, int)
+            or self.span_windows < 1
+        ):
+            raise ValueError(
+                f"TrainConfig.span_windows={self.span_windows!r}: span mode needs an int >= 1"
+            )
         for name in ("epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)}: expected >= 1")
@@ -197,7 +215,8 @@ class Trainer:
         train_loader : robustemg.datasets.BatchLoader
             Yields ``(x, y)``: windows mode ``x (B, n_grids, window_samples, 6, 6)``,
             ``y (B,)``; sequence mode ``x (B, n_grids, n_samples, 6, 6)``,
-            ``y (B, n_windows)``. Must have ``set_epoch(epoch)``.
+            ``y (B, n_windows)``; span mode ``x (B, n_grids, span_samples, 6, 6)``,
+            ``y (B, span_windows)``. Must have ``set_epoch(epoch)``.
         val_loader : BatchLoader, optional
             Segment batches (sequence layout) of whole validation repetitions.
         resume : bool
@@ -271,6 +290,12 @@ class Trainer:
                 mininterval=1.0,
             )
             for x, y in batches:
+                if self.config.mode == "span" and (y.ndim != 2 or y.shape[1] != self.config.span_windows):
+                    raise ValueError(
+                        f"span mode with train.span_windows={self.config.span_windows}: the loader "
+                        f"gave labels of shape {tuple(y.shape)}; expected (batch, "
+                        f"{self.config.span_windows}) from a SpanDataset of that many windows"
+                    )
                 x = x.to(self.device, non_blocking=True)
                 y = y.to(self.device, non_blocking=True)
                 with self._autocast():
@@ -367,7 +392,9 @@ class Trainer:
         """Restore model, optimiser, scheduler, epoch counter, history and early-stopping state."""
         payload = torch.load(Path(path), map_location=self.device, weights_only=False)
         saved = payload.get("config", {})
-        for key in ("mode", "batch_size", "seed", "lr"):
+        for key in ("mode", "batch_size", "seed", "lr", "span_windows"):
+            if key == "span_windows" and self.config.mode != "span":
+                continue  # ignored outside span mode
             if key in saved and saved[key] != getattr(self.config, key):
                 raise ValueError(
                     f"checkpoint {path} was written with train.{key}={saved[key]!r}, "
