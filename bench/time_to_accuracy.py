@@ -161,9 +161,9 @@ def main() -> None:
     parser.add_argument("--spans", nargs="+", type=int, default=[4, 13], help="windows per span")
     parser.add_argument("--windows-per-step", type=int, default=104)
     parser.add_argument("--lr", type=float, default=0.004, help="constant Adam lr, every mode")
-    parser.add_argument("--budget-cnn", type=float, default=25.0, help="training CPU s per run")
-    parser.add_argument("--budget-capsnet", type=float, default=60.0)
-    parser.add_argument("--checkpoints", type=int, default=8)
+    parser.add_argument("--budget-cnn", type=float, default=15.0, help="training CPU s per run")
+    parser.add_argument("--budget-capsnet", type=float, default=35.0)
+    parser.add_argument("--checkpoints", type=int, default=6)
     parser.add_argument("--paper-eval-stride", type=int, default=10)
     parser.add_argument("--target", nargs=2, action="append", metavar=("SUBJECT", "ACC"),
                         help="accuracy to reach per subject (default demo 0.5, paper 0.1)")
