@@ -159,13 +159,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
             (str,), "sequence", "'sequence', 'windows' or 'span'",
             _one_of("sequence", "windows", "span"),
         ),
-        "span_windows": Field(
-            (int,), None, "consecutive windows per batch item in span mode (1..windows per segment)",
-            _positive, nullable=True,
-        ),
         "epochs": Field((int,), 30, "maximum epochs", _positive),
         "batch_size": Field(
             (int,), 32, "segments (sequence mode), windows or spans (span mode) per batch", _positive
+        ),
+        "span_windows": Field(
+            (int,), None, "consecutive windows per batch item in span mode (1..windows per segment)",
+            _positive, nullable=True,
         ),
         "max_batches_per_epoch": Field(
             (int,), None, "cap on batches per epoch (the combined space is 25x larger)",
