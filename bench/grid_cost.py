@@ -183,6 +183,8 @@ def eval_cost(model, segments, window: int, step: int) -> float:
 
 
 def hours(seconds: float) -> str:
+    if seconds < 3600:
+        return f"{seconds / 60:.1f} min"
     return f"{seconds / 3600:,.1f} h" if seconds < 86400 * 3 else f"{seconds / 86400:,.0f} d"
 
 
@@ -262,7 +264,8 @@ def main() -> None:
     print("\ncutting it (whole grid, one GPU at the same FLOP rate; one CPU core in brackets):")
     for title, mode, k, budget, test_offsets in [
         ("as it is", paper.mode, paper.span_windows, paper.max_batches, 9),
-        ("train.mode sequence, as it is otherwise", "sequence", per_segment, paper.max_batches, 9),
+        *((f"train.mode {m if m != 'span' else f'span{kk}'}, the rest as it is", m, kk,
+           paper.max_batches, 9) for m, kk in modes),
         (f"every augmentation at the '0' run's {clean_steps} steps/epoch "
          "(max_batches_per_epoch; or 'online' masks in place of 25 copies)", paper.mode,
          paper.span_windows, clean_steps, 9),
