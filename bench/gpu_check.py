@@ -10,8 +10,9 @@ for both models it measures and prints as one table:
    relative to the largest score, and the share of windows whose prediction agrees;
 2. ``train``: training throughput (windows/s, ms/step) of the real Trainer per mode
    (windows, span ``--spans``, sequence) with bf16 autocast, after a warm-up step;
-3. ``memory``: the largest batch (``params/paper.yaml``'s mode) that fits, doubling
-   from the paper's batch size up to ``--max-batch``, and its peak allocated memory;
+3. ``memory``: the largest batch (``params/paper.yaml``'s mode for the model) that fits,
+   doubling from the paper's batch size up to ``--max-batch``, and its peak allocated
+   memory;
 4. ``protocol``: the dropout protocol's time for one subject, extrapolated from the
    real ``evaluate_dropout`` on a subset (``--protocol-segments`` segments x one 50%
    mask x the centre offset) to 130 segments x 103 windows x 9 offsets x 121 masks;
@@ -141,13 +142,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default=None, help="default: cuda, or cpu with --tiny")
     parser.add_argument("--spans", nargs="+", type=int, default=[4, 13])
     parser.add_argument("--max-batch", type=int, default=None,
-                        help="largest batch tried (default 512 segments/spans on CUDA, 4 with --tiny)")
+                        help="largest batch tried (default 16x the paper's, 4 with --tiny)")
     args = parser.parse_args(argv)
     size = SIZES["tiny" if args.tiny else "paper"]
     device = args.device or ("cpu" if args.tiny else "cuda")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("gpu_check: no CUDA device here; run with --tiny (CPU) or on a GPU machine")
-    cap = args.max_batch or (4 if args.tiny else 512)
     amp = device.startswith("cuda")  # bf16 autocast on the GPU; the CPU path stays float32
     torch.set_num_threads(1)
     if device.startswith("cuda"):
@@ -161,7 +161,8 @@ def main(argv: list[str] | None = None) -> None:
     paper = paper_settings()
     segments = tiny_segments(8, size, seed=0)
     per_segment = n_windows(size["n_samples"], size["window"], size["step"])
-    spans = [k for k in args.spans if k < per_segment] or [max(1, per_segment // 2)]
+    wanted = set(args.spans) | {paper_settings(model=m).span_windows for m in ("cnn3d", "capsnet3d")}
+    spans = sorted(k for k in wanted if k and k < per_segment) or [max(1, per_segment // 2)]
     banks = make_mask_banks([0.0, 0.1, 0.25, 0.5, 0.75], n_train=2, n_test=1, seed=0)
     masks = training_masks(parse_augmentation("combined"), banks)
     modes = [("windows", None), *(("span", k) for k in spans), ("sequence", None)]
@@ -188,10 +189,14 @@ def main(argv: list[str] | None = None) -> None:
             rate[label] = windows / seconds
             rows.append(("train", model_name, f"{label}, batch {batch} ({windows} windows)",
                          f"{windows / seconds:,.0f} windows/s, {1000 * seconds:.0f} ms/step"))
-        paper_label = paper.mode if paper.mode != "span" else f"span{paper.span_windows}"
-        k = paper.span_windows if paper.mode == "span" else None
-        first = 1 if args.tiny else paper.batch_size
-        batch, peak = largest_batch(model_name, size, segments, masks, paper.mode, k,
+        own = paper_settings(model=model_name)  # per_model applied
+        paper_label = own.mode if own.mode != "span" else f"span{own.span_windows}"
+        k = own.span_windows if own.mode == "span" else None
+        if own.mode == "span" and k >= per_segment:  # --tiny segments are shorter
+            k = spans[0]
+        first = 1 if args.tiny else own.batch_size
+        cap = args.max_batch or (4 if args.tiny else 16 * own.batch_size)
+        batch, peak = largest_batch(model_name, size, segments, masks, own.mode, k,
                                     first, cap, device, amp)
         rows.append(("memory", model_name, f"largest {paper_label} batch (tried up to {cap})",
                      f"{batch} ({peak / 2**30:.2f} GiB peak)" if batch else "none fits"))
@@ -201,8 +206,8 @@ def main(argv: list[str] | None = None) -> None:
         train_rate = rate.get(paper_label, rate["sequence"])
         model_seconds = 0.0
         for aug in paper.augmentations:
-            _, windows = epoch_windows(paper, aug, paper.mode, paper.span_windows,
-                                       paper.batch_size, paper.max_batches)
+            _, windows = epoch_windows(own, aug, own.mode, own.span_windows,
+                                       own.batch_size, own.max_batches)
             model_seconds += paper.n_subjects * (paper.epochs * windows / train_rate + protocol)
         grid_seconds += model_seconds
         rows.append(("grid", model_name, f"paper.yaml ({paper_label}), {paper.n_subjects} subjects "

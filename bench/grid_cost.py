@@ -68,12 +68,14 @@ class Paper:
     n_offsets: int
 
 
-def paper_settings(path: Path = REPO / "params" / "paper.yaml") -> Paper:
+def paper_settings(path: Path = REPO / "params" / "paper.yaml", model: str | None = None) -> Paper:
+    """The grid's settings, or those of ``model`` (its ``per_model`` section applied)."""
     from robustemg.config import load_grid
 
     os.environ.setdefault("ROBUSTEMG_DATA", "unused-for-costing")  # the file names no folder
     grid = load_grid(path)
-    train, aug = grid.settings["train"], grid.settings["augment"]
+    settings = grid.per_model.get(model, grid.settings) if model else grid.settings
+    train, aug = settings["train"], settings["augment"]
     return Paper(
         models=tuple(grid.axes["model"]),
         augmentations=tuple(grid.axes["augmentation"]),
@@ -199,18 +201,20 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     paper = paper_settings()
+    own = {name: paper_settings(model=name) for name in paper.models}  # per_model applied
     window, step = window_params(FS, 0.2, 0.01)
     per_segment = n_windows(N_SAMPLES, window, step)
     segments = random_prepared(0, 8, fs=FS, n_classes=N_OUTPUTS)
     banks = make_mask_banks([0.0, 0.1, 0.25, 0.5, 0.75], n_train=6, n_test=1, seed=0)
     masks = training_masks(parse_augmentation("combined"), banks)
-    spans = sorted(set(args.spans) | ({paper.span_windows} if paper.span_windows else set()))
+    spans = sorted(set(args.spans) | {p.span_windows for p in own.values() if p.mode == "span"})
     modes = [("windows", None), *(("span", k) for k in spans), ("sequence", per_segment)]
     print(machine_line(1))
     print(f"paper.yaml: {paper.n_subjects} subjects x {len(paper.models)} models x "
-          f"{len(paper.augmentations)} augmentations, {paper.epochs} epochs, mode {paper.mode}"
-          f"{'' if paper.span_windows is None else f' k={paper.span_windows}'}, batch "
-          f"{paper.batch_size}, max_batches_per_epoch {paper.max_batches}")
+          f"{len(paper.augmentations)} augmentations, {paper.epochs} epochs; " + "; ".join(
+              f"{name}: mode {p.mode}{'' if p.mode != 'span' else f' k={p.span_windows}'}, "
+              f"batch {p.batch_size}, max_batches_per_epoch {p.max_batches}"
+              for name, p in own.items()))
 
     print("\nper training window, paper size, full width (CPU: measured process time, 1 thread)")
     print("| model | mode | CPU ms/window | train GFLOP/window | test: CPU ms, GFLOP/window |")
@@ -241,15 +245,16 @@ def main() -> None:
     print("| model | augmentation | steps/epoch | windows/epoch | CPU/epoch | CPU/run (train) | "
           "CPU protocol | GPU/run (train + protocol) |")
     print("|---|---|---|---|---|---|---|---|")
-    label = paper.mode if paper.mode != "span" else f"span{paper.span_windows}"
     total_cpu = total_gpu = 0.0
     for name in paper.models:
-        cpu_w, flops_w = rates.get((name, label), rates[(name, "sequence")])
+        p = own[name]
+        label = p.mode if p.mode != "span" else f"span{p.span_windows}"
+        cpu_w, flops_w = rates[(name, label)]
         protocol_cpu = PROTOCOL_WINDOWS * test_cpu[name]
         protocol_gpu = PROTOCOL_WINDOWS * test_flops[name] / gpu
         for aug in paper.augmentations:
-            steps, windows = epoch_windows(paper, aug, paper.mode, paper.span_windows,
-                                           paper.batch_size, paper.max_batches, per_segment)
+            steps, windows = epoch_windows(p, aug, p.mode, p.span_windows, p.batch_size,
+                                           p.max_batches, per_segment)
             cpu_epoch = windows * cpu_w
             gpu_run = paper.epochs * windows * flops_w / gpu + protocol_gpu
             total_cpu += paper.n_subjects * (paper.epochs * cpu_epoch + protocol_cpu)
@@ -259,29 +264,37 @@ def main() -> None:
     print(f"whole grid ({paper.n_subjects} subjects): CPU (1 core) {hours(total_cpu)}, "
           f"one GPU {hours(total_gpu)}")
 
-    clean_steps, _ = epoch_windows(paper, "0", paper.mode, paper.span_windows, paper.batch_size,
-                                   None, per_segment)
+    def as_is(name):
+        return own[name].mode, own[name].span_windows
+
+    def clean_steps(name):  # the "0" run's steps per epoch in the model's own settings
+        p = own[name]
+        return epoch_windows(p, "0", p.mode, p.span_windows, p.batch_size, None, per_segment)[0]
+
     print("\ncutting it (whole grid, one GPU at the same FLOP rate; one CPU core in brackets):")
-    for title, mode, k, budget, test_offsets in [
-        ("as it is", paper.mode, paper.span_windows, paper.max_batches, 9),
-        *((f"train.mode {m if m != 'span' else f'span{kk}'}, the rest as it is", m, kk,
-           paper.max_batches, 9) for m, kk in modes),
-        (f"every augmentation at the '0' run's {clean_steps} steps/epoch "
-         "(max_batches_per_epoch; or 'online' masks in place of 25 copies)", paper.mode,
-         paper.span_windows, clean_steps, 9),
+    cuts = [("as it is", as_is, lambda name: own[name].max_batches, 9)]
+    for m, kk in modes:
+        label = m if m != "span" else f"span{kk}"
+        cuts.append((f"both models in {label} mode, the rest as it is",
+                     lambda name, m=m, kk=kk: (m, kk), lambda name: own[name].max_batches, 9))
+    cuts += [
+        ("every augmentation at the '0' run's steps per epoch (max_batches_per_epoch; or "
+         "'online' masks in place of 25 copies)", as_is, clean_steps, 9),
         ("... and the test protocol at the centre patch only (evaluate.offsets: center)",
-         paper.mode, paper.span_windows, clean_steps, 1),
-    ]:
+         as_is, clean_steps, 1),
+    ]
+    for title, mode_of, budget_of, test_offsets in cuts:
         cpu = gpu_s = 0.0
         for name in paper.models:
+            mode, k = mode_of(name)
             label = mode if mode != "span" else f"span{k}"
-            cpu_w, flops_w = rates.get((name, label), rates[(name, "sequence")])
+            cpu_w, flops_w = rates[(name, label)]
+            p = own[name]
             for aug in paper.augmentations:
-                _, windows = epoch_windows(paper, aug, mode, k, paper.batch_size, budget,
+                _, windows = epoch_windows(p, aug, mode, k, p.batch_size, budget_of(name),
                                            per_segment)
                 test = PROTOCOL_WINDOWS * test_offsets / 9
-                cpu += paper.n_subjects * (paper.epochs * windows * cpu_w
-                                           + test * test_cpu[name])
+                cpu += paper.n_subjects * (paper.epochs * windows * cpu_w + test * test_cpu[name])
                 gpu_s += paper.n_subjects * (paper.epochs * windows * flops_w
                                              + test * test_flops[name]) / gpu
         print(f"  {title}: {hours(gpu_s)} ({hours(cpu)})")

@@ -3,6 +3,14 @@
 # Point data.folder (or $ROBUSTEMG_DATA) at the folder with s1.mat..s20.mat.
 # Settings the paper does not state (epochs, batch size, learning-rate schedule)
 # are our choices and are logged with every run.
+# Training modes (docs/training_modes.md, bench/time_to_accuracy.py): at equal CPU time
+# on the demo subject, CapsNet3D in span mode (13 windows a span) reached 0.64 held-out
+# accuracy against 0.38 in sequence mode and 0.28 in windows mode, and CNN3D in windows
+# mode 0.49 against 0.41 (span 4), 0.27 (span 13) and chance (sequence); so CapsNet3D
+# trains on 64 spans of 13 windows a step and CNN3D on 824 single windows, both about
+# the 8 segments x 103 windows a sequence-mode step held. At paper size, k = 13 keeps
+# most of the trunk reuse (CapsNet3D 2.7 training GFLOP a window against 1.4 in sequence
+# mode and 20 in windows mode, bench/grid_cost.py); the grid's cost is in docs/cost.md.
 name: paper
 description: Tyacke et al. grid on the Malesevic et al. 2021 HD-sEMG database.
 grid:
@@ -22,5 +30,8 @@ model_options:
   cnn3d: {width: 1.0}
   capsnet3d: {width: 1.0}
   scale_time_with_fs: true
-train: {mode: sequence, epochs: 30, batch_size: 8, lr: 0.001, lr_decay: 0.95, device: auto}
+train: {mode: span, span_windows: 13, epochs: 30, batch_size: 64, lr: 0.001, lr_decay: 0.95, device: auto}
 evaluate: {offsets: all, batch_size: 8}
+per_model:
+  cnn3d:
+    train: {mode: windows, batch_size: 824}
