@@ -13,6 +13,13 @@
 #   (8 whole segments a batch) its batch-norm statistics come from 8 segments and it
 #   reached 0.35 instead of 0.64 accuracy for the same steps
 #   (bench/compare_train_modes.py); CapsNet3D keeps the 10x cheaper sequence mode.
+# - Training modes at equal CPU time (bench/time_to_accuracy.py, docs/training_modes.md):
+#   CNN3D did best in windows mode (0.49 held-out after 15 CPU s; span 4: 0.41, span 13:
+#   0.27, sequence: chance), which it keeps. CapsNet3D did better in span mode, 13 windows
+#   a span (0.64 after 35 CPU s; sequence 0.38), at about sequence mode's cost per step;
+#   it stays in sequence mode until one demo run confirms the gain (the comparison run
+#   could not finish on the shared machine), with `per_model: {capsnet3d: {train: {mode:
+#   span, span_windows: 13, batch_size: 16}}}` as the candidate.
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
