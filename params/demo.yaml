@@ -20,6 +20,12 @@
 #   table). The paper's unit is the subject (params/paper.yaml).
 # - lda: the classic baseline (Hudgins time-domain features + RMS per electrode, LDA),
 #   fitted in closed form on the same augmented space: seconds per run (bench/bench_lda.py).
+# - Training modes at equal CPU time (bench/time_to_accuracy.py, docs/training_modes.md):
+#   CNN3D did best in windows mode (0.49 held-out after 15 CPU s; span 4: 0.41, span 13:
+#   0.27, sequence: chance), which it keeps. CapsNet3D did better in span mode, 13 windows
+#   a span (0.64 after 35 CPU s; sequence 0.38; windows 0.28), at about sequence mode's
+#   cost per step: it trains on 16 spans of 13 windows a step (208 windows, as the 8
+#   segments of 26 windows a sequence-mode step held).
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
@@ -43,3 +49,5 @@ stats: {unit: mask}
 per_model:
   cnn3d:
     train: {mode: windows, batch_size: 128}
+  capsnet3d:
+    train: {mode: span, span_windows: 13, batch_size: 16}
