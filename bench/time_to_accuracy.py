@@ -130,7 +130,7 @@ def train_curve(cfg, run, banks, mode, budget, n_checkpoints, eval_batches, eval
     cfg["train"] = {**cfg["train"], "max_batches_per_epoch": 1, "epochs": 1, "lr_decay": None,
                     "device": "cpu"}
     train_loader, _ = experiment.build_loaders(cfg, run, banks)
-    model = experiment.build_model(cfg, run)
+    model = experiment.make_model(cfg, run)
     config = TrainConfig.from_section(cfg["train"])
     trainer = Trainer(model, config, window_samples=run.window_samples,
                       step_samples=run.step_samples, progress=False)

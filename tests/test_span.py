@@ -241,9 +241,9 @@ def test_span_settings_are_checked():
 
 def test_grid_span_mode_needs_span_windows_and_builds_span_batches(tmp_path):
     from robustemg import experiment
-    from robustemg.config import REPO_ROOT
+    from robustemg.paths import repo_root
 
-    smoke = REPO_ROOT / "params" / "smoke.yaml"
+    smoke = repo_root() / "params" / "smoke.yaml"
     with pytest.raises(ConfigError, match="span_windows"):
         load_run_config(smoke, model="cnn3d", augmentation="combined", subject=1,
                         overrides={"train.mode": "span"})
