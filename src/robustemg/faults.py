@@ -57,7 +57,8 @@ from the documented ranges (:class:`FaultRanges`):
     model with this electrode's parameters.
 ``bridge``
     Two adjacent contacts shorted by a gel or sweat bridge: both read their
-    mean, so the differential between them is zero. The partner of a contact
+    mean, so the differential between them is zero (a chain of bridges
+    shorts the whole chain: all its contacts read their mean). The partner of a contact
     is the next contact along the channel index where a derivation is given
     (the pair whose shared differential vanishes), else the grid neighbour
     below (above on the last row).
@@ -462,30 +463,54 @@ def inject_fault(
     return FaultedSignal(_unflatten(out, x.shape), faulty, affected, params)
 
 
+def _bridge_groups(index: np.ndarray, partners: np.ndarray) -> list[list[int]]:
+    """Shorted groups: a contact, its partner, and chains of them, each read at their mean."""
+    parent: dict[int, int] = {}
+
+    def root(a: int) -> int:
+        while parent.setdefault(a, a) != a:
+            a = parent[a]
+        return a
+
+    for a, b in zip(index.tolist(), partners.tolist(), strict=True):
+        parent[root(a)] = root(b)
+    groups: dict[int, list[int]] = {}
+    for a in parent:
+        groups.setdefault(root(a), []).append(a)
+    return [sorted(g) for g in groups.values()]
+
+
 def _bridge(flat, index, partners, d, contacts, shape, faulty, params) -> FaultedSignal:
-    """Shorted pairs both read their mean; exact with channels only (half the pair's channel)."""
+    """Shorted groups read their mean; exact with channels only (differences along the chain)."""
     n_seg, n_samples, n = flat.shape
+    groups = _bridge_groups(index, partners)
     if d is None:
         out = flat.copy()
-        for a, b in zip(index, partners, strict=True):
-            mean = 0.5 * (out[..., a] + out[..., b])
-            out[..., a] = mean
-            out[..., b] = mean
+        for g in groups:
+            out[..., g] = out[..., g].mean(axis=-1, keepdims=True)
+    elif contacts is not None:
+        c = np.moveaxis(np.asarray(contacts, dtype=np.float64), 2, 1).reshape(n_seg, n_samples, n).copy()
+        for g in groups:
+            c[..., g] = c[..., g].mean(axis=-1, keepdims=True)
+        out = c @ d.T
     else:
-        if contacts is not None:
-            c = np.moveaxis(np.asarray(contacts, dtype=np.float64), 2, 1).reshape(n_seg, n_samples, n).copy()
-            for a, b in zip(index, partners, strict=True):
-                mean = 0.5 * (c[..., a] + c[..., b])
-                c[..., a] = mean
-                c[..., b] = mean
-            out = c @ d.T
-        else:
-            delta = np.zeros((n_seg, n_samples, n))
-            for a, b in zip(index, partners, strict=True):
-                shared = flat[..., int(np.flatnonzero(d[:, a] < 0)[0])]  # c_b - c_a
-                delta[..., a] += 0.5 * shared
-                delta[..., b] -= 0.5 * shared
-            out = flat + delta @ d.T
+        # Contacts relative to the group's first one from the channels that chain them
+        # (a partner is the next contact along the index, so c_next - c = that channel).
+        delta = np.zeros((n_seg, n_samples, n))
+        nxt = {int(k): int(np.flatnonzero(d[int(np.flatnonzero(d[:, k] < 0)[0])] > 0)[0]) for k in range(n)}
+        own = {int(k): int(np.flatnonzero(d[:, k] < 0)[0]) for k in range(n)}
+        for g in groups:
+            members = set(g)
+            start = next(k for k in g if not any(nxt[j] == k for j in members if j != k)) if len(g) > 1 else g[0]
+            rel = {start: np.zeros((n_seg, n_samples))}
+            k = start
+            while nxt[k] in members and nxt[k] not in rel:
+                rel[nxt[k]] = rel[k] + flat[..., own[k]]
+                k = nxt[k]
+            mean = sum(rel.values()) / len(rel)
+            for k, v in rel.items():
+                delta[..., k] = mean - v
+        out = flat + delta @ d.T
     return FaultedSignal(_unflatten(out, shape), faulty, affected_channels(faulty, d), params)
 
 

@@ -1,0 +1,302 @@
+"""The fault protocol: accuracy of a trained model when contacts really fail.
+
+For each fault type (:mod:`robustemg.faults`) x test dropout rate x test
+mask (the dropout protocol's ring-stratified masks, so every figure sits
+beside the paper's zero-dropout one) x shift offset, the mask's electrodes of
+the raw test segments (mV, with their filter context) are faulted, the
+faulted segments go through the run's preprocessing (the same band-pass, the
+training z-score statistics), and the model is scored in sequence mode as in
+:func:`robustemg.evaluate.evaluate_dropout` under five handlings:
+
+``none``
+    the faulted signal as it is;
+``oracle-zero`` / ``oracle-interpolate``
+    the truly affected channels (the oracle mask) zeroed or interpolated
+    from their live neighbours (:func:`robustemg.mitigation.mitigate`);
+``detect-zero`` / ``detect-interpolate``
+    the same with the quality monitor's causal per-window flags
+    (:class:`robustemg.quality.QualityMonitor`, fitted on the training
+    repetitions' raw signal), so detection errors and mitigation errors are
+    told apart.
+
+The ``zero`` fault is the paper's dropout (the channel is zero after
+preprocessing); with ``oracle-zero`` it is :func:`evaluate_dropout` exactly
+(the same inputs in the same batches).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from .augment import MaskBanks, resolve_offsets
+from .data import Segments
+from .evaluate import PATCH, _check_inputs, _model_device
+from .faults import FAULT_TYPES, FaultRanges, check_fault_type, inject_fault
+from .mitigation import HANDLINGS, mitigate
+from .preprocess import PreparedSubject, apply_zscore, bandpass
+from .quality import QualityMonitor
+from .windows import n_windows
+
+__all__ = ["FaultResult", "evaluate_faults", "fault_metric_name", "DEFAULT_FAULT_RATES"]
+
+#: Rates of the fault protocol unless given (0% is the clean run, ``acc_0``).
+DEFAULT_FAULT_RATES = (0.1, 0.25, 0.5, 0.75)
+
+
+def fault_metric_name(fault: str, rate: float, handling: str) -> str:
+    """``fault_powerline_25_detect-zero`` (rate in percent)."""
+    return f"fault_{fault}_{round(rate * 100):d}_{handling}"
+
+
+@dataclass
+class FaultResult:
+    """Accuracies and detector counts of one model on one subject.
+
+    Attributes
+    ----------
+    per_mask : pandas.DataFrame
+        Columns ``subject, fault, rate, mask, handling, accuracy, n_windows``.
+    detection : pandas.DataFrame
+        Columns ``subject, fault, rate, mask, tp, fp, fn, tn``: the monitor's
+        flags (after hysteresis) in the windows of the labelled part, over
+        all electrodes of the grids and all offsets, against the oracle mask.
+    """
+
+    per_mask: pd.DataFrame
+    detection: pd.DataFrame
+
+    def accuracy_table(self) -> pd.DataFrame:
+        """Mean accuracy, rows (fault, rate), columns handling."""
+        return self.per_mask.pivot_table(
+            index=["fault", "rate"], columns="handling", values="accuracy", aggfunc="mean", sort=False
+        )
+
+    def detector_table(self) -> pd.DataFrame:
+        """Precision and recall per (fault, rate), from the summed counts."""
+        sums = self.detection.groupby(["fault", "rate"], sort=False)[["tp", "fp", "fn", "tn"]].sum()
+        sums["precision"] = sums["tp"] / (sums["tp"] + sums["fp"]).where(lambda v: v > 0)
+        sums["recall"] = sums["tp"] / (sums["tp"] + sums["fn"]).where(lambda v: v > 0)
+        sums["false_alarm_rate"] = sums["fp"] / (sums["fp"] + sums["tn"]).where(lambda v: v > 0)
+        return sums
+
+    def metrics(self) -> dict[str, float]:
+        """``fault_<fault>_<pct>_<handling>`` accuracies and ``..._precision``/``_recall``."""
+        out = {
+            fault_metric_name(f, r, h): float(a)
+            for (f, r, h), a in self.per_mask.groupby(["fault", "rate", "handling"])["accuracy"].mean().items()
+        }
+        for (f, r), row in self.detector_table().iterrows():
+            for key in ("precision", "recall"):
+                if np.isfinite(row[key]):
+                    out[f"fault_{f}_{round(r * 100):d}_{key}"] = float(row[key])
+        return out
+
+
+def _check_handlings(handlings: Sequence[str]) -> tuple[str, ...]:
+    handlings = tuple(handlings)
+    bad = [h for h in handlings if h not in HANDLINGS]
+    if bad or not handlings:
+        raise ValueError(f"handlings={list(handlings)}: expected a non-empty subset of {list(HANDLINGS)}")
+    return handlings
+
+
+def _preprocess(raw: np.ndarray, prepared: PreparedSubject, fs: float, context: int) -> np.ndarray:
+    """Band-pass with the context cropped, z-score with the training statistics (signed)."""
+    band = bandpass(raw, fs, low_hz=prepared.low_hz, high_hz=prepared.high_hz, order=prepared.order,
+                    crop_samples=context)
+    return apply_zscore(band, prepared.mean, prepared.std, out=band)
+
+
+def _seed(seed: int, *parts: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([seed, *parts])
+
+
+@torch.inference_mode()
+def evaluate_faults(
+    model: nn.Module,
+    raw_test: Segments,
+    prepared: PreparedSubject,
+    banks: MaskBanks,
+    *,
+    window_samples: int,
+    step_samples: int,
+    monitor: QualityMonitor | None = None,
+    faults: Sequence[str] = FAULT_TYPES,
+    rates: Sequence[float] = DEFAULT_FAULT_RATES,
+    n_masks: int | None = None,
+    offsets: str | Sequence[tuple[int, int]] = "center",
+    handlings: Sequence[str] = HANDLINGS,
+    ranges: FaultRanges | None = None,
+    derivation: np.ndarray | None = None,
+    seed: int = 0,
+    batch_size: int = 16,
+    progress: bool = False,
+) -> FaultResult:
+    """Score a trained model under every fault type, rate, mask and handling.
+
+    Parameters
+    ----------
+    model : nn.Module
+        Trained model with ``forward_windows``.
+    raw_test : Segments
+        The raw test segments (mV) with their context, in the order of
+        ``prepared.test``; ``emg`` shape ``(n_segments, n_grids, n_samples, 8, 8)``.
+    prepared : PreparedSubject
+        The run's prepared subject: its test split (for the ``zero`` fault),
+        its band and z-score statistics.
+    banks : MaskBanks
+        The test masks, ``banks.test[rate]`` of shape ``(n_masks, n_grids, 6, 6)``.
+    window_samples, step_samples : int
+        Window geometry.
+    monitor : QualityMonitor, optional
+        Fitted on the training repetitions' raw signal; needed by the
+        ``detect-*`` handlings.
+    faults : sequence of str
+        Fault types, from :data:`robustemg.faults.FAULT_TYPES`.
+    rates : sequence of float
+        Rates whose bank masks select the faulty electrodes.
+    n_masks : int, optional
+        Only the first ``n_masks`` masks of each rate (a CPU budget).
+    offsets : "all", "center" or list of (row, col)
+        Shift patches scored.
+    handlings : sequence of str
+        From :data:`robustemg.mitigation.HANDLINGS`.
+    ranges : FaultRanges, optional
+        Fault parameter ranges.
+    derivation : ndarray, shape (n_grids * 64, n_grids * 64), optional
+        Contact->channel matrix of a differential recording: a mask selects
+        contacts and each reaches the channels that share it.
+    seed : int
+        Seed of the faults' parameters (one stream per fault, rate, mask, offset).
+    batch_size : int
+        Segments per forward pass, as :func:`evaluate_dropout`.
+    progress : bool
+        tqdm bar over (fault, rate, mask).
+
+    Returns
+    -------
+    FaultResult
+    """
+    test = prepared.test
+    _check_inputs(model, test, window_samples)
+    for f in faults:
+        check_fault_type(f, "faults")
+    handlings = _check_handlings(handlings)
+    if any(h.startswith("detect") for h in handlings) and monitor is None:
+        raise ValueError("monitor: the detect-* handlings need a fitted QualityMonitor")
+    ctx = raw_test.context_samples
+    if raw_test.n_segments != test.n_segments or not np.array_equal(raw_test.gesture, test.gesture):
+        raise ValueError(
+            f"raw_test: {raw_test.n_segments} segments whose gestures do not match the "
+            f"{test.n_segments} prepared test segments (expected the same segments, in order)"
+        )
+    if raw_test.labelled_samples != test.n_samples:
+        raise ValueError(
+            f"raw_test: {raw_test.labelled_samples} labelled samples per segment, expected "
+            f"{test.n_samples} like the prepared test segments"
+        )
+    if n_masks is not None and (int(n_masks) != n_masks or n_masks < 1):
+        raise ValueError(f"n_masks={n_masks!r}: expected a positive integer or None")
+    device = _model_device(model)
+    was_training = model.training
+    model.eval()
+    offsets = resolve_offsets(offsets)
+    n_win = n_windows(test.n_samples, window_samples, step_samples)
+    n_seg, n_grids = test.n_segments, test.n_grids
+    fs = raw_test.fs
+    gesture = torch.from_numpy(test.gesture).to(device)
+    clean_z = _preprocess(raw_test.emg, prepared, fs, ctx)  # (S, G, T, 8, 8), signed
+    plan = []
+    for rate in rates:
+        rate = float(rate)
+        if rate not in banks.test:
+            raise ValueError(f"rate {rate} has no test masks in the bank (has {sorted(banks.test)})")
+        masks = np.asarray(banks.test[rate], dtype=bool)
+        n_bank = len(masks) if n_masks is None else min(int(n_masks), len(masks))
+        plan.append((rate, n_bank, masks[:1] if rate == 0.0 else masks[:n_bank]))
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(faults) * sum(len(m) for *_, m in plan), desc="fault protocol", unit="mask",
+               disable=not progress, mininterval=1.0)
+    rows, det_rows = [], []
+    w_det = monitor.window_samples if monitor is not None else 1
+    # Monitor windows wholly inside the labelled part (their flags are scored).
+    first_win = -(-ctx // w_det)
+    last_win = (ctx + test.n_samples) // w_det
+    masks_per_pass = max(1, batch_size // n_seg)
+    for fi, fault in enumerate(faults):
+        for ri, (rate, n_bank, masks) in enumerate(plan):
+            correct = {h: np.zeros(len(masks), dtype=np.int64) for h in handlings}
+            counts = np.zeros((len(masks), 4), dtype=np.int64)
+            for m0 in range(0, len(masks), masks_per_pass):
+                chunk = masks[m0 : m0 + masks_per_pass]
+                for oi, (r, c) in enumerate(offsets):
+                    inputs = {h: [] for h in handlings}
+                    for j, mask6 in enumerate(chunk):
+                        mask8 = np.zeros((n_grids, 8, 8), dtype=bool)
+                        mask8[:, r : r + PATCH, c : c + PATCH] = mask6
+                        faulted = inject_fault(
+                            raw_test.emg, fault, mask8, fs=fs, ranges=ranges, derivation=derivation,
+                            seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
+                        )
+                        affected = faulted.affected
+                        z = clean_z if fault == "zero" else _preprocess(faulted.emg, prepared, fs, ctx)
+                        if fault == "zero":
+                            z = np.where(affected[:, None], np.float32(0), z)
+                        detected = None
+                        if monitor is not None and any(h.startswith("detect") for h in handlings):
+                            report = monitor.score(faulted.emg)
+                            bad_w = report.bad[:, first_win:last_win]  # (S, n, G, 8, 8)
+                            truth = np.broadcast_to(affected, bad_w.shape)
+                            counts[m0 + j] += [
+                                (bad_w & truth).sum(), (bad_w & ~truth).sum(),
+                                (~bad_w & truth).sum(), (~bad_w & ~truth).sum(),
+                            ]
+                            detected = report.sample_mask(raw_test.n_samples, start=ctx)[:, :, : test.n_samples]
+                        keep6 = ~affected[:, r : r + PATCH, c : c + PATCH]
+                        for h in handlings:
+                            if h == "none":
+                                x = np.abs(z[..., r : r + PATCH, c : c + PATCH])
+                            elif h == "oracle-zero" and fault == "zero":
+                                # The dropout protocol's own arithmetic: prepared test times the keep mask.
+                                x = test.emg[..., r : r + PATCH, c : c + PATCH] * keep6[:, None].astype(np.float32)
+                            else:
+                                source, how = h.split("-")
+                                bad = affected if source == "oracle" else detected
+                                x = np.abs(mitigate(z, bad, how)[..., r : r + PATCH, c : c + PATCH])
+                            inputs[h].append(x)
+                    for h in handlings:
+                        stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, 6, 6)
+                        m = stack.shape[0]
+                        for s0 in range(0, n_seg, max(1, batch_size)):
+                            x = stack[:, s0 : s0 + batch_size]
+                            s = x.shape[1]
+                            x = x.reshape(m * s, *x.shape[2:])  # (m * s, G, T, 6, 6)
+                            pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
+                            pred = pred.reshape(m, s, n_win)
+                            truth = gesture[s0 : s0 + s].view(1, s, 1)
+                            correct[h][m0 : m0 + m] += (pred == truth).sum(dim=(1, 2)).cpu().numpy()
+                bar.update(len(chunk))
+            n_scored = n_seg * n_win * len(offsets)
+            repeat = n_bank if rate == 0.0 else 1
+            for h in handlings:
+                acc = np.repeat(correct[h] / n_scored, repeat)
+                rows.extend(
+                    {"subject": test.subject, "fault": fault, "rate": rate, "mask": i, "handling": h,
+                     "accuracy": float(a), "n_windows": n_scored}
+                    for i, a in enumerate(acc)
+                )
+            if monitor is not None and any(h.startswith("detect") for h in handlings):
+                for i, cnt in enumerate(np.repeat(counts, repeat, axis=0)):
+                    det_rows.append({"subject": test.subject, "fault": fault, "rate": rate, "mask": i,
+                                     "tp": int(cnt[0]), "fp": int(cnt[1]), "fn": int(cnt[2]), "tn": int(cnt[3])})
+    bar.close()
+    model.train(was_training)
+    detection = pd.DataFrame(det_rows, columns=["subject", "fault", "rate", "mask", "tp", "fp", "fn", "tn"])
+    return FaultResult(per_mask=pd.DataFrame(rows), detection=detection)
