@@ -314,6 +314,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         logger.close("FINISHED")
         print(f"MLflow run {logger.run_id} in experiment '{args.experiment}' ({logger.tracking_uri})")
     print(_accuracy_table(cfg, result.accuracy_by_rate))
+    if getattr(result, "faults", None) is not None:
+        from .fault_protocol import format_fault_table
+
+        print(format_fault_table(result.faults))
+        print(f"fault protocol: {result.seconds['faults']:.1f} s")
     return EXIT_OK
 
 
@@ -467,6 +472,39 @@ def cmd_stream(args: argparse.Namespace) -> int:
     print(f"decisions (majority of the last {args.vote_steps} steps): "
           f"{report.segments['correct'].mean():.1%} correct; per-step accuracy "
           f"{report.segments['step_accuracy'].mean():.1%}")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- faults
+
+
+@subcommand
+def add_faults(subparsers: Any) -> None:
+    """``faults --run-id ID [--params FILE] [--tracking-uri URI]``."""
+    p = subparsers.add_parser(
+        "faults",
+        help="evaluate a finished run under real contact faults (from its logged state_dict)",
+        description="Load a finished run's model/state_dict.pt, run the fault protocol "
+        "(robustemg.fault_protocol: fault types x rates x masks x handlings, the grid file's "
+        "faults: section) without retraining, log the results into that run (faults/*.csv, "
+        "fault_* metrics) and print the tables.",
+    )
+    p.add_argument("--run-id", required=True, help="MLflow run id of a finished (model, augmentation, subject) run")
+    p.add_argument("--params", help="grid file the run was trained with (default params/<experiment>.yaml)")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (default: the project's store)")
+    p.set_defaults(func=cmd_faults)
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    """Evaluate a logged run under contact faults and print its tables."""
+    from .fault_protocol import evaluate_logged_run, format_fault_table
+
+    try:
+        cfg, result = evaluate_logged_run(args.run_id, params=args.params, tracking_uri=args.tracking_uri)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    print(f"{cfg['model']} augmentation {cfg['augmentation']} subject {cfg['subject']} (run {args.run_id})")
+    print(format_fault_table(result))
     return EXIT_OK
 
 

@@ -29,6 +29,9 @@ from typing import Any
 
 import yaml
 
+from .faults import FAULT_TYPES
+from .mitigation import HANDLINGS
+
 __all__ = [
     "ConfigError",
     "RunKey",
@@ -107,6 +110,23 @@ def _offsets(v: Any) -> str | None:
 
 _NUM = (int, float)
 
+
+def _names(valid: Sequence[str], what: str) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        ok = isinstance(v, list) and v and all(isinstance(x, str) and x in valid for x in v)
+        return None if ok else f"a non-empty list of {what} from {list(valid)}"
+
+    return check
+
+
+def _fault_rates(v: Any) -> str | None:
+    ok = isinstance(v, list) and v and all(isinstance(r, int | float) and 0 <= r < 1 for r in v)
+    return None if ok else "a non-empty list of rates in [0, 1) (each needs test masks: see evaluate.rates)"
+
+
+_FAULT_TYPES = FAULT_TYPES
+_HANDLINGS = HANDLINGS
+
 #: The schema: section -> key -> Field. ``data.synthetic`` and ``model_options.*``
 #: are free-form keyword dicts, checked against the functions they feed.
 SCHEMA: dict[str, dict[str, Field]] = {
@@ -177,6 +197,26 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "seed": Field((int,), 0, "seed of weights, batch order and online masks"),
         "device": Field((str,), "auto", "'auto', 'cpu', 'cuda' or 'cuda:N'"),
         "num_threads": Field((int,), None, "torch CPU threads (default: torch's)", _positive, nullable=True),
+    },
+    "faults": {
+        "enabled": Field((bool,), False, "run the fault protocol after the dropout protocol"),
+        "augmentations": Field(
+            (list,), ["0", "combined"], "augmentations whose runs evaluate faults",
+            _names(AUGMENTATIONS, "augmentations"),
+        ),
+        "types": Field((list,), list(_FAULT_TYPES), "fault types", _names(_FAULT_TYPES, "fault types")),
+        "rates": Field((list,), [0.1, 0.25, 0.5, 0.75], "rates whose test masks select faulty electrodes",
+                       _fault_rates),
+        "n_masks": Field((int,), None, "first N test masks per rate (default: all)", _positive, nullable=True),
+        "offsets": Field((str,), "center", "shift patches scored", _offsets),
+        "handlings": Field((list,), list(_HANDLINGS), "handlings", _names(_HANDLINGS, "handlings")),
+        "seed": Field((int,), 0, "seed of the fault parameters"),
+        "derivation": Field(
+            (str,), "auto", "'auto' (database and differential synthetic files: differential), "
+            "'monopolar' or 'differential'", _one_of("auto", "monopolar", "differential"),
+        ),
+        "detector": Field((dict,), {}, "QualityThresholds keyword arguments"),
+        "ranges": Field((dict,), {}, "FaultRanges keyword arguments ([low, high] lists)"),
     },
     "evaluate": {
         "rates": Field((list,), [0.0, 0.1, 0.25, 0.5, 0.75], "test dropout rates", _rates),
@@ -261,6 +301,7 @@ def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
         raise ConfigError(f"{where}'train.validation_repetitions' = {val} leaves no training data")
     if train["patience"] is not None and not val:
         raise ConfigError(f"{where}'train.patience' needs 'train.validation_repetitions'")
+    _check_faults(cfg.get("faults"), cfg, where)
     data = cfg["data"]
     if data["source"] == "database" and not (data["folder"] or os.environ.get("ROBUSTEMG_DATA")):
         raise ConfigError(
@@ -273,6 +314,27 @@ def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
         raise ConfigError(
             f"{where}augmentation {cfg['augmentation']!r}: expected one of {list(AUGMENTATIONS)}"
         )
+
+
+def _check_faults(faults: Mapping[str, Any] | None, cfg: Mapping[str, Any], where: str) -> None:
+    """The fault section's cross checks: rates with test masks, detector and range keywords."""
+    if not faults:
+        return
+    from .faults import FaultRanges
+    from .quality import QualityThresholds
+
+    missing = sorted(set(map(float, faults["rates"])) - set(map(float, cfg["evaluate"]["rates"]))
+                     - {0.1, 0.25, 0.5, 0.75})
+    if missing:
+        raise ConfigError(
+            f"{where}'faults.rates' = {faults['rates']}: rates {missing} have no test masks; expected "
+            f"rates of the protocol (0.1, 0.25, 0.5, 0.75) or of 'evaluate.rates'"
+        )
+    for key, cls in (("detector", QualityThresholds), ("ranges", FaultRanges)):
+        try:
+            cls.from_dict(faults[key], name=f"'faults.{key}'")
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{where}{err}") from None
 
 
 def _merge(base: dict, update: Mapping, where: str, path: str = "") -> dict:

@@ -39,6 +39,7 @@ __all__ = [
     "test_model",
     "run_experiment",
     "log_run",
+    "run_faults",
 ]
 
 
@@ -96,6 +97,7 @@ class RunResult:
     protocol: ProtocolResult
     model: torch.nn.Module
     seconds: dict[str, float]
+    faults: Any = None  # robustemg.fault_protocol.FaultResult when the grid file asks for faults
 
     @property
     def accuracy_by_rate(self) -> dict[float, float]:
@@ -433,7 +435,32 @@ def run_experiment(
     if logger is not None:
         logger.log_metrics({f"seconds_{k}": v for k, v in seconds.items()})
         log_run(logger, cfg, run, model, history, protocol)
-    return RunResult(config=cfg, history=history, protocol=protocol, model=model, seconds=seconds)
+    faults = run_faults(cfg, run, model, logger=logger, progress=progress)
+    if faults is not None:
+        seconds["faults"] = time.perf_counter() - t3
+    return RunResult(config=cfg, history=history, protocol=protocol, model=model, seconds=seconds,
+                     faults=faults)
+
+
+def run_faults(
+    cfg: dict[str, Any],
+    run: RunData,
+    model: torch.nn.Module,
+    *,
+    logger: Any | None = None,
+    progress: bool = True,
+) -> Any:
+    """The fault protocol of a finished run when its grid file asks for it (``faults:``).
+
+    Returns None when ``faults.enabled`` is false or the run's augmentation is
+    not in ``faults.augmentations``; else the
+    :class:`robustemg.fault_protocol.FaultResult`, logged to ``logger``.
+    """
+    from .fault_protocol import run_fault_protocol
+
+    if not cfg["faults"]["enabled"] or cfg["augmentation"] not in cfg["faults"]["augmentations"]:
+        return None
+    return run_fault_protocol(cfg, run, model, make_banks(cfg, run.n_grids), logger=logger, progress=progress)
 
 
 def offsets_for(cfg: dict[str, Any]) -> list[tuple[int, int]]:

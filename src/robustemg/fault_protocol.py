@@ -40,7 +40,7 @@ from .evaluate import PATCH, _check_inputs, _model_device
 from .faults import FAULT_TYPES, FaultRanges, check_fault_type, inject_fault
 from .mitigation import HANDLINGS, mitigate
 from .preprocess import PreparedSubject, apply_zscore, bandpass
-from .quality import QualityMonitor
+from .quality import QualityMonitor, QualityThresholds
 from .windows import n_windows
 
 __all__ = ["FaultResult", "evaluate_faults", "fault_metric_name", "DEFAULT_FAULT_RATES"]
@@ -300,3 +300,157 @@ def evaluate_faults(
     model.train(was_training)
     detection = pd.DataFrame(det_rows, columns=["subject", "fault", "rate", "mask", "tp", "fp", "fn", "tn"])
     return FaultResult(per_mask=pd.DataFrame(rows), detection=detection)
+
+
+def recording_derivation(cfg: dict) -> np.ndarray | None:
+    """The contact->channel matrix of a run's data, or None for a monopolar recording.
+
+    ``faults.derivation`` ``auto``: the database is differential; a synthetic
+    file is what its ``data.synthetic.recording`` says (the simulator's
+    default where the setting is absent and the simulator has one, else
+    monopolar).
+    """
+    import inspect
+
+    from .data.derivation import derivation_matrix
+    from .data.synthetic import simulate_recording
+
+    choice = cfg["faults"]["derivation"]
+    synthetic = cfg["data"]["synthetic"]
+    if choice == "auto":
+        if cfg["data"]["source"] == "database":
+            choice = "differential"
+        else:
+            param = inspect.signature(simulate_recording).parameters.get("recording")
+            default = param.default if param is not None else "monopolar"
+            choice = synthetic.get("recording", default)
+    if choice == "monopolar":
+        return None
+    return derivation_matrix(2, synthetic.get("channel_order", "column-major"))
+
+
+def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, logger=None,
+                       progress: bool = True) -> FaultResult:
+    """Load the run's raw segments, fit the monitor on training, evaluate, log.
+
+    Logs (when ``logger`` is given) ``faults/per_mask.csv`` and
+    ``faults/detection.csv`` (with model and augmentation columns),
+    ``faults/settings.json``, the ``fault_*`` metrics and ``seconds_faults``.
+    """
+    import time
+
+    from .data import load_subject
+
+    t0 = time.perf_counter()
+    f = cfg["faults"]
+    data, pre = cfg["data"], cfg["preprocess"]
+    segments = load_subject(run.path, duration_s=data["duration_s"], context_s=data["context_s"],
+                            labels=data["labels"])
+    raw_test = segments.select_repetitions(pre["test_repetitions"])
+    raw_train = segments.select_repetitions(pre["train_repetitions"])
+    thresholds = QualityThresholds.from_dict(f["detector"], name="faults.detector")
+    monitor = QualityMonitor(segments.fs, thresholds).fit(raw_train.emg)
+    del raw_train
+    result = evaluate_faults(
+        model, raw_test, run.prepared, banks, window_samples=run.window_samples,
+        step_samples=run.step_samples, monitor=monitor, faults=f["types"], rates=f["rates"],
+        n_masks=f["n_masks"], offsets=f["offsets"], handlings=f["handlings"],
+        ranges=FaultRanges.from_dict(f["ranges"], name="faults.ranges"),
+        derivation=recording_derivation(cfg), seed=f["seed"],
+        batch_size=cfg["evaluate"]["batch_size"], progress=progress,
+    )
+    seconds = time.perf_counter() - t0
+    if logger is not None:
+        tag = {"model": cfg["model"], "augmentation": cfg["augmentation"]}
+        logger.log_dataframe(result.per_mask.assign(**tag), "faults/per_mask.csv")
+        logger.log_dataframe(result.detection.assign(**tag), "faults/detection.csv")
+        logger.log_dict({"faults": f, "thresholds": thresholds.as_dict()}, "faults/settings.json")
+        logger.log_metrics({**result.metrics(), "seconds_faults": seconds})
+    return result
+
+
+def evaluate_logged_run(
+    run_id: str,
+    *,
+    params: str | None = None,
+    tracking_uri: str | None = None,
+    progress: bool = True,
+) -> tuple[dict, FaultResult]:
+    """The fault protocol of an already finished run, from its logged ``model/state_dict.pt``.
+
+    The run's model, augmentation and subject come from its tags; its
+    settings from the grid file ``params`` (default ``params/<experiment
+    name>.yaml``) with ``faults.enabled`` set. Results are logged **into that
+    run** (``faults/*`` artifacts, ``fault_*`` metrics), beside its dropout
+    results, so the summary notebook finds them where a grid with a
+    ``faults:`` section puts them; nothing else of the run changes.
+
+    Returns
+    -------
+    (config, FaultResult)
+    """
+    import tempfile
+    from pathlib import Path
+
+    from .config import REPO_ROOT, apply_overrides, load_run_config
+    from .experiment import build_model, load_run_data
+    from .tracking import RunLogger, make_client, resolve_tracking_uri
+
+    uri = resolve_tracking_uri(tracking_uri)
+    client = make_client(uri)
+    from mlflow.exceptions import MlflowException
+
+    try:
+        info = client.get_run(run_id)
+    except MlflowException as err:
+        raise ValueError(f"--run-id {run_id}: no such run in the store {uri}") from err
+    tags = info.data.tags
+    missing = [k for k in ("model", "augmentation", "subject") if k not in tags]
+    if missing:
+        raise ValueError(f"--run-id {run_id}: the run has no tag(s) {missing}; expected a finished robustemg run")
+    if params is None:
+        name = client.get_experiment(info.info.experiment_id).name
+        params = str(REPO_ROOT / "params" / f"{name}.yaml")
+        if not Path(params).is_file():
+            raise ValueError(f"--params: run {run_id} is in experiment '{name}' and {params} does not exist; "
+                             "name the grid file the run was trained with")
+    cfg = load_run_config(params, model=tags["model"], augmentation=tags["augmentation"],
+                          subject=int(tags["subject"]))
+    cfg = apply_overrides(cfg, {"faults.enabled": True, "faults.augmentations": [tags["augmentation"]]},
+                          source=str(params))
+    import torch
+
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            path = client.download_artifacts(run_id, "model/state_dict.pt", tmp)
+        except (MlflowException, OSError) as err:
+            raise ValueError(f"--run-id {run_id}: the run has no model/state_dict.pt artifact") from err
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    run = load_run_data(cfg)
+    model = build_model(cfg, run)
+    model.load_state_dict(state)
+    logger = RunLogger(client, run_id, owns_run=False, tracking_uri=uri)
+    result = run_fault_protocol(cfg, run, model, _banks(cfg, run.n_grids), logger=logger, progress=progress)
+    return cfg, result
+
+
+def _banks(cfg: dict, n_grids: int) -> MaskBanks:
+    from .experiment import make_banks
+
+    return make_banks(cfg, n_grids)
+
+
+def format_fault_table(result: FaultResult, rates: Sequence[float] | None = None) -> str:
+    """The fault x rate x handling accuracy table (percent) and the detector's precision/recall."""
+    table = result.accuracy_table()
+    if rates is not None:
+        table = table[table.index.get_level_values("rate").isin([float(r) for r in rates])]
+    table = (100 * table).round(1)
+    table.index = [f"{f} {round(r * 100)}%" for f, r in table.index]
+    det = result.detector_table()
+    lines = ["accuracy (%) by fault, rate and handling", table.to_string()]
+    if len(det):
+        det = det[["precision", "recall", "false_alarm_rate"]].round(3)
+        det.index = [f"{f} {round(r * 100)}%" for f, r in det.index]
+        lines += ["", "detector (windows of the labelled part, all electrodes)", det.to_string()]
+    return "\n".join(lines)
