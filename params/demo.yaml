@@ -34,10 +34,12 @@ evaluate: {offsets: center, batch_size: 32}
 per_model:
   cnn3d:
     train: {mode: windows, batch_size: 128}
-# Contact faults (robustemg.fault_protocol) for the 0% and combined models: 8 fault types x
-# 25/50% x the first 4 test masks x 5 handlings at the centre patch, about 1 minute per run.
+# Contact faults (robustemg.fault_protocol) for the 0% and combined CNN3D: 8 fault types x
+# 25/50% x the first 2 test masks x 5 handlings at the centre patch (see docs/faults.md for
+# the time it adds to the demo).
 faults:
   enabled: true
+  models: [cnn3d]
   augmentations: ["0", combined]
   rates: [0.25, 0.5]
-  n_masks: 4
+  n_masks: 2

@@ -204,6 +204,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
             (list,), ["0", "combined"], "augmentations whose runs evaluate faults",
             _names(AUGMENTATIONS, "augmentations"),
         ),
+        "models": Field((list,), list(MODEL_NAMES), "models whose runs evaluate faults",
+                        _names(MODEL_NAMES, "models")),
         "types": Field((list,), list(_FAULT_TYPES), "fault types", _names(_FAULT_TYPES, "fault types")),
         "rates": Field((list,), [0.1, 0.25, 0.5, 0.75], "rates whose test masks select faulty electrodes",
                        _fault_rates),

@@ -452,13 +452,14 @@ def run_faults(
 ) -> Any:
     """The fault protocol of a finished run when its grid file asks for it (``faults:``).
 
-    Returns None when ``faults.enabled`` is false or the run's augmentation is
-    not in ``faults.augmentations``; else the
+    Returns None when ``faults.enabled`` is false or the run's model or
+    augmentation is not in ``faults.models`` / ``faults.augmentations``; else the
     :class:`robustemg.fault_protocol.FaultResult`, logged to ``logger``.
     """
     from .fault_protocol import run_fault_protocol
 
-    if not cfg["faults"]["enabled"] or cfg["augmentation"] not in cfg["faults"]["augmentations"]:
+    f = cfg["faults"]
+    if not f["enabled"] or cfg["augmentation"] not in f["augmentations"] or cfg["model"] not in f["models"]:
         return None
     return run_fault_protocol(cfg, run, model, make_banks(cfg, run.n_grids), logger=logger, progress=progress)
 

@@ -416,7 +416,8 @@ def evaluate_logged_run(
                              "name the grid file the run was trained with")
     cfg = load_run_config(params, model=tags["model"], augmentation=tags["augmentation"],
                           subject=int(tags["subject"]))
-    cfg = apply_overrides(cfg, {"faults.enabled": True, "faults.augmentations": [tags["augmentation"]]},
+    cfg = apply_overrides(cfg, {"faults.enabled": True, "faults.augmentations": [tags["augmentation"]],
+                                "faults.models": [tags["model"]]},
                           source=str(params))
     import torch
 
