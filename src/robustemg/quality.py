@@ -91,7 +91,7 @@ class QualityThresholds:
 
     window_s: float = 0.05
     flat_ratio: float = 0.6
-    clip_run_s: float = 0.004
+    clip_run_s: float = 0.01
     powerline_ratio: float = 3.0
     powerline_share: float = 0.3
     rms_high: float = 3.0
