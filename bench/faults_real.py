@@ -62,6 +62,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--masks", type=int, default=5, help="random fault masks per fault type")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--recall-s", type=float, default=12.0,
+                        help="seconds of each trial (from 4 s: rest, then gestures) the recall part scores")
     args = parser.parse_args(argv)
     folder = default_flexemg_folder()
     if not folder.is_dir():
@@ -91,7 +93,6 @@ def main(argv=None) -> int:
     print(f"\nfalse alarms: {bad.mean():.2%} of all channel-windows flagged; channels flagged in more than "
           "1% of windows (rows 1-16, columns 1-4 of arraymap):")
     print(f"  {'electrode':>9s} {'flagged':>8s} {'criterion':>10s} {'RMS/median':>10s} {'<10 Hz share':>12s}  trials")
-    flagged_channels = []
     for r, c in sorted(zip(*np.nonzero(share > 0.01), strict=True), key=lambda rc: -share[rc]):
         reasons = crit[:, :, r, c][crit[:, :, r, c] > 0]
         main = CRITERIA[np.bincount(reasons).argmax() - 1] if reasons.size else "-"
@@ -99,18 +100,16 @@ def main(argv=None) -> int:
         trials = ",".join(str(t + 1) for t in np.flatnonzero(per_trial > 0.05))
         print(f"  ({r + 1:2d}, {c + 1}) {share[r, c]:8.1%} {main:>10s} {rms[r, c] / np.median(rms):10.2f} "
               f"{low[r, c]:12.3f}  {trials}")
-        if share[r, c] > 0.05:
-            flagged_channels.append((r, c))
     print(f"  array median: RMS {1e3 * np.median(rms):.1f} uV, <10 Hz share {np.median(low):.3f}")
 
     # 3. recall with injected faults on real backgrounds (monopolar: channel = contact).
     excluded = np.zeros((1, 16, 4), dtype=bool)
-    for r, c in flagged_channels:
+    for r, c in [tuple(rc) for rc in np.argwhere(share > 0.01)]:
         excluded[0, r, c] = True
     rng = np.random.default_rng(args.seed)
     healthy = np.flatnonzero(~excluded.reshape(-1))
     print(f"\nrecall on real backgrounds: 25% of the electrodes ({16} of 64, random, never the "
-          f"{len(flagged_channels)} flagged ones), {args.masks} masks per fault, trials scored by the "
+          f"{int(excluded.sum())} flagged ones), first {args.recall_s:g} s from 4 s of each trial, {args.masks} masks per fault, trials scored by the "
           "monitor fitted on the other half:")
     print(f"  {'fault':12s} {'recall':>7s} {'electrode':>9s} {'false alarms':>12s}")
     halves = (np.arange(0, 5), np.arange(5, n_trials))
@@ -122,7 +121,8 @@ def main(argv=None) -> int:
             mask.reshape(-1)[rng.choice(healthy, 16, replace=False)] = True
             for h, score_idx in enumerate(halves):
                 monitor = monitors[score_idx[0]]
-                faulted = inject_fault(emg[score_idx], fault, mask, fs=FS, seed=1000 * i + h)
+                part = emg[score_idx][:, :, 4000 : 4000 + int(args.recall_s * FS)]
+                faulted = inject_fault(part, fault, mask, fs=FS, seed=1000 * i + h)
                 rep = monitor.score(faulted.emg)
                 b = rep.bad[:, 4:]  # after the first 0.2 s (the hysteresis' warm-up)
                 truth = np.broadcast_to(faulted.affected, b.shape)
