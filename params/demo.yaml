@@ -35,11 +35,12 @@ per_model:
   cnn3d:
     train: {mode: windows, batch_size: 128}
 # Contact faults (robustemg.fault_protocol) for the 0% and combined CNN3D: 8 fault types x
-# 25/50% x the first 2 test masks x 5 handlings at the centre patch (see docs/faults.md for
-# the time it adds to the demo).
+# 25/50% x the first test mask x 5 handlings at the centre patch. Measured with 2 masks: the
+# fault protocol took 4.0x the run's dropout protocol (121 masks) on a loaded machine, so one
+# mask keeps it near 2x that (docs/faults.md).
 faults:
   enabled: true
   models: [cnn3d]
   augmentations: ["0", combined]
   rates: [0.25, 0.5]
-  n_masks: 2
+  n_masks: 1
