@@ -143,7 +143,7 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
         z = apply_zscore(bandpass(faulted.emg, fs, low_hz=prepared.low_hz, high_hz=prepared.high_hz,
                                   order=prepared.order, crop_samples=ctx), prepared.mean, prepared.std)
         if fault == "zero":
-            z[:, faulted.affected] = 0.0  # the paper's dropout acts after preprocessing
+            z = np.where(faulted.affected[:, None], np.float32(0), z)  # the dropout acts after preprocessing
         report = monitor.score(faulted.emg)
         row[0].plot(t_raw, one.emg[0, g, :, r, c], color="0.7", lw=0.6, label="clean")
         row[0].plot(t_raw, faulted.emg[0, g, :, r, c], lw=0.6, label=fault)
