@@ -235,6 +235,30 @@ def read_flexemg(folder: str | Path, trials: str = "001-Session1Test") -> RealAr
     )
 
 
+def read_flexemg_trials(folder: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The trials of :func:`read_flexemg` on the array layout, with their movement samples.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The dataset folder (see :func:`read_flexemg`).
+
+    Returns
+    -------
+    emg : ndarray of float64, shape (n_trials, 1, n_samples, 16, 4)
+        mV, one grid; element ``[..., r, c]`` is the electrode at row r, column c
+        of ``arraymap``.
+    movement : ndarray of bool, shape (n_trials, n_samples)
+        Samples inside the four gesture periods of each trial.
+    """
+    real = read_flexemg(folder)
+    emg = real.raw[..., real.arraymap][:, None]  # (trials, T, 64) -> (trials, 1, T, 16, 4)
+    movement = np.zeros(real.raw.shape[:2], dtype=bool)
+    n_gestures = real.sequence.shape[1]
+    movement[:, real.rest_samples : real.rest_samples + n_gestures * real.gesture_samples] = True
+    return emg, movement
+
+
 def contact_problems(
     raw: np.ndarray, fs: float, *, rms_factor: float = 10.0, low_share: float = 0.9
 ) -> dict[int, str]:
