@@ -754,14 +754,15 @@ def add_faults(subparsers: Any) -> None:
         "fault_* metrics) and print the tables.",
     )
     p.add_argument("--run-id", required=True, help="MLflow run id of a finished (model, augmentation, subject) run")
-    p.add_argument("--params", help="grid file the run was trained with (default params/<experiment>.yaml)")
+    p.add_argument("--params", help="grid file to take the settings from (default: the run's own grid file and logged settings)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: the project's store)")
     p.set_defaults(func=cmd_faults)
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
     """Evaluate a logged run under contact faults and print its tables."""
-    from .fault_protocol import evaluate_logged_run, format_fault_table
+    from .fault_protocol import format_fault_table
+    from .orchestration.logged_faults import evaluate_logged_run
 
     try:
         cfg, result = evaluate_logged_run(args.run_id, params=args.params, tracking_uri=args.tracking_uri)
