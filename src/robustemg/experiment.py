@@ -366,28 +366,17 @@ def evaluate_model(
     progress: bool = True,
 ) -> ProtocolResult:
     """The dropout protocol on the run's test repetitions."""
+    protocol = {
+        "window_samples": run.window_samples,
+        "step_samples": run.step_samples,
+        "rates": cfg["evaluate"]["rates"],
+        "offsets": cfg["evaluate"]["offsets"],
+        "progress": progress,
+    }
     if isinstance(model, LDADecoder):
-        return evaluate_dropout_lda(
-            model,
-            run.prepared.test,
-            banks,
-            window_samples=run.window_samples,
-            step_samples=run.step_samples,
-            rates=cfg["evaluate"]["rates"],
-            offsets=cfg["evaluate"]["offsets"],
-            progress=progress,
-        )
-    return evaluate_dropout(
-        model,
-        run.prepared.test,
-        banks,
-        window_samples=run.window_samples,
-        step_samples=run.step_samples,
-        rates=cfg["evaluate"]["rates"],
-        offsets=cfg["evaluate"]["offsets"],
-        batch_size=cfg["evaluate"]["batch_size"],
-        progress=progress,
-    )
+        # Clean features once, then one matrix product per mask and shift.
+        return evaluate_dropout_lda(model, run.prepared.test, banks, **protocol)
+    return evaluate_dropout(model, run.prepared.test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
 
 
 def rate_metric_name(rate: float) -> str:
