@@ -116,7 +116,7 @@ def assert_complete(client, run) -> None:
     assert run.data.params["train.num_threads"] == "1"
     assert run.data.tags["omp_num_threads"] == "1"
     assert run.data.tags["torch_threads"] == "1"
-    assert artifacts(client, run.info.run_id) == {"notebook/train_evaluate.ipynb", "results/per_mask.csv"}
+    assert artifacts(client, run.info.run_id) == {"notebook/train_evaluate.ipynb", "notebook/train_evaluate.html", "results/per_mask.csv"}
 
 
 # --------------------------------------------------------------------------- fast checks

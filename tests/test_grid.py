@@ -284,9 +284,9 @@ def test_grid_failure_resume_force_and_param_change(tmp_path, capsys, write_stub
     assert ok.data.tags["model"] == "cnn3d" and ok.data.tags["subject"] == "2"
     assert ok.data.tags["kind"] == "run" and {"git_commit", "git_dirty", "param_hash"} <= set(ok.data.tags)
     assert ok.data.params["subject"] == "2" and ok.data.metrics["acc_0"] == pytest.approx(0.7)
-    assert artifacts(client, ok.info.run_id) == {"notebook/train_evaluate.ipynb", "results/per_mask.csv"}
+    assert artifacts(client, ok.info.run_id) == {"notebook/train_evaluate.ipynb", "notebook/train_evaluate.html", "results/per_mask.csv"}
     failed = kids["capsnet3d-aug0-s2"]
-    assert artifacts(client, failed.info.run_id) == {"notebook/train_evaluate.ipynb", "error.txt"}
+    assert artifacts(client, failed.info.run_id) == {"notebook/train_evaluate.ipynb", "notebook/train_evaluate.html", "error.txt"}
     assert "boom" in failed.data.tags["error"]
     local = client.download_artifacts(failed.info.run_id, "notebook/train_evaluate.ipynb", str(tmp_path / "dl"))
     first_cell = nbformat.read(local, as_version=4).cells[0]
@@ -345,7 +345,7 @@ def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path, write_stub_note
     assert outcome.status == "FAILED" and "Timeout" in outcome.error
     assert 2 <= outcome.duration_s < 40
     assert client.get_run(run_id).info.status == "FAILED"
-    assert artifacts(client, run_id) == {"notebook/slow.ipynb", "error.txt"}
+    assert artifacts(client, run_id) == {"notebook/slow.ipynb", "notebook/slow.html", "error.txt"}
     first_cell = nbformat.read(outcome.notebook_path, as_version=4).cells[0]
     assert first_cell.cell_type == "markdown" and "Execution failed" in first_cell.source
 
@@ -372,7 +372,7 @@ def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys, write_
     run = client.get_run(outcome.run_id)
     assert run.info.status == "FINISHED" and run.data.tags["kind"] == "summary"
     assert run.data.tags["n_missing"] == "2" and "mlflow.parentRunId" not in run.data.tags
-    assert artifacts(client, outcome.run_id) == {"notebook/summary.ipynb", "tables/accuracy.csv"}
+    assert artifacts(client, outcome.run_id) == {"notebook/summary.ipynb", "notebook/summary.html", "tables/accuracy.csv"}
     table = pd.read_csv(Path(outcome.output_dir) / "tables" / "accuracy.csv")
     assert table["accuracy"].tolist() == [pytest.approx(sum(expected) / 2)]
 

@@ -75,7 +75,9 @@ else:
 def env() -> dict[str, str]:
     """This checkout's sources first on the path, for the drivers and their kernels."""
     src = str(repo_root() / "src")
-    return {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    # Unbuffered: the tests read what a command has printed while it still runs.
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]),
+            "PYTHONUNBUFFERED": "1"}
 
 
 def spawn(args: list[str], cwd: Path, name: str) -> subprocess.Popen:
@@ -194,9 +196,12 @@ def test_server_stops_on_sigterm_and_dies_with_its_starter_on_sigkill(tmp_path):
         for signum in (signal.SIGTERM, signal.SIGKILL):
             proc = spawn(command, tmp_path, f"server-{signum}")
             started.append(proc)
-            wait_for(lambda p=proc: p.poll() is not None or is_healthy(url), 240, "the server to answer /health")
+            out_file = tmp_path / f"server-{signum}.out"
+            # The command prints its addresses (the log among them) once the server answers.
+            wait_for(lambda p=proc, f=out_file: p.poll() is not None or (is_healthy(url) and "log:" in f.read_text()),
+                     240, "the server to answer /health and the command to print its log path")
             assert proc.poll() is None, (tmp_path / f"server-{signum}.err").read_text()
-            out = (tmp_path / f"server-{signum}.out").read_text()
+            out = out_file.read_text()
             log = Path(re.search(r"log:\s+(\S+)", out).group(1))
             family[:] = descendants(proc)
             assert len(family) >= 2, "expected the guard and the mlflow server under the command"
