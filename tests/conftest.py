@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -174,6 +175,38 @@ def _smoke_grid_file(folder: Path, *, name: str | None = None, notebook: Path | 
 def smoke_grid_file() -> Callable[..., Path]:
     """``smoke_grid_file(folder, name=None, notebook=None)``: a copy of the smoke grid in ``folder``."""
     return _smoke_grid_file
+
+
+@pytest.fixture(scope="session")
+def _empty_store_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An empty MLflow SQLite database, its schema made once per session.
+
+    MLflow creates a new store's schema by running all its migrations, which
+    takes seconds; a copy of a migrated, empty database opens at once.
+    """
+    from robustemg.tracking import make_client
+
+    db = tmp_path_factory.mktemp("store-template") / "mlflow.db"
+    make_client(f"sqlite:///{db}")
+    return db
+
+
+@pytest.fixture(scope="session")
+def sqlite_store(_empty_store_template: Path) -> Callable[[Path], str]:
+    """``sqlite_store(db_path)``: an empty store at ``db_path`` (a copy of the template), its URI.
+
+    Tests of what happens to a store that does not exist yet (creation,
+    refusals that must create nothing) build their URI by hand instead.
+    """
+
+    def make(db: Path) -> str:
+        db.parent.mkdir(parents=True, exist_ok=True)
+        if db.exists():
+            raise FileExistsError(f"{db}: a test store is made once, in a fresh folder")
+        shutil.copyfile(_empty_store_template, db)
+        return f"sqlite:///{db}"
+
+    return make
 
 
 # ----------------------------------------------------------------------------- torch threads

@@ -135,8 +135,8 @@ def test_worker_threads_divide_the_workers_threads_among_concurrent_runs():
         worker_threads(worker(0))
 
 
-def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path, smoke_grid):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path, smoke_grid, sqlite_store):
+    uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(smoke_grid(tmp_path, "t-claim"))
     client = make_client(uri)
     experiment_id = get_or_create_experiment(grid.name, uri)
@@ -237,11 +237,11 @@ def test_cli_cluster_options_need_a_cluster(tmp_path, capsys, smoke_grid):
 
 
 @pytest.fixture(scope="module")
-def mlflow_server(tmp_path_factory):
+def mlflow_server(tmp_path_factory, sqlite_store):
     """An ``mlflow server`` on a temporary SQLite store, 127.0.0.1, a free port."""
     folder = tmp_path_factory.mktemp("server")
     server = start_server(
-        f"sqlite:///{folder / 'mlflow.db'}", artifacts_destination=folder / "artifacts",
+        sqlite_store(folder / "mlflow.db"), artifacts_destination=folder / "artifacts",
         log_path=folder / "server.log", startup_timeout_s=180,
     )
     try:
@@ -325,10 +325,10 @@ def test_worker_killed_mid_run_is_retried_once_never_duplicated(tmp_path, cluste
 
 
 @pytest.mark.slow
-def test_cli_workers_start_and_stop_a_server_on_the_sqlite_store(tmp_path, capsys, smoke_grid):
+def test_cli_workers_start_and_stop_a_server_on_the_sqlite_store(tmp_path, capsys, smoke_grid, sqlite_store):
     grid_file = smoke_grid(tmp_path, "t-dask-cli")
     store = tmp_path / "store"
-    uri = f"sqlite:///{store / 'mlflow.db'}"
+    uri = sqlite_store(store / "mlflow.db")
     status = main([
         "grid", str(grid_file), "--only", "model=cnn3d", "--workers", "2", "--tracking-uri", uri,
         "--output-dir", str(tmp_path / "outputs"), "--no-progress", "--cell-timeout-s", "120",

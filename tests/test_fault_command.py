@@ -9,12 +9,12 @@ from robustemg.tracking import make_client
 
 
 @pytest.mark.slow
-def test_faults_command_logs_into_a_finished_run(tmp_path, capsys):
+def test_faults_command_logs_into_a_finished_run(tmp_path, capsys, sqlite_store):
     settings = yaml.safe_load((repo_root() / "params" / "smoke.yaml").read_text())
     settings["data"]["folder"] = str(tmp_path / "data")
     grid_file = tmp_path / "smoke.yaml"
     grid_file.write_text(yaml.safe_dump(settings, sort_keys=False))
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     run = ["run", "--model", "cnn3d", "--augmentation", "0", "--subject", "1", "--params", str(grid_file),
            "--track", "--tracking-uri", uri, "--set", "train.epochs=1"]
     assert main(run) == 0

@@ -230,8 +230,8 @@ def test_kernel_start_failures_are_retried_cell_errors_are_not(tmp_path, monkeyp
     assert len(calls) == 1
 
 
-def test_ctrl_c_marks_running_child_and_parent_killed(tmp_path, monkeypatch, write_stub_notebook):
-    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+def test_ctrl_c_marks_running_child_and_parent_killed(tmp_path, monkeypatch, write_stub_notebook, sqlite_store):
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
     notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
     grid = load_grid(write_grid(tmp_path, "t-ctrl-c", notebook))
 
@@ -254,8 +254,8 @@ def test_ctrl_c_marks_running_child_and_parent_killed(tmp_path, monkeypatch, wri
 
 
 @pytest.mark.slow
-def test_grid_failure_resume_force_and_param_change(tmp_path, capsys, write_stub_notebook):
-    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+def test_grid_failure_resume_force_and_param_change(tmp_path, capsys, write_stub_notebook, sqlite_store):
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
     out = tmp_path / "out"
     notebook = write_stub_notebook(tmp_path / "train_evaluate.ipynb", RUN_BODY)
     (tmp_path / "fail.txt").write_text("capsnet3d-aug0-s2\n")
@@ -328,8 +328,8 @@ def test_grid_failure_resume_force_and_param_change(tmp_path, capsys, write_stub
 
 
 @pytest.mark.slow
-def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path, write_stub_notebook):
-    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path, write_stub_notebook, sqlite_store):
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
     notebook = write_stub_notebook(tmp_path / "slow.ipynb", "import time\ntime.sleep(60)")
     grid = load_grid(write_grid(tmp_path, "t-timeout", notebook))
     client = make_client(store)
@@ -351,8 +351,8 @@ def test_cell_timeout_fails_the_run_with_an_error_cell(tmp_path, write_stub_note
 
 
 @pytest.mark.slow
-def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys, write_stub_notebook):
-    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys, write_stub_notebook, sqlite_store):
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
     notebook = write_stub_notebook(tmp_path / "nb.ipynb", RUN_BODY)
     summary = write_stub_notebook(tmp_path / "summary.ipynb", SUMMARY_BODY, params=SUMMARY_PARAMS)
     grid = load_grid(write_grid(tmp_path, "t-summary", notebook, summary=summary))

@@ -35,10 +35,10 @@ def test_notebook_suite_is_complete():
 
 
 @pytest.fixture(scope="module")
-def smoke_grid(tmp_path_factory, smoke_grid_file):
+def smoke_grid(tmp_path_factory, smoke_grid_file, sqlite_store):
     """The smoke grid run once through papermill into a temporary store."""
     tmp = tmp_path_factory.mktemp("smoke")
-    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    uri = sqlite_store(tmp / "mlflow.db")
     grid = load_grid(smoke_grid_file(tmp))
     report = run_grid(grid, tracking_uri=uri, output_root=tmp / "outputs", progress=False)
     return grid, uri, report, tmp

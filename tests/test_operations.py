@@ -169,12 +169,12 @@ def runs_of(uri: str, grid_name: str, kind: str = "run") -> list:
 
 
 @pytest.fixture
-def stub_grid(tmp_path, smoke_grid_file, write_stub_notebook):
+def stub_grid(tmp_path, smoke_grid_file, write_stub_notebook, sqlite_store):
     """The smoke grid (4 keys) renamed, on the stub notebook, and its store URI."""
     notebook = write_stub_notebook(tmp_path / "train_evaluate.ipynb", RUN_BODY)
     (tmp_path / "freeze.py").write_text(FREEZE_SCRIPT)
     grid_file = smoke_grid_file(tmp_path, name=f"t-ops-{tmp_path.name[-12:]}", notebook=notebook)
-    return grid_file, f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+    return grid_file, sqlite_store(tmp_path / "store" / "mlflow.db")
 
 
 def grid_args(grid_file: Path, uri: str, tmp_path: Path) -> list[str]:
@@ -185,10 +185,10 @@ def grid_args(grid_file: Path, uri: str, tmp_path: Path) -> list[str]:
 # --------------------------------------------------------------------------- 1. signals
 
 
-def test_server_stops_on_sigterm_and_dies_with_its_starter_on_sigkill(tmp_path):
+def test_server_stops_on_sigterm_and_dies_with_its_starter_on_sigkill(tmp_path, sqlite_store):
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
     command = ["server", "--port", str(port), "--backend-store-uri", store, "--startup-timeout-s", "240"]
     started: list[subprocess.Popen] = []
     family: list[psutil.Process] = []
@@ -279,7 +279,8 @@ def test_grid_driver_sigterm_ends_runs_killed_sigkill_leaves_them_to_the_sweep(s
 
 
 def test_two_drivers_on_one_fresh_store_run_each_key_once(stub_grid, tmp_path):
-    grid_file, uri = stub_grid
+    grid_file, _ = stub_grid
+    uri = f"sqlite:///{tmp_path / 'fresh' / 'mlflow.db'}"  # not made yet: both drivers create it
     grid = load_grid(grid_file)
     drivers = []
     try:

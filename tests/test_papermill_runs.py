@@ -55,10 +55,10 @@ def _check_first_class(uri: str, launcher: str) -> None:
     assert plan[key] == "skip"  # and resume skips it
 
 
-def test_papermill_python_api_from_the_repository_root(tmp_path, monkeypatch):
+def test_papermill_python_api_from_the_repository_root(tmp_path, monkeypatch, sqlite_store):
     import papermill as pm
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     monkeypatch.chdir(repo_root())
     out = tmp_path / "out.ipynb"
@@ -70,8 +70,8 @@ def test_papermill_python_api_from_the_repository_root(tmp_path, monkeypatch):
     _check_first_class(uri, "papermill")
 
 
-def test_papermill_cli_from_notebooks_with_a_parameters_file(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+def test_papermill_cli_from_notebooks_with_a_parameters_file(tmp_path, sqlite_store):
+    uri = sqlite_store(tmp_path / "mlflow.db")
     params = tmp_path / "params.yaml"
     params.write_text(
         f"params_file: ../params/smoke.yaml\nmodel: cnn3d\naugmentation: '0'\nsubject: 1\n"

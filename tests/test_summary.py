@@ -14,9 +14,9 @@ from robustemg.tracking import get_or_create_experiment, make_client
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> str:
+def store(tmp_path_factory, sqlite_store) -> str:
     """One SQLite store for the module; tests use their own experiments."""
-    return f"sqlite:///{tmp_path_factory.mktemp('store') / 'mlflow.db'}"
+    return sqlite_store(tmp_path_factory.mktemp("store") / "mlflow.db")
 
 
 # --------------------------------------------------------------------------- results

@@ -28,9 +28,9 @@ from robustemg.tracking import (
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> str:
-    """One SQLite store for the module (creating its tables takes ~2 s); tests use own experiments."""
-    return f"sqlite:///{tmp_path_factory.mktemp('store') / 'mlflow.db'}"
+def store(tmp_path_factory, sqlite_store) -> str:
+    """One SQLite store for the module; tests use their own experiments."""
+    return sqlite_store(tmp_path_factory.mktemp("store") / "mlflow.db")
 
 
 def _artifacts(client, run_id: str, path: str | None = None) -> set[str]:

@@ -163,12 +163,12 @@ def test_file_tracking_uri_on_the_command_line_is_refused(capsys):
 # --------------------------------------------------------------------------- item 5: resume
 
 
-def test_retry_continues_from_the_previous_attempts_checkpoint(tmp_path):
+def test_retry_continues_from_the_previous_attempts_checkpoint(tmp_path, sqlite_store):
     from robustemg.orchestration.resume import carry_checkpoint
     from robustemg.orchestration.runs import make_run_task
     from robustemg.tracking import get_or_create_experiment, make_client
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(SMOKE)
     key = grid.runs[0]
     client = make_client(uri)
@@ -211,7 +211,7 @@ def test_params_file_is_found_from_the_repository_and_from_notebooks(tmp_path):
         resolve_params_file("params/nope.yaml", cwd=tmp_path)
 
 
-def test_standalone_run_has_the_grid_childs_name_tags_and_hash(tmp_path):
+def test_standalone_run_has_the_grid_childs_name_tags_and_hash(tmp_path, sqlite_store):
     from robustemg.config import load_run_config
     from robustemg.orchestration.runs import create_child_run
     from robustemg.orchestration.standalone import open_standalone_run
@@ -222,7 +222,7 @@ def test_standalone_run_has_the_grid_childs_name_tags_and_hash(tmp_path):
         make_client,
     )
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(SMOKE)
     key = RunKey("cnn3d", "combined", 1)
     cfg = load_run_config(SMOKE, model=key.model, augmentation=key.augmentation, subject=key.subject)
@@ -273,20 +273,20 @@ def test_stream_refuses_mismatched_weights_in_one_line(tmp_path, capsys):
     assert len(err) == 1 and "do not fit a CNN3D" in err[0] and "size mismatch" in err[0]
 
 
-def test_stream_run_reference_is_checked(tmp_path, capsys):
+def test_stream_run_reference_is_checked(tmp_path, capsys, sqlite_store):
     assert main(["stream", "--run", "not-a-run"]) == 2
     assert "expected a 32-hex-digit MLflow run id" in capsys.readouterr().err
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     assert main(["stream", "--run", "runs:/" + "0" * 32, "--tracking-uri", uri]) == 2
     assert "no such run" in capsys.readouterr().err
 
 
-def test_stream_rebuilds_a_runs_config_from_its_tags_and_params(tmp_path):
+def test_stream_rebuilds_a_runs_config_from_its_tags_and_params(tmp_path, sqlite_store):
     from robustemg.config import load_run_config
     from robustemg.orchestration.run_lookup import parse_run_reference, run_config
     from robustemg.orchestration.standalone import open_standalone_run
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     cfg = load_run_config(SMOKE, model="cnn3d", augmentation="0", subject=1, overrides={"train.epochs": 1})
     logger = open_standalone_run(cfg, SMOKE, tracking_uri=uri, launcher="run")
     logger.log_params(cfg)
@@ -320,15 +320,14 @@ def test_runs_table_url():
 # --------------------------------------------------------------------------- item 4: summary
 
 
-def test_summary_without_finished_runs_opens_no_run(tmp_path, capsys):
+def test_summary_without_finished_runs_opens_no_run(tmp_path, capsys, sqlite_store):
     from mlflow import MlflowClient
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     assert main(["summary", str(SMOKE), "--tracking-uri", uri]) == 2
     assert "run `python -m robustemg grid" in capsys.readouterr().err
-    if (tmp_path / "mlflow.db").exists():
-        client = MlflowClient(uri)
-        assert all(not client.search_runs([e.experiment_id]) for e in client.search_experiments())
+    client = MlflowClient(uri)
+    assert all(not client.search_runs([e.experiment_id]) for e in client.search_experiments())
 
 
 def test_all_notebooks_share_one_default_grid():
@@ -367,12 +366,12 @@ logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5]
 
 @pytest.mark.slow
 def test_grid_stops_after_identical_failures_and_a_finished_rerun_adds_no_parent(
-    tmp_path, smoke_grid_file, write_stub_notebook
+    tmp_path, smoke_grid_file, write_stub_notebook, sqlite_store
 ):
     from robustemg.orchestration.local import run_grid
     from robustemg.tracking import make_client
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = sqlite_store(tmp_path / "mlflow.db")
     failing = write_stub_notebook(tmp_path / "fail.ipynb", _FAIL_BODY)
     grid = load_grid(smoke_grid_file(tmp_path / "a", notebook=failing))  # 4 keys
     report = run_grid(grid, tracking_uri=uri, output_root=tmp_path / "out", progress=False, stop_after=2)
