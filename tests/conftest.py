@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -178,16 +179,30 @@ def smoke_grid_file() -> Callable[..., Path]:
 
 
 @pytest.fixture(scope="session")
-def _empty_store_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An empty MLflow SQLite database, its schema made once per session.
+def _empty_store_template(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An empty MLflow SQLite database with MLflow's current schema.
 
-    MLflow creates a new store's schema by running all its migrations, which
-    takes seconds; a copy of a migrated, empty database opens at once.
+    MLflow makes a new store's schema by running every migration, which takes
+    seconds; a copy of a migrated, empty database opens at once. The template
+    is kept in pytest's cache under MLflow's version, so a later session (or
+    another xdist worker) reuses it; without the cache it is made once per session.
     """
+    import mlflow
+
     from robustemg.tracking import make_client
 
-    db = tmp_path_factory.mktemp("store-template") / "mlflow.db"
-    make_client(f"sqlite:///{db}")
+    cache = getattr(request.config, "cache", None)
+    if cache is None:  # -p no:cacheprovider
+        folder = tmp_path_factory.mktemp("store-template")
+    else:
+        folder = Path(cache.mkdir(f"mlflow-{mlflow.__version__}-empty-store"))
+    db = folder / "mlflow.db"
+    if not db.exists():
+        # Made beside the cache entry and renamed into place, so that a reader never sees half a store.
+        scratch = tmp_path_factory.mktemp("store-template") / "mlflow.db"
+        make_client(f"sqlite:///{scratch}")
+        shutil.copyfile(scratch, db.with_suffix(f".{os.getpid()}.tmp"))
+        os.replace(db.with_suffix(f".{os.getpid()}.tmp"), db)
     return db
 
 

@@ -49,3 +49,19 @@ def test_load_run_data_keeps_only_the_prepared_arrays_unless_asked(tmp_path):
     assert (model.n_grids, model.n_times, model.n_outputs) == (2, lean.window_samples, 4)
     assert type(model).__name__ == "CNN3D"
     assert experiment.run_tags(cfg, lean)["fs"] == f"{full.fs:g}"
+
+
+def test_synthetic_cache_folder_from_the_environment_keeps_the_settings_hash(tmp_path, monkeypatch):
+    from robustemg.config import config_hash
+
+    def config():
+        return load_run_config(repo_root() / "params" / "smoke.yaml", model="cnn3d", augmentation="0", subject=2)
+
+    without = config_hash(config())
+    monkeypatch.setenv("ROBUSTEMG_SYNTHETIC_CACHE", str(tmp_path / "cache"))
+    cfg = config()
+    assert experiment.subject_path(cfg) == tmp_path / "cache" / "s2.mat"
+    assert (tmp_path / "cache" / "s2.mat").is_file()
+    assert config_hash(cfg) == without  # moving the cache does not make finished runs stale
+    cfg["data"]["folder"] = str(tmp_path / "explicit")  # the grid file's folder wins
+    assert experiment.subject_path(cfg) == tmp_path / "explicit" / "s2.mat"

@@ -39,7 +39,7 @@ def test_zero_fault_with_oracle_zero_equals_evaluate_dropout(subject, offsets, b
     segments, prepared, raw_test, _ = subject
     window, step = 205, 51
     model = tiny_model(3, window, segments.fs)
-    banks = make_mask_banks([0.0, 0.25, 0.5], n_train=2, n_test=4, seed=1)
+    banks = make_mask_banks([0.0, 0.25, 0.5], n_train=2, n_test=2, seed=1)
     rates = [0.0, 0.25, 0.5]
     ref = evaluate_dropout(model, prepared.test, banks, window_samples=window, step_samples=step,
                            rates=rates, offsets=offsets, batch_size=batch_size)

@@ -6,9 +6,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # a subprocess that times training and the protocol
 def test_gpu_check_tiny_prints_its_table():
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
     done = subprocess.run(

@@ -207,6 +207,7 @@ def test_grid_files_name_lda_and_refuse_online(tmp_path):
         experiment.train_model(smoke, run, experiment.make_model(smoke, run), banks, progress=False)
 
 
+@pytest.mark.slow  # trains two decoders to accuracy
 def test_augmented_lda_is_more_robust_than_clean_on_the_smoke_subject(tmp_path):
     accuracy = {}
     for augmentation in ("0", "combined"):

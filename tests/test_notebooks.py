@@ -3,10 +3,12 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
+from scipy.stats import mannwhitneyu
 
 from robustemg.config import load_grid
 from robustemg.orchestration.kernel import KERNEL_NAME, ensure_kernel
@@ -15,6 +17,15 @@ from robustemg.orchestration.summary import run_summary
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+#: The paper's significance bands, strictest first.
+_BANDS = ((0.0001, "****"), (0.001, "***"), (0.01, "**"), (0.05, "*"))
+
+
+def _markdown_rows(table: str) -> dict[str, list[str]]:
+    """A Markdown table's body as {first cell: the other cells}, Markdown escapes removed."""
+    lines = [line for line in table.splitlines() if line.startswith("|")][2:]  # header, rule
+    cells = [[c.strip().replace("\\*", "*") for c in line.strip("|").split("|")] for line in lines]
+    return {row[0]: row[1:] for row in cells}
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
@@ -96,8 +107,23 @@ def test_summary_builds_the_paper_tables(smoke_grid):
         assert any(f.endswith(f"{model}_lines.png") for f in files)
     table = next(local.rglob("cnn3d_accuracy.md")).read_text()
     assert "0% Augmentation" in table and "Combined" in table and "75%" in table
-    sig = next(local.rglob("cnn3d_significance.md")).read_text()
-    assert "-" in sig
+    # The significance table's markers, recomputed here from the per-mask accuracies it
+    # logged: scipy's two-sided Mann-Whitney U of each rate against 0% (mask unit: one
+    # subject), Bonferroni over the row's 4 rates, the paper's bands.
+    per_mask = pd.read_csv(next(local.rglob("per_mask.csv")))
+    rows = _markdown_rows(next(local.rglob("cnn3d_significance.md")).read_text())
+    assert list(rows) == ["0% Augmentation", "Combined"]
+    for label, aug in (("0% Augmentation", "0"), ("Combined", "combined")):
+        mine = per_mask[(per_mask["model"] == "cnn3d") & (per_mask["augmentation"].astype(str) == aug)]
+        base = mine[mine["rate"] == 0.0]["accuracy"].to_numpy()
+        want = ["-"]
+        for rate in (0.1, 0.25, 0.5, 0.75):
+            other = mine[mine["rate"] == rate]["accuracy"].to_numpy()
+            assert base.size == other.size == 3
+            p = mannwhitneyu(base, other, alternative="two-sided").pvalue
+            p = 1.0 if np.isnan(p) else min(1.0, 4 * p)  # nan: every value equal
+            want.append(next((m for limit, m in _BANDS if p < limit), "ns"))
+        assert rows[label] == want, (label, rows[label], want)
 
 
 @pytest.mark.slow

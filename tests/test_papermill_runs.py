@@ -60,6 +60,7 @@ def test_papermill_python_api_from_the_repository_root(tmp_path, monkeypatch, sq
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("ROBUSTEMG_SYNTHETIC_CACHE", str(tmp_path / "data"))  # not the checkout's data/
     monkeypatch.chdir(repo_root())
     out = tmp_path / "out.ipynb"
     pm.execute_notebook(
@@ -80,7 +81,8 @@ def test_papermill_cli_from_notebooks_with_a_parameters_file(tmp_path, sqlite_st
     # Absolute, so the kernel started in notebooks/ imports these sources (a relative
     # PYTHONPATH=src would resolve against notebooks/).
     pythonpath = os.pathsep.join(str(Path(p).resolve()) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)
-    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "PYTHONPATH": pythonpath}
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "PYTHONPATH": pythonpath,
+           "ROBUSTEMG_SYNTHETIC_CACHE": str(tmp_path / "data")}
     papermill = Path(sys.executable).parent / "papermill"
     done = subprocess.run(
         [str(papermill), "train_evaluate.ipynb", str(tmp_path / "out.ipynb"), "-k", "robustemg", "-f", str(params)],

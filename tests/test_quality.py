@@ -98,6 +98,7 @@ def test_live_neighbour_mean_and_interpolation_against_a_loop():
     assert (mitigate(x, bad, "zero")[0][:, bad[0]] == 0).all()
 
 
+@pytest.mark.slow  # reads the real recordings
 def test_real_recordings_clean_channels_are_rarely_flagged():
     from robustemg.data.realism import flexemg_folder, read_flexemg_trials
     from robustemg.paths import repo_root

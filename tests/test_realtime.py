@@ -105,6 +105,7 @@ def test_scores_equal_forward_on_the_decoders_windows(name, step_samples, use_ff
     assert scores.std(axis=0).max() > 1e-3  # the windows differ: not a constant output
 
 
+@pytest.mark.slow  # paper-size models
 @pytest.mark.parametrize("name", ["cnn3d", "capsnet3d"])
 def test_paper_size_a_few_steps(name):
     model = paper_model(name)

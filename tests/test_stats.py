@@ -173,6 +173,7 @@ def test_rank_biserial_rejects_empty_samples():
         rank_biserial(0.0, 0, 3)
 
 
+@pytest.mark.slow  # a fresh interpreter
 def test_stats_does_not_import_the_report_package():
     # The tables import stats; stats importing them back would be a cycle.
     code = "import sys, robustemg.stats; print(sorted(m for m in sys.modules if m.startswith('robustemg.')))"

@@ -369,6 +369,7 @@ def real_array():
     return read_flexemg(REAL)
 
 
+@pytest.mark.slow  # reads the real recordings
 @needs_real
 def test_real_contact_problems_are_found(real_array):
     bad = contact_problems(real_array.raw, 1000.0)
@@ -376,6 +377,7 @@ def test_real_contact_problems_are_found(real_array):
     assert {22, 23} <= set(bad) and len(bad) <= 6
 
 
+@pytest.mark.slow  # reads the real recordings
 @needs_real
 def test_calibrated_contacts_match_the_real_arrays_neighbour_correlations(real_array):
     bad = contact_problems(real_array.raw, 1000.0)

@@ -48,6 +48,7 @@ def segment_loader(segments, seed=0, batch_size=4, max_batches=None, masks=None)
     return BatchLoader(ds, batch_size, shuffle=True, seed=seed, max_batches=max_batches)
 
 
+@pytest.mark.slow  # trains to accuracy
 @pytest.mark.parametrize("name", ["cnn3d", "capsnet3d"])
 def test_training_beats_chance_on_held_out_repetitions(name):
     train = patterned_segments(reps=(1, 3, 4), seed=0)

@@ -263,12 +263,13 @@ def test_stream_refuses_a_file_that_is_not_a_state_dict(tmp_path, capsys):
     assert len(err) == 1 and "not a state_dict" in err[0]
 
 
-def test_stream_refuses_mismatched_weights_in_one_line(tmp_path, capsys):
+def test_stream_refuses_mismatched_weights_in_one_line(tmp_path, capsys, smoke_grid_file):
     from robustemg.models import CNN3D
 
     path = tmp_path / "w.pt"
     torch.save(CNN3D(n_times=205, n_outputs=4, width=0.5, time_scale=0.5).state_dict(), path)
-    assert main(["stream", "--model-state", str(path), "--params", str(SMOKE), "--speed", "0"]) == 2
+    smoke = smoke_grid_file(tmp_path)  # the stream loads the subject: its data go under tmp_path
+    assert main(["stream", "--model-state", str(path), "--params", str(smoke), "--speed", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "do not fit a CNN3D" in err[0] and "size mismatch" in err[0]
 

@@ -151,7 +151,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
             (str,),
             None,
             "database folder with s1.mat..s20.mat (default: $ROBUSTEMG_DATA); for synthetic "
-            "data, where generated files are cached (default: data/synthetic)",
+            "data, where generated files are cached (default: $ROBUSTEMG_SYNTHETIC_CACHE, else data/synthetic)",
             nullable=True,
         ),
         "duration_s": Field(_NUM, 1.2, "transient window per repetition, seconds", _positive),

@@ -117,7 +117,10 @@ def subject_path(cfg: dict[str, Any]) -> Path:
     data = cfg["data"]
     subject = int(cfg["subject"])
     if data["source"] == "synthetic":
-        folder = Path(data["folder"] or repo_root() / "data" / "synthetic")
+        # The cache's place is not part of a run's settings (the files are a function of
+        # data.synthetic), so the environment may move it without making runs stale.
+        default = os.environ.get("ROBUSTEMG_SYNTHETIC_CACHE") or repo_root() / "data" / "synthetic"
+        folder = Path(data["folder"] or default).expanduser()
         if not folder.is_absolute():
             folder = repo_root() / folder
         return ensure_subject_file(folder, subject, **data["synthetic"])

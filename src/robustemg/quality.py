@@ -203,10 +203,13 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
     count : ndarray of int, the broadcast shape
         Live neighbours used.
     """
-    live = np.broadcast_to(live, np.broadcast_shapes(np.shape(live), np.shape(x)))
+    shape = np.broadcast_shapes(np.shape(live), np.shape(x))
+    live = np.asarray(live, dtype=bool)
+    live = live.reshape((1,) * (len(shape) - live.ndim) + live.shape)
     xl = np.where(live, x, 0.0)
     total = np.zeros(xl.shape, dtype=np.result_type(xl.dtype, np.float32))
-    count = np.zeros(xl.shape, dtype=np.int64)
+    # Counted on the mask's own shape: a mask without a time axis is not summed once per sample.
+    count = np.zeros(live.shape, dtype=np.int64)
     for axis in (-2, -1):
         for shift in (1, -1):
             src = [slice(None)] * xl.ndim
@@ -217,7 +220,9 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
                 src[axis], dst[axis] = slice(1, None), slice(0, -1)
             total[tuple(dst)] += xl[tuple(src)]
             count[tuple(dst)] += live[tuple(src)]
-    return np.where(count > 0, total / np.maximum(count, 1), 0).astype(total.dtype), count
+    # Where no neighbour is live, nothing was added: the total is already the 0 wanted.
+    mean = np.divide(total, np.maximum(count, 1), out=total, where=count > 0)
+    return mean, np.broadcast_to(count, shape)
 
 
 def _neighbour_views(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
