@@ -27,8 +27,9 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 ## The tests not marked slow: the quick check while editing.
+## The quick tests on every core (pytest-xdist; a file's tests stay on one worker, so module fixtures are built once).
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow"
+	$(PY) -m pytest -m "not slow" -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

@@ -1,5 +1,6 @@
 """``python -m robustemg faults --run-id ID``: the fault protocol of a finished, tracked run."""
 
+import pandas as pd
 import pytest
 import yaml
 
@@ -31,6 +32,10 @@ def test_faults_command_logs_into_a_finished_run(tmp_path, capsys, sqlite_store)
     assert any(name.startswith("fault_powerline_") for name in logged.data.metrics)
     artifacts = {a.path for a in client.list_artifacts(run_id, "faults")}
     assert "faults/per_mask.csv" in artifacts
+    # The smoke subject is synthetic and differential: faults act at its simulated contacts,
+    # so a flat contact (which the derivation alone reduces to a DC step) is caught.
+    detection = pd.read_csv(client.download_artifacts(run_id, "faults/detection.csv", str(tmp_path)))
+    assert detection[detection["fault"] == "flat"]["tp"].sum() > 0
 
     assert main(["faults", "--run-id", "0" * 32, "--tracking-uri", uri]) == 2
     assert "no such run" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""The fault protocol: the zero fault with oracle zeroing is the dropout protocol, exactly."""
+"""The fault protocol: the zero fault with oracle zeroing is the dropout protocol, exactly; faults at the contacts."""
 
 import warnings
 
@@ -13,8 +13,6 @@ from robustemg.evaluate import evaluate_dropout
 from robustemg.fault_protocol import evaluate_faults
 from robustemg.models import build_model
 from robustemg.quality import QualityMonitor
-
-torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +80,59 @@ def test_bad_input_names_the_parameter(subject):
         evaluate_faults(model, raw_test, prepared, banks, handlings=["ignore"], **kw)
     with pytest.raises(ValueError, match="monitor"):
         evaluate_faults(model, raw_test, prepared, banks, handlings=["detect-zero"], **kw)
+
+
+def _config(duration_s=0.6, context_s=0.2):
+    return {"data": {"source": "synthetic", "duration_s": duration_s, "context_s": context_s,
+                     "labels": "adjusted", "synthetic": {}}}
+
+
+def test_raw_test_contacts_derive_to_the_test_channels(subject, synthetic_subject_file, tmp_path):
+    import shutil
+
+    import h5py
+
+    from robustemg.data.derivation import differentiate
+    from robustemg.fault_protocol import raw_test_contacts
+
+    _, _, raw_test, _ = subject
+    contacts = raw_test_contacts(_config(), synthetic_subject_file, [2, 5])
+    assert contacts.shape == raw_test.emg.shape and contacts.dtype == np.float32
+    np.testing.assert_array_equal(differentiate(contacts), raw_test.emg)  # the loader's own segments
+    assert not np.array_equal(contacts, raw_test.emg)  # contacts, not channels
+
+    edited = shutil.copyfile(synthetic_subject_file, tmp_path / "s1.mat")
+    with h5py.File(edited, "r+") as f:  # one channel changed after writing (HDF5 layout: c, r, t)
+        f["emg_flexors"][3, 4, :] += 1.0
+    with pytest.raises(ValueError, match="do not derive to its channels"):
+        raw_test_contacts(_config(), edited, [2, 5])
+    database = {**_config(), "data": {**_config()["data"], "source": "database"}}
+    assert raw_test_contacts(database, synthetic_subject_file, [2, 5]) is None
+
+
+def test_database_file_has_no_contacts(tmp_path, tiny_recording, write_v73):
+    from robustemg.data.synthetic import file_contacts
+
+    path = write_v73(tmp_path / "s1.mat", tiny_recording)
+    assert file_contacts(path, [0, 10], 20) is None
+
+
+def test_a_flat_contact_loses_its_emg_only_when_the_contacts_are_known(subject, synthetic_subject_file):
+    """Through the derivation alone a flat contact is a DC step the band-pass removes (never
+    flagged); replaced at the contact, its two channels read the neighbours' monopolar signals."""
+    from robustemg.data.derivation import derivation_matrix
+    from robustemg.fault_protocol import raw_test_contacts
+
+    segments, prepared, raw_test, raw_train = subject
+    model = tiny_model(3, 205, segments.fs)
+    banks = make_mask_banks([0.25], n_train=2, n_test=2, seed=2)
+    monitor = QualityMonitor(segments.fs).fit(raw_train.emg)
+    kw = {"window_samples": 205, "step_samples": 102, "monitor": monitor, "faults": ["flat"], "rates": [0.25],
+          "derivation": derivation_matrix(2, "column-major")}
+    blind = evaluate_faults(model, raw_test, prepared, banks, **kw).detector_table()
+    contacts = raw_test_contacts(_config(), synthetic_subject_file, [2, 5])
+    seen = evaluate_faults(model, raw_test, prepared, banks, contacts=contacts, **kw).detector_table()
+    assert blind.loc[("flat", 0.25), "tp"] == 0
+    assert seen.loc[("flat", 0.25), "recall"] > 0.25
+    with pytest.raises(ValueError, match="contacts: shape"):
+        evaluate_faults(model, raw_test, prepared, banks, contacts=contacts[:1], **kw)

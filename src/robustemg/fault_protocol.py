@@ -22,6 +22,11 @@ training z-score statistics), and the model is scored in sequence mode as in
 The ``zero`` fault is the paper's dropout (the channel is zero after
 preprocessing); with ``oracle-zero`` it is :func:`evaluate_dropout` exactly
 (the same inputs in the same batches).
+
+A mask selects contacts. On a differential recording a contact fault reaches
+both channels that share the contact: at the contact itself where its signal
+is known (a synthetic subject: :func:`raw_test_contacts`), else through the
+derivation (the database; see :func:`robustemg.faults.inject_fault`).
 """
 
 from __future__ import annotations
@@ -135,6 +140,7 @@ def evaluate_faults(
     handlings: Sequence[str] = HANDLINGS,
     ranges: FaultRanges | None = None,
     derivation: np.ndarray | None = None,
+    contacts: np.ndarray | None = None,
     seed: int = 0,
     batch_size: int = 16,
     progress: bool = False,
@@ -173,6 +179,13 @@ def evaluate_faults(
     derivation : ndarray, shape (n_grids * 64, n_grids * 64), optional
         Contact->channel matrix of a differential recording: a mask selects
         contacts and each reaches the channels that share it.
+    contacts : ndarray, shape of ``raw_test.emg``, optional
+        The monopolar contact signals behind ``raw_test`` where they exist
+        (a synthetic subject, :func:`robustemg.data.synthetic.file_contacts`):
+        a fault then replaces what the contact measures (a ``flat`` contact
+        loses its EMG) and the channels are derived again; without them,
+        what a fault adds is applied through ``derivation``
+        (see :func:`robustemg.faults.inject_fault`).
     seed : int
         Seed of the faults' parameters (one stream per fault, rate, mask, offset).
     batch_size : int
@@ -201,6 +214,10 @@ def evaluate_faults(
         raise ValueError(
             f"raw_test: {raw_test.labelled_samples} labelled samples per segment, expected "
             f"{test.n_samples} like the prepared test segments"
+        )
+    if contacts is not None and np.shape(contacts) != raw_test.emg.shape:
+        raise ValueError(
+            f"contacts: shape {np.shape(contacts)}, expected raw_test.emg's {raw_test.emg.shape}"
         )
     if n_masks is not None and (int(n_masks) != n_masks or n_masks < 1):
         raise ValueError(f"n_masks={n_masks!r}: expected a positive integer or None")
@@ -244,7 +261,7 @@ def evaluate_faults(
                         mask8[:, r : r + PATCH, c : c + PATCH] = mask6
                         faulted = inject_fault(
                             raw_test.emg, fault, mask8, fs=fs, ranges=ranges, derivation=derivation,
-                            seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
+                            contacts=contacts, seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
                         )
                         affected = faulted.affected
                         z = clean_z if fault == "zero" else _preprocess(faulted.emg, prepared, fs, ctx)
@@ -330,6 +347,44 @@ def recording_derivation(cfg: dict) -> np.ndarray | None:
     return derivation_matrix(2, synthetic.get("channel_order", "column-major"))
 
 
+def raw_test_contacts(cfg: dict, path, repetitions: Sequence[int]) -> np.ndarray | None:
+    """The contacts behind a synthetic differential subject's test segments, or None.
+
+    For a synthetic file the contacts are simulated again from the settings
+    the file stores and checked against the file: their derivation must give
+    the channels the loader reads, else the file is not what its settings say
+    (a ValueError naming it). None for database recordings (contacts unknown).
+
+    Returns
+    -------
+    ndarray of float32, shape (n_test_segments, n_grids, n_samples, 8, 8) or None
+        In the order of ``Segments.select_repetitions(repetitions)``.
+    """
+    from .data.derivation import differentiate
+    from .data.loader import open_subject
+    from .data.synthetic import file_contacts
+
+    data = cfg["data"]
+    if data["source"] != "synthetic":
+        return None
+    with open_subject(path, duration_s=data["duration_s"], context_s=data["context_s"],
+                      labels=data["labels"]) as reader:
+        table = reader.table
+        index = np.flatnonzero(np.isin(table.repetition, np.asarray(list(repetitions))))
+        channels = reader.read(index)
+        contacts = file_contacts(path, table.first[index], table.n_samples)
+    if contacts is None:
+        return None
+    order = data["synthetic"].get("channel_order", "column-major")
+    if not np.array_equal(differentiate(contacts, channel_order=order), channels):
+        raise ValueError(
+            f"{path}: the contacts simulated from the file's stored settings do not derive to its "
+            "channels (a file edited after it was written?); delete it to have it generated again"
+        )
+    return contacts
+
+
+
 def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, logger=None,
                        progress: bool = True) -> FaultResult:
     """Load the run's raw segments, fit the monitor on training, evaluate, log.
@@ -349,6 +404,8 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
                             labels=data["labels"])
     raw_test = segments.select_repetitions(pre["test_repetitions"])
     raw_train = segments.select_repetitions(pre["train_repetitions"])
+    derivation = recording_derivation(cfg)
+    contacts = raw_test_contacts(cfg, run.path, pre["test_repetitions"]) if derivation is not None else None
     thresholds = QualityThresholds.from_dict(f["detector"], name="faults.detector")
     monitor = QualityMonitor(segments.fs, thresholds).fit(raw_train.emg)
     del raw_train
@@ -357,7 +414,7 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
         step_samples=run.step_samples, monitor=monitor, faults=f["types"], rates=f["rates"],
         n_masks=f["n_masks"], offsets=f["offsets"], handlings=f["handlings"],
         ranges=FaultRanges.from_dict(f["ranges"], name="faults.ranges"),
-        derivation=recording_derivation(cfg), seed=f["seed"],
+        derivation=derivation, contacts=contacts, seed=f["seed"],
         batch_size=cfg["evaluate"]["batch_size"], progress=progress,
     )
     seconds = time.perf_counter() - t0

@@ -42,7 +42,8 @@ The signal is built from physiology rather than labelled noise:
   :mod:`robustemg.data.derivation`), or the contacts themselves
   (``recording="monopolar"``); :func:`monopolar_contacts` and
   :func:`monopolar_segments` give the contacts of any stretch of a
-  subject, for faults injected before the derivation.
+  subject, for faults injected before the derivation (:func:`file_contacts`
+  from the settings a subject file stores).
 
 Everything is drawn from ``numpy.random.default_rng`` streams derived from the
 seed, one for the subject's anatomy and one per block of the recording, so a
@@ -77,6 +78,7 @@ __all__ = [
     "RECORDINGS",
     "VOLUME_CONDUCTORS",
     "ensure_subject_file",
+    "file_contacts",
     "monopolar_contacts",
     "monopolar_segments",
     "recording_settings",
@@ -915,6 +917,32 @@ def _stored_meta(path: Path) -> dict | None:
             return json.loads(f.attrs[SETTINGS_ATTRIBUTE])
     except (OSError, KeyError, ValueError, TypeError):
         return None
+
+
+def file_contacts(path: str | Path, first: Sequence[int] | np.ndarray, n_samples: int) -> np.ndarray | None:
+    """The contacts behind segments of a subject file this simulator wrote, from the settings it stores.
+
+    Parameters
+    ----------
+    path : str or Path
+        A subject file.
+    first, n_samples
+        The segments, as :class:`robustemg.data.SegmentTable` gives them
+        (``first`` context included, may be negative).
+
+    Returns
+    -------
+    ndarray of float32, shape (n_segments, n_grids, n_samples, 8, 8), or None
+        As :func:`monopolar_segments`; None for a file this simulator (at
+        :data:`SIMULATOR_VERSION`) did not write, e.g. a database recording,
+        whose contacts are unknown.
+    """
+    meta = _stored_meta(Path(path))
+    if meta is None or meta.get("generator") != __name__ or meta.get("version") != SIMULATOR_VERSION:
+        return None
+    settings = dict(meta["settings"])
+    seed = settings.pop("seed")
+    return monopolar_segments(seed, first, n_samples, **settings)
 
 
 def ensure_subject_file(
