@@ -136,3 +136,33 @@ def test_a_flat_contact_loses_its_emg_only_when_the_contacts_are_known(subject, 
     assert seen.loc[("flat", 0.25), "recall"] > 0.25
     with pytest.raises(ValueError, match="contacts: shape"):
         evaluate_faults(model, raw_test, prepared, banks, contacts=contacts[:1], **kw)
+
+
+def test_fault_examples_plot_takes_the_contacts(subject, synthetic_subject_file):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from robustemg.data.derivation import derivation_matrix
+    from robustemg.fault_protocol import raw_test_contacts
+    from robustemg.faults import FAULT_TYPES
+    from robustemg.report.faults import plot_fault_examples
+
+    segments, prepared, raw_test, raw_train = subject
+    monitor = QualityMonitor(segments.fs).fit(raw_train.emg)
+    contacts = raw_test_contacts(_config(), synthetic_subject_file, [2, 5])
+    d = derivation_matrix(2, "column-major")
+    traces = []
+    for known in (None, contacts):
+        fig = plot_fault_examples(raw_test, prepared, monitor, segment=1, derivation=d, contacts=known)
+        assert len(fig.axes) == 2 * len(FAULT_TYPES)
+        flat_raw = fig.axes[2 * FAULT_TYPES.index("flat")].lines[1].get_ydata()  # the faulted trace
+        traces.append(np.asarray(flat_raw))
+        plt.close(fig)
+    # Through the derivation a flat contact adds an offset and the amplifier's microvolts of
+    # noise to the channel; at the contact it replaces the contact's EMG.
+    blind, seen = traces
+    clean = raw_test.emg[1, 0, :, 3, 3]
+    assert np.std(blind - clean) < 2e-3 * np.sqrt(2)  # at most 2 uV RMS at each of the channel's contacts
+    assert np.std(seen - clean) > np.std(clean)  # the channel reads the neighbour's monopolar signal

@@ -98,7 +98,7 @@ def plot_fault_accuracy(per_mask: pd.DataFrame, model: str, augmentation: str):
 
 
 def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electrode=(0, 3, 3),
-                        rate: float = 0.25, seed: int = 0, derivation=None, ranges=None):
+                        rate: float = 0.25, seed: int = 0, derivation=None, contacts=None, ranges=None):
     """One faulted segment per fault type: raw, after preprocessing, and the monitor's flags.
 
     Parameters
@@ -114,6 +114,10 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
     electrode : (grid, row, col)
         The electrode shown; it is faulty in every row, with ``rate`` of the
         other electrodes of the 8 x 8 grids drawn at random (seeded).
+    derivation, contacts : optional
+        As :func:`robustemg.fault_protocol.evaluate_faults`: the recording's
+        contact->channel matrix and, where known, the contacts behind
+        ``segments`` (shape of ``segments.emg``).
 
     Returns
     -------
@@ -134,12 +138,14 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
     mask = rng.random((segments.n_grids, 8, 8)) < rate
     mask[g, r, c] = True
     one = segments.select(np.array([segment]))
+    one_contacts = None if contacts is None else np.asarray(contacts)[segment : segment + 1]
     ctx, fs = one.context_samples, one.fs
     t_raw = (np.arange(one.n_samples) - ctx) / fs
     t_pre = np.arange(one.labelled_samples) / fs
     fig, axes = plt.subplots(len(FAULT_TYPES), 2, figsize=(11, 1.6 * len(FAULT_TYPES)), sharex=True)
     for row, fault in zip(axes, FAULT_TYPES, strict=True):
-        faulted = inject_fault(one.emg, fault, mask, fs=fs, seed=seed, derivation=derivation, ranges=ranges)
+        faulted = inject_fault(one.emg, fault, mask, fs=fs, seed=seed, derivation=derivation,
+                               contacts=one_contacts, ranges=ranges)
         z = apply_zscore(bandpass(faulted.emg, fs, low_hz=prepared.low_hz, high_hz=prepared.high_hz,
                                   order=prepared.order, crop_samples=ctx), prepared.mean, prepared.std)
         if fault == "zero":
