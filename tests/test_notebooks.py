@@ -39,6 +39,9 @@ def test_committed_notebooks_have_no_outputs_and_one_parameters_cell(path):
     tagged = [c for c in book["cells"] if "parameters" in c.get("metadata", {}).get("tags", [])]
     assert len(tagged) == 1, f"{path.name} needs exactly one cell tagged 'parameters'"
     assert book["metadata"]["kernelspec"]["name"] == "robustemg"
+    # nbformat 4.5 cells carry unique ids (a cell without one draws a warning on every read).
+    ids = [c.get("id") for c in book["cells"]]
+    assert None not in ids and len(set(ids)) == len(ids), f"{path.name}: cells without a unique id"
 
 
 def test_notebook_suite_is_complete():
