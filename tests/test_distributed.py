@@ -221,6 +221,13 @@ def test_server_helpers_check_their_inputs(tmp_path):
     assert time.monotonic() - start < 10
 
 
+def test_cluster_stop_after_is_checked_before_anything_starts(tmp_path, smoke_grid):
+    grid = load_grid(smoke_grid(tmp_path, "t-dask-stop-check"))
+    with pytest.raises(ValueError, match="stop_after = -1"):
+        run_grid_on_cluster(grid, workers=1, stop_after=-1, tracking_uri=f"sqlite:///{tmp_path}/m.db")
+    assert not (tmp_path / "m.db").exists()
+
+
 def test_cli_cluster_options_need_a_cluster(tmp_path, capsys, smoke_grid):
     grid_file = smoke_grid(tmp_path, "t-cli-cluster")
     assert main(["grid", str(grid_file), "--retries", "1"]) == 2
@@ -322,6 +329,26 @@ def test_worker_killed_mid_run_is_retried_once_never_duplicated(tmp_path, cluste
     assert retry.data.tags[TASK_TAG] == lost.info.run_id
     outcome = next(o for o in report.outcomes if o.key.name == victim)
     assert outcome.run_id == retry.info.run_id
+
+
+@pytest.mark.slow
+def test_runs_failing_alike_stop_the_cluster_grid(tmp_path, cluster, mlflow_server, smoke_grid_file,
+                                                  write_stub_notebook):
+    notebook = write_stub_notebook(tmp_path / "fail.ipynb", 'raise FileNotFoundError(f"/data/s{subject}.mat")')
+    grid = load_grid(smoke_grid_file(tmp_path, name="t-dask-stop", notebook=notebook))  # 4 keys
+    report = run_grid_on_cluster(
+        grid, scheduler=cluster.scheduler_address, tracking_uri=mlflow_server.url,
+        output_root=tmp_path / "outputs", progress=False, cell_timeout_s=120, timeout_s=300, stop_after=2,
+    )
+    statuses = sorted(o.status for o in report.outcomes)
+    assert statuses == ["FAILED", "FAILED", "KILLED", "KILLED"], [(o.key.name, o.status) for o in report.outcomes]
+    assert report.stopped and "first 2 runs" in report.stopped and "FileNotFoundError" in report.stopped
+    assert not report.interrupted and report.status == "FAILED"
+    client = make_client(mlflow_server.url)
+    assert client.get_run(report.parent_run_id).info.status == "FAILED"
+    for outcome in report.outcomes:
+        if outcome.status == "KILLED":
+            assert outcome.error == report.stopped
 
 
 @pytest.mark.slow

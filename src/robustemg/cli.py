@@ -137,7 +137,8 @@ def add_grid(subparsers: Any) -> None:
 
     p.add_argument("--stop-after", type=int, metavar="N", default=None,
                    help=f"stop when the first N runs all fail with the same error (default "
-                   f"{DEFAULT_STOP_AFTER}; 0: run every key regardless; sequential grids)")
+                   f"{DEFAULT_STOP_AFTER}; 0: run every key regardless; on a cluster: the first N to "
+                   "complete, and the runs not yet finished are cancelled)")
     cluster = p.add_argument_group(
         "scaling out",
         "run each run's notebook as a task on a Dask cluster; runs log through an MLflow server "
@@ -210,11 +211,11 @@ def cmd_grid(args: argparse.Namespace) -> int:
         "cell_timeout_s": args.cell_timeout_s,
         "log_output": args.log_output,
     }
+    if args.stop_after is not None:
+        options["stop_after"] = args.stop_after
     if cluster is None:
         from .orchestration.local import run_grid
 
-        if args.stop_after is not None:
-            options["stop_after"] = args.stop_after
         report = run_grid(grid, **options)
     else:
         from .orchestration.cluster import run_grid_on_cluster

@@ -89,6 +89,7 @@ from ..tracking import (
     store_operation,
 )
 from .claims import KeyClaims
+from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
 from .runs import (
     GridReport,
@@ -578,6 +579,7 @@ def run_grid_on_cluster(
     server_host: str = LOOPBACK,
     server_log: str | os.PathLike | None = None,
     timeout_s: float | None = None,
+    stop_after: int = DEFAULT_STOP_AFTER,
 ) -> GridReport:
     """Run the grid's keys as Dask tasks; the report matches the sequential driver's.
 
@@ -609,6 +611,11 @@ def run_grid_on_cluster(
     timeout_s : float, optional
         Stop waiting after this long: unfinished runs end KILLED and the
         report is ``interrupted``.
+    stop_after : int
+        Stop when the first ``stop_after`` runs to complete all failed with
+        the same error (0: never), as the sequential driver does: the runs
+        not yet finished are cancelled and end KILLED, ``report.stopped``
+        says why.
 
     Returns
     -------
@@ -627,6 +634,8 @@ def run_grid_on_cluster(
         raise ValueError(f"retries = {retries}: expected 0 or more")
     if threads_per_task is not None and threads_per_task < 1:
         raise ValueError(f"threads_per_task = {threads_per_task}: expected at least 1")
+    if stop_after < 0:
+        raise ValueError(f"stop_after = {stop_after}: expected 0 (never stop) or more")
     # The resume rule and the stale sweep, before anything is submitted.
     report = open_grid(grid, tracking_uri, force=force, dry_run=dry_run)
     uri = report.tracking_uri
@@ -651,7 +660,7 @@ def run_grid_on_cluster(
                             output_root=output_root, progress=progress, kernel_name=kernel_name,
                             cell_timeout_s=cell_timeout_s, log_output=log_output, retries=retries,
                             threads_per_task=threads_per_task, run_resource=run_resource,
-                            timeout_s=timeout_s))
+                            timeout_s=timeout_s, stop_after=stop_after))
     finally:
         claims.close()
     return report
@@ -749,6 +758,7 @@ class _Submission:
     threads_per_task: int | None
     run_resource: str | None
     timeout_s: float | None
+    stop_after: int
 
 
 def _run_tasks(report: GridReport, job: _Submission) -> None:
@@ -766,6 +776,7 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
     bar.update(len(outcomes))
     tasks: dict[Any, DistributedTask] = {}
     futures: dict[Any, Any] = {}
+    streak = FailureStreak(job.stop_after)
     root = str(Path(job.output_root).resolve()) if job.output_root is not None else None
     try:
         for planned in job.to_run:
@@ -816,28 +827,39 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
             bar.update(1)
             if job.progress:
                 bar.write(f"{key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
+            if streak.add(outcome.status, outcome.error):
+                report.stopped = streak.message()
+                _end_unfinished(report, job, tasks, futures, outcomes, report.stopped)
+                break
     except (KeyboardInterrupt, DaskTimeoutError, TimeoutError) as stop:
         report.interrupted = True
         report.signal = stop.signum if isinstance(stop, Terminated) else None
-        pending = [f for k, f in futures.items() if k not in outcomes]
-        job.dask_client.cancel(pending, force=True)
-        if job.cluster is not None:
-            job.cluster.close()  # its workers exit, and their kernels with them
         why = (f"interrupted ({stop!r})" if isinstance(stop, KeyboardInterrupt)
                else f"grid timeout after {job.timeout_s} s")
-        for key, task in tasks.items():
-            if key not in outcomes:
-                # On a cluster this driver does not own, a run already started may
-                # still finish and end itself; SCHEDULED ones never start.
-                if job.cluster is not None:
-                    _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
-                else:
-                    for run in attempts_of(job.client, report.experiment_id, task.task_id):
-                        if run.info.status == "SCHEDULED":
-                            job.client.set_tag(run.info.run_id, "error", why)
-                            job.client.set_terminated(run.info.run_id, status="KILLED")
-                outcomes[key] = RunOutcome(key, "KILLED", task.task_id, error=why)
+        _end_unfinished(report, job, tasks, futures, outcomes, why)
     finally:
         bar.close()
     report.outcomes = [outcomes[p.key] for p in report.plan if p.key in outcomes]
 
+
+
+def _end_unfinished(report: GridReport, job: _Submission, tasks: dict, futures: dict,
+                    outcomes: dict, why: str) -> None:
+    """Cancel the tasks without an outcome and end their runs KILLED with ``why`` (fills ``outcomes``)."""
+    pending = [f for k, f in futures.items() if k not in outcomes]
+    job.dask_client.cancel(pending, force=True)
+    if job.cluster is not None:
+        job.cluster.close()  # its workers exit, and their kernels with them
+    for key, task in tasks.items():
+        if key in outcomes:
+            continue
+        # On a cluster this driver does not own, a run already started may
+        # still finish and end itself; SCHEDULED ones never start.
+        if job.cluster is not None:
+            _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
+        else:
+            for run in attempts_of(job.client, report.experiment_id, task.task_id):
+                if run.info.status == "SCHEDULED":
+                    job.client.set_tag(run.info.run_id, "error", why)
+                    job.client.set_terminated(run.info.run_id, status="KILLED")
+        outcomes[key] = RunOutcome(key, "KILLED", task.task_id, error=why)
