@@ -27,9 +27,9 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 ## The tests not marked slow: the quick check while editing.
-## The quick tests on every core (pytest-xdist; a file's tests stay on one worker, so module fixtures are built once).
+## The quick tests (not marked slow), spread over every core by pytest-xdist.
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow" -n auto --dist loadfile
+	$(PY) -m pytest -m "not slow" -n auto
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py
