@@ -96,7 +96,7 @@ def test_raw_test_contacts_derive_to_the_test_channels(subject, synthetic_subjec
     from robustemg.fault_protocol import raw_test_contacts
 
     _, _, raw_test, _ = subject
-    contacts = raw_test_contacts(_config(), synthetic_subject_file, [2, 5])
+    contacts = raw_test_contacts(_config(), synthetic_subject_file, raw_test)
     assert contacts.shape == raw_test.emg.shape and contacts.dtype == np.float32
     np.testing.assert_array_equal(differentiate(contacts), raw_test.emg)  # the loader's own segments
     assert not np.array_equal(contacts, raw_test.emg)  # contacts, not channels
@@ -104,10 +104,15 @@ def test_raw_test_contacts_derive_to_the_test_channels(subject, synthetic_subjec
     edited = shutil.copyfile(synthetic_subject_file, tmp_path / "s1.mat")
     with h5py.File(edited, "r+") as f:  # one channel changed after writing (HDF5 layout: c, r, t)
         f["emg_flexors"][3, 4, :] += 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        edited_test = load_subject(edited, duration_s=0.6, context_s=0.2).select_repetitions([2, 5])
     with pytest.raises(ValueError, match="do not derive to its channels"):
-        raw_test_contacts(_config(), edited, [2, 5])
+        raw_test_contacts(_config(), edited, edited_test)
+    with pytest.raises(ValueError, match="not .* test repetitions in file order"):
+        raw_test_contacts(_config(), synthetic_subject_file, raw_test.select(np.array([1, 0])))
     database = {**_config(), "data": {**_config()["data"], "source": "database"}}
-    assert raw_test_contacts(database, synthetic_subject_file, [2, 5]) is None
+    assert raw_test_contacts(database, synthetic_subject_file, raw_test) is None
 
 
 def test_database_file_has_no_contacts(tmp_path, tiny_recording, write_v73):
@@ -130,7 +135,7 @@ def test_a_flat_contact_loses_its_emg_only_when_the_contacts_are_known(subject, 
     kw = {"window_samples": 205, "step_samples": 102, "monitor": monitor, "faults": ["flat"], "rates": [0.25],
           "derivation": derivation_matrix(2, "column-major")}
     blind = evaluate_faults(model, raw_test, prepared, banks, **kw).detector_table()
-    contacts = raw_test_contacts(_config(), synthetic_subject_file, [2, 5])
+    contacts = raw_test_contacts(_config(), synthetic_subject_file, raw_test)
     seen = evaluate_faults(model, raw_test, prepared, banks, contacts=contacts, **kw).detector_table()
     assert blind.loc[("flat", 0.25), "tp"] == 0
     assert seen.loc[("flat", 0.25), "recall"] > 0.25
@@ -151,7 +156,7 @@ def test_fault_examples_plot_takes_the_contacts(subject, synthetic_subject_file)
 
     segments, prepared, raw_test, raw_train = subject
     monitor = QualityMonitor(segments.fs).fit(raw_train.emg)
-    contacts = raw_test_contacts(_config(), synthetic_subject_file, [2, 5])
+    contacts = raw_test_contacts(_config(), synthetic_subject_file, raw_test)
     d = derivation_matrix(2, "column-major")
     traces = []
     for known in (None, contacts):

@@ -347,18 +347,27 @@ def recording_derivation(cfg: dict) -> np.ndarray | None:
     return derivation_matrix(2, synthetic.get("channel_order", "column-major"))
 
 
-def raw_test_contacts(cfg: dict, path, repetitions: Sequence[int]) -> np.ndarray | None:
+def raw_test_contacts(cfg: dict, path, raw_test: Segments) -> np.ndarray | None:
     """The contacts behind a synthetic differential subject's test segments, or None.
 
     For a synthetic file the contacts are simulated again from the settings
-    the file stores and checked against the file: their derivation must give
-    the channels the loader reads, else the file is not what its settings say
+    the file stores and checked against ``raw_test``: their derivation must
+    give exactly those channels, else the file is not what its settings say
     (a ValueError naming it). None for database recordings (contacts unknown).
+
+    Parameters
+    ----------
+    cfg : dict
+        The run's config (its ``data`` section).
+    path : str or Path
+        The subject file.
+    raw_test : Segments
+        The test repetitions as loaded from ``path`` with the config's
+        ``data`` settings (``select_repetitions``: file order).
 
     Returns
     -------
-    ndarray of float32, shape (n_test_segments, n_grids, n_samples, 8, 8) or None
-        In the order of ``Segments.select_repetitions(repetitions)``.
+    ndarray of float32, shape of ``raw_test.emg``, or None
     """
     from .data.derivation import differentiate
     from .data.loader import open_subject
@@ -369,20 +378,22 @@ def raw_test_contacts(cfg: dict, path, repetitions: Sequence[int]) -> np.ndarray
         return None
     with open_subject(path, duration_s=data["duration_s"], context_s=data["context_s"],
                       labels=data["labels"]) as reader:
-        table = reader.table
-        index = np.flatnonzero(np.isin(table.repetition, np.asarray(list(repetitions))))
-        channels = reader.read(index)
-        contacts = file_contacts(path, table.first[index], table.n_samples)
+        table = reader.table  # where the segments lie in the file (no signal read)
+    index = np.flatnonzero(np.isin(table.repetition, np.unique(raw_test.repetition)))
+    if index.size != raw_test.n_segments or not np.array_equal(table.gesture[index], raw_test.gesture):
+        raise ValueError(f"raw_test: {raw_test.n_segments} segments that are not {path}'s test repetitions in file order")
+    contacts = file_contacts(path, table.first[index], table.n_samples)
     if contacts is None:
         return None
     order = data["synthetic"].get("channel_order", "column-major")
-    if not np.array_equal(differentiate(contacts, channel_order=order), channels):
+    if contacts.shape != raw_test.emg.shape or not np.array_equal(
+        differentiate(contacts, channel_order=order), raw_test.emg
+    ):
         raise ValueError(
             f"{path}: the contacts simulated from the file's stored settings do not derive to its "
             "channels (a file edited after it was written?); delete it to have it generated again"
         )
     return contacts
-
 
 
 def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, logger=None,
@@ -405,7 +416,7 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
     raw_test = segments.select_repetitions(pre["test_repetitions"])
     raw_train = segments.select_repetitions(pre["train_repetitions"])
     derivation = recording_derivation(cfg)
-    contacts = raw_test_contacts(cfg, run.path, pre["test_repetitions"]) if derivation is not None else None
+    contacts = raw_test_contacts(cfg, run.path, raw_test) if derivation is not None else None
     thresholds = QualityThresholds.from_dict(f["detector"], name="faults.detector")
     monitor = QualityMonitor(segments.fs, thresholds).fit(raw_train.emg)
     del raw_train
