@@ -205,7 +205,6 @@ def test_ensure_subject_file_writes_only_when_missing_or_different(tmp_path):
     synthetic.ensure_subject_file(tmp_path, 4, **{**TINY, "n_repetitions": 1})
     assert (path.stat().st_mtime_ns, path.stat().st_ino) != stamp  # other settings: rewritten
     assert load_subject(path, duration_s=0.5).n_segments == 2
-    path.write_bytes(b"garbage")  # unreadable: rewritten
     synthetic.ensure_subject_file(tmp_path, 4, **TINY)
     assert load_subject(path, duration_s=0.5).n_segments == 4
     assert not list(tmp_path.glob(".*tmp"))  # no temporary files left behind
@@ -305,6 +304,30 @@ def test_recording_settings_are_validated():
         synthetic.simulate_recording(1, channel_order="snake", **TINY)
     with pytest.raises(ValueError, match="^volume_conductor='x'"):
         synthetic.simulate_recording(1, volume_conductor="x", **TINY)
+
+
+def _database_like_file(path):
+    """A subject file in the database's layout that the simulator did not write."""
+    with h5py.File(path, "w") as f:
+        f.create_dataset("emg_extensors", data=np.ones((8, 8, 10)))
+
+
+@pytest.mark.parametrize("content", ["database", "garbage", "foreign-generator"])
+def test_a_file_the_simulator_did_not_write_is_never_overwritten(tmp_path, content):
+    path = tmp_path / "s1.mat"
+    if content == "database":
+        _database_like_file(path)
+    elif content == "garbage":
+        path.write_bytes(b"garbage")
+    else:
+        _database_like_file(path)
+        with h5py.File(path, "r+") as f:
+            f.attrs[synthetic.SETTINGS_ATTRIBUTE] = json.dumps({"generator": "someone.else"})
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError, match=r"s1\.mat: exists and was not written by the simulator"):
+        synthetic.ensure_subject_file(tmp_path, 1, **TINY)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.mat"]  # no temporary left
 
 
 def test_older_simulator_version_is_rewritten(tmp_path):

@@ -240,6 +240,45 @@ def test_standalone_run_has_the_grid_childs_name_tags_and_hash(tmp_path, sqlite_
     assert client.get_experiment(experiment_id).tags[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
 
 
+# ------------------------------------------------ a real recording is never overwritten (issue 31.1)
+
+
+def _recording_folder(tmp_path, tiny_recording, write_v73) -> tuple[Path, bytes]:
+    folder = tmp_path / "database"
+    folder.mkdir()
+    write_v73(folder / "s1.mat", tiny_recording)
+    return folder, (folder / "s1.mat").read_bytes()
+
+
+def test_run_synthetic_on_the_database_folder_refuses_and_leaves_the_recording(
+    tmp_path, capsys, tiny_recording, write_v73
+):
+    folder, before = _recording_folder(tmp_path, tiny_recording, write_v73)
+    grid = _database_grid(tmp_path, folder, subjects=(1,))
+    code = main(["run", "--model", "lda", "--augmentation", "0", "--subject", "1",
+                 "--params", str(grid), "--synthetic"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and "FileExistsError" in err[0] and str(folder / "s1.mat") in err[0]
+    assert "not written by the simulator" in err[0]
+    assert (folder / "s1.mat").read_bytes() == before
+    assert sorted(p.name for p in folder.iterdir()) == ["s1.mat"]
+
+
+def test_synthetic_cache_on_the_database_folder_is_refused_before_any_run(
+    tmp_path, monkeypatch, tiny_recording, write_v73
+):
+    folder, before = _recording_folder(tmp_path, tiny_recording, write_v73)
+
+    def edit(s):
+        s["data"] = {"source": "synthetic", "folder": None}
+        s["grid"]["subject"] = [1]
+    monkeypatch.setenv("ROBUSTEMG_SYNTHETIC_CACHE", str(folder))
+    with pytest.raises(DataCheckError, match="data.source is synthetic.*s1.mat.*never overwritten"):
+        check_grid_data(load_grid(_grid_file(tmp_path, edit)))
+    assert (folder / "s1.mat").read_bytes() == before
+
+
 # --------------------------------------------------------------------------- item 3/7/8: CLI
 
 

@@ -391,7 +391,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
 
     from .data.segments import DatabaseError
 
-    return (DatabaseError, FileNotFoundError, IsADirectoryError, PermissionError,
+    return (DatabaseError, FileExistsError, FileNotFoundError, IsADirectoryError, PermissionError,
             pickle.UnpicklingError, zipfile.BadZipFile, EOFError)
 
 

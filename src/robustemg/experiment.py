@@ -35,6 +35,7 @@ __all__ = [
     "RunData",
     "RunResult",
     "subject_path",
+    "synthetic_cache_folder",
     "load_run_data",
     "make_banks",
     "make_model",
@@ -112,18 +113,28 @@ class RunResult:
         return self.protocol.per_mask
 
 
+def synthetic_cache_folder(data: dict[str, Any]) -> Path:
+    """Where synthetic subject files are cached: ``data.folder``, else $ROBUSTEMG_SYNTHETIC_CACHE, else data/synthetic."""
+    # The cache's place is not part of a run's settings (the files are a function of
+    # data.synthetic), so the environment may move it without making runs stale.
+    default = os.environ.get("ROBUSTEMG_SYNTHETIC_CACHE") or repo_root() / "data" / "synthetic"
+    folder = Path(data["folder"] or default).expanduser()
+    return folder if folder.is_absolute() else repo_root() / folder
+
+
 def subject_path(cfg: dict[str, Any]) -> Path:
-    """The file of the run's subject: ``<folder>/s<N>.mat``, generated first for synthetic data."""
+    """The file of the run's subject: ``<folder>/s<N>.mat``, generated first for synthetic data.
+
+    Raises
+    ------
+    FileExistsError
+        The synthetic cache's ``s<N>.mat`` exists and the simulator did not write
+        it (e.g. ``data.folder`` points at the real database): it is never overwritten.
+    """
     data = cfg["data"]
     subject = int(cfg["subject"])
     if data["source"] == "synthetic":
-        # The cache's place is not part of a run's settings (the files are a function of
-        # data.synthetic), so the environment may move it without making runs stale.
-        default = os.environ.get("ROBUSTEMG_SYNTHETIC_CACHE") or repo_root() / "data" / "synthetic"
-        folder = Path(data["folder"] or default).expanduser()
-        if not folder.is_absolute():
-            folder = repo_root() / folder
-        return ensure_subject_file(folder, subject, **data["synthetic"])
+        return ensure_subject_file(synthetic_cache_folder(data), subject, **data["synthetic"])
     folder = Path(data["folder"] or os.environ["ROBUSTEMG_DATA"]).expanduser()
     return folder / f"s{subject}.mat"
 

@@ -78,6 +78,7 @@ __all__ = [
     "RECORDINGS",
     "VOLUME_CONDUCTORS",
     "ensure_subject_file",
+    "written_by_simulator",
     "file_contacts",
     "monopolar_contacts",
     "monopolar_segments",
@@ -919,6 +920,16 @@ def _stored_meta(path: Path) -> dict | None:
         return None
 
 
+def written_by_simulator(path: str | Path) -> bool:
+    """Whether ``path`` is a subject file this simulator wrote (any version or settings).
+
+    Only such a file may be replaced by :func:`ensure_subject_file`; a database
+    recording, a foreign or an unreadable file is never written over.
+    """
+    meta = _stored_meta(Path(path))
+    return isinstance(meta, dict) and meta.get("generator") == __name__
+
+
 def file_contacts(path: str | Path, first: Sequence[int] | np.ndarray, n_samples: int) -> np.ndarray | None:
     """The contacts behind segments of a subject file this simulator wrote, from the settings it stores.
 
@@ -957,8 +968,10 @@ def ensure_subject_file(
 
     The settings (seed, every simulator setting with defaults filled in,
     storage dtype and :data:`SIMULATOR_VERSION`) are compared with those
-    stored in the file's ``robustemg_synthetic`` attribute; a missing,
-    unreadable or differently made file is (re)written.
+    stored in the file's ``robustemg_synthetic`` attribute; a missing file,
+    or one this simulator wrote with other settings or at another version, is
+    (re)written (atomically: a temporary file, then a rename). Any other file
+    at that path (a database recording, an unreadable file) is never touched.
 
     Parameters
     ----------
@@ -977,6 +990,11 @@ def ensure_subject_file(
     -------
     Path
         The subject file.
+
+    Raises
+    ------
+    FileExistsError
+        ``folder/s{subject}.mat`` exists and this simulator did not write it.
     """
     seed = default_seed(subject) if seed is None else seed
     path = Path(folder) / f"s{int(subject)}.mat"
@@ -986,6 +1004,17 @@ def ensure_subject_file(
         "dtype": dtype,
         "settings": recording_settings(seed, **kwargs),
     }
-    if path.is_file() and _stored_meta(path) == json.loads(json.dumps(wanted, sort_keys=True)):
-        return path
+    if path.exists() or path.is_symlink():
+        stored = _stored_meta(path) if path.is_file() else None
+        if stored == json.loads(json.dumps(wanted, sort_keys=True)):
+            return path
+        if not (path.is_file() and written_by_simulator(path)):
+            # Never write over what the simulator did not write: with data.folder
+            # pointing at the real database, s1.mat is a recording, not a cache entry.
+            raise FileExistsError(
+                f"{path}: exists and was not written by the simulator (no "
+                f"{SETTINGS_ATTRIBUTE!r} attribute naming {__name__}); refusing to overwrite "
+                "it with synthetic data. Point data.folder (or $ROBUSTEMG_SYNTHETIC_CACHE) "
+                "at a folder of its own for the synthetic cache, or remove the file."
+            )
     return write_subject_file(path, seed, dtype=dtype, **kwargs)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..config import ConfigError, Grid
 
-__all__ = ["DataCheckError", "grid_data_files", "check_subject_header", "check_grid_data"]
+__all__ = ["DataCheckError", "foreign_synthetic_targets", "grid_data_files", "check_subject_header", "check_grid_data"]
 
 
 class DataCheckError(ConfigError):
@@ -39,6 +39,32 @@ def grid_data_files(grid: Grid) -> dict[Path, list[str]]:
         folder = Path(data["folder"] or os.environ.get("ROBUSTEMG_DATA", "")).expanduser()
         files.setdefault(folder / f"s{key.subject}.mat", []).append(key.name)
     return files
+
+
+def foreign_synthetic_targets(grid: Grid) -> dict[Path, list[str]]:
+    """Synthetic cache files of the grid that exist but were not written by the simulator.
+
+    A grid with ``data.source: synthetic`` and ``data.folder`` pointing at the
+    real database would otherwise have its runs fail one by one (the simulator
+    refuses to overwrite a recording); here it is refused before the first run.
+
+    Returns
+    -------
+    dict
+        ``{path: [run names]}``; empty when every synthetic target is free or the simulator's.
+    """
+    from ..data.synthetic import written_by_simulator
+    from ..experiment import synthetic_cache_folder
+
+    found: dict[Path, list[str]] = {}
+    for key in grid.runs:
+        data = grid.run_config(key)["data"]
+        if data["source"] != "synthetic":
+            continue
+        path = synthetic_cache_folder(data) / f"s{key.subject}.mat"
+        if (path.exists() or path.is_symlink()) and not (path.is_file() and written_by_simulator(path)):
+            found.setdefault(path, []).append(key.name)
+    return found
 
 
 def _header_variables(path: Path) -> dict[str, tuple[int, ...]]:
@@ -90,6 +116,15 @@ def check_grid_data(grid: Grid, *, files: Iterable[Path] | None = None) -> int:
         One line per bad file (what is wrong and how many runs need it), before
         any run is created.
     """
+    foreign = foreign_synthetic_targets(grid) if files is None else {}
+    if foreign:
+        names = ", ".join(str(p) for p in foreign)
+        raise DataCheckError(
+            f"{grid.path}: data.source is synthetic, but {names} exist(s) and "
+            "were not written by the simulator (a recording?); they are never overwritten, "
+            "so no run was started: point 'data.folder' (or $ROBUSTEMG_SYNTHETIC_CACHE) at a "
+            "folder of its own for the synthetic cache"
+        )
     needed = grid_data_files(grid)
     paths = list(files) if files is not None else list(needed)
     labels = grid.settings["data"]["labels"]
