@@ -114,8 +114,10 @@ def test_bad_input_is_named():
         channel_order_table("snake")
     with pytest.raises(ValueError, match="exactly once"):
         channel_order_table(np.zeros((8, 8), dtype=int))
-    with pytest.raises(ValueError, match=r"\(8, 8\) integer table"):
+    with pytest.raises(ValueError, match=r"\(rows, cols\) integer table"):
         channel_order_table(np.arange(64))
+    with pytest.raises(ValueError, match=r"\(16, 4\) integer table"):
+        channel_order_table(np.arange(64).reshape(8, 8), (16, 4))
     with pytest.raises(ValueError, match="contacts: expected shape"):
         differentiate(np.zeros((2, 10, 64)))
     with pytest.raises(ValueError, match="contact \\(2, 0, 0\\)"):

@@ -328,7 +328,7 @@ def _subject_number(text: str) -> int:
 
 @subcommand
 def add_run(subparsers: Any) -> None:
-    """``run --model M --augmentation A --subject N [--params FILE] [--synthetic | --data DIR] [--set K=V ...]``."""
+    """``run --model M --augmentation A --subject N [--params FILE] [--synthetic | --data DIR] [--source NAME] [--set K=V ...]``."""
     p = subparsers.add_parser(
         "run",
         help="train and evaluate one (model, augmentation, subject) in this process",
@@ -341,8 +341,11 @@ def add_run(subparsers: Any) -> None:
     p.add_argument("--subject", required=True, type=_subject_number, help="subject number (1-based: s1.mat)")
     p.add_argument("--params", help="grid file whose settings to use (default params/demo.yaml)")
     source = p.add_mutually_exclusive_group()
-    source.add_argument("--synthetic", action="store_true", help="use synthetic data")
-    source.add_argument("--data", metavar="DIR", help="database folder with s1.mat..s20.mat")
+    source.add_argument("--synthetic", action="store_true", help="use synthetic data (--source synthetic)")
+    source.add_argument("--data", metavar="DIR", help="folder of recordings (data.folder); the source is "
+                        "--source, else the first recorded source registered (database: s1.mat..s20.mat)")
+    p.add_argument("--source", metavar="NAME", help="data source of robustemg.sources (data.source), "
+                   "e.g. database or synthetic")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
                    help="override a setting, e.g. train.epochs=2; repeatable")
     p.add_argument("--track", action="store_true",
@@ -360,12 +363,22 @@ def _params_file(path: str | None) -> Path:
 
 def _run_config(args: argparse.Namespace) -> dict:
     from .config import load_run_config
+    from .sources import get_source, source_names
 
     overrides: dict[str, Any] = {}
+    name = getattr(args, "source", None)
+    if name is not None and name not in source_names():
+        raise UsageError(f"--source {name}: expected one of {list(source_names())}")
     if args.synthetic:
-        overrides["data.source"] = "synthetic"
-    if args.data:
-        overrides.update({"data.source": "database", "data.folder": str(Path(args.data).resolve())})
+        made = [n for n in source_names() if not get_source(n).recorded]
+        if name is not None and name not in made:
+            raise UsageError(f"--synthetic and --source {name}: {name!r} is a recorded source")
+        overrides["data.source"] = name or made[0]
+    elif args.data:
+        recorded = [n for n in source_names() if get_source(n).recorded]
+        overrides.update({"data.source": name or recorded[0], "data.folder": str(Path(args.data).resolve())})
+    elif name is not None:
+        overrides["data.source"] = name
     overrides.update(parse_assignments(args.overrides, option="--set"))
     return load_run_config(
         _params_file(args.params), model=args.model, augmentation=args.augmentation,

@@ -39,6 +39,7 @@ from .grid_checks import GridFileError, check_grid, load_grid_yaml
 from .mitigation import HANDLINGS
 from .names import MODEL_NAMES, NETWORK_NAMES
 from .paths import repo_root
+from .sources import get_source, source_names
 from .stats import UNIT_MASK, UNIT_SUBJECT, UNITS
 
 __all__ = [
@@ -112,15 +113,21 @@ def _offsets(v: Any) -> str | None:
     return None if v in ("all", "center") else "'all' (the 9 shift patches) or 'center'"
 
 
-def _synthetic_settings(v: Any) -> str | None:
-    """Check ``data.synthetic`` against the simulator (``recording``, ``n_gestures``, ...)."""
-    from .data.synthetic import recording_settings  # the simulator imports nothing from config
+def _source_name(v: Any) -> str | None:
+    """``data.source``: a registered source (:mod:`robustemg.sources`)."""
+    return None if v in source_names() else f"one of {list(source_names())}"
 
-    try:
-        recording_settings(0, **v)
-    except (TypeError, ValueError) as error:
-        return f"settings of simulate_recording ({error})"
-    return None
+
+def _source_fields() -> dict[str, Field]:
+    """``data.<options_key>`` of every registered source that has its own settings."""
+    return {
+        source.options_key: Field(
+            (dict,), {}, f"settings of data source {source.name!r} ({source.description})",
+            source.check_options,
+        )
+        for source in map(get_source, source_names())
+        if source.options_key
+    }
 
 
 _NUM = (int, float)
@@ -146,7 +153,10 @@ _HANDLINGS = HANDLINGS
 #: are free-form keyword dicts, checked against the functions they feed.
 SCHEMA: dict[str, dict[str, Field]] = {
     "data": {
-        "source": Field((str,), "synthetic", "'synthetic' or 'database'", _one_of("synthetic", "database")),
+        "source": Field(
+            (str,), "synthetic", "a data source of robustemg.sources: " + ", ".join(map(repr, source_names())),
+            _source_name,
+        ),
         "folder": Field(
             (str,),
             None,
@@ -159,12 +169,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
             _NUM, 0.25, "context read on each side for zero-phase filtering, seconds", _non_negative
         ),
         "labels": Field((str,), "adjusted", "'adjusted' or 'cue' label vectors", _one_of("adjusted", "cue")),
-        "synthetic": Field(
-            (dict,),
-            {},
-            "keyword arguments of simulate_recording, e.g. recording: differential | monopolar",
-            _synthetic_settings,
-        ),
+        # data.synthetic (keyword arguments of simulate_recording, e.g. recording:
+        # monopolar, grid: [16, 4]) and any other source's own settings: _source_fields.
+        **_source_fields(),
     },
     "preprocess": {
         "low_hz": Field(_NUM, 10.0, "band-pass low edge, Hz", _positive),
@@ -339,12 +346,9 @@ def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
     if train["mode"] == "span" and train["span_windows"] is None:
         raise ConfigError(f"{where}'train.mode' is 'span' but 'train.span_windows' is not set")
     _check_faults(cfg.get("faults"), cfg, where)
-    data = cfg["data"]
-    if data["source"] == "database" and not (data["folder"] or os.environ.get("ROBUSTEMG_DATA")):
-        raise ConfigError(
-            f"{where}'data.source' is 'database' but neither 'data.folder' nor $ROBUSTEMG_DATA "
-            "names the folder with s1.mat..s20.mat"
-        )
+    problem = get_source(cfg["data"]["source"]).check_settings(cfg["data"])
+    if problem:
+        raise ConfigError(f"{where}{problem}")
     if "model" in cfg and cfg["model"] not in MODEL_NAMES:
         raise ConfigError(f"{where}model {cfg['model']!r}: expected one of {list(MODEL_NAMES)}")
     if "augmentation" in cfg and cfg["augmentation"] not in AUGMENTATIONS:

@@ -19,14 +19,14 @@ import pandas as pd
 import torch
 
 from . import augment, datasets, lda_training, models
-from .data import N_GESTURES, Segments, load_subject
-from .data.synthetic import ensure_subject_file
+from .data import Segments
 from .evaluate import ProtocolResult, evaluate_dropout
 from .lda_protocol import evaluate_dropout_lda
 from .models.lda import LDADecoder
 from .names import LDA
-from .paths import repo_root
 from .preprocess import PreparedSubject, load_prepared_subject
+from .sources import get_source
+from .sources.synthetic import synthetic_cache_folder
 from .train import EpochMetrics, TrainConfig, Trainer
 from .windows import window_params
 
@@ -113,17 +113,8 @@ class RunResult:
         return self.protocol.per_mask
 
 
-def synthetic_cache_folder(data: dict[str, Any]) -> Path:
-    """Where synthetic subject files are cached: ``data.folder``, else $ROBUSTEMG_SYNTHETIC_CACHE, else data/synthetic."""
-    # The cache's place is not part of a run's settings (the files are a function of
-    # data.synthetic), so the environment may move it without making runs stale.
-    default = os.environ.get("ROBUSTEMG_SYNTHETIC_CACHE") or repo_root() / "data" / "synthetic"
-    folder = Path(data["folder"] or default).expanduser()
-    return folder if folder.is_absolute() else repo_root() / folder
-
-
 def subject_path(cfg: dict[str, Any]) -> Path:
-    """The file of the run's subject: ``<folder>/s<N>.mat``, generated first for synthetic data.
+    """The file of the run's subject, from its source: e.g. ``<folder>/s<N>.mat``, simulated first for synthetic data.
 
     Raises
     ------
@@ -131,12 +122,7 @@ def subject_path(cfg: dict[str, Any]) -> Path:
         The synthetic cache's ``s<N>.mat`` exists and the simulator did not write
         it (e.g. ``data.folder`` points at the real database): it is never overwritten.
     """
-    data = cfg["data"]
-    subject = int(cfg["subject"])
-    if data["source"] == "synthetic":
-        return ensure_subject_file(synthetic_cache_folder(data), subject, **data["synthetic"])
-    folder = Path(data["folder"] or os.environ["ROBUSTEMG_DATA"]).expanduser()
-    return folder / f"s{subject}.mat"
+    return get_source(cfg["data"]["source"]).ensure_subject_file(cfg["data"], int(cfg["subject"]))
 
 
 def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunData:
@@ -161,6 +147,7 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
     t0 = time.perf_counter()
     path = subject_path(cfg)
     data, pre = cfg["data"], cfg["preprocess"]
+    source = get_source(data["source"])
     load = {
         "duration_s": data["duration_s"],
         "context_s": data["context_s"],
@@ -176,23 +163,19 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         # electrode is the same dropout either way.
         "rectified": cfg.get("model") != LDA,
     }
-    prepared = load_prepared_subject(path, **load, **prepare)
+    prepared = load_prepared_subject(path, **load, **prepare, opener=source.opener(data, cfg["subject"]))
     seconds = {"load_prepare": time.perf_counter() - t0}
     segments = None
     if keep_segments:
         t1 = time.perf_counter()
-        segments = load_subject(path, **load)
+        segments = source.load_segments(path, data, cfg["subject"])
         seconds["load"] = time.perf_counter() - t1
     fs = prepared.train.fs
     window_samples, step_samples = window_params(
         fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"]
     )
-    # Synthetic subjects have as many classes as the largest gesture in the prepared splits.
-    n_outputs = (
-        N_GESTURES
-        if data["source"] == "database"
-        else int(max(prepared.train.gesture.max(), prepared.test.gesture.max(initial=0))) + 1
-    )
+    # The database's models predict its 65 gestures; a synthetic subject's, the gestures it has.
+    n_outputs = source.n_classes(data, np.concatenate([prepared.train.gesture, prepared.test.gesture]))
     return RunData(
         prepared=prepared,
         path=Path(path),

@@ -323,37 +323,35 @@ def evaluate_faults(
 def recording_derivation(cfg: dict) -> np.ndarray | None:
     """The contact->channel matrix of a run's data, or None for a monopolar recording.
 
-    ``faults.derivation`` ``auto``: the database is differential; a synthetic
-    file is what its ``data.synthetic.recording`` says (the simulator's
-    default where the setting is absent and the simulator has one, else
-    monopolar).
+    ``faults.derivation`` ``auto``: what the run's source declares
+    (:meth:`robustemg.sources.Source.geometry`: the database is differential;
+    a synthetic file what its ``data.synthetic.recording`` says).
+    ``differential`` forces the derivation on the declared grids (with their
+    channel order, column-major where none is declared).
     """
-    import inspect
-
     from .data.derivation import derivation_matrix
-    from .data.synthetic import simulate_recording
+    from .sources import get_source
 
     choice = cfg["faults"]["derivation"]
-    synthetic = cfg["data"]["synthetic"]
+    geometry = get_source(cfg["data"]["source"]).geometry(cfg["data"])
     if choice == "auto":
-        if cfg["data"]["source"] == "database":
-            choice = "differential"
-        else:
-            param = inspect.signature(simulate_recording).parameters.get("recording")
-            default = param.default if param is not None else "monopolar"
-            choice = synthetic.get("recording", default)
+        choice = geometry.recording
     if choice == "monopolar":
         return None
-    return derivation_matrix(2, synthetic.get("channel_order", "column-major"))
+    order = geometry.channel_order or "column-major"
+    return derivation_matrix(
+        geometry.n_grids, order if isinstance(order, str) else np.asarray(order), geometry.shape
+    )
 
 
 def raw_test_contacts(cfg: dict, path, raw_test: Segments) -> np.ndarray | None:
-    """The contacts behind a synthetic differential subject's test segments, or None.
+    """The contacts behind a differential subject's test segments, or None.
 
-    For a synthetic file the contacts are simulated again from the settings
-    the file stores and checked against ``raw_test``: their derivation must
-    give exactly those channels, else the file is not what its settings say
-    (a ValueError naming it). None for database recordings (contacts unknown).
+    Asks the run's source (:meth:`robustemg.sources.Source.raw_contacts`):
+    for a synthetic file the contacts are simulated again from the settings
+    the file stores and checked against ``raw_test`` (a ValueError naming
+    the file if they do not derive to its channels); None for recordings
+    (contacts unknown).
 
     Parameters
     ----------
@@ -369,31 +367,9 @@ def raw_test_contacts(cfg: dict, path, raw_test: Segments) -> np.ndarray | None:
     -------
     ndarray of float32, shape of ``raw_test.emg``, or None
     """
-    from .data.derivation import differentiate
-    from .data.loader import open_subject
-    from .data.synthetic import file_contacts
+    from .sources import get_source
 
-    data = cfg["data"]
-    if data["source"] != "synthetic":
-        return None
-    with open_subject(path, duration_s=data["duration_s"], context_s=data["context_s"],
-                      labels=data["labels"]) as reader:
-        table = reader.table  # where the segments lie in the file (no signal read)
-    index = np.flatnonzero(np.isin(table.repetition, np.unique(raw_test.repetition)))
-    if index.size != raw_test.n_segments or not np.array_equal(table.gesture[index], raw_test.gesture):
-        raise ValueError(f"raw_test: {raw_test.n_segments} segments that are not {path}'s test repetitions in file order")
-    contacts = file_contacts(path, table.first[index], table.n_samples)
-    if contacts is None:
-        return None
-    order = data["synthetic"].get("channel_order", "column-major")
-    if contacts.shape != raw_test.emg.shape or not np.array_equal(
-        differentiate(contacts, channel_order=order), raw_test.emg
-    ):
-        raise ValueError(
-            f"{path}: the contacts simulated from the file's stored settings do not derive to its "
-            "channels (a file edited after it was written?); delete it to have it generated again"
-        )
-    return contacts
+    return get_source(cfg["data"]["source"]).raw_contacts(cfg["data"], path, raw_test)
 
 
 def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, logger=None,
@@ -406,13 +382,12 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
     """
     import time
 
-    from .data import load_subject
+    from .sources import get_source
 
     t0 = time.perf_counter()
     f = cfg["faults"]
     data, pre = cfg["data"], cfg["preprocess"]
-    segments = load_subject(run.path, duration_s=data["duration_s"], context_s=data["context_s"],
-                            labels=data["labels"])
+    segments = get_source(data["source"]).load_segments(run.path, data, cfg.get("subject"))
     raw_test = segments.select_repetitions(pre["test_repetitions"])
     raw_train = segments.select_repetitions(pre["train_repetitions"])
     derivation = recording_derivation(cfg)

@@ -127,19 +127,23 @@ def _check_options(options: Any, accepted: set[str] | None, key: str, what: str)
         raise GridFileError(f"'{key}' has unknown option(s) {unknown}; {what} takes {sorted(accepted)}")
 
 
-def _data_fs(cfg: Mapping[str, Any]) -> float | None:
-    """The sampling rate a run will see: the synthetic generator's, or the database's."""
+def _data_geometry(cfg: Mapping[str, Any]) -> Any:
+    """The array a run will see (its source's declared geometry), or None if unknown."""
+    from .sources import get_source, source_names
+
     data = cfg.get("data", {})
-    if data.get("source") == "synthetic":
-        from .data.synthetic import simulate_recording
+    if data.get("source") not in source_names():
+        return None
+    try:
+        return get_source(data["source"]).geometry(data)
+    except (TypeError, ValueError):
+        return None  # bad source settings: config's own check of them names the key
 
-        default = inspect.signature(simulate_recording).parameters["fs"].default
-        return float((data.get("synthetic") or {}).get("fs", default))
-    if data.get("source") == "database":
-        from .data.loader import DATABASE_FS
 
-        return DATABASE_FS
-    return None
+def _data_fs(cfg: Mapping[str, Any]) -> float | None:
+    """The sampling rate a run will see: its source's geometry's."""
+    geometry = _data_geometry(cfg)
+    return None if geometry is None else geometry.fs
 
 
 def _check_device(device: Any) -> None:
@@ -210,18 +214,12 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
                 f"'preprocess.high_hz' = {pre['high_hz']} is at or above Nyquist ({fs / 2:g} Hz for "
                 f"fs = {fs:g} Hz); expected below {fs / 2:g}"
             )
-    if data.get("source") == "synthetic":
-        from .data.synthetic import simulate_recording
+    from .sources import get_source, source_names
 
-        # Unknown or invalid simulator keys are refused by config's own check of
-        # data.synthetic (against the simulator); here only the cross-field rule.
-        options = data.get("synthetic") or {}
-        movement = float(options.get("movement_s", inspect.signature(simulate_recording).parameters["movement_s"].default))
-        if "duration_s" in data and data["duration_s"] > movement:
-            raise GridFileError(
-                f"'data.duration_s' = {data['duration_s']} is longer than a movement "
-                f"('data.synthetic.movement_s' = {movement:g})"
-            )
+    if data.get("source") in source_names():
+        problem = get_source(data["source"]).check_run(data)
+        if problem:
+            raise GridFileError(problem)
     _check_device(cfg.get("train", {}).get("device"))
     model = cfg.get("model")
     options = cfg.get("model_options", {})

@@ -19,15 +19,15 @@ so the loaded segments (with context) never exist whole.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.signal
 
-from .data.loader import EMG_VARIABLES, DatabaseWarning, open_subject
+from .data.loader import DatabaseWarning, open_subject
 from .data.segments import Segments
 
 __all__ = [
@@ -352,6 +352,7 @@ def load_prepared_subject(
     order: int = 4,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
     rectified: bool = True,
+    opener: Callable[..., Any] | None = None,
 ) -> PreparedSubject:
     """Band-pass, crop the context, z-score with training statistics, rectify: a subject file.
 
@@ -386,6 +387,13 @@ def load_prepared_subject(
         with 0.25 s context).
     rectified : bool
         As :func:`prepare_subject`.
+    opener : callable, optional
+        Opens the file: called as :func:`robustemg.data.open_subject` is
+        (``path`` and the keywords ``duration_s``, ``context_s``, ``labels``,
+        ``fs``, ``subject``), it returns a reader of that interface whose
+        ``table.geometry`` gives the array's shape; a data source's
+        :meth:`robustemg.sources.Source.opener`. Default
+        :func:`robustemg.data.open_subject` (the database's format and array).
 
     Returns
     -------
@@ -416,15 +424,16 @@ def load_prepared_subject(
     chunk_segments = int(chunk_segments)
     band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
     path = Path(path)
-    with open_subject(
+    with (opener or open_subject)(
         path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject
     ) as reader:
         table = reader.table
+        geometry = table.geometry
         bandpass_sos(table.fs, low_hz, high_hz, order)  # validate before reading signal
         train_idx, test_idx = _split_index(table.repetition, train_reps, test_reps, table.subject)
         n_out = table.n_samples - 2 * table.context_samples
         outputs = [
-            np.empty((index.size, len(EMG_VARIABLES), n_out, 8, 8), dtype=np.float32)
+            np.empty((index.size, geometry.n_grids, n_out, *geometry.shape), dtype=np.float32)
             for index in (train_idx, test_idx)
         ]
         # For every segment: which output (0 train, 1 test, -1 neither) and its row there.
@@ -434,7 +443,7 @@ def load_prepared_subject(
             split_of[index], row_of[index] = k, np.arange(index.size)
         wanted = np.flatnonzero(split_of >= 0)  # file order
         raw = np.empty(
-            (min(chunk_segments, wanted.size), len(EMG_VARIABLES), table.n_samples, 8, 8),
+            (min(chunk_segments, wanted.size), geometry.n_grids, table.n_samples, *geometry.shape),
             dtype=np.float32,
         )
         for start in range(0, wanted.size, chunk_segments):
@@ -467,6 +476,7 @@ def load_prepared_subject(
             subject=table.subject,
             context_samples=0,
             skipped=table.skipped,
+            geometry=geometry,
         )
 
     return PreparedSubject(

@@ -17,7 +17,8 @@ Channel order
 -------------
 Where channel k sits on the 8 x 8 grid is ``channel_order``: an (8, 8) integer
 array whose entry ``[r, c]`` is the channel index (0..63) at grid row r,
-column c, or a name:
+column c, or a name (any other ``rows x cols`` grid alike: a ``(rows, cols)``
+table of 0..rows*cols-1, or a name with ``rows`` for 8):
 
 * ``"column-major"`` (the default): MATLAB's column-major reshape of the 64
   channel indices onto the grid, channel k at row ``k % 8``, column ``k // 8``,
@@ -57,77 +58,92 @@ __all__ = [
 CHANNEL_ORDERS = ("column-major", "row-major")
 
 
-def channel_order_table(order: str | np.ndarray = "column-major") -> np.ndarray:
+def channel_order_table(
+    order: str | np.ndarray = "column-major", shape: tuple[int, int] | None = None
+) -> np.ndarray:
     """The channel index at each grid position, validated.
 
     Parameters
     ----------
-    order : {"column-major", "row-major"} or array_like of int, shape (8, 8)
+    order : {"column-major", "row-major"} or array_like of int, shape (rows, cols)
         A name (see the module docstring) or the table itself: ``order[r, c]``
-        is the channel index 0..63 at row r, column c; every index once.
+        is the channel index 0..rows*cols-1 at row r, column c; every index once.
+    shape : (int, int), optional
+        The grid's ``(rows, cols)``; default (8, 8) for a name, the table's own
+        shape for a table (which must then equal ``shape`` if given).
 
     Returns
     -------
-    ndarray of int64, shape (8, 8)
+    ndarray of int64, shape (rows, cols)
         ``order[r, c]`` = channel index; ``"column-major"`` gives
-        ``r + 8 * c``.
+        ``r + rows * c`` (``r + 8 * c`` on the database's grids).
 
     Raises
     ------
     ValueError
-        For an unknown name, or a table that is not an (8, 8) permutation of
-        0..63.
+        For an unknown name, or a table that is not a (rows, cols) permutation
+        of 0..rows*cols-1.
     """
     if isinstance(order, str):
-        rows, cols = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
+        n_rows, n_cols = (8, 8) if shape is None else (int(shape[0]), int(shape[1]))
+        rows, cols = np.meshgrid(np.arange(n_rows), np.arange(n_cols), indexing="ij")
         if order == "column-major":
-            return rows + 8 * cols
+            return rows + n_rows * cols
         if order == "row-major":
-            return 8 * rows + cols
+            return n_cols * rows + cols
         raise ValueError(
-            f"channel_order={order!r}: expected one of {CHANNEL_ORDERS} or an (8, 8) table"
+            f"channel_order={order!r}: expected one of {CHANNEL_ORDERS} or a (rows, cols) table"
         )
     table = np.asarray(order)
-    if table.shape != (8, 8) or not np.issubdtype(table.dtype, np.integer):
+    want = "(rows, cols)" if shape is None else str(tuple(int(n) for n in shape))
+    bad_shape = table.ndim != 2 or (shape is not None and table.shape != tuple(shape))
+    if bad_shape or not np.issubdtype(table.dtype, np.integer):
         raise ValueError(
-            f"channel_order: expected an (8, 8) integer table of channel indices, "
+            f"channel_order: expected a {want} integer table of channel indices, "
             f"got shape {table.shape} dtype {table.dtype}"
         )
-    if not np.array_equal(np.sort(table.reshape(-1)), np.arange(64)):
-        raise ValueError("channel_order: expected every channel index 0..63 exactly once")
+    n = table.size
+    if not np.array_equal(np.sort(table.reshape(-1)), np.arange(n)):
+        raise ValueError(f"channel_order: expected every channel index 0..{n - 1} exactly once")
     return table.astype(np.int64)
 
 
 def _positions(order: np.ndarray) -> np.ndarray:
-    """Flat grid position ``r * 8 + c`` of each channel index 0..63, shape (64,)."""
-    pos = np.empty(64, dtype=np.int64)
-    pos[order.reshape(-1)] = np.arange(64)
+    """Flat grid position ``r * cols + c`` of each channel index, shape (rows * cols,)."""
+    pos = np.empty(order.size, dtype=np.int64)
+    pos[order.reshape(-1)] = np.arange(order.size)
     return pos
 
 
 def derivation_matrix(
-    n_grids: int = 2, channel_order: str | np.ndarray = "column-major"
+    n_grids: int = 2,
+    channel_order: str | np.ndarray = "column-major",
+    shape: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """The derivation as a linear map from contacts to channels.
 
     Parameters
     ----------
     n_grids : int
-        Grids of 64 contacts chained along the channel index (the database: 2).
+        Grids of ``rows * cols`` contacts chained along the channel index (the
+        database: 2 grids of 64).
     channel_order : see :func:`channel_order_table`
+    shape : (int, int), optional
+        The grid's ``(rows, cols)``, see :func:`channel_order_table`.
 
     Returns
     -------
-    ndarray of float64, shape (n_grids * 64, n_grids * 64)
+    ndarray of float64, shape (n_grids * rows * cols, n_grids * rows * cols)
         ``D`` with ``channels_flat = D @ contacts_flat``, flat positions
-        ``grid * 64 + r * 8 + c``; each row holds one +1 (the next contact)
-        and one -1 (its own contact), each column one +1 and one -1.
+        ``grid * rows * cols + r * cols + c``; each row holds one +1 (the next
+        contact) and one -1 (its own contact), each column one +1 and one -1.
     """
     if isinstance(n_grids, bool) or not isinstance(n_grids, int | np.integer) or n_grids < 1:
         raise ValueError(f"n_grids={n_grids!r}: expected a positive integer")
-    pos = _positions(channel_order_table(channel_order))
-    n = n_grids * 64
-    flat = (np.arange(n) // 64) * 64 + pos[np.arange(n) % 64]  # flat position of global index i
+    table = channel_order_table(channel_order, shape)
+    pos, k = _positions(table), table.size
+    n = n_grids * k
+    flat = (np.arange(n) // k) * k + pos[np.arange(n) % k]  # flat position of global index i
     d = np.zeros((n, n))
     d[flat, flat[(np.arange(n) + 1) % n]] += 1.0
     d[flat, flat] -= 1.0
@@ -141,10 +157,10 @@ def differentiate(
 
     Parameters
     ----------
-    contacts : ndarray, shape (..., n_grids, n_samples, 8, 8)
+    contacts : ndarray, shape (..., n_grids, n_samples, rows, cols)
         Monopolar potentials in the loader's layout ``[grid, t, r, c]``;
-        grids in channel-index order (extensors first).
-    channel_order : see :func:`channel_order_table`
+        grids in channel-index order (extensors first on the database).
+    channel_order : see :func:`channel_order_table` (its shape is the grid's)
 
     Returns
     -------
@@ -156,25 +172,33 @@ def differentiate(
     Raises
     ------
     ValueError
-        For an array not shaped (..., n_grids, n_samples, 8, 8).
+        For an array not shaped (..., n_grids, n_samples, rows, cols), or a
+        channel order of another grid shape.
     """
     x = np.asarray(contacts)
-    if x.ndim < 4 or x.shape[-2:] != (8, 8):
-        raise ValueError(f"contacts: expected shape (..., n_grids, n_samples, 8, 8), got {x.shape}")
-    pos = _positions(channel_order_table(channel_order))
+    if x.ndim < 4:
+        raise ValueError(f"contacts: expected shape (..., n_grids, n_samples, rows, cols), got {x.shape}")
+    grid_shape = x.shape[-2:]
+    pos = _positions(channel_order_table(channel_order, grid_shape))
+    k = pos.size
     lead, (n_grids, n_samples) = x.shape[:-4], x.shape[-4:-2]
-    # (..., g, t, 8, 8) -> (..., t, g, 64) with the 64 in channel-index order,
-    # so the global index is the flattened (g, 64) axis.
-    by_index = np.moveaxis(x.reshape(*lead, n_grids, n_samples, 64), -3, -2)[..., pos]
-    by_index = by_index.reshape(*lead, n_samples, n_grids * 64)
+    # (..., g, t, rows, cols) -> (..., t, g, k) with the k in channel-index order,
+    # so the global index is the flattened (g, k) axis.
+    by_index = np.moveaxis(x.reshape(*lead, n_grids, n_samples, k), -3, -2)[..., pos]
+    by_index = by_index.reshape(*lead, n_samples, n_grids * k)
     diff = np.roll(by_index, -1, axis=-1) - by_index
-    out = np.empty_like(x).reshape(*lead, n_grids, n_samples, 64)
-    out[..., pos] = np.moveaxis(diff.reshape(*lead, n_samples, n_grids, 64), -2, -3)
+    out = np.empty_like(x).reshape(*lead, n_grids, n_samples, k)
+    out[..., pos] = np.moveaxis(diff.reshape(*lead, n_samples, n_grids, k), -2, -3)
     return out.reshape(x.shape)
 
 
 def channels_of_contact(
-    grid: int, r: int, c: int, n_grids: int = 2, channel_order: str | np.ndarray = "column-major"
+    grid: int,
+    r: int,
+    c: int,
+    n_grids: int = 2,
+    channel_order: str | np.ndarray = "column-major",
+    shape: tuple[int, int] | None = None,
 ) -> list[tuple[int, int, int, int]]:
     """The channels that share one contact, and the sign it enters them with.
 
@@ -184,10 +208,12 @@ def channels_of_contact(
     Parameters
     ----------
     grid, r, c : int
-        The contact: grid index (0 = extensors), row and column 0..7.
+        The contact: grid index (0 = extensors on the database), row and column.
     n_grids : int
         Grids chained along the channel index.
     channel_order : see :func:`channel_order_table`
+    shape : (int, int), optional
+        The grid's ``(rows, cols)``, see :func:`channel_order_table`.
 
     Returns
     -------
@@ -196,17 +222,20 @@ def channels_of_contact(
         previous channel along the index (``sign`` +1); for the first grid's
         first contact the previous channel is the last grid's last one.
     """
-    order = channel_order_table(channel_order)
-    if not (0 <= grid < n_grids and 0 <= r < 8 and 0 <= c < 8):
+    order = channel_order_table(channel_order, shape)
+    n_rows, n_cols = order.shape
+    if not (0 <= grid < n_grids and 0 <= r < n_rows and 0 <= c < n_cols):
         raise ValueError(
-            f"contact ({grid}, {r}, {c}): expected grid in 0..{n_grids - 1}, row and column in 0..7"
+            f"contact ({grid}, {r}, {c}): expected grid in 0..{n_grids - 1}, row in "
+            f"0..{n_rows - 1} and column in 0..{n_cols - 1}"
         )
     pos = _positions(order)
-    n = n_grids * 64
-    own = grid * 64 + int(order[r, c])
+    k = order.size
+    n = n_grids * k
+    own = grid * k + int(order[r, c])
     prev = (own - 1) % n
     out = []
     for index, sign in ((own, -1), (prev, +1)):
-        g, p = divmod(index, 64)
-        out.append((g, int(pos[p] // 8), int(pos[p] % 8), sign))
+        g, p = divmod(index, k)
+        out.append((g, int(pos[p] // n_cols), int(pos[p] % n_cols), sign))
     return out

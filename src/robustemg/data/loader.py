@@ -1,7 +1,8 @@
 """Read subjects of the Malešević et al. 2021 HD-sEMG database into :class:`Segments`.
 
-A subject file holds the two grids' signals (h5py shape ``(8, 8, N)``, MATLAB
-``[N, 8, 8]``) and label vectors (``(1, N)``) for the whole session, several GB
+A subject file holds each grid's signals (``emg_<grid name>``; h5py shape
+``(cols, rows, N)``, MATLAB ``[N, rows, cols]``: ``(8, 8, N)`` for the
+database's two grids) and label vectors (``(1, N)``) for the whole session, several GB
 of float64. The loader finds the labelled segments from the label vectors (a
 few tens of MB), then reads only each segment's samples from the two signal
 datasets, so its memory is about the returned arrays plus the label vectors.
@@ -28,12 +29,15 @@ import numpy as np
 import scipy.io
 
 from ..windows import seconds_to_samples
+from .geometry import DATABASE_GEOMETRY, ArrayGeometry
 from .matfile import mat_format
 from .segments import GRID_NAMES, N_GESTURES, DatabaseError, Segments
 
 __all__ = [
     "DATABASE_FS",
     "EMG_VARIABLES",
+    "emg_variables",
+    "check_subject_header",
     "LABEL_VARIABLES",
     "N_REPETITIONS",
     "DatabaseWarning",
@@ -53,6 +57,16 @@ DATABASE_FS = 2048.0
 N_REPETITIONS = 5
 #: Signal variables in grid order (grid 0 extensors, grid 1 flexors).
 EMG_VARIABLES = tuple(f"emg_{name}" for name in GRID_NAMES)
+
+
+def emg_variables(geometry: ArrayGeometry) -> tuple[str, ...]:
+    """The signal variables of a file of ``geometry``, in grid order.
+
+    ``emg_<grid name>`` for named grids (the database: :data:`EMG_VARIABLES`),
+    else ``emg_grid1``, ``emg_grid2``, ...
+    """
+    names = geometry.grid_names or tuple(f"grid{g + 1}" for g in range(geometry.n_grids))
+    return tuple(f"emg_{name}" for name in names)
 #: Label vectors (class, repetition) for each ``labels=`` choice.
 LABEL_VARIABLES = {
     "adjusted": ("adjusted_class", "adjusted_repetition"),
@@ -115,6 +129,8 @@ class _Source:
     """The variables of one open subject file, in one of the two formats."""
 
     path: Path
+    #: ``(rows, cols)`` of every signal variable's grid.
+    grid: tuple[int, int] = (8, 8)
 
     def close(self) -> None:  # pragma: no cover - overridden
         pass
@@ -132,8 +148,10 @@ class _Source:
 class _Hdf5Source(_Source):
     """MATLAB v7.3 file through h5py; signals are read segment by segment."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, variables: tuple[str, ...], grid: tuple[int, int]) -> None:
         self.path = path
+        self.grid = grid
+        self._variables = variables
         try:
             self.file = h5py.File(path, "r")
         except OSError as err:
@@ -147,7 +165,7 @@ class _Hdf5Source(_Source):
         # a cache that holds one chunk of each grid spares re-decompressing a
         # chunk shared by consecutive segments. Contiguous files need none.
         chunk_bytes = 0
-        for name in EMG_VARIABLES:
+        for name in self._variables:
             obj = self.file.get(name)
             if isinstance(obj, h5py.Dataset) and obj.chunks is not None:
                 chunk_bytes += int(np.prod(obj.chunks)) * obj.dtype.itemsize
@@ -174,9 +192,11 @@ class _Hdf5Source(_Source):
 
     def emg_samples(self, name: str) -> int:
         shape = self._dataset(name).shape
-        if len(shape) != 3 or shape[:2] != (8, 8):
+        rows, cols = self.grid
+        if len(shape) != 3 or shape[:2] != (cols, rows):
             raise self._error(
-                name, f"expected h5py shape (8, 8, n_samples) (MATLAB [N, 8, 8]), got {shape}"
+                name, f"expected h5py shape ({cols}, {rows}, n_samples) (MATLAB [N, {rows}, {cols}]), "
+                f"got {shape}"
             )
         return shape[2]
 
@@ -190,9 +210,10 @@ class _Hdf5Source(_Source):
             raise self._error(name, f"unreadable ({err})") from err
 
     def read(self, name: str, start: int, stop: int) -> np.ndarray:
-        """Samples ``start:stop`` as float32 ``(stop - start, 8, 8)`` indexed ``[t, r, c]``."""
+        """Samples ``start:stop`` as float32 ``(stop - start, rows, cols)`` indexed ``[t, r, c]``."""
         ds = self.file[name]
-        buf = np.empty((8, 8, stop - start), dtype=np.float32)
+        rows, cols = self.grid
+        buf = np.empty((cols, rows, stop - start), dtype=np.float32)
         try:
             # One hyperslab read per segment and grid; HDF5 converts to float32
             # on the way, so no float64 copy of the segment is made.
@@ -206,8 +227,9 @@ class _Hdf5Source(_Source):
 class _V5Source(_Source):
     """MATLAB v5 file through scipy.io.loadmat (variables are read whole)."""
 
-    def __init__(self, path: Path, names: Iterable[str]) -> None:
+    def __init__(self, path: Path, names: Iterable[str], grid: tuple[int, int]) -> None:
         self.path = path
+        self.grid = grid
         try:
             present = {name for name, _, _ in scipy.io.whosmat(path)}
             wanted = [n for n in names if n in present]
@@ -236,8 +258,9 @@ class _V5Source(_Source):
 
     def emg_samples(self, name: str) -> int:
         shape = self._array(name).shape
-        if len(shape) != 3 or shape[1:] != (8, 8):
-            raise self._error(name, f"expected MATLAB shape [n_samples, 8, 8], got {list(shape)}")
+        rows, cols = self.grid
+        if len(shape) != 3 or shape[1:] != (rows, cols):
+            raise self._error(name, f"expected MATLAB shape [n_samples, {rows}, {cols}], got {list(shape)}")
         return shape[0]
 
     def vector(self, name: str) -> np.ndarray:
@@ -251,7 +274,9 @@ class _V5Source(_Source):
         return self.vars[name][start:stop].astype(np.float32)
 
 
-def _open(path: Path, names: Iterable[str]) -> _Source:
+def _open(
+    path: Path, names: Iterable[str], geometry: ArrayGeometry = DATABASE_GEOMETRY
+) -> _Source:
     if not path.exists():
         raise DatabaseError(f"{path}: file not found")
     if not path.is_file():
@@ -260,7 +285,9 @@ def _open(path: Path, names: Iterable[str]) -> _Source:
         fmt = mat_format(path)
     except ValueError as err:
         raise DatabaseError(str(err)) from err
-    return _Hdf5Source(path) if fmt == "hdf5" else _V5Source(path, names)
+    if fmt == "hdf5":
+        return _Hdf5Source(path, emg_variables(geometry), geometry.shape)
+    return _V5Source(path, names, geometry.shape)
 
 
 def _checked_labels(source: _Source, name: str, n_samples: int, max_label: int) -> np.ndarray:
@@ -279,7 +306,9 @@ def _checked_labels(source: _Source, name: str, n_samples: int, max_label: int) 
     return values.astype(np.int64)
 
 
-def read_labels(path: str | Path, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+def read_labels(
+    path: str | Path, names: Iterable[str] | None = None, geometry: ArrayGeometry | None = None
+) -> dict[str, np.ndarray]:
     """The per-sample label vectors of a subject file (for plots of the session timeline).
 
     Parameters
@@ -289,6 +318,8 @@ def read_labels(path: str | Path, names: Iterable[str] | None = None) -> dict[st
     names : iterable of str, optional
         Label variables to read; default every class and repetition vector of
         :data:`LABEL_VARIABLES`.
+    geometry : ArrayGeometry, optional
+        The file's array (default the database's).
 
     Returns
     -------
@@ -298,8 +329,10 @@ def read_labels(path: str | Path, names: Iterable[str] | None = None) -> dict[st
     """
     path = Path(path)
     wanted = list(names) if names is not None else [n for pair in LABEL_VARIABLES.values() for n in pair]
-    with _open(path, [*EMG_VARIABLES, *wanted]) as source:
-        n_samples = source.emg_samples(EMG_VARIABLES[0])
+    geometry = geometry or DATABASE_GEOMETRY
+    variables = emg_variables(geometry)
+    with _open(path, [*variables, *wanted], geometry) as source:
+        n_samples = source.emg_samples(variables[0])
         return {
             name: _checked_labels(
                 source, name, n_samples, N_GESTURES if name.endswith("class") else N_REPETITIONS
@@ -308,9 +341,9 @@ def read_labels(path: str | Path, names: Iterable[str] | None = None) -> dict[st
         }
 
 
-def _file_fs(source: _Source, fs: float | None) -> float:
+def _file_fs(source: _Source, fs: float | None, default: float = DATABASE_FS) -> float:
     if _FS_VARIABLE not in source.names():
-        return DATABASE_FS if fs is None else float(fs)
+        return default if fs is None else float(fs)
     stored = source.vector(_FS_VARIABLE)
     if stored.size != 1 or not np.isfinite(stored[0]) or stored[0] <= 0:
         raise source._error(_FS_VARIABLE, f"expected one positive sampling rate, got {stored}")
@@ -373,6 +406,8 @@ class SegmentTable:
     skipped : tuple of str
         The notes :func:`load_subject` warns about and stores in ``Segments.skipped``:
         duplicate runs, missing pairs, reflect-padded context.
+    geometry : ArrayGeometry
+        The file's array at ``fs`` (the database's unless the opener was told otherwise).
     """
 
     gesture: np.ndarray
@@ -383,6 +418,7 @@ class SegmentTable:
     fs: float
     subject: str
     skipped: tuple[str, ...]
+    geometry: ArrayGeometry = DATABASE_GEOMETRY
 
     @property
     def n_segments(self) -> int:
@@ -429,12 +465,12 @@ class SubjectReader:
         index : array-like of int, shape (n,)
             Positions in the table, in any order (file order reads compressed
             chunks once).
-        out : ndarray of float32, shape (n, n_grids, n_samples, 8, 8), optional
+        out : ndarray of float32, shape (n, n_grids, n_samples, rows, cols), optional
             Where to write (e.g. a chunk buffer reused across calls).
 
         Returns
         -------
-        ndarray of float32, shape (n, n_grids, n_samples, 8, 8)
+        ndarray of float32, shape (n, n_grids, n_samples, rows, cols)
             ``out`` if given.
 
         Raises
@@ -451,7 +487,8 @@ class SubjectReader:
                 f"index: expected positions in 0..{table.n_segments - 1}, got "
                 f"{index.min()}..{index.max()}"
             )
-        shape = (index.size, len(EMG_VARIABLES), table.n_samples, 8, 8)
+        geometry = table.geometry
+        shape = (index.size, geometry.n_grids, table.n_samples, *geometry.shape)
         if out is None:
             out = np.empty(shape, dtype=np.float32)
         elif out.shape != shape or out.dtype != np.float32:
@@ -461,7 +498,7 @@ class SubjectReader:
             lo = int(table.first[i])
             hi = lo + table.n_samples
             a, b = max(lo, 0), min(hi, n_file)
-            for g, name in enumerate(EMG_VARIABLES):
+            for g, name in enumerate(emg_variables(geometry)):
                 out[k, g, a - lo : b - lo] = self._source.read(name, a, b)
                 if not np.isfinite(out[k, g, a - lo : b - lo]).all():
                     raise DatabaseError(
@@ -492,17 +529,20 @@ def _segment_table(
     label_names: tuple[str, str],
     fs: float | None,
     subject: str,
+    geometry: ArrayGeometry = DATABASE_GEOMETRY,
 ) -> tuple[SegmentTable, int]:
     """Check the file's variables, find its segments; the table and the recording's length."""
     path = source.path
-    lengths = [source.emg_samples(name) for name in EMG_VARIABLES]
-    if lengths[0] != lengths[1]:
-        raise DatabaseError(
-            f"{path}: '{EMG_VARIABLES[0]}' has {lengths[0]} samples but "
-            f"'{EMG_VARIABLES[1]}' has {lengths[1]}; expected equal lengths"
-        )
+    variables = emg_variables(geometry)
+    lengths = [source.emg_samples(name) for name in variables]
+    for name, length in zip(variables[1:], lengths[1:], strict=True):
+        if length != lengths[0]:
+            raise DatabaseError(
+                f"{path}: '{variables[0]}' has {lengths[0]} samples but "
+                f"'{name}' has {length}; expected equal lengths"
+            )
     n_file = lengths[0]
-    rate = _file_fs(source, fs)
+    rate = _file_fs(source, fs, geometry.fs)
     cls = _checked_labels(source, label_names[0], n_file, N_GESTURES)
     rep = _checked_labels(source, label_names[1], n_file, N_REPETITIONS)
     unlabelled = (cls > 0) & (rep == 0)
@@ -547,6 +587,7 @@ def _segment_table(
         fs=rate,
         subject=subject,
         skipped=tuple(notes),
+        geometry=geometry.with_fs(rate),
     )
     return table, n_file
 
@@ -559,6 +600,7 @@ def open_subject(
     labels: Literal["adjusted", "cue"] = "adjusted",
     fs: float | None = None,
     subject: str | None = None,
+    geometry: ArrayGeometry | None = None,
 ) -> SubjectReader:
     """Open a subject file and find its segments, reading no signal yet.
 
@@ -580,8 +622,9 @@ def open_subject(
     """
     _check_load_arguments(labels, duration_s, context_s)
     path = Path(path)
+    geometry = geometry or DATABASE_GEOMETRY
     label_names = LABEL_VARIABLES[labels]
-    source = _open(path, [*EMG_VARIABLES, *label_names, _FS_VARIABLE])
+    source = _open(path, [*emg_variables(geometry), *label_names, _FS_VARIABLE], geometry)
     try:
         table, n_file = _segment_table(
             source,
@@ -590,6 +633,7 @@ def open_subject(
             label_names=label_names,
             fs=fs,
             subject=path.stem if subject is None else subject,
+            geometry=geometry,
         )
     except BaseException:
         source.close()
@@ -605,6 +649,7 @@ def load_subject(
     labels: Literal["adjusted", "cue"] = "adjusted",
     fs: float | None = None,
     subject: str | None = None,
+    geometry: ArrayGeometry | None = None,
 ) -> Segments:
     """Load one subject's labelled movement segments.
 
@@ -635,13 +680,19 @@ def load_subject(
         ``fs`` is an error.
     subject : str, optional
         Identifier stored in the result; defaults to the file name's stem.
+    geometry : ArrayGeometry, optional
+        The file's array (its grids' variables ``emg_<grid name>`` and their
+        shape); default the database's, :data:`robustemg.data.geometry.DATABASE_GEOMETRY`.
+        Its ``fs`` is the default where the file stores none.
 
     Returns
     -------
     Segments
-        ``emg`` float32 ``(n_segments, 2, n_samples, 8, 8)`` in file order with
+        ``emg`` float32 ``(n_segments, n_grids, n_samples, rows, cols)`` (the
+        database: ``(n_segments, 2, n_samples, 8, 8)``) in file order with
         ``n_samples = round(duration_s*fs) + 2*round(context_s*fs)``; grid 0
-        extensors, element ``[r, c]`` is MATLAB ``emg(:, r, c)``.
+        extensors, element ``[r, c]`` is MATLAB ``emg(:, r, c)``; ``geometry``
+        the file's array at the file's fs.
 
     Raises
     ------
@@ -659,7 +710,8 @@ def load_subject(
     """
     path = Path(path)
     with open_subject(
-        path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject
+        path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject,
+        geometry=geometry,
     ) as reader:
         emg = reader.read(np.arange(reader.table.n_segments))
     table = reader.table
@@ -673,6 +725,7 @@ def load_subject(
         subject=table.subject,
         context_samples=table.context_samples,
         skipped=table.skipped,
+        geometry=table.geometry,
     )
 
 
@@ -740,3 +793,52 @@ def load_database(
                 f"{folder} holds subjects {sorted(files)}"
             )
     return {s: load_subject(files[s], subject=f"s{s}", **load_kwargs) for s in wanted}
+
+
+def _header_variables(path: Path) -> dict[str, tuple[int, ...]]:
+    """Variable name -> shape, read from the file's header (h5py metadata or ``whosmat``)."""
+    if mat_format(path) == "hdf5":
+        with h5py.File(path, "r") as fh:
+            return {name: tuple(obj.shape) for name, obj in fh.items() if isinstance(obj, h5py.Dataset)}
+    return {name: tuple(shape) for name, shape, _ in scipy.io.whosmat(path)}
+
+
+def check_subject_header(
+    path: str | Path, labels: str = "adjusted", geometry: ArrayGeometry | None = None
+) -> str | None:
+    """Why a subject file cannot be read, or None if its header is sound.
+
+    Checks that the file exists, is a MAT file (v5 or v7.3/HDF5) whose header
+    opens, and holds every grid's EMG (``rows x cols x samples``, the
+    database: 8 x 8 x samples) and the label vectors. No sample is read.
+
+    Parameters
+    ----------
+    path : path-like
+    labels : {"adjusted", "cue"}
+    geometry : ArrayGeometry, optional
+        The array the file should hold; default the database's.
+    """
+    geometry = geometry or DATABASE_GEOMETRY
+    path = Path(path)
+    if not path.exists():
+        return "file not found"
+    if not path.is_file():
+        return "not a file"
+    try:
+        variables = _header_variables(path)
+    except Exception as err:  # h5py, scipy and the format sniffer raise unrelated types
+        return f"unreadable header ({str(err).removeprefix(f'{path}: ')})"
+    grids = emg_variables(geometry)
+    needed = [*grids, *LABEL_VARIABLES[labels]]
+    absent = [name for name in needed if name not in variables]
+    if absent:
+        return f"missing variable(s) {absent}; the file holds {sorted(variables)}"
+    want = sorted(geometry.shape)
+    for name in grids:
+        if sorted(variables[name])[:2] != want or len(variables[name]) != 3:
+            return (
+                f"variable '{name}' has shape {list(variables[name])}; expected "
+                f"{geometry.rows} x {geometry.cols} x samples"
+            )
+    return None

@@ -1,4 +1,4 @@
-"""The data model every stage shares: labelled segments of two-grid HD-sEMG."""
+"""The data model every stage shares: labelled segments of HD-sEMG from any electrode array."""
 
 from __future__ import annotations
 
@@ -7,12 +7,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .geometry import DATABASE_GRID_NAMES, ArrayGeometry
+
 __all__ = ["DatabaseError", "Segments", "N_GESTURES", "GRID_NAMES"]
 
 #: Gestures in the Malesevic et al. 2021 database (labels 1..65 in the files).
 N_GESTURES = 65
-#: Grid order along the ``n_grids`` axis: grid 0 extensors, grid 1 flexors.
-GRID_NAMES = ("extensors", "flexors")
+#: The database's grid order along the ``n_grids`` axis: grid 0 extensors, grid 1 flexors.
+GRID_NAMES = DATABASE_GRID_NAMES
 
 
 class DatabaseError(ValueError):
@@ -28,9 +30,10 @@ class Segments:
 
     Parameters
     ----------
-    emg : ndarray of float32, shape (n_segments, n_grids, n_samples, 8, 8)
-        Signal; grid 0 extensors, grid 1 flexors; element ``[..., r, c]`` is
-        electrode row ``r``, column ``c`` of the grid (MATLAB ``emg(:, r, c)``).
+    emg : ndarray of float32, shape (n_segments, n_grids, n_samples, rows, cols)
+        Signal, in ``geometry``'s shape (the database: two 8 x 8 grids, grid 0
+        extensors, grid 1 flexors); element ``[..., r, c]`` is electrode row
+        ``r``, column ``c`` of the grid (MATLAB ``emg(:, r, c)``).
         ``n_samples`` includes ``context_samples`` on each side.
     gesture : ndarray of int64, shape (n_segments,)
         0-based gesture index (file label minus one), 0..64.
@@ -47,6 +50,10 @@ class Segments:
     skipped : tuple of str
         Human-readable notes of what the loader left out (missing or duplicate
         (gesture, repetition) pairs).
+    geometry : ArrayGeometry, optional
+        The electrode array; ``emg``'s grids, rows and columns and ``fs`` must
+        match it. Default :meth:`ArrayGeometry.infer` (two 8 x 8 grids: the
+        database's array; anything else: monopolar) at ``fs``.
     """
 
     emg: np.ndarray
@@ -56,12 +63,24 @@ class Segments:
     subject: str
     context_samples: int = 0
     skipped: tuple[str, ...] = field(default=())
+    geometry: ArrayGeometry | None = None
 
     def __post_init__(self) -> None:
-        if self.emg.ndim != 5 or self.emg.shape[-2:] != (8, 8):
+        if self.emg.ndim != 5:
             raise ValueError(
-                f"Segments.emg: expected shape (n_segments, n_grids, n_samples, 8, 8), "
+                f"Segments.emg: expected shape (n_segments, n_grids, n_samples, rows, cols), "
                 f"got {self.emg.shape}"
+            )
+        if self.fs <= 0:
+            raise ValueError(f"Segments.fs: expected a positive sampling rate, got {self.fs}")
+        if self.geometry is None:
+            object.__setattr__(self, "geometry", ArrayGeometry.infer(self.emg.shape, self.fs))
+        geometry = self.geometry
+        assert geometry is not None
+        geometry.check_array(self.emg.shape, "Segments.emg", lead="n_segments")
+        if geometry.fs != float(self.fs):
+            raise ValueError(
+                f"Segments.fs={self.fs:g} Hz contradicts Segments.geometry.fs={geometry.fs:g} Hz"
             )
         n = self.emg.shape[0]
         for name in ("gesture", "repetition"):
@@ -73,8 +92,6 @@ class Segments:
                 f"Segments.context_samples={self.context_samples} leaves no samples "
                 f"of the {self.emg.shape[2]} per segment"
             )
-        if self.fs <= 0:
-            raise ValueError(f"Segments.fs: expected a positive sampling rate, got {self.fs}")
 
     @property
     def n_segments(self) -> int:

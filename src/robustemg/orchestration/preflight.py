@@ -10,11 +10,12 @@ themselves and need no check.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 from ..config import ConfigError, Grid
+from ..sources import get_source
 
 __all__ = ["DataCheckError", "foreign_synthetic_targets", "grid_data_files", "check_subject_header", "check_grid_data"]
 
@@ -24,7 +25,7 @@ class DataCheckError(ConfigError):
 
 
 def grid_data_files(grid: Grid) -> dict[Path, list[str]]:
-    """The database files the grid's runs read, each with the run names that need it.
+    """The recorded files the grid's runs read (their sources' pre-flight files), each with the run names that need it.
 
     Returns
     -------
@@ -34,11 +35,20 @@ def grid_data_files(grid: Grid) -> dict[Path, list[str]]:
     files: dict[Path, list[str]] = {}
     for key in grid.runs:
         data = grid.run_config(key)["data"]
-        if data["source"] != "database":
-            continue
-        folder = Path(data["folder"] or os.environ.get("ROBUSTEMG_DATA", "")).expanduser()
-        files.setdefault(folder / f"s{key.subject}.mat", []).append(key.name)
+        for path in get_source(data["source"]).preflight_files(data, key.subject):
+            files.setdefault(path, []).append(key.name)
     return files
+
+
+def _file_sources(grid: Grid) -> dict[Path, tuple[Any, Any]]:
+    """Each pre-flight file's (source, data section), to check it as its source reads it."""
+    out: dict[Path, tuple[Any, Any]] = {}
+    for key in grid.runs:
+        data = grid.run_config(key)["data"]
+        source = get_source(data["source"])
+        for path in source.preflight_files(data, key.subject):
+            out.setdefault(path, (source, data))
+    return out
 
 
 def foreign_synthetic_targets(grid: Grid) -> dict[Path, list[str]]:
@@ -53,58 +63,20 @@ def foreign_synthetic_targets(grid: Grid) -> dict[Path, list[str]]:
     dict
         ``{path: [run names]}``; empty when every synthetic target is free or the simulator's.
     """
-    from ..data.synthetic import written_by_simulator
-    from ..experiment import synthetic_cache_folder
-
     found: dict[Path, list[str]] = {}
     for key in grid.runs:
         data = grid.run_config(key)["data"]
-        if data["source"] != "synthetic":
-            continue
-        path = synthetic_cache_folder(data) / f"s{key.subject}.mat"
-        if (path.exists() or path.is_symlink()) and not (path.is_file() and written_by_simulator(path)):
+        path = get_source(data["source"]).blocked_target(data, key.subject)
+        if path is not None:
             found.setdefault(path, []).append(key.name)
     return found
 
 
-def _header_variables(path: Path) -> dict[str, tuple[int, ...]]:
-    """Variable name -> shape, read from the file's header (h5py metadata or ``whosmat``)."""
-    import h5py
-    import scipy.io
+def check_subject_header(path: str | Path, labels: str = "adjusted", geometry=None) -> str | None:
+    """Why a subject file cannot be read, or None: :func:`robustemg.data.loader.check_subject_header`."""
+    from ..data.loader import check_subject_header as check
 
-    from ..data.matfile import mat_format
-
-    if mat_format(path) == "hdf5":
-        with h5py.File(path, "r") as fh:
-            return {name: tuple(obj.shape) for name, obj in fh.items() if isinstance(obj, h5py.Dataset)}
-    return {name: tuple(shape) for name, shape, _ in scipy.io.whosmat(path)}
-
-
-def check_subject_header(path: str | Path, labels: str = "adjusted") -> str | None:
-    """Why a subject file cannot be read, or None if its header is sound.
-
-    Checks that the file exists, is a MAT file (v5 or v7.3/HDF5) whose header
-    opens, and holds both grids' EMG (8 x 8 x samples) and the label vectors.
-    """
-    from ..data.loader import EMG_VARIABLES, LABEL_VARIABLES
-
-    path = Path(path)
-    if not path.exists():
-        return "file not found"
-    if not path.is_file():
-        return "not a file"
-    try:
-        variables = _header_variables(path)
-    except Exception as err:  # h5py, scipy and the format sniffer raise unrelated types
-        return f"unreadable header ({str(err).removeprefix(f'{path}: ')})"
-    needed = [*EMG_VARIABLES, *LABEL_VARIABLES[labels]]
-    absent = [name for name in needed if name not in variables]
-    if absent:
-        return f"missing variable(s) {absent}; the file holds {sorted(variables)}"
-    for name in EMG_VARIABLES:
-        if sorted(variables[name])[:2] != [8, 8] or len(variables[name]) != 3:
-            return f"variable '{name}' has shape {list(variables[name])}; expected 8 x 8 x samples"
-    return None
+    return check(path, labels, geometry)
 
 
 def check_grid_data(grid: Grid, *, files: Iterable[Path] | None = None) -> int:
@@ -125,12 +97,17 @@ def check_grid_data(grid: Grid, *, files: Iterable[Path] | None = None) -> int:
             "so no run was started: point 'data.folder' (or $ROBUSTEMG_SYNTHETIC_CACHE) at a "
             "folder of its own for the synthetic cache"
         )
-    needed = grid_data_files(grid)
+    needed = _file_sources(grid)
     paths = list(files) if files is not None else list(needed)
     labels = grid.settings["data"]["labels"]
     by_problem: dict[str, list[Path]] = {}
     for path in paths:
-        problem = check_subject_header(path, labels)
+        source_data = needed.get(Path(path))
+        problem = (
+            source_data[0].check_file(Path(path), source_data[1])
+            if source_data is not None
+            else check_subject_header(path, labels)
+        )
         if problem is not None:
             by_problem.setdefault(problem, []).append(Path(path))
     if by_problem:
