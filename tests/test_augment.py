@@ -222,11 +222,11 @@ def test_shift_offsets_row_major():
     assert resolve_offsets("center") == [(1, 1)]
     assert resolve_offsets("all") == shift_offsets()
     assert resolve_offsets([(2, 0)]) == [(2, 0)]
-    with pytest.raises(ValueError, match="do not fit"):
+    with pytest.raises(ValueError, match=r"offsets \[\(3, 0\)\] leave the 8x8 grid with a 6x6 patch"):
         resolve_offsets([(3, 0)])
     with pytest.raises(ValueError, match="offsets"):
         resolve_offsets("corners")
-    with pytest.raises(ValueError, match="patch_size"):
+    with pytest.raises(ValueError, match=r"patch 9x9 \('augment.patch'\) does not fit in the 8x8 grid"):
         shift_offsets(8, 9)
 
 

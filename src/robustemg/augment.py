@@ -1,16 +1,24 @@
 """Electrode dropout masks and electrode shift: pure functions of rates, seeds and offsets.
 
-Everything here is small: a mask is a ``(n_grids, 6, 6)`` boolean array (True =
-dropped electrode, zero along the whole recording) and a shift is a ``(row, col)``
-offset of a 6x6 patch inside an 8x8 grid. The datasets in :mod:`robustemg.datasets`
-apply both at access time, so the augmented input space is never materialised.
+Everything here is small: a mask is a ``(n_grids, rows, cols)`` boolean array (True =
+dropped electrode, zero along the whole recording; the paper: ``(2, 6, 6)``) and a
+shift is a ``(row, col)`` offset of a patch inside a grid (the paper: a 6x6 patch
+of an 8x8 grid). The datasets in :mod:`robustemg.datasets` apply both at access
+time, so the augmented input space is never materialised.
 
-Mask rule (docs/design.md, "Dropout masks"): a ``size`` x ``size`` patch is split into
-concentric rings (20, 12 and 4 electrodes for size 6). A mask at ``rate`` drops
-``round-half-up(rate * size**2)`` electrodes in total; each ring first gets
-``floor(rate * ring_size)`` and the rings with the largest remainders get one more
-until the total is reached (ties go to the outer ring). The electrodes of a ring are
-chosen uniformly at random.
+A patch shape ``size`` is an int (a square patch, the paper's 6) or ``(rows, cols)``.
+
+Mask rule (docs/design.md, "Dropout masks"): a ``rows`` x ``cols`` patch is split into
+concentric rings by each electrode's distance to the patch's border (20, 12 and 4
+electrodes for 6x6). A mask at ``rate`` drops ``round-half-up(rate * rows * cols)``
+electrodes in total; each ring first gets ``floor(rate * ring_size)`` and the rings
+with the largest remainders get one more until the total is reached (ties go to the
+outer ring). The electrodes of a ring are chosen uniformly at random.
+
+Shift rule (docs/design.md, "Electrode shift"): the shift offsets are the patch's
+centred offset plus and minus one electrode along each axis, kept where they fit
+in the grid: nine for a 6x6 patch of an 8x8 grid, three for a 14x4 patch of a 16x4
+grid (no room across the columns), one for a patch the size of the grid.
 """
 
 from __future__ import annotations
@@ -39,6 +47,8 @@ __all__ = [
     "make_mask_banks",
     "shift_offsets",
     "center_offset",
+    "default_patch",
+    "patch_shape",
     "resolve_offsets",
     "expand_masks",
     "AugmentationSpec",
@@ -51,9 +61,9 @@ __all__ = [
 TEST_RATES = (0.0, 0.1, 0.25, 0.5, 0.75)
 #: Rates whose training masks make up "combined" (the clean copy is added separately).
 TRAIN_RATES = (0.1, 0.25, 0.5, 0.75)
-#: Side of the electrode patch the models see.
+#: Side of the electrode patch the paper's models see (the default patch of an 8x8 grid).
 PATCH_SIZE = 6
-#: Side of one electrode grid in the database.
+#: Side of one electrode grid in the database (see :mod:`robustemg.data.geometry`).
 GRID_SIZE = 8
 #: Valid values of ``mask_grids``: one mask for all grids, or one drawn per grid.
 MASK_GRIDS = ("shared", "independent")
@@ -72,27 +82,47 @@ _BANK_MAX_ROUNDS = 10_000
 # ----------------------------------------------------------------------------- rings
 
 
-def _check_size(size: int) -> int:
-    if not isinstance(size, int | np.integer) or size < 1:
-        raise ValueError(f"size must be a positive int, got {size!r}")
-    return int(size)
+Size = int | tuple[int, int]
 
 
-def ring_index(size: int = PATCH_SIZE) -> np.ndarray:
-    """Ring of every electrode of a ``size`` x ``size`` patch, 0 = outer ring.
+def _positive(value: object) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= 1
+
+
+def _check_size(size: Size, name: str = "size") -> Size:
+    """The canonical patch shape: an int for a square patch, else ``(rows, cols)``."""
+    if _positive(size):
+        return int(size)  # type: ignore[arg-type]
+    if isinstance(size, tuple | list | np.ndarray) and len(size) == 2 and all(_positive(n) for n in size):
+        rows, cols = int(size[0]), int(size[1])
+        return rows if rows == cols else (rows, cols)
+    raise ValueError(f"{name} must be a positive int or a (rows, cols) pair of them, got {size!r}")
+
+
+def patch_shape(size: Size, name: str = "size") -> tuple[int, int]:
+    """``(rows, cols)`` of a patch shape given as an int (square) or a pair."""
+    size = _check_size(size, name)
+    return (size, size) if isinstance(size, int) else size
+
+
+def ring_index(size: Size = PATCH_SIZE) -> np.ndarray:
+    """Ring of every electrode of a ``rows`` x ``cols`` patch, 0 = outer ring.
+
+    The ring is the electrode's distance to the patch's border, so a
+    rectangular patch has ``ceil(min(rows, cols) / 2)`` rings.
 
     Returns
     -------
-    ndarray of int64, shape (size, size)
-        ``min(r, c, size - 1 - r, size - 1 - c)`` for electrode ``[r, c]``.
+    ndarray of int64, shape (rows, cols)
+        ``min(r, c, rows - 1 - r, cols - 1 - c)`` for electrode ``[r, c]``.
     """
-    size = _check_size(size)
-    r, c = np.indices((size, size))
-    return np.minimum(np.minimum(r, c), np.minimum(size - 1 - r, size - 1 - c))
+    rows, cols = patch_shape(size)
+    r, c = np.indices((rows, cols))
+    return np.minimum(np.minimum(r, c), np.minimum(rows - 1 - r, cols - 1 - c))
 
 
-def ring_sizes(size: int = PATCH_SIZE) -> tuple[int, ...]:
-    """Electrodes per ring, outer ring first: ``(20, 12, 4)`` for size 6."""
+def ring_sizes(size: Size = PATCH_SIZE) -> tuple[int, ...]:
+    """Electrodes per ring, outer ring first: ``(20, 12, 4)`` for 6x6, ``(36, 20)`` for 14x4."""
     return tuple(int(n) for n in np.bincount(ring_index(size).ravel()))
 
 
@@ -112,10 +142,10 @@ def _exact_rate(rate: float) -> Fraction:
     return Fraction(repr(value))
 
 
-def ring_counts(rate: float, size: int = PATCH_SIZE) -> tuple[int, ...]:
+def ring_counts(rate: float, size: Size = PATCH_SIZE) -> tuple[int, ...]:
     """Electrodes dropped per ring at ``rate``, outer ring first.
 
-    Total ``round-half-up(rate * size**2)``; each ring ``floor(rate * ring_size)``,
+    Total ``round-half-up(rate * rows * cols)``; each ring ``floor(rate * ring_size)``,
     then one more to the rings with the largest remainders (ties: outer ring
     first) until the total is reached.
 
@@ -123,8 +153,8 @@ def ring_counts(rate: float, size: int = PATCH_SIZE) -> tuple[int, ...]:
     ----------
     rate : float
         Dropout rate in [0, 1).
-    size : int
-        Side of the patch (6 in the paper).
+    size : int or (int, int)
+        Patch shape (6 in the paper: 6x6).
 
     Returns
     -------
@@ -139,7 +169,8 @@ def ring_counts(rate: float, size: int = PATCH_SIZE) -> tuple[int, ...]:
     """
     exact = _exact_rate(rate)
     sizes = ring_sizes(size)
-    total = math.floor(exact * size * size + Fraction(1, 2))
+    rows, cols = patch_shape(size)
+    total = math.floor(exact * rows * cols + Fraction(1, 2))
     shares = [exact * n for n in sizes]
     counts = [math.floor(s) for s in shares]
     # Sorting on (-remainder, ring) gives the largest remainders first and the
@@ -152,29 +183,29 @@ def ring_counts(rate: float, size: int = PATCH_SIZE) -> tuple[int, ...]:
     return tuple(counts)
 
 
-def n_distinct_masks(rate: float, size: int = PATCH_SIZE) -> int:
+def n_distinct_masks(rate: float, size: Size = PATCH_SIZE) -> int:
     """How many distinct single-grid masks exist at ``rate``: prod_k C(ring_k, count_k)."""
     return math.prod(
         math.comb(n, k) for n, k in zip(ring_sizes(size), ring_counts(rate, size), strict=True)
     )
 
 
-def _masks_from_keys(keys: np.ndarray, counts: np.ndarray, size: int) -> np.ndarray:
+def _masks_from_keys(keys: np.ndarray, counts: np.ndarray, size: Size) -> np.ndarray:
     """Drop, in every ring, the electrodes with the smallest keys.
 
     Parameters
     ----------
-    keys : ndarray of float, shape (..., size * size)
+    keys : ndarray of float, shape (..., rows * cols)
         One i.i.d. uniform key per electrode (row-major); ranking them gives a
         uniformly random order of the electrodes of each ring.
     counts : ndarray of int, shape (..., n_rings) or (n_rings,)
         Electrodes to drop per ring, broadcast against ``keys``' leading axes.
-    size : int
-        Side of the patch.
+    size : int or (int, int)
+        Patch shape.
 
     Returns
     -------
-    ndarray of bool, shape (..., size, size)
+    ndarray of bool, shape (..., rows, cols)
     """
     rings = ring_index(size).ravel()
     lead = keys.shape[:-1]
@@ -187,10 +218,10 @@ def _masks_from_keys(keys: np.ndarray, counts: np.ndarray, size: int) -> np.ndar
         rank = np.empty_like(order)
         np.put_along_axis(rank, order, np.arange(members.size), axis=-1)
         dropped[..., members] = rank < counts[..., k, None]
-    return dropped.reshape(*lead, size, size)  # (..., size*size) -> (..., size, size)
+    return dropped.reshape(*lead, *patch_shape(size))  # (..., rows*cols) -> (..., rows, cols)
 
 
-def ring_masks(rate: float, n: int, rng: np.random.Generator, size: int = PATCH_SIZE) -> np.ndarray:
+def ring_masks(rate: float, n: int, rng: np.random.Generator, size: Size = PATCH_SIZE) -> np.ndarray:
     """``n`` independent ring-stratified masks at ``rate``.
 
     Parameters
@@ -200,19 +231,20 @@ def ring_masks(rate: float, n: int, rng: np.random.Generator, size: int = PATCH_
     n : int
         Number of masks (>= 0).
     rng : numpy.random.Generator
-        Source of randomness; ``size**2 * n`` uniforms are drawn from it.
-    size : int
-        Side of the patch.
+        Source of randomness; ``rows * cols * n`` uniforms are drawn from it.
+    size : int or (int, int)
+        Patch shape.
 
     Returns
     -------
-    ndarray of bool, shape (n, size, size)
+    ndarray of bool, shape (n, rows, cols)
         True = dropped; exactly ``ring_counts(rate, size)`` per ring.
     """
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     counts = np.asarray(ring_counts(rate, size))
-    return _masks_from_keys(rng.random((n, size * size)), counts, size)
+    rows, cols = patch_shape(size)
+    return _masks_from_keys(rng.random((n, rows * cols)), counts, size)
 
 
 def _check_mask_grids(mask_grids: str, n_grids: int) -> None:
@@ -233,10 +265,10 @@ class MaskBanks:
 
     Attributes
     ----------
-    train : dict of float -> ndarray of bool, shape (n_train, n_grids, size, size)
+    train : dict of float -> ndarray of bool, shape (n_train, n_grids, rows, cols)
         Training masks per rate; pairwise distinct (except at rate 0, where all
         are the empty mask).
-    test : dict of float -> ndarray of bool, shape (n_test, n_grids, size, size)
+    test : dict of float -> ndarray of bool, shape (n_test, n_grids, rows, cols)
         Test masks per rate; pairwise distinct and none equal to a training mask
         of the same rate (except at rate 0).
     seed : int
@@ -244,7 +276,8 @@ class MaskBanks:
     mask_grids : str
         ``"shared"`` (identical masks on every grid) or ``"independent"``.
     n_grids : int
-    size : int
+    size : int or (int, int)
+        The patch shape: an int for a square patch (the paper's 6), else ``(rows, cols)``.
     """
 
     train: dict[float, np.ndarray]
@@ -252,11 +285,30 @@ class MaskBanks:
     seed: int
     mask_grids: str = "shared"
     n_grids: int = 2
-    size: int = PATCH_SIZE
+    size: Size = PATCH_SIZE
     rates: tuple[float, ...] = field(init=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "size", _check_size(self.size))
         object.__setattr__(self, "rates", tuple(self.train))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(rows, cols)`` of the patch the masks cover."""
+        return patch_shape(self.size)
+
+    def check_patch(self, shape: tuple[int, int], n_grids: int | None = None, *, name: str = "patch") -> None:
+        """Raise ValueError unless the banks' masks fit a ``shape`` patch (and ``n_grids`` grids).
+
+        The message names the setting (``augment.patch``) so that banks made for
+        one geometry are not applied to another.
+        """
+        if tuple(shape) != self.shape or (n_grids is not None and n_grids != self.n_grids):
+            want = f"{n_grids} x {tuple(shape)}" if n_grids is not None else f"{tuple(shape)}"
+            raise ValueError(
+                f"mask banks of {self.n_grids} x {self.shape} masks do not fit the {name} "
+                f"{want}: make the banks with the run's 'augment.patch' and grids"
+            )
 
     def fingerprint(self) -> str:
         """SHA-256 of the banks (rates, shapes and bits), to log that models share them."""
@@ -277,28 +329,29 @@ class MaskBanks:
 
 
 def _distinct_stream(
-    rate: float, n: int, rng: np.random.Generator, *, n_grids: int, mask_grids: str, size: int
+    rate: float, n: int, rng: np.random.Generator, *, n_grids: int, mask_grids: str, size: Size
 ) -> np.ndarray:
     """The first ``n`` pairwise distinct candidates of the rng's stream of masks.
 
     Returns
     -------
-    ndarray of bool, shape (n, n_grids, size, size)
+    ndarray of bool, shape (n, n_grids, rows, cols)
     """
-    out = np.zeros((n, n_grids, size, size), dtype=bool)
+    shape = patch_shape(size)
+    out = np.zeros((n, n_grids, *shape), dtype=bool)
     seen: set[bytes] = set()
     filled = 0
     for _ in range(_BANK_MAX_ROUNDS):
         if filled == n:
             return out
         if mask_grids == "shared":
-            single = ring_masks(rate, _BANK_CHUNK, rng, size)  # (chunk, size, size)
+            single = ring_masks(rate, _BANK_CHUNK, rng, size)  # (chunk, rows, cols)
             candidates = np.repeat(single[:, None], n_grids, axis=1)
         else:
             drawn = ring_masks(rate, _BANK_CHUNK * n_grids, rng, size)
             candidates = drawn.reshape(
-                _BANK_CHUNK, n_grids, size, size
-            )  # (chunk*G, s, s) -> (chunk, G, s, s)
+                _BANK_CHUNK, n_grids, *shape
+            )  # (chunk*G, rows, cols) -> (chunk, G, rows, cols)
         for candidate in candidates:
             key = np.packbits(candidate).tobytes()
             if key in seen:
@@ -324,7 +377,7 @@ def make_mask_banks(
     *,
     mask_grids: str = "shared",
     n_grids: int = 2,
-    size: int = PATCH_SIZE,
+    size: Size = PATCH_SIZE,
 ) -> MaskBanks:
     """Training and test masks for each rate, independent of which rates are asked for.
 
@@ -346,14 +399,14 @@ def make_mask_banks(
         One mask covering every grid (the paper), or one drawn per grid.
     n_grids : int
         Grids per recording (2 in the database).
-    size : int
-        Side of the patch (6).
+    size : int or (int, int)
+        Patch shape (the paper: 6, a 6x6 patch).
 
     Returns
     -------
     MaskBanks
-        ``.train[rate]`` bool (n_train, n_grids, size, size) and ``.test[rate]``
-        bool (n_test, n_grids, size, size), read-only. At rate 0 every mask is
+        ``.train[rate]`` bool (n_train, n_grids, rows, cols) and ``.test[rate]``
+        bool (n_test, n_grids, rows, cols), read-only. At rate 0 every mask is
         the empty mask.
 
     Raises
@@ -375,8 +428,8 @@ def make_mask_banks(
         n_needed = n_train + n_test
         if ring_counts(rate, size) == (0,) * len(ring_sizes(size)):
             # Only the empty mask exists: every mask of both banks is it.
-            train[rate] = np.zeros((n_train, n_grids, size, size), dtype=bool)
-            test[rate] = np.zeros((n_test, n_grids, size, size), dtype=bool)
+            train[rate] = np.zeros((n_train, n_grids, *patch_shape(size)), dtype=bool)
+            test[rate] = np.zeros((n_test, n_grids, *patch_shape(size)), dtype=bool)
         else:
             available = per_grid if mask_grids == "shared" else per_grid**n_grids
             if n_needed > available:
@@ -401,57 +454,85 @@ def make_mask_banks(
 # ----------------------------------------------------------------------------- shift
 
 
-def shift_offsets(
-    grid_size: int = GRID_SIZE, patch_size: int = PATCH_SIZE
-) -> list[tuple[int, int]]:
-    """Every (row, col) offset of a ``patch_size`` patch in a ``grid_size`` grid, row-major.
+def _fit(grid_size: Size, patch_size: Size) -> tuple[tuple[int, int], tuple[int, int]]:
+    """``(grid (rows, cols), patch (rows, cols))``, checked that the patch fits the grid."""
+    grid = patch_shape(grid_size, "grid_size")
+    patch = patch_shape(patch_size, "patch_size")
+    if patch[0] > grid[0] or patch[1] > grid[1]:
+        raise ValueError(
+            f"patch {patch[0]}x{patch[1]} ('augment.patch') does not fit in the "
+            f"{grid[0]}x{grid[1]} grid"
+        )
+    return grid, patch
 
-    Stride 1, so 9 offsets for 6x6 patches of an 8x8 grid:
-    ``[(0, 0), (0, 1), (0, 2), (1, 0), ..., (2, 2)]``.
+
+def default_patch(grid_size: Size) -> tuple[int, int]:
+    """The default patch of a grid: each axis longer than 4 electrodes loses one on each side.
+
+    The border left on a long axis is the room for the +/-1 electrode shifts
+    (the paper: a 6x6 patch of an 8x8 grid); an axis of 4 or fewer electrodes is
+    kept whole (a 16x4 grid gives a 14x4 patch, shifted along the rows only).
     """
-    grid_size, patch_size = _check_size(grid_size), _check_size(patch_size)
-    if patch_size > grid_size:
-        raise ValueError(f"patch_size={patch_size} does not fit in grid_size={grid_size}")
-    span = grid_size - patch_size + 1
-    return [(r, c) for r in range(span) for c in range(span)]
+    rows, cols = patch_shape(grid_size, "grid_size")
+    return (rows - 2 if rows > 4 else rows, cols - 2 if cols > 4 else cols)
 
 
-def center_offset(grid_size: int = GRID_SIZE, patch_size: int = PATCH_SIZE) -> tuple[int, int]:
+def center_offset(grid_size: Size = GRID_SIZE, patch_size: Size = PATCH_SIZE) -> tuple[int, int]:
     """The offset of the centred patch: ``(1, 1)`` for 6x6 in 8x8 (lower one if not exact)."""
-    shift_offsets(grid_size, patch_size)  # validates the sizes
-    middle = (grid_size - patch_size) // 2
-    return (middle, middle)
+    grid, patch = _fit(grid_size, patch_size)
+    return ((grid[0] - patch[0]) // 2, (grid[1] - patch[1]) // 2)
+
+
+def shift_offsets(grid_size: Size = GRID_SIZE, patch_size: Size = PATCH_SIZE) -> list[tuple[int, int]]:
+    """The shift offsets: the centred patch moved by -1, 0, +1 electrode per axis, where it fits; row-major.
+
+    Nine offsets for 6x6 patches of an 8x8 grid, ``[(0, 0), (0, 1), (0, 2),
+    (1, 0), ..., (2, 2)]``; along an axis with no room the patch does not move
+    (a 14x4 patch of a 16x4 grid: ``[(0, 0), (1, 0), (2, 0)]``), with room for
+    one electrode it moves once.
+    """
+    grid, patch = _fit(grid_size, patch_size)
+    centre = center_offset(grid, patch)
+    axes = [
+        [o for o in (centre[k] - 1, centre[k], centre[k] + 1) if 0 <= o <= grid[k] - patch[k]]
+        for k in range(2)
+    ]
+    return [(r, c) for r in axes[0] for c in axes[1]]
 
 
 def resolve_offsets(
     offsets: str | Sequence[tuple[int, int]] = "all",
-    grid_size: int = GRID_SIZE,
-    patch_size: int = PATCH_SIZE,
+    grid_size: Size = GRID_SIZE,
+    patch_size: Size = PATCH_SIZE,
 ) -> list[tuple[int, int]]:
-    """``"all"`` (the 9 shifts), ``"center"`` or an explicit list of (row, col) offsets.
+    """``"all"`` (the shift offsets, :func:`shift_offsets`), ``"center"`` or an explicit list of (row, col).
+
+    An explicit offset may be any that keeps the patch inside the grid.
 
     Raises
     ------
     ValueError
-        If the string is unknown, the list is empty, or an offset does not fit.
+        If the string is unknown, the list is empty, the patch does not fit the
+        grid, or an offset leaves the grid (naming it and the valid range).
     """
-    valid = shift_offsets(grid_size, patch_size)
+    grid, patch = _fit(grid_size, patch_size)
     if isinstance(offsets, str):
         if offsets == "all":
-            return valid
+            return shift_offsets(grid, patch)
         if offsets in ("center", "centre"):
-            return [center_offset(grid_size, patch_size)]
+            return [center_offset(grid, patch)]
         raise ValueError(
             f"offsets must be 'all', 'center' or a list of (row, col), got {offsets!r}"
         )
     resolved = [(int(r), int(c)) for r, c in offsets]
     if not resolved:
         raise ValueError("offsets: expected at least one (row, col) offset, got an empty list")
-    bad = [o for o in resolved if o not in valid]
+    span = (grid[0] - patch[0], grid[1] - patch[1])
+    bad = [o for o in resolved if not (0 <= o[0] <= span[0] and 0 <= o[1] <= span[1])]
     if bad:
         raise ValueError(
-            f"offsets {bad} do not fit a {patch_size}x{patch_size} patch in a "
-            f"{grid_size}x{grid_size} grid; valid offsets are {valid}"
+            f"offsets {bad} leave the {grid[0]}x{grid[1]} grid with a {patch[0]}x{patch[1]} "
+            f"patch; expected rows 0..{span[0]} and columns 0..{span[1]}"
         )
     return resolved
 
@@ -461,13 +542,13 @@ def expand_masks(masks: np.ndarray, n_grids: int) -> np.ndarray:
 
     Parameters
     ----------
-    masks : array_like of bool, shape (n, size, size), (n, 1, size, size) or (n, n_grids, size, size)
+    masks : array_like of bool, shape (n, rows, cols), (n, 1, rows, cols) or (n, n_grids, rows, cols)
         A 3-D bank (or a single grid axis) means one mask for every grid.
     n_grids : int
 
     Returns
     -------
-    ndarray of bool, shape (n, n_grids, size, size), C-contiguous (a new array).
+    ndarray of bool, shape (n, n_grids, rows, cols), C-contiguous (a new array).
     """
     masks = np.asarray(masks)
     if masks.dtype != bool:
@@ -476,9 +557,9 @@ def expand_masks(masks: np.ndarray, n_grids: int) -> np.ndarray:
         )
     if masks.ndim == 3:
         masks = masks[:, None]  # (n, s, s) -> (n, 1, s, s): the same mask on every grid
-    if masks.ndim != 4 or masks.shape[1] not in (1, n_grids) or masks.shape[2] != masks.shape[3]:
+    if masks.ndim != 4 or masks.shape[1] not in (1, n_grids):
         raise ValueError(
-            f"masks: expected shape (n, size, size) or (n, {n_grids}, size, size), got {masks.shape}"
+            f"masks: expected shape (n, rows, cols) or (n, {n_grids}, rows, cols), got {masks.shape}"
         )
     return np.ascontiguousarray(np.broadcast_to(masks, (masks.shape[0], n_grids, *masks.shape[2:])))
 
@@ -566,7 +647,7 @@ def training_masks(spec: str | float | AugmentationSpec, banks: MaskBanks) -> np
 
     Returns
     -------
-    ndarray of bool, shape (n_copies, n_grids, size, size)
+    ndarray of bool, shape (n_copies, n_grids, rows, cols)
         ``n_copies = 1 + sum(n_train per rate)``: 1 for "0" and "online", 7 for a
         single rate, 25 for "combined" (with 6 training masks per rate).
     """
@@ -578,7 +659,7 @@ def training_masks(spec: str | float | AugmentationSpec, banks: MaskBanks) -> np
             f"augmentation {spec.name!r} needs training masks at rates {missing}; "
             f"the banks hold {banks.rates}"
         )
-    clean = np.zeros((1, banks.n_grids, banks.size, banks.size), dtype=bool)
+    clean = np.zeros((1, banks.n_grids, *banks.shape), dtype=bool)
     return np.concatenate([clean, *(banks.train[r] for r in spec.mask_rates)], axis=0)
 
 
@@ -618,16 +699,22 @@ class OnlineMasks:
         Non-negative seed.
     mask_grids : {"shared", "independent"}
         One mask for every grid, or one per grid.
-    size : int
-        Side of the patch.
+    size : int or (int, int)
+        Patch shape (an int: square).
     """
 
     rates: tuple[float, ...] = TEST_RATES
     seed: int = 0
     mask_grids: str = "shared"
-    size: int = PATCH_SIZE
+    size: Size = PATCH_SIZE
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(rows, cols)`` of the patch."""
+        return patch_shape(self.size)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "size", _check_size(self.size))
         object.__setattr__(self, "rates", tuple(float(r) for r in self.rates))
         if not self.rates:
             raise ValueError("OnlineMasks.rates: expected at least one rate, got ()")
@@ -665,19 +752,19 @@ class OnlineMasks:
 
         Returns
         -------
-        ndarray of bool, shape (n_items, n_grids, size, size)
+        ndarray of bool, shape (n_items, n_grids, rows, cols)
         """
         _check_mask_grids(self.mask_grids, n_grids)
         keys = self._item_keys(epoch, items)
         rate_idx = self.rate_index(epoch, items)
         counts = np.array([ring_counts(r, self.size) for r in self.rates])[rate_idx]  # (n, n_rings)
         n_draw_grids = 1 if self.mask_grids == "shared" else n_grids
-        n_cells = self.size * self.size
+        n_cells = self.shape[0] * self.shape[1]
         # Lane 0 picked the rate; lanes 1.. give one key per (grid, electrode).
         lanes = np.arange(1, 1 + n_draw_grids * n_cells, dtype=np.uint64)
         bits = _mix64(keys[:, None] ^ (lanes * _GOLDEN))  # (n, n_draw_grids * n_cells)
-        cell_keys = _uniform(bits).reshape(-1, n_draw_grids, n_cells)  # (n, G', s*s)
-        drawn = _masks_from_keys(cell_keys, counts[:, None, :], self.size)  # (n, G', s, s)
+        cell_keys = _uniform(bits).reshape(-1, n_draw_grids, n_cells)  # (n, G', rows*cols)
+        drawn = _masks_from_keys(cell_keys, counts[:, None, :], self.size)  # (n, G', rows, cols)
         return np.ascontiguousarray(
             np.broadcast_to(drawn, (drawn.shape[0], n_grids, *drawn.shape[2:]))
         )

@@ -31,7 +31,7 @@ import torch
 from numpy.lib.stride_tricks import as_strided
 from torch.utils.data import Dataset
 
-from .augment import PATCH_SIZE, OnlineMasks, expand_masks, resolve_offsets
+from .augment import PATCH_SIZE, OnlineMasks, Size, expand_masks, patch_shape, resolve_offsets
 from .data.segments import Segments
 from .windows import n_windows
 
@@ -76,7 +76,7 @@ class _PatchDataset(Dataset):
         masks: np.ndarray | None,
         offsets: str | Sequence[tuple[int, int]],
         online: OnlineMasks | None,
-        patch_size: int,
+        patch_size: Size,
     ) -> None:
         if not isinstance(segments, Segments):
             raise ValueError(
@@ -94,21 +94,24 @@ class _PatchDataset(Dataset):
         self.window_samples = int(window_samples)
         self.step_samples = int(step_samples)
         self.n_windows = n_windows(segments.n_samples, self.window_samples, self.step_samples)
-        self.patch_size = int(patch_size)
-        grid_size = segments.emg.shape[-1]
-        self.offsets = resolve_offsets(offsets, grid_size, self.patch_size)
+        # The patch shape, (rows, cols): an int patch_size is square (the paper's 6).
+        self.patch = patch_shape(patch_size, "patch_size")
+        self.patch_size = self.patch[0] if self.patch[0] == self.patch[1] else self.patch
+        grid = segments.emg.shape[-2:]
+        self.offsets = resolve_offsets(offsets, grid, self.patch)
         offset_array = np.asarray(self.offsets, dtype=np.int64)  # (n_offsets, 2)
         self._offset_row, self._offset_col = offset_array[:, 0], offset_array[:, 1]
-        self._span = grid_size - self.patch_size + 1  # offsets per axis
+        # Patch positions per axis (rows, cols) of the strided view.
+        self._span = (grid[0] - self.patch[0] + 1, grid[1] - self.patch[1] + 1)
 
         n_grids = segments.n_grids
         if masks is None:
-            masks = np.zeros((1, n_grids, self.patch_size, self.patch_size), dtype=bool)
+            masks = np.zeros((1, n_grids, *self.patch), dtype=bool)
         masks = expand_masks(masks, n_grids)
-        if masks.shape[0] < 1 or masks.shape[-1] != self.patch_size:
+        if masks.shape[0] < 1 or masks.shape[-2:] != self.patch:
             raise ValueError(
-                f"masks: expected shape (n_copies >= 1, {n_grids}, {self.patch_size}, "
-                f"{self.patch_size}), got {masks.shape}"
+                f"masks: expected shape (n_copies >= 1, {n_grids}, {self.patch[0]}, "
+                f"{self.patch[1]}) for the patch ('augment.patch'), got {masks.shape}"
             )
         if online is not None:
             if not isinstance(online, OnlineMasks):
@@ -120,7 +123,7 @@ class _PatchDataset(Dataset):
                     f"online masks replace the copy masks: expected masks=None or one clean "
                     f"copy, got {masks.shape[0]} copies with {int(masks.sum())} dropped electrodes"
                 )
-            if online.size != self.patch_size:
+            if online.shape != self.patch:
                 raise ValueError(f"online.size={online.size} != patch_size={self.patch_size}")
         masks.setflags(write=False)
         self.masks = masks
@@ -260,11 +263,11 @@ class WindowDataset(_PatchDataset):
     ----------
     segments : Segments
         Prepared segments (``context_samples == 0``), emg float32
-        (n_segments, n_grids, n_samples, 8, 8).
+        (n_segments, n_grids, n_samples, rows, cols) (the database: 8 x 8).
     window_samples, step_samples : int
         Window length and step (410 and 20 at 2048 Hz, see
         :func:`robustemg.windows.window_params`).
-    masks : None or bool array, shape (n_copies, n_grids, s, s) or (n_copies, s, s)
+    masks : None or bool array, shape (n_copies, n_grids, p, q) or (n_copies, p, q)
         One mask per copy (True = dropped); None = one clean copy. See
         :func:`robustemg.augment.training_masks`.
     offsets : "all", "center" or list of (row, col)
@@ -272,14 +275,14 @@ class WindowDataset(_PatchDataset):
     online : OnlineMasks, optional
         Draw a fresh mask per item and epoch instead of copy masks (then
         ``masks`` must be None or one clean copy).
-    patch_size : int
-        Side of the patch (6).
+    patch_size : int or (int, int)
+        The patch ``(p, q)``: rows and columns (an int: square; the paper's 6).
 
     Notes
     -----
     Items are ordered copy, segment, offset, window (window fastest); see the
     module docstring. ``get_batch`` returns ``x`` float32
-    ``(B, n_grids, window_samples, s, s)`` and ``y`` int64 ``(B,)``; an item
+    ``(B, n_grids, window_samples, p, q)`` and ``y`` int64 ``(B,)``; an item
     is ``x`` ``(n_grids, window_samples, s, s)`` and a scalar ``y``.
     """
 
@@ -292,7 +295,7 @@ class WindowDataset(_PatchDataset):
         masks: np.ndarray | None = None,
         offsets: str | Sequence[tuple[int, int]] = "all",
         online: OnlineMasks | None = None,
-        patch_size: int = PATCH_SIZE,
+        patch_size: Size = PATCH_SIZE,
     ) -> None:
         super().__init__(
             segments,
@@ -306,7 +309,7 @@ class WindowDataset(_PatchDataset):
         self._radix = (self.n_copies, self.n_segments, self.n_offsets, self.n_windows)
         emg = segments.emg
         s_seg, s_grid, s_time, s_row, s_col = emg.strides
-        p = self.patch_size
+        p, q = self.patch
         # view[segment, window, row0, col0, grid, t, i, j]
         #   = emg[segment, grid, window * step + t, row0 + i, col0 + j]
         # Overlapping windows and patches share memory; read-only so that no
@@ -316,12 +319,11 @@ class WindowDataset(_PatchDataset):
             shape=(
                 self.n_segments,
                 self.n_windows,
-                self._span,
-                self._span,
+                *self._span,
                 self.n_grids,
                 self.window_samples,
                 p,
-                p,
+                q,
             ),
             strides=(s_seg, self.step_samples * s_time, s_row, s_col, s_grid, s_time, s_row, s_col),
             writeable=False,
@@ -357,7 +359,7 @@ class SegmentDataset(_PatchDataset):
         masks: np.ndarray | None = None,
         offsets: str | Sequence[tuple[int, int]] = "all",
         online: OnlineMasks | None = None,
-        patch_size: int = PATCH_SIZE,
+        patch_size: Size = PATCH_SIZE,
     ) -> None:
         super().__init__(
             segments,
@@ -371,11 +373,11 @@ class SegmentDataset(_PatchDataset):
         self._radix = (self.n_copies, self.n_segments, self.n_offsets)
         emg = segments.emg
         s_seg, s_grid, s_time, s_row, s_col = emg.strides
-        p = self.patch_size
+        p, q = self.patch
         # view[segment, row0, col0, grid, t, i, j] = emg[segment, grid, t, row0 + i, col0 + j]
         self._view = as_strided(
             emg,
-            shape=(self.n_segments, self._span, self._span, self.n_grids, segments.n_samples, p, p),
+            shape=(self.n_segments, *self._span, self.n_grids, segments.n_samples, p, q),
             strides=(s_seg, s_row, s_col, s_grid, s_time, s_row, s_col),
             writeable=False,
         )
@@ -449,7 +451,7 @@ class SpanDataset(_PatchDataset):
         masks: np.ndarray | None = None,
         offsets: str | Sequence[tuple[int, int]] = "all",
         online: OnlineMasks | None = None,
-        patch_size: int = PATCH_SIZE,
+        patch_size: Size = PATCH_SIZE,
     ) -> None:
         super().__init__(
             segments,
@@ -469,7 +471,7 @@ class SpanDataset(_PatchDataset):
         self._radix = (self.n_copies, self.n_segments, self.n_offsets, self.n_spans)
         emg = segments.emg
         s_seg, s_grid, s_time, s_row, s_col = emg.strides
-        p = self.patch_size
+        p, q = self.patch
         n_positions = self.n_windows - self.span_windows + 1  # possible first windows
         # view[segment, first, row0, col0, grid, t, i, j]
         #   = emg[segment, grid, first * step + t, row0 + i, col0 + j]
@@ -478,12 +480,11 @@ class SpanDataset(_PatchDataset):
             shape=(
                 self.n_segments,
                 n_positions,
-                self._span,
-                self._span,
+                *self._span,
                 self.n_grids,
                 self.span_samples,
                 p,
-                p,
+                q,
             ),
             strides=(s_seg, self.step_samples * s_time, s_row, s_col, s_grid, s_time, s_row, s_col),
             writeable=False,
