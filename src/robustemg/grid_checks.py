@@ -34,7 +34,7 @@ COUNT_LIMITS = {
 }
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._ -]*$")
 # Arguments the experiment passes itself, never from model_options / data.synthetic.
-_SUPPLIED = {"self", "n_grids", "n_times", "n_outputs", "seed"}
+_SUPPLIED = {"self", "n_grids", "n_times", "n_outputs", "patch", "seed"}
 
 
 class GridFileError(ValueError):

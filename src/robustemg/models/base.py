@@ -18,13 +18,14 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..augment import PATCH_SIZE
+from ..augment import PATCH_SIZE, patch_shape
 from ..windows import n_windows
 from . import fastconv
 
 __all__ = [
     "PATCH_SIZE",
     "WindowModel",
+    "spatial_kernels",
     "round_half_up",
     "scale_count",
     "scale_time",
@@ -36,6 +37,38 @@ __all__ = [
 
 #: Windows per head call in ``forward_windows`` without autograd (evaluation).
 HEAD_CHUNK_WINDOWS = 64
+
+
+def spatial_kernels(patch: tuple[int, int], n_layers: int, kernel: int = 2) -> list[tuple[int, int]]:
+    """The spatial kernel of each of ``n_layers`` valid convolutions over a ``patch``.
+
+    The rule: along each axis, a layer's kernel is ``kernel`` (2) while the
+    axis entering it is longer than 1 electrode (and at least ``kernel``
+    long), else 1, so that no axis shrinks below one electrode. The paper's
+    6x6 patch gets 2x2 in every layer (CNN3D's five shrink it to 1x1,
+    CapsNet3D's four to 2x2); a 14x4 patch gets 2x2 in CNN3D's first three
+    layers and 2x1 after (14x4 -> 9x1).
+
+    Parameters
+    ----------
+    patch : (int, int)
+        ``(rows, cols)`` of the input patch.
+    n_layers : int
+        Valid convolutions in a row.
+    kernel : int
+        The paper's spatial kernel along each axis.
+
+    Returns
+    -------
+    list of (int, int), length n_layers
+    """
+    sizes = list(patch_shape(patch, "patch"))
+    out = []
+    for _ in range(n_layers):
+        k = tuple(kernel if n > 1 and n >= kernel else 1 for n in sizes)
+        out.append((k[0], k[1]))
+        sizes = [n - kk + 1 for n, kk in zip(sizes, k, strict=True)]
+    return out
 
 
 def round_half_up(x: float) -> int:
@@ -207,13 +240,17 @@ class WindowModel(nn.Module):
         Window length in samples.
     n_outputs : int
         Number of classes.
+    patch : int or (int, int)
+        The electrode patch ``(rows, cols)`` of each grid the model sees (an
+        int: square; the paper's 6).
     """
 
-    def __init__(self, *, n_grids: int, n_times: int, n_outputs: int):
+    def __init__(self, *, n_grids: int, n_times: int, n_outputs: int, patch: Any = PATCH_SIZE):
         super().__init__()
         self.n_grids = check_int("n_grids", n_grids)
         self.n_times = check_int("n_times", n_times)
         self.n_outputs = check_int("n_outputs", n_outputs)
+        self.patch = patch_shape(patch, "patch")
         self.min_times = 0  # set by _construct
         self.trunk_stride = 1
         self.feature_times = 0
@@ -238,6 +275,7 @@ class WindowModel(nn.Module):
             "n_grids": self.n_grids,
             "n_times": self.n_times,
             "n_outputs": self.n_outputs,
+            "patch": list(self.patch),
             "width": self.width,
             "time_scale": self.time_scale,
             **specific,
@@ -268,7 +306,7 @@ class WindowModel(nn.Module):
                 )
             self.feature_times = conv_output_times(convs, self.n_times)
             with torch.no_grad():
-                probe = torch.empty(1, self.n_grids, self.n_times, PATCH_SIZE, PATCH_SIZE)
+                probe = torch.empty(1, self.n_grids, self.n_times, *self.patch)
                 feature_shape = tuple(self.features(probe).shape[1:])  # (C, T, H, W)
             self._build_head(feature_shape)
         self.to_empty(device="cpu")
@@ -336,20 +374,20 @@ class WindowModel(nn.Module):
                 module.generator = generator
 
     def _check_input(self, x: torch.Tensor, name: str, n_times: int | None) -> None:
-        """Raise ValueError unless ``x`` is (batch, n_grids, T, 6, 6) floating point.
+        """Raise ValueError unless ``x`` is (batch, n_grids, T, rows, cols) floating point.
 
         ``n_times`` fixes T (windows); None only asks T >= n_times of the model (segments).
         """
         want_t = "n_times" if n_times is not None else "n_samples>=n_times"
         want = (
-            f"(batch, n_grids={self.n_grids}, {want_t}={self.n_times}, {PATCH_SIZE}, {PATCH_SIZE})"
+            f"(batch, n_grids={self.n_grids}, {want_t}={self.n_times}, {self.patch[0]}, {self.patch[1]})"
         )
         if not isinstance(x, torch.Tensor):
             raise ValueError(
                 f"{name} must be a torch.Tensor of shape {want}, got {type(x).__name__}"
             )
         shape = tuple(x.shape)
-        if x.ndim != 5 or shape[1] != self.n_grids or shape[3:] != (PATCH_SIZE, PATCH_SIZE):
+        if x.ndim != 5 or shape[1] != self.n_grids or shape[3:] != self.patch:
             raise ValueError(f"{name} has shape {shape}; expected {want}")
         if shape[2] < self.min_times:
             raise ValueError(
@@ -364,7 +402,7 @@ class WindowModel(nn.Module):
     # -- computation -----------------------------------------------------------------------
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
-        """Temporal-conv trunk: (batch, n_grids, T, 6, 6) -> (batch, C, T', h, w).
+        """Temporal-conv trunk: (batch, n_grids, T, rows, cols) -> (batch, C, T', h, w).
 
         The same computation as ``self.features(x)``, but each ``Conv3d`` goes through
         :func:`robustemg.models.fastconv.conv3d` (FFT for long temporal kernels), much
@@ -381,7 +419,7 @@ class WindowModel(nn.Module):
 
         Parameters
         ----------
-        x : torch.Tensor, shape (batch, n_grids, n_times, 6, 6)
+        x : torch.Tensor, shape (batch, n_grids, n_times, rows, cols)
 
         Returns
         -------
@@ -426,7 +464,7 @@ class WindowModel(nn.Module):
 
         Parameters
         ----------
-        x_seq : torch.Tensor, shape (batch, n_grids, n_samples, 6, 6)
+        x_seq : torch.Tensor, shape (batch, n_grids, n_samples, rows, cols)
             ``n_samples >= n_times``.
         window_samples : int
             Must equal ``n_times``: the head is sized for one window length.

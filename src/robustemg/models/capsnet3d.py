@@ -13,6 +13,7 @@ from .base import (
     WindowModel,
     scale_count,
     scale_time,
+    spatial_kernels,
 )
 from .capsules import FCCaps, capsule_lengths, margin_loss, squash
 
@@ -47,6 +48,8 @@ class CapsNet3D(WindowModel):
         Window length in samples, at least ``min_times`` (173 by default).
     n_outputs : int
         Number of gestures (output capsules).
+    patch : int or (int, int)
+        The electrode patch ``(rows, cols)`` of each grid (an int: square); 6 is the paper.
     width : float
         Multiplies the conv filter counts and the number of primary capsule channels
         (rounded, at least 1; the capsule dimension stays 8); 1 is the paper.
@@ -75,7 +78,9 @@ class CapsNet3D(WindowModel):
     feature_times : int
         Primary-capsule time steps per window.
 
-    Input ``(batch, n_grids, n_times, 6, 6)``; output scores ``(batch, n_outputs)``, the
+    Input ``(batch, n_grids, n_times, rows, cols)`` (the paper: 6x6; the spatial kernel
+    follows :func:`robustemg.models.base.spatial_kernels`, so 6x6 ends at 2x2 primary
+    capsule positions and 14x4 at 10x1); output scores ``(batch, n_outputs)``, the
     output capsule lengths in [0, 1); trained with the margin loss (:meth:`loss`).
 
     References
@@ -105,13 +110,14 @@ class CapsNet3D(WindowModel):
         n_grids: int = 2,
         n_times: int = 410,
         n_outputs: int = 65,
+        patch: int | tuple[int, int] = 6,
         width: float = 1.0,
         time_scale: float = 1.0,
         drop_prob: float = 0.5,
         activation: Callable[[], nn.Module] = nn.ReLU,
         seed: int | None = None,
     ):
-        super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs)
+        super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs, patch=patch)
         self._set_scaling(
             width=width, time_scale=time_scale, drop_prob=drop_prob, activation=activation
         )
@@ -124,11 +130,12 @@ class CapsNet3D(WindowModel):
     def _build_trunk(self) -> nn.Sequential:
         blocks: OrderedDict[str, nn.Module] = OrderedDict()
         in_channels = self.n_grids
-        for index, (channels, dilation) in enumerate(
-            zip(self.filters, self.dilations, strict=True), start=1
+        spaces = spatial_kernels(self.patch, len(self.filters), self.KERNEL[1])
+        for index, (channels, dilation, space) in enumerate(
+            zip(self.filters, self.dilations, spaces, strict=True), start=1
         ):
             blocks[f"block{index}"] = nn.Sequential(
-                nn.Conv3d(in_channels, channels, self.KERNEL, dilation=(dilation, 1, 1)),
+                nn.Conv3d(in_channels, channels, (self.KERNEL[0], *space), dilation=(dilation, 1, 1)),
                 self.activation(),
                 Dropout(self.drop_prob) if self.drop_prob > 0 else nn.Identity(),
                 nn.BatchNorm3d(channels),
@@ -176,7 +183,7 @@ class CapsNet3D(WindowModel):
         return self.final_layer(self.primary_capsules(features))
 
     def head(self, features: torch.Tensor) -> torch.Tensor:
-        """Capsule block: (n, 8 * primary_channels, feature_times, 2, 2) -> lengths (n, n_outputs)."""
+        """Capsule block: (n, 8 * primary_channels, feature_times, h, w) (2x2 at 6x6) -> lengths (n, n_outputs)."""
         return capsule_lengths(self.output_capsules(features))
 
     def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""The paper's conventional baseline: a 3D CNN over (time, 6, 6) with grids as channels."""
+"""The paper's conventional baseline: a 3D CNN over (time, rows, cols) with grids as channels."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from .base import (
     WindowModel,
     scale_count,
     scale_time,
+    spatial_kernels,
 )
 
 __all__ = ["CNN3D"]
@@ -28,6 +29,9 @@ class CNN3D(WindowModel):
     ``drop_prob > 0``). The 6x6 patch shrinks to 1x1; the trunk output
     (128, n_times - 399, 1, 1) is flattened in (C, T, H, W) order into dense layers of
     128 and 96 units (``activation``, dropout) and the output layer ``final_layer``.
+    On another patch the spatial kernel is 2 along an axis while it is longer than
+    one electrode, 1 after (:func:`robustemg.models.base.spatial_kernels`): a
+    14x4 patch ends at 9x1, flattened the same way.
 
     With the defaults (2 grids, 410 samples, 65 gestures) the model has 1,411,961
     parameters: convolutions 6,408 + 51,216 + 204,832 + 819,264 + 131,200, dense
@@ -41,6 +45,8 @@ class CNN3D(WindowModel):
         Window length in samples, at least ``min_times`` (400 by default).
     n_outputs : int
         Number of gestures.
+    patch : int or (int, int)
+        The electrode patch ``(rows, cols)`` of each grid (an int: square); 6 is the paper.
     width : float
         Multiplies every filter count and dense size (rounded, at least 1) for small
         CPU presets; 1 is the paper.
@@ -74,8 +80,8 @@ class CNN3D(WindowModel):
     feature_times : int
         Trunk output length for one window, ``n_times - min_times + 1``.
 
-    Input ``(batch, n_grids, n_times, 6, 6)``; output scores ``(batch, n_outputs)``
-    (logits); trained with cross-entropy (:meth:`loss`).
+    Input ``(batch, n_grids, n_times, rows, cols)`` (the paper: 6x6); output scores
+    ``(batch, n_outputs)`` (logits); trained with cross-entropy (:meth:`loss`).
 
     References
     ----------
@@ -89,7 +95,7 @@ class CNN3D(WindowModel):
     FILTERS = (8, 16, 32, 64, 128)
     #: Paper temporal kernel lengths of the five conv layers (at 2048 Hz).
     KERNEL_TIMES = (100, 100, 100, 100, 4)
-    #: Spatial kernel of every conv layer.
+    #: Spatial kernel of every conv layer (on a 6x6 patch; see spatial_kernels).
     KERNEL_SPACE = (2, 2)
     #: Paper hidden dense sizes.
     DENSE = (128, 96)
@@ -100,6 +106,7 @@ class CNN3D(WindowModel):
         n_grids: int = 2,
         n_times: int = 410,
         n_outputs: int = 65,
+        patch: int | tuple[int, int] = 6,
         width: float = 1.0,
         time_scale: float = 1.0,
         activation: Callable[[], nn.Module] = nn.ReLU,
@@ -107,7 +114,7 @@ class CNN3D(WindowModel):
         batch_norm: bool = False,
         seed: int | None = None,
     ):
-        super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs)
+        super().__init__(n_grids=n_grids, n_times=n_times, n_outputs=n_outputs, patch=patch)
         self._set_scaling(
             width=width, time_scale=time_scale, drop_prob=drop_prob, activation=activation
         )
@@ -131,10 +138,11 @@ class CNN3D(WindowModel):
     def _build_trunk(self) -> nn.Sequential:
         blocks: OrderedDict[str, nn.Module] = OrderedDict()
         in_channels = self.n_grids
-        for index, (channels, kernel_time) in enumerate(
-            zip(self.filters, self.kernel_times, strict=True), start=1
+        spaces = spatial_kernels(self.patch, len(self.filters), self.KERNEL_SPACE[0])
+        for index, (channels, kernel_time, space) in enumerate(
+            zip(self.filters, self.kernel_times, spaces, strict=True), start=1
         ):
-            layers = [nn.Conv3d(in_channels, channels, (kernel_time, *self.KERNEL_SPACE))]
+            layers = [nn.Conv3d(in_channels, channels, (kernel_time, *space))]
             if self.batch_norm:
                 layers.append(nn.BatchNorm3d(channels))
             blocks[f"block{index}"] = nn.Sequential(*layers, self.activation(), self._dropout())
@@ -146,7 +154,7 @@ class CNN3D(WindowModel):
         self.classifier = nn.Sequential(
             nn.Flatten(
                 start_dim=1
-            ),  # (n, C, T, 1, 1) -> (n, C * T), C-major like the paper's Flatten
+            ),  # (n, C, T, h, w) -> (n, C * T * h * w), C-major like the paper's Flatten (h = w = 1 at 6x6)
             nn.Linear(n_features, self.dense[0]),
             self.activation(),
             self._dropout(),
@@ -157,7 +165,7 @@ class CNN3D(WindowModel):
         self.final_layer = nn.Linear(self.dense[1], self.n_outputs)
 
     def head(self, features: torch.Tensor) -> torch.Tensor:
-        """Dense head: (n, C, feature_times, 1, 1) trunk slices -> logits (n, n_outputs)."""
+        """Dense head: (n, C, feature_times, h, w) trunk slices (1x1 at 6x6) -> logits (n, n_outputs)."""
         return self.final_layer(self.classifier(features))
 
     def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
