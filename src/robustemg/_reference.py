@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .augment import PATCH_SIZE, TEST_RATES, MaskBanks, resolve_offsets
+from .augment import TEST_RATES, MaskBanks, resolve_offsets
 from .data import Segments
 from .evaluate import ProtocolResult, _check_inputs, _model_device
 from .preprocess import (
@@ -143,7 +143,8 @@ def evaluate_dropout_reference(
     device = _model_device(model)
     was_training = model.training
     model.eval()
-    offsets = resolve_offsets(offsets)
+    pr, pc = banks.shape  # the patch (the paper's 6x6)
+    offsets = resolve_offsets(offsets, test.emg.shape[-2:], (pr, pc))
     n_out = int(getattr(model, "n_outputs", int(test.gesture.max()) + 1))
     n_win = n_windows(test.n_samples, window_samples, step_samples)
     rows = []
@@ -155,7 +156,7 @@ def evaluate_dropout_reference(
             correct = 0
             scored = 0
             for r, c in offsets:
-                x_all = test.emg[..., r : r + PATCH_SIZE, c : c + PATCH_SIZE] * ~mask[:, None]  # (S, G, T, 6, 6)
+                x_all = test.emg[..., r : r + pr, c : c + pc] * ~mask[:, None]  # (S, G, T, p, q)
                 for s in range(test.n_segments):
                     for w in range(n_win):
                         start = w * step_samples

@@ -49,6 +49,7 @@ __all__ = [
     "center_offset",
     "default_patch",
     "patch_shape",
+    "resolve_patch",
     "resolve_offsets",
     "expand_masks",
     "AugmentationSpec",
@@ -475,6 +476,27 @@ def default_patch(grid_size: Size) -> tuple[int, int]:
     """
     rows, cols = patch_shape(grid_size, "grid_size")
     return (rows - 2 if rows > 4 else rows, cols - 2 if cols > 4 else cols)
+
+
+def resolve_patch(patch: Size | None, grid_size: Size, name: str = "augment.patch") -> tuple[int, int]:
+    """The run's patch ``(rows, cols)``: ``patch`` checked against the grid, or the grid's :func:`default_patch`.
+
+    Raises
+    ------
+    ValueError
+        If ``patch`` is not a positive int or pair, or is larger than the grid
+        along an axis; the message names the setting ``name``.
+    """
+    grid = patch_shape(grid_size, "grid_size")
+    if patch is None:
+        return default_patch(grid)
+    shape = patch_shape(patch, f"'{name}'")
+    if shape[0] > grid[0] or shape[1] > grid[1]:
+        raise ValueError(
+            f"'{name}' = {list(shape)}: the patch is larger than the {grid[0]}x{grid[1]} grid; "
+            f"expected at most {list(grid)} (default {list(default_patch(grid))})"
+        )
+    return shape
 
 
 def center_offset(grid_size: Size = GRID_SIZE, patch_size: Size = PATCH_SIZE) -> tuple[int, int]:

@@ -113,6 +113,19 @@ def _offsets(v: Any) -> str | None:
     return None if v in ("all", "center") else "'all' (the 9 shift patches) or 'center'"
 
 
+def _patch(v: Any) -> str | None:
+    ok = isinstance(v, list) and len(v) == 2 and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in v)
+    return None if ok else "[rows, cols]: two positive integers (null: the grid's default patch)"
+
+
+def _shifts(v: Any) -> str | None:
+    ok = isinstance(v, list) and v and all(
+        isinstance(o, list) and len(o) == 2 and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in o)
+        for o in v
+    )
+    return None if ok else "a non-empty list of [row, col] offsets (null: the centred patch +/-1 electrode per axis)"
+
+
 def _source_name(v: Any) -> str | None:
     """``data.source``: a registered source (:mod:`robustemg.sources`)."""
     return None if v in source_names() else f"one of {list(source_names())}"
@@ -193,6 +206,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
             _one_of(*MASK_GRIDS),
         ),
         "train_offsets": Field((str,), "all", "shift patches used in training", _offsets),
+        "patch": Field(
+            (list,), None, "[rows, cols] of the patch the models see (null: each grid axis longer than 4 "
+            "loses one electrode per side: 6x6 of 8x8, 14x4 of 16x4)", _patch, nullable=True,
+        ),
+        "shifts": Field(
+            (list,), None, "the [row, col] offsets of the patch that 'all' means (null: the centred patch "
+            "and +/-1 electrode along each axis with room: the paper's nine of 8x8)", _shifts, nullable=True,
+        ),
     },
     "model_options": {
         "cnn3d": Field((dict,), {}, "keyword arguments of CNN3D"),

@@ -17,11 +17,11 @@ import pandas as pd
 import torch
 from torch import nn
 
-from .augment import PATCH_SIZE, TEST_RATES, MaskBanks, resolve_offsets
+from .augment import TEST_RATES, MaskBanks, resolve_offsets
 from .data import Segments
 from .windows import n_windows
 
-__all__ = ["ProtocolResult", "evaluate_dropout"]
+__all__ = ["ProtocolResult", "evaluate_dropout", "check_patch_inputs"]
 
 @dataclass
 class ProtocolResult:
@@ -61,6 +61,37 @@ def _check_inputs(model: nn.Module, test: Segments, window_samples: int) -> None
     n_windows(test.n_samples, window_samples, 1)  # raises for segments shorter than a window
 
 
+def check_patch_inputs(model: object, test: Segments, banks: MaskBanks) -> tuple[int, int]:
+    """The patch ``(p, q)`` a protocol scores: the banks', checked against the model and the data.
+
+    Raises
+    ------
+    ValueError
+        If the banks' masks are for another number of grids than ``test``'s, a
+        patch that does not fit its grid, or another patch than the model's
+        (``model.patch`` where it has one); the message names ``augment.patch``.
+    """
+    patch = banks.shape
+    if banks.n_grids != test.n_grids:
+        raise ValueError(
+            f"mask banks of {banks.n_grids} grid(s) for test segments of {test.n_grids}: make the "
+            "banks for the run's geometry (robustemg.experiment.make_banks)"
+        )
+    grid = test.emg.shape[-2:]
+    if patch[0] > grid[0] or patch[1] > grid[1]:
+        raise ValueError(
+            f"mask banks of {patch[0]}x{patch[1]} masks ('augment.patch') do not fit the "
+            f"{grid[0]}x{grid[1]} grid of the test segments"
+        )
+    model_patch = getattr(model, "patch", None)
+    if model_patch is not None and tuple(model_patch) != patch:
+        raise ValueError(
+            f"mask banks of {patch[0]}x{patch[1]} masks for a {type(model).__name__} built for "
+            f"{model_patch[0]}x{model_patch[1]} patches: both must follow 'augment.patch'"
+        )
+    return patch
+
+
 def _model_device(model: nn.Module) -> torch.device:
     try:
         return next(model.parameters()).device
@@ -97,9 +128,11 @@ def evaluate_dropout(
         Trained model with ``forward_windows``; put in eval mode here and
         restored afterwards.
     test : Segments
-        Prepared test segments, ``emg`` shape ``(n_segments, n_grids, n_samples, 8, 8)``.
+        Prepared test segments, ``emg`` shape ``(n_segments, n_grids, n_samples, rows, cols)``
+        (the database: 8 x 8).
     banks : MaskBanks
-        ``banks.test[rate]`` of shape ``(n_masks, n_grids, 6, 6)``, True = dropped.
+        ``banks.test[rate]`` of shape ``(n_masks, n_grids, p, q)``, True = dropped; the
+        patch ``(p, q)`` (the paper's 6x6) is ``banks.shape`` and must be the model's.
     window_samples, step_samples : int
         Window geometry.
     rates : sequence of float
@@ -120,10 +153,11 @@ def evaluate_dropout(
     device = _model_device(model)
     was_training = model.training
     model.eval()
-    offsets = resolve_offsets(offsets)
+    pr, pc = check_patch_inputs(model, test, banks)
+    offsets = resolve_offsets(offsets, test.emg.shape[-2:], (pr, pc))
     n_out = int(getattr(model, "n_outputs", int(test.gesture.max()) + 1))
     n_win = n_windows(test.n_samples, window_samples, step_samples)
-    emg = torch.from_numpy(np.ascontiguousarray(test.emg)).to(device)  # (S, G, T, 8, 8)
+    emg = torch.from_numpy(np.ascontiguousarray(test.emg)).to(device)  # (S, G, T, rows, cols)
     gesture = torch.from_numpy(test.gesture).to(device)  # (S,)
     n_seg = test.n_segments
 
@@ -142,20 +176,20 @@ def evaluate_dropout(
     rows = []
     confusion: dict[float, np.ndarray] = {}
     for rate, n_bank, masks in plan:
-        keep = torch.from_numpy(~masks).to(device=device, dtype=emg.dtype)  # (M, G, 6, 6)
+        keep = torch.from_numpy(~masks).to(device=device, dtype=emg.dtype)  # (M, G, p, q)
         cm = torch.zeros(n_out * n_out, dtype=torch.int64, device=device)
         correct = torch.zeros(len(masks), dtype=torch.int64, device=device)
         masks_per_pass = max(1, batch_size // n_seg)
         for m0 in range(0, len(masks), masks_per_pass):
-            keep_chunk = keep[m0 : m0 + masks_per_pass]  # (m, G, 6, 6)
+            keep_chunk = keep[m0 : m0 + masks_per_pass]  # (m, G, p, q)
             for r, c in offsets:
-                patch = emg[..., r : r + PATCH_SIZE, c : c + PATCH_SIZE]  # (S, G, T, 6, 6) view
+                patch = emg[..., r : r + pr, c : c + pc]  # (S, G, T, p, q) view
                 for s0 in range(0, n_seg, max(1, batch_size)):
-                    seg = patch[s0 : s0 + batch_size]  # (s, G, T, 6, 6)
-                    # (m, s, G, T, 6, 6): every mask of the chunk on every segment of the chunk
+                    seg = patch[s0 : s0 + batch_size]  # (s, G, T, p, q)
+                    # (m, s, G, T, p, q): every mask of the chunk on every segment of the chunk
                     x = seg.unsqueeze(0) * keep_chunk[:, None, :, None]
                     m, s = x.shape[:2]
-                    x = x.reshape(m * s, *seg.shape[1:])  # (m * s, G, T, 6, 6)
+                    x = x.reshape(m * s, *seg.shape[1:])  # (m * s, G, T, p, q)
                     pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
                     pred = pred.reshape(m, s, n_win)  # (m, s, n_windows)
                     truth = gesture[s0 : s0 + s].view(1, s, 1)

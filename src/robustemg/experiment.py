@@ -36,6 +36,9 @@ __all__ = [
     "RunResult",
     "subject_path",
     "synthetic_cache_folder",
+    "run_geometry",
+    "run_patch",
+    "run_offsets",
     "load_run_data",
     "make_banks",
     "make_model",
@@ -65,9 +68,11 @@ class RunData:
         Wall time of loading and preparing (``load_prepare``), and of loading the
         raw segments (``load``) when they are kept.
     segments : Segments or None
-        As loaded (with context), shape ``(n_segments, n_grids, n_samples, 8,
-        8)``; only with ``load_run_data(cfg, keep_segments=True)`` (raw traces,
+        As loaded (with context), shape ``(n_segments, n_grids, n_samples, rows,
+        cols)``; only with ``load_run_data(cfg, keep_segments=True)`` (raw traces,
         streaming replay), else None: a run holds only the prepared arrays.
+    patch : (int, int)
+        The patch the models see (:func:`run_patch`; the paper's 6x6).
     """
 
     prepared: PreparedSubject
@@ -77,6 +82,12 @@ class RunData:
     n_outputs: int
     seconds: dict[str, float] = field(default_factory=dict)
     segments: Segments | None = None
+    patch: tuple[int, int] = (augment.PATCH_SIZE, augment.PATCH_SIZE)
+
+    @property
+    def geometry(self) -> Any:
+        """The recording's :class:`robustemg.data.geometry.ArrayGeometry`."""
+        return self.prepared.train.geometry
 
     @property
     def fs(self) -> float:
@@ -111,6 +122,31 @@ class RunResult:
     @property
     def per_mask(self) -> pd.DataFrame:
         return self.protocol.per_mask
+
+
+def run_geometry(cfg: dict[str, Any]) -> Any:
+    """The array the run's source declares (:class:`robustemg.data.geometry.ArrayGeometry`)."""
+    return get_source(cfg["data"]["source"]).geometry(cfg["data"], cfg.get("subject"))
+
+
+def run_patch(cfg: dict[str, Any]) -> tuple[int, int]:
+    """The run's patch ``(rows, cols)``: ``augment.patch`` checked against the grid, else the grid's default.
+
+    See :func:`robustemg.augment.default_patch` (the paper's 6x6 of an 8x8 grid).
+    """
+    return augment.resolve_patch(cfg["augment"].get("patch"), run_geometry(cfg).shape)
+
+
+def run_offsets(cfg: dict[str, Any], offsets: str) -> Any:
+    """An offsets setting (``"all"`` or ``"center"``) as the protocols take it.
+
+    ``"all"`` is ``augment.shifts`` where the grid file lists them, else it is
+    passed on (the +/-1 shifts of :func:`robustemg.augment.shift_offsets`).
+    """
+    shifts = cfg["augment"].get("shifts")
+    if offsets == "all" and shifts is not None:
+        return [(int(r), int(c)) for r, c in shifts]
+    return offsets
 
 
 def subject_path(cfg: dict[str, Any]) -> Path:
@@ -171,6 +207,12 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         segments = source.load_segments(path, data, cfg["subject"])
         seconds["load"] = time.perf_counter() - t1
     fs = prepared.train.fs
+    declared = run_geometry(cfg)
+    if prepared.train.geometry.grid_shape != declared.grid_shape:
+        raise ValueError(
+            f"{path}: holds {prepared.train.geometry.describe()} but data source "
+            f"{data['source']!r} declares {declared.describe()}"
+        )
     window_samples, step_samples = window_params(
         fs, cfg["windows"]["window_s"], cfg["windows"]["step_s"]
     )
@@ -184,6 +226,7 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         n_outputs=n_outputs,
         seconds=seconds,
         segments=segments,
+        patch=run_patch(cfg),
     )
 
 
@@ -198,6 +241,7 @@ def make_banks(cfg: dict[str, Any], n_grids: int) -> augment.MaskBanks:
         seed=aug["mask_seed"],
         mask_grids=aug["mask_grids"],
         n_grids=n_grids,
+        size=run_patch(cfg),
     )
 
 
@@ -211,7 +255,8 @@ def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
     options = dict(cfg["model_options"][cfg["model"]])
     if cfg["model"] == LDA:
         return LDADecoder(
-            n_grids=run.n_grids, n_times=run.window_samples, n_outputs=run.n_outputs, **options
+            n_grids=run.n_grids, n_times=run.window_samples, n_outputs=run.n_outputs, patch=run.patch,
+            **options,
         )
     if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
         options["time_scale"] = models.time_scale_for(run.fs)
@@ -221,6 +266,7 @@ def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
         n_grids=run.n_grids,
         n_times=run.window_samples,
         n_outputs=run.n_outputs,
+        patch=run.patch,
         **options,
     )
 
@@ -247,13 +293,14 @@ def build_loaders(
     if spec.online:
         masks = None
         online = augment.OnlineMasks(
-            rates=spec.online_rates, seed=train_cfg["seed"], mask_grids=cfg["augment"]["mask_grids"]
+            rates=spec.online_rates, seed=train_cfg["seed"], mask_grids=cfg["augment"]["mask_grids"],
+            size=run.patch,
         )
     else:
         masks = augment.training_masks(spec, banks)
         online = None
-    offsets = cfg["augment"]["train_offsets"]
-    geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples}
+    offsets = run_offsets(cfg, cfg["augment"]["train_offsets"])
+    geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples, "patch_size": run.patch}
     if train_cfg["mode"] == "sequence":
         train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
     elif train_cfg["mode"] == "span":
@@ -340,7 +387,7 @@ def _fit_lda(
         model,
         fit,
         masks=augment.training_masks(spec, banks),
-        offsets=cfg["augment"]["train_offsets"],
+        offsets=run_offsets(cfg, cfg["augment"]["train_offsets"]),
         window_samples=run.window_samples,
         step_samples=run.step_samples,
         progress=progress,
@@ -367,7 +414,7 @@ def evaluate_model(
         "window_samples": run.window_samples,
         "step_samples": run.step_samples,
         "rates": cfg["evaluate"]["rates"],
-        "offsets": cfg["evaluate"]["offsets"],
+        "offsets": run_offsets(cfg, cfg["evaluate"]["offsets"]),
         "progress": progress,
     }
     if isinstance(model, LDADecoder):

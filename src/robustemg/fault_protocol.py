@@ -39,10 +39,9 @@ import pandas as pd
 import torch
 from torch import nn
 
-from .augment import PATCH_SIZE as PATCH
 from .augment import MaskBanks, resolve_offsets
 from .data import Segments
-from .evaluate import _check_inputs, _model_device
+from .evaluate import _check_inputs, _model_device, check_patch_inputs
 from .faults import FAULT_TYPES, FaultRanges, check_fault_type, inject_fault
 from .mitigation import HANDLINGS, mitigate
 from .preprocess import PreparedSubject, apply_zscore, bandpass
@@ -153,12 +152,13 @@ def evaluate_faults(
         Trained model with ``forward_windows``.
     raw_test : Segments
         The raw test segments (mV) with their context, in the order of
-        ``prepared.test``; ``emg`` shape ``(n_segments, n_grids, n_samples, 8, 8)``.
+        ``prepared.test``; ``emg`` shape ``(n_segments, n_grids, n_samples, rows, cols)``.
     prepared : PreparedSubject
         The run's prepared subject: its test split (for the ``zero`` fault),
         its band and z-score statistics.
     banks : MaskBanks
-        The test masks, ``banks.test[rate]`` of shape ``(n_masks, n_grids, 6, 6)``.
+        The test masks, ``banks.test[rate]`` of shape ``(n_masks, n_grids, p, q)`` (the
+        model's patch).
     window_samples, step_samples : int
         Window geometry.
     monitor : QualityMonitor, optional
@@ -176,7 +176,7 @@ def evaluate_faults(
         From :data:`robustemg.mitigation.HANDLINGS`.
     ranges : FaultRanges, optional
         Fault parameter ranges.
-    derivation : ndarray, shape (n_grids * 64, n_grids * 64), optional
+    derivation : ndarray, shape (n_channels, n_channels), optional
         Contact->channel matrix of a differential recording: a mask selects
         contacts and each reaches the channels that share it.
     contacts : ndarray, shape of ``raw_test.emg``, optional
@@ -224,12 +224,14 @@ def evaluate_faults(
     device = _model_device(model)
     was_training = model.training
     model.eval()
-    offsets = resolve_offsets(offsets)
+    pr, pc = check_patch_inputs(model, test, banks)
+    grid = raw_test.emg.shape[-2:]
+    offsets = resolve_offsets(offsets, grid, (pr, pc))
     n_win = n_windows(test.n_samples, window_samples, step_samples)
     n_seg, n_grids = test.n_segments, test.n_grids
     fs = raw_test.fs
     gesture = torch.from_numpy(test.gesture).to(device)
-    clean_z = _preprocess(raw_test.emg, prepared, fs, ctx)  # (S, G, T, 8, 8), signed
+    clean_z = _preprocess(raw_test.emg, prepared, fs, ctx)  # (S, G, T, rows, cols), signed
     plan = []
     for rate in rates:
         rate = float(rate)
@@ -256,11 +258,11 @@ def evaluate_faults(
                 chunk = masks[m0 : m0 + masks_per_pass]
                 for oi, (r, c) in enumerate(offsets):
                     inputs = {h: [] for h in handlings}
-                    for j, mask6 in enumerate(chunk):
-                        mask8 = np.zeros((n_grids, 8, 8), dtype=bool)
-                        mask8[:, r : r + PATCH, c : c + PATCH] = mask6
+                    for j, patch_mask in enumerate(chunk):
+                        grid_mask = np.zeros((n_grids, *grid), dtype=bool)  # the mask on the whole grids
+                        grid_mask[:, r : r + pr, c : c + pc] = patch_mask
                         faulted = inject_fault(
-                            raw_test.emg, fault, mask8, fs=fs, ranges=ranges, derivation=derivation,
+                            raw_test.emg, fault, grid_mask, fs=fs, ranges=ranges, derivation=derivation,
                             contacts=contacts, seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
                         )
                         affected = faulted.affected
@@ -270,32 +272,32 @@ def evaluate_faults(
                         detected = None
                         if monitor is not None and any(h.startswith("detect") for h in handlings):
                             report = monitor.score(faulted.emg)
-                            bad_w = report.bad[:, first_win:last_win]  # (S, n, G, 8, 8)
+                            bad_w = report.bad[:, first_win:last_win]  # (S, n, G, rows, cols)
                             truth = np.broadcast_to(affected, bad_w.shape)
                             counts[m0 + j] += [
                                 (bad_w & truth).sum(), (bad_w & ~truth).sum(),
                                 (~bad_w & truth).sum(), (~bad_w & ~truth).sum(),
                             ]
                             detected = report.sample_mask(raw_test.n_samples, start=ctx)[:, :, : test.n_samples]
-                        keep6 = ~affected[:, r : r + PATCH, c : c + PATCH]
+                        keep_patch = ~affected[:, r : r + pr, c : c + pc]
                         for h in handlings:
                             if h == "none":
-                                x = np.abs(z[..., r : r + PATCH, c : c + PATCH])
+                                x = np.abs(z[..., r : r + pr, c : c + pc])
                             elif h == "oracle-zero" and fault == "zero":
                                 # The dropout protocol's own arithmetic: prepared test times the keep mask.
-                                x = test.emg[..., r : r + PATCH, c : c + PATCH] * keep6[:, None].astype(np.float32)
+                                x = test.emg[..., r : r + pr, c : c + pc] * keep_patch[:, None].astype(np.float32)
                             else:
                                 source, how = h.split("-")
                                 bad = affected if source == "oracle" else detected
-                                x = np.abs(mitigate(z, bad, how)[..., r : r + PATCH, c : c + PATCH])
+                                x = np.abs(mitigate(z, bad, how)[..., r : r + pr, c : c + pc])
                             inputs[h].append(x)
                     for h in handlings:
-                        stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, 6, 6)
+                        stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, p, q)
                         m = stack.shape[0]
                         for s0 in range(0, n_seg, max(1, batch_size)):
                             x = stack[:, s0 : s0 + batch_size]
                             s = x.shape[1]
-                            x = x.reshape(m * s, *x.shape[2:])  # (m * s, G, T, 6, 6)
+                            x = x.reshape(m * s, *x.shape[2:])  # (m * s, G, T, p, q)
                             pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
                             pred = pred.reshape(m, s, n_win)
                             truth = gesture[s0 : s0 + s].view(1, s, 1)
@@ -395,10 +397,12 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
     thresholds = QualityThresholds.from_dict(f["detector"], name="faults.detector")
     monitor = QualityMonitor(segments.fs, thresholds).fit(raw_train.emg)
     del raw_train
+    shifts = cfg["augment"].get("shifts")
+    offsets = [tuple(o) for o in shifts] if f["offsets"] == "all" and shifts is not None else f["offsets"]
     result = evaluate_faults(
         model, raw_test, run.prepared, banks, window_samples=run.window_samples,
         step_samples=run.step_samples, monitor=monitor, faults=f["types"], rates=f["rates"],
-        n_masks=f["n_masks"], offsets=f["offsets"], handlings=f["handlings"],
+        n_masks=f["n_masks"], offsets=offsets, handlings=f["handlings"],
         ranges=FaultRanges.from_dict(f["ranges"], name="faults.ranges"),
         derivation=derivation, contacts=contacts, seed=f["seed"],
         batch_size=cfg["evaluate"]["batch_size"], progress=progress,

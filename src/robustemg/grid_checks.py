@@ -146,6 +146,30 @@ def _data_fs(cfg: Mapping[str, Any]) -> float | None:
     return None if geometry is None else geometry.fs
 
 
+def _check_patch(cfg: Mapping[str, Any]) -> tuple[int, int]:
+    """The run's patch (``augment.patch`` against the source's grid) and its shifts, checked.
+
+    Returns the paper's 6x6 where the geometry is unknown (bad source settings,
+    which config's own checks name).
+    """
+    from .augment import PATCH_SIZE, resolve_offsets, resolve_patch
+
+    aug = cfg.get("augment", {})
+    geometry = _data_geometry(cfg)
+    if geometry is None:
+        return (PATCH_SIZE, PATCH_SIZE)
+    try:
+        patch = resolve_patch(aug.get("patch"), geometry.shape)
+    except ValueError as err:
+        raise GridFileError(f"{err} of data source {cfg['data']['source']!r} ({geometry.describe()})") from None
+    if aug.get("shifts") is not None:
+        try:
+            resolve_offsets([tuple(o) for o in aug["shifts"]], geometry.shape, patch)
+        except ValueError as err:
+            raise GridFileError(f"'augment.shifts' = {aug['shifts']}: {err}") from None
+    return patch
+
+
 def _check_device(device: Any) -> None:
     if not isinstance(device, str) or device in ("auto", "cpu"):
         return
@@ -180,19 +204,21 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
             raise GridFileError(f"'{section}.{key}' = {value!r}: expected at most {limit:,}")
 
     aug, evaluate = cfg.get("augment", {}), cfg.get("evaluate", {})
+    patch = _check_patch(cfg)
     if {"n_train_masks", "n_test_masks", "mask_grids"} <= set(aug) and "rates" in evaluate:
         from .augment import TEST_RATES
 
         needed = aug["n_train_masks"] + aug["n_test_masks"]
         for rate in sorted(set(TEST_RATES) | set(evaluate["rates"])):
-            if ring_counts(rate) == (0,) * len(ring_sizes()):
+            if ring_counts(rate, patch) == (0,) * len(ring_sizes(patch)):
                 continue  # only the empty mask: repeated by design
-            per_grid = n_distinct_masks(rate)
+            per_grid = n_distinct_masks(rate, patch)
             available = per_grid if aug["mask_grids"] == "shared" else per_grid**2
             if needed > available:
                 raise GridFileError(
                     f"'augment.n_test_masks' = {aug['n_test_masks']} (+ n_train_masks = "
                     f"{aug['n_train_masks']}): only {available} distinct masks exist at rate {rate:g}"
+                    f" on a {patch[0]}x{patch[1]} patch"
                 )
 
     data, windows, pre = cfg.get("data", {}), cfg.get("windows", {}), cfg.get("preprocess", {})

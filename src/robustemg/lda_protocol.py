@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 import torch
 
-from .augment import PATCH_SIZE, TEST_RATES, MaskBanks, resolve_offsets
+from .augment import TEST_RATES, MaskBanks, resolve_offsets
 from .data import Segments
-from .evaluate import ProtocolResult
+from .evaluate import ProtocolResult, check_patch_inputs
 from .lda_training import clean_grid_features, keep_vectors, patch_features
 from .models.lda import LDADecoder
 
@@ -47,9 +47,10 @@ def evaluate_dropout_lda(
     model : LDADecoder
         Fitted (:func:`robustemg.lda_training.fit_lda`).
     test : Segments
-        Prepared test segments, emg (n_segments, n_grids, n_samples, 8, 8).
+        Prepared test segments, emg (n_segments, n_grids, n_samples, rows, cols).
     banks : MaskBanks
-        ``banks.test[rate]`` of shape (n_masks, n_grids, 6, 6), True = dropped.
+        ``banks.test[rate]`` of shape (n_masks, n_grids, p, q), True = dropped; the
+        patch ``banks.shape`` must be the model's.
     window_samples, step_samples : int
         Window geometry; ``window_samples`` must be the model's ``n_times``.
     rates : sequence of float
@@ -77,11 +78,12 @@ def evaluate_dropout_lda(
     n_out = model.n_outputs
     if test.gesture.max() >= n_out:
         raise ValueError(f"test gesture index {int(test.gesture.max())} is outside the model's {n_out} outputs")
-    offsets = resolve_offsets(offsets, test.emg.shape[-1], PATCH_SIZE)
+    patch = check_patch_inputs(model, test, banks)
+    offsets = resolve_offsets(offsets, test.emg.shape[-2:], patch)
     grid = clean_grid_features(test, window_samples, step_samples, **model.thresholds)
     n_win = grid.shape[1]
     scale = model.feature_scale.detach().cpu().numpy()
-    scaled = [torch.from_numpy(patch_features(grid, o) / scale) for o in offsets]  # each (S*W, p)
+    scaled = [torch.from_numpy(patch_features(grid, o, patch) / scale) for o in offsets]  # each (S*W, p)
     truth = torch.from_numpy(np.repeat(test.gesture.astype(np.int64), n_win))  # (S*W,)
     coef = model.coef.detach().cpu()
     intercept = model.intercept.detach().cpu()

@@ -30,7 +30,7 @@ import pandas as pd
 import scipy.linalg
 import torch
 
-from .augment import PATCH_SIZE, expand_masks, resolve_offsets
+from .augment import PATCH_SIZE, Size, expand_masks, patch_shape, resolve_offsets
 from .data import Segments
 from .models.features import N_FEATURES, sliding_features
 from .models.lda import LDADecoder
@@ -56,7 +56,7 @@ def clean_grid_features(
     Parameters
     ----------
     segments : Segments
-        Prepared segments, emg (n_segments, n_grids, n_samples, 8, 8).
+        Prepared segments, emg (n_segments, n_grids, n_samples, rows, cols).
     window_samples, step_samples : int
     zc_threshold, ssc_threshold : float
     chunk_segments : int
@@ -64,39 +64,42 @@ def clean_grid_features(
 
     Returns
     -------
-    ndarray of float64, shape (n_segments, n_windows, n_grids, 8, 8, 5)
+    ndarray of float64, shape (n_segments, n_windows, n_grids, rows, cols, 5)
     """
     count = n_windows(segments.n_samples, window_samples, step_samples)
-    size = segments.emg.shape[-1]
-    out = np.empty((segments.n_segments, count, segments.n_grids, size, size, N_FEATURES))
+    rows, cols = segments.emg.shape[-2:]
+    out = np.empty((segments.n_segments, count, segments.n_grids, rows, cols, N_FEATURES))
     for s0 in range(0, segments.n_segments, chunk_segments):
-        emg = torch.from_numpy(segments.emg[s0 : s0 + chunk_segments])  # (s, G, T, 8, 8)
+        emg = torch.from_numpy(segments.emg[s0 : s0 + chunk_segments])  # (s, G, T, rows, cols)
         features = sliding_features(
-            emg.permute(0, 1, 3, 4, 2),  # (s, G, 8, 8, T)
+            emg.permute(0, 1, 3, 4, 2),  # (s, G, rows, cols, T)
             window_samples,
             step_samples,
             zc_threshold=zc_threshold,
             ssc_threshold=ssc_threshold,
-        )  # (s, G, 8, 8, n_windows, 5)
+        )  # (s, G, rows, cols, n_windows, 5)
         out[s0 : s0 + chunk_segments] = features.permute(0, 4, 1, 2, 3, 5).numpy()
     return out
 
 
-def patch_features(grid_features: np.ndarray, offset: tuple[int, int]) -> np.ndarray:
-    """The feature vectors of one shift patch, (n_segments * n_windows, n_grids * 6 * 6 * 5).
+def patch_features(
+    grid_features: np.ndarray, offset: tuple[int, int], patch: Size = PATCH_SIZE
+) -> np.ndarray:
+    """The feature vectors of one shift patch, (n_segments * n_windows, n_grids * p * q * 5).
 
     Rows in (segment, window) order; columns in the decoder's (grid, row, column,
-    feature) order.
+    feature) order. ``patch`` is ``(p, q)`` (an int: square; the paper's 6).
     """
     r, c = offset
-    patch = grid_features[:, :, :, r : r + PATCH_SIZE, c : c + PATCH_SIZE]  # (S, W, G, 6, 6, 5)
-    return patch.reshape(patch.shape[0] * patch.shape[1], -1)
+    p, q = patch_shape(patch, "patch")
+    patch_block = grid_features[:, :, :, r : r + p, c : c + q]  # (S, W, G, p, q, 5)
+    return patch_block.reshape(patch_block.shape[0] * patch_block.shape[1], -1)
 
 
 def keep_vectors(masks: np.ndarray, n_grids: int) -> np.ndarray:
-    """Per-feature keep vectors of masks: (n_copies, n_grids, 6, 6) bool -> (n_copies, n_features) float64."""
-    masks = expand_masks(np.asarray(masks, dtype=bool), n_grids)  # (J, G, 6, 6)
-    keep = np.repeat((~masks).reshape(masks.shape[0], -1), N_FEATURES, axis=1)  # (J, G*36*5)
+    """Per-feature keep vectors of masks: (n_copies, n_grids, p, q) bool -> (n_copies, n_features) float64."""
+    masks = expand_masks(np.asarray(masks, dtype=bool), n_grids)  # (J, G, p, q)
+    keep = np.repeat((~masks).reshape(masks.shape[0], -1), N_FEATURES, axis=1)  # (J, G*p*q*5)
     return keep.astype(np.float64)
 
 
@@ -126,7 +129,7 @@ def fit_lda(
         Its thresholds set the features and its ``shrinkage`` the covariance.
     segments : Segments
         Prepared training segments (``context_samples == 0``).
-    masks : bool ndarray (n_copies, n_grids, 6, 6) or (n_copies, 6, 6), or None
+    masks : bool ndarray (n_copies, n_grids, p, q) or (n_copies, p, q), or None
         One mask per copy (True = dropped), :func:`robustemg.augment.training_masks`;
         None = the clean copy only.
     offsets : "all", "center" or list of (row, col)
@@ -154,15 +157,21 @@ def fit_lda(
         raise ValueError(f"segments have {segments.n_grids} grids; the model expects {model.n_grids}")
     t0 = time.perf_counter()
     n_grids = segments.n_grids
+    patch = model.patch
     if masks is None:
-        masks = np.zeros((1, n_grids, PATCH_SIZE, PATCH_SIZE), dtype=bool)
-    keep = keep_vectors(masks, n_grids)  # (J, p)
+        masks = np.zeros((1, n_grids, *patch), dtype=bool)
+    if np.asarray(masks).shape[-2:] != patch:
+        raise ValueError(
+            f"masks of shape {np.asarray(masks).shape} for an LDADecoder of {patch[0]}x{patch[1]} "
+            "patches: both must follow 'augment.patch'"
+        )
+    keep = keep_vectors(masks, n_grids)  # (J, n_features)
     n_copies = keep.shape[0]
-    offsets = resolve_offsets(offsets, segments.emg.shape[-1], PATCH_SIZE)
+    offsets = resolve_offsets(offsets, segments.emg.shape[-2:], patch)
     grid = clean_grid_features(
         segments, window_samples, step_samples,
         zc_threshold=model.zc_threshold, ssc_threshold=model.ssc_threshold,
-    )  # (S, n_windows, G, 8, 8, 5)
+    )  # (S, n_windows, G, rows, cols, 5)
     labels = np.repeat(segments.gesture.astype(np.int64), grid.shape[1])  # (S * n_windows,)
     if labels.max() >= model.n_outputs:
         raise ValueError(f"gesture {int(labels.max())} is outside the model's {model.n_outputs} outputs")
@@ -175,7 +184,7 @@ def fit_lda(
     sum_squares = np.zeros(n_features)
     class_sums = np.zeros((classes.size, n_features))
     for offset in offsets:
-        f = patch_features(grid, offset)  # (S*W, p)
+        f = patch_features(grid, offset, patch)  # (S*W, p)
         sum_squares += np.einsum("ij,ij->j", f, f)
         for i in range(classes.size):
             class_sums[i] += f[class_of == i].sum(axis=0)
@@ -189,7 +198,7 @@ def fit_lda(
     # Pass 2: clean within-class scatter, each item centred on its class mean.
     scatter = np.zeros((n_features, n_features))
     for offset in offsets:
-        centred = patch_features(grid, offset) / scale - means[class_of]  # (S*W, p)
+        centred = patch_features(grid, offset, patch) / scale - means[class_of]  # (S*W, p)
         scatter += centred.T @ centred
         bar.update()
 
@@ -214,7 +223,7 @@ def fit_lda(
     correct, nll = 0, 0.0
     with torch.no_grad():
         for offset in offsets:
-            f = torch.from_numpy(patch_features(grid, offset) / scale)  # (S*W, p), scaled
+            f = torch.from_numpy(patch_features(grid, offset, patch) / scale)  # (S*W, p), scaled
             y = torch.from_numpy(class_of)
             for k in torch.from_numpy(keep):
                 scores = f @ (torch.from_numpy(coef_present) * k).T + torch.from_numpy(intercept_present)

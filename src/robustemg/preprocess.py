@@ -106,9 +106,10 @@ def bandpass(
 
     Parameters
     ----------
-    x : ndarray, shape (..., n_times, 8, 8)
+    x : ndarray, shape (..., n_times, rows, cols)
         Signal with time third from last, e.g. segments ``(n_segments,
-        n_grids, n_times, 8, 8)`` or a chunk ``(n_grids, n_times, 8, 8)``.
+        n_grids, n_times, 8, 8)`` or a chunk ``(n_grids, n_times, 8, 8)`` (any grid:
+        the last two axes are the electrodes).
     fs : float
         Sampling rate in Hz.
     low_hz, high_hz, order
@@ -118,18 +119,20 @@ def bandpass(
         around each segment so the filter's edge transients fall outside it).
         ``sosfiltfilt`` itself extends each end by odd reflection of
         ``3 * (2 * len(sos) + 1)`` samples.
-    out : ndarray of float32, shape (..., n_times - 2 * crop_samples, 8, 8), optional
+    out : ndarray of float32, shape (..., n_times - 2 * crop_samples, rows, cols), optional
         C-contiguous array to write into (e.g. rows of a preallocated
         output), not overlapping ``x``.
 
     Returns
     -------
-    ndarray of float32, shape (..., n_times - 2 * crop_samples, 8, 8)
+    ndarray of float32, shape (..., n_times - 2 * crop_samples, rows, cols)
         C-contiguous; ``out`` if given.
     """
     x = np.asarray(x)
-    if x.ndim < 3 or x.shape[-2:] != (8, 8):
-        raise ValueError(f"x: expected shape (..., n_times, 8, 8), got {x.shape}")
+    if x.ndim < 3:
+        raise ValueError(f"x: expected shape (..., n_times, rows, cols), got {x.shape}")
+    grid = x.shape[-2:]
+    n_ch = grid[0] * grid[1]
     n_times = x.shape[-3]
     if not (0 <= crop_samples and 2 * crop_samples < n_times):
         raise ValueError(
@@ -139,15 +142,15 @@ def bandpass(
     lead = x.shape[:-3]
     n_out = n_times - 2 * crop_samples
     if out is None:
-        out = np.empty((*lead, n_out, 8, 8), dtype=np.float32)
-    elif out.shape != (*lead, n_out, 8, 8) or out.dtype != np.float32 or not out.flags.c_contiguous:
+        out = np.empty((*lead, n_out, *grid), dtype=np.float32)
+    elif out.shape != (*lead, n_out, *grid) or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError(
-            f"out: expected a C-contiguous float32 array of shape {(*lead, n_out, 8, 8)}, got "
+            f"out: expected a C-contiguous float32 array of shape {(*lead, n_out, *grid)}, got "
             f"{out.dtype} {out.shape}{'' if out.flags.c_contiguous else ' (not C-contiguous)'}"
         )
-    flat = x.reshape(-1, n_times, 64)  # (..., n_times, 8, 8) -> (n_lead, n_times, 64)
-    flat_out = out.reshape(-1, n_out, 64)  # (..., n_out, 8, 8) -> (n_lead, n_out, 64), a view
-    step = max(1, _BLOCK_VALUES // (n_times * 64))
+    flat = x.reshape(-1, n_times, n_ch)  # (..., n_times, rows, cols) -> (n_lead, n_times, rows*cols)
+    flat_out = out.reshape(-1, n_out, n_ch)  # (..., n_out, rows, cols) -> (n_lead, n_out, rows*cols), a view
+    step = max(1, _BLOCK_VALUES // (n_times * n_ch))
     for i in range(0, flat.shape[0], step):
         # Time last and contiguous: sosfiltfilt runs its C loop along the last axis.
         block = np.ascontiguousarray(flat[i : i + step].transpose(0, 2, 1), dtype=np.float64)
@@ -159,9 +162,9 @@ def bandpass(
 
 
 def _channel_axes(x: np.ndarray) -> tuple[int, ...]:
-    """Axes reduced over for per-channel statistics of ``(..., n_grids, n_times, 8, 8)``."""
-    if x.ndim < 4 or x.shape[-2:] != (8, 8):
-        raise ValueError(f"x: expected shape (..., n_grids, n_times, 8, 8), got {x.shape}")
+    """Axes reduced over for per-channel statistics of ``(..., n_grids, n_times, rows, cols)``."""
+    if x.ndim < 4:
+        raise ValueError(f"x: expected shape (..., n_grids, n_times, rows, cols), got {x.shape}")
     return (*range(x.ndim - 4), x.ndim - 3)
 
 
@@ -181,21 +184,21 @@ def fit_zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Parameters
     ----------
-    x : ndarray, shape (..., n_grids, n_times, 8, 8)
+    x : ndarray, shape (..., n_grids, n_times, rows, cols)
 
     Returns
     -------
-    mean, std : ndarray of float32, shape (n_grids, 8, 8)
+    mean, std : ndarray of float32, shape (n_grids, rows, cols)
     """
     x = np.asarray(x)
     axes = _channel_axes(x)
-    count = x.size // (x.shape[-4] * 64)
+    count = x.size // (x.shape[-4] * x.shape[-2] * x.shape[-1])
     if count == 0:
         raise ValueError(f"x: no samples to fit z-score statistics on (shape {x.shape})")
     blocks = [x] if x.ndim == 4 else [x[i : i + 16] for i in range(0, x.shape[0], 16)]
     mean = sum(np.sum(b, axis=axes, dtype=np.float64) for b in blocks) / count
     # Two passes: the sum of squared deviations is exact where E[x^2]-E[x]^2 is not.
-    centre = np.expand_dims(mean, -3)  # (n_grids, 8, 8) -> (n_grids, 1, 8, 8)
+    centre = np.expand_dims(mean, -3)  # (n_grids, rows, cols) -> (n_grids, 1, rows, cols)
     var = sum(np.sum(_squared_deviation(b, centre), axis=axes) for b in blocks) / count
     std = np.sqrt(var)
     flat = std < _FLAT_STD
@@ -217,8 +220,8 @@ def apply_zscore(
 
     Parameters
     ----------
-    x : ndarray, shape (..., n_grids, n_times, 8, 8)
-    mean, std : ndarray, shape (n_grids, 8, 8)
+    x : ndarray, shape (..., n_grids, n_times, rows, cols)
+    mean, std : ndarray, shape (n_grids, rows, cols)
         From :func:`fit_zscore`.
     out : ndarray of float32, optional
         Where to write (may be ``x`` itself to work in place).
@@ -228,11 +231,12 @@ def apply_zscore(
     ndarray of float32, shape of ``x``
     """
     _channel_axes(x)
-    if mean.shape != (x.shape[-4], 8, 8) or std.shape != mean.shape:
+    want = (x.shape[-4], *x.shape[-2:])
+    if mean.shape != want or std.shape != mean.shape:
         raise ValueError(
-            f"mean {mean.shape}, std {std.shape}: expected ({x.shape[-4]}, 8, 8) for x of shape {x.shape}"
+            f"mean {mean.shape}, std {std.shape}: expected {want} for x of shape {x.shape}"
         )
-    centre = np.expand_dims(mean.astype(np.float32), -3)  # (n_grids, 8, 8) -> (n_grids, 1, 8, 8)
+    centre = np.expand_dims(mean.astype(np.float32), -3)  # (n_grids, rows, cols) -> (n_grids, 1, rows, cols)
     scale = np.expand_dims(1.0 / std.astype(np.float32), -3)
     if out is None:
         out = np.empty(x.shape, dtype=np.float32)
@@ -323,8 +327,9 @@ def _normalise_in_place(
 def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: float) -> np.ndarray:
     """Band-passed, context-cropped emg of ``segments[index]``, a block of segments at a time."""
     n_out = segments.labelled_samples
-    out = np.empty((index.size, segments.n_grids, n_out, 8, 8), dtype=np.float32)
-    step = max(1, _BLOCK_VALUES // (segments.n_grids * segments.n_samples * 64))
+    grid = segments.emg.shape[-2:]
+    out = np.empty((index.size, segments.n_grids, n_out, *grid), dtype=np.float32)
+    step = max(1, _BLOCK_VALUES // (segments.n_grids * segments.n_samples * grid[0] * grid[1]))
     for i in range(0, index.size, step):
         rows = index[i : i + step]
         bandpass(

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..augment import patch_shape
 from .base import PATCH_SIZE, check_int
 from .features import N_FEATURES, check_threshold, sliding_features, window_features
 
@@ -80,15 +81,17 @@ class LDADecoder(nn.Module):
         zc_threshold: float = 0.01,
         ssc_threshold: float = 0.01,
         shrinkage: float | None = 0.1,
+        patch: int | tuple[int, int] = PATCH_SIZE,
     ) -> None:
         super().__init__()
         self.n_grids = check_int("n_grids", n_grids)
         self.n_times = check_int("n_times", n_times, minimum=3)
         self.n_outputs = check_int("n_outputs", n_outputs)
+        self.patch = patch_shape(patch, "patch")  # (rows, cols) of each grid's patch
         self.zc_threshold = check_threshold("zc_threshold", zc_threshold)
         self.ssc_threshold = check_threshold("ssc_threshold", ssc_threshold)
         self.shrinkage = check_shrinkage(shrinkage)
-        self.n_features = self.n_grids * PATCH_SIZE * PATCH_SIZE * N_FEATURES
+        self.n_features = self.n_grids * self.patch[0] * self.patch[1] * N_FEATURES
         zeros = torch.zeros
         self.coef = nn.Parameter(zeros(self.n_outputs, self.n_features, dtype=torch.float64), False)
         self.intercept = nn.Parameter(zeros(self.n_outputs, dtype=torch.float64), False)
@@ -100,6 +103,7 @@ class LDADecoder(nn.Module):
             "zc_threshold": self.zc_threshold,
             "ssc_threshold": self.ssc_threshold,
             "shrinkage": self.shrinkage,
+            "patch": list(self.patch),
         }
 
     @property
@@ -110,32 +114,32 @@ class LDADecoder(nn.Module):
 
     def _check_input(self, x: torch.Tensor, name: str, windows: bool) -> None:
         want_t = f"n_times={self.n_times}" if windows else f"n_samples>={self.n_times}"
-        want = f"(batch, n_grids={self.n_grids}, {want_t}, {PATCH_SIZE}, {PATCH_SIZE})"
+        want = f"(batch, n_grids={self.n_grids}, {want_t}, {self.patch[0]}, {self.patch[1]})"
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
             raise ValueError(f"{name} must be a floating-point torch.Tensor of shape {want}")
         shape = tuple(x.shape)
         bad_t = shape[2] != self.n_times if windows else shape[2] < self.n_times
-        if x.ndim != 5 or shape[1] != self.n_grids or shape[3:] != (PATCH_SIZE, PATCH_SIZE) or bad_t:
+        if x.ndim != 5 or shape[1] != self.n_grids or shape[3:] != self.patch or bad_t:
             raise ValueError(f"{name} has shape {shape}; expected {want}")
 
     # -- features ----------------------------------------------------------------------
 
     def window_features(self, x: torch.Tensor) -> torch.Tensor:
-        """Features of single windows (the reference path): (batch, G, n_times, 6, 6) -> (batch, n_features)."""
+        """Features of single windows (the reference path): (batch, G, n_times, p, q) -> (batch, n_features)."""
         self._check_input(x, "x", windows=True)
-        channels_last = x.permute(0, 1, 3, 4, 2)  # (batch, G, 6, 6, n_times)
-        features = window_features(channels_last, **self.thresholds)  # (batch, G, 6, 6, 5)
+        channels_last = x.permute(0, 1, 3, 4, 2)  # (batch, G, p, q, n_times)
+        features = window_features(channels_last, **self.thresholds)  # (batch, G, p, q, 5)
         return features.reshape(x.shape[0], self.n_features)
 
     def sequence_features(
         self, x_seq: torch.Tensor, window_samples: int, step_samples: int
     ) -> torch.Tensor:
-        """Features of every sliding window: (batch, G, n_samples, 6, 6) -> (batch, n_windows, n_features)."""
+        """Features of every sliding window: (batch, G, n_samples, p, q) -> (batch, n_windows, n_features)."""
         self._check_window(window_samples, step_samples)
         self._check_input(x_seq, "x_seq", windows=False)
-        channels_last = x_seq.permute(0, 1, 3, 4, 2)  # (batch, G, 6, 6, n_samples)
+        channels_last = x_seq.permute(0, 1, 3, 4, 2)  # (batch, G, p, q, n_samples)
         features = sliding_features(channels_last, window_samples, step_samples, **self.thresholds)
-        # (batch, G, 6, 6, n_windows, 5) -> (batch, n_windows, G, 6, 6, 5)
+        # (batch, G, p, q, n_windows, 5) -> (batch, n_windows, G, p, q, 5)
         features = features.permute(0, 4, 1, 2, 3, 5)
         return features.reshape(x_seq.shape[0], features.shape[1], self.n_features)
 
@@ -155,7 +159,7 @@ class LDADecoder(nn.Module):
         return scaled @ self.coef.T + self.intercept
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Scores of single windows: (batch, n_grids, n_times, 6, 6) -> (batch, n_outputs)."""
+        """Scores of single windows: (batch, n_grids, n_times, p, q) -> (batch, n_outputs)."""
         return self.decision(self.window_features(x))
 
     def forward_windows(
@@ -215,6 +219,8 @@ class LDADecoder(nn.Module):
             zc_threshold=float(arrays["zc_threshold"]),
             ssc_threshold=float(arrays["ssc_threshold"]),
             shrinkage=None if np.isnan(shrinkage) else shrinkage,
+            # Files written before the patch was a setting hold the paper's 6x6.
+            patch=tuple(int(n) for n in arrays["patch"]) if "patch" in arrays else PATCH_SIZE,
         )
         model.set_fitted(arrays["coef"], arrays["intercept"], arrays["feature_scale"])
         return model

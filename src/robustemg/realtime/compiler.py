@@ -237,7 +237,7 @@ def compile_trunk(
     window_samples, step_samples : int
         The decoded window and the hop between windows, in input samples.
     n_grids : int
-        Input channels of the first layer.
+        Input channels of the first layer. The input patch is ``model.patch``.
     use_fft : bool or None
         None: FFT for long kernels as above; False: GEMM everywhere; True: FFT for
         every undilated stride-1 layer.
@@ -253,7 +253,9 @@ def compile_trunk(
         If a block cannot be streamed (naming the block and what was expected).
     """
     stages: list[Stage] = []
-    t_in, h_in, w_in, c_in = window_samples, PATCH_SIZE, PATCH_SIZE, n_grids
+    # The input patch: the model's (rows, cols), the paper's 6x6 for a model without one.
+    h_in, w_in = getattr(model, "patch", (PATCH_SIZE, PATCH_SIZE))
+    t_in, c_in = window_samples, n_grids
     new_in = step_samples
     pending: Affine | None = None  # the layer below's trailing batch norm
     for name, block in model.features.named_children():

@@ -26,7 +26,7 @@ import copy
 import numpy as np
 import torch
 
-from ..augment import PATCH_SIZE, resolve_offsets
+from ..augment import resolve_offsets
 from ..models import WindowModel
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
@@ -95,11 +95,12 @@ class StreamingDecoder:
         has the structure above). Its weights are copied: later changes are not seen.
     fs : float
         Sampling rate of the stream in Hz.
-    mean, std : array_like, shape (n_grids, 8, 8)
+    mean, std : array_like, shape (n_grids, rows, cols)
         Z-score statistics of the prepared training data (``PreparedSubject.mean``,
-        ``.std``).
+        ``.std``); their shape is the stream's grids (the database: 8 x 8).
     offset : "center" or (row, col)
-        Which 6x6 patch of the 8x8 grids to decode (both grids the same).
+        Which patch (the model's ``patch``, the paper's 6x6) of the grids to decode
+        (every grid the same).
     low_hz, high_hz : float
         Band-pass edges in Hz.
     order : int
@@ -148,7 +149,13 @@ class StreamingDecoder:
         self.fs = float(fs)
         self.window_samples = window_samples
         self.step_samples = step_samples
-        self.offset = resolve_offsets("center" if offset in ("center", "centre") else [offset])[0]
+        self.patch = model.patch
+        grid = np.shape(mean)[-2:]
+        if len(grid) != 2:
+            raise ValueError(f"mean has shape {np.shape(mean)}; expected (n_grids={self.n_grids}, rows, cols)")
+        self.offset = resolve_offsets(
+            "center" if offset in ("center", "centre") else [offset], grid, self.patch
+        )[0]
         self._pre = CausalPreprocessor(
             n_grids=self.n_grids,
             fs=fs,
@@ -159,6 +166,7 @@ class StreamingDecoder:
             high_hz=high_hz,
             order=order,
             max_abs_z=max_abs_z,
+            patch=self.patch,
         )
 
         self._model = copy.deepcopy(model).cpu().float().eval()
@@ -181,10 +189,10 @@ class StreamingDecoder:
             use_fft=use_fft,
         )
         first = self._stages[0]
-        if first.source.data.shape[1:] == (PATCH_SIZE, PATCH_SIZE, self.n_grids):
+        if first.source.data.shape[1:] == (*self.patch, self.n_grids):
             self._input = first.source  # the first layer reads plain frames: share the ring
         else:
-            self._input = Ring(window_samples, (PATCH_SIZE, PATCH_SIZE, self.n_grids), torch.float32)
+            self._input = Ring(window_samples, (*self.patch, self.n_grids), torch.float32)
         last = self._stages[-1]
         self._features = Ring(last.t_out, (last.h_out, last.w_out, last.c_out), torch.float32)
         with torch.inference_mode():
@@ -205,12 +213,12 @@ class StreamingDecoder:
 
         Parameters
         ----------
-        chunk : array_like, shape (n_grids, n_samples, 8, 8)
+        chunk : array_like, shape (n_grids, n_samples, rows, cols)
             Raw signal of all electrodes, real numbers.
 
         Returns
         -------
-        ndarray of float32, shape (n_grids, n_samples, 6, 6)
+        ndarray of float32, shape (n_grids, n_samples, p, q)
             The patch at ``offset``, preprocessed; always finite.
 
         Raises
@@ -224,7 +232,7 @@ class StreamingDecoder:
 
     @property
     def dropped(self) -> np.ndarray:
-        """The patch electrodes zeroed in the last chunk, bool ``(n_grids, 6, 6)``.
+        """The patch electrodes zeroed in the last chunk, bool ``(n_grids, p, q)``.
 
         An electrode is dropped for a chunk with a NaN, infinite or out-of-range
         sample (see ``max_abs_z``); its samples never reach the filter state.
@@ -233,7 +241,7 @@ class StreamingDecoder:
 
     @property
     def dropped_chunks(self) -> np.ndarray:
-        """Chunks each patch electrode was dropped in since the last :meth:`reset`, int64 ``(n_grids, 6, 6)``."""
+        """Chunks each patch electrode was dropped in since the last :meth:`reset`, int64 ``(n_grids, p, q)``."""
         return self._pre.dropped_chunks
 
     # -- streaming -------------------------------------------------------------------------
@@ -244,7 +252,7 @@ class StreamingDecoder:
 
         Parameters
         ----------
-        chunk : array_like, shape (n_grids, step_samples, 8, 8)
+        chunk : array_like, shape (n_grids, step_samples, rows, cols)
 
         Returns
         -------
@@ -253,14 +261,15 @@ class StreamingDecoder:
             last ``window_samples`` preprocessed samples; None while fewer than
             ``window_samples`` samples have arrived.
         """
-        chunk = check_chunk(chunk, self.n_grids)
+        grid = self._pre.grid
+        chunk = check_chunk(chunk, self.n_grids, grid=grid)
         if chunk.shape[1] != self.step_samples:
             raise ValueError(
                 f"chunk has shape {chunk.shape}; expected (n_grids={self.n_grids}, "
-                f"step_samples={self.step_samples}, 8, 8)"
+                f"step_samples={self.step_samples}, {grid[0]}, {grid[1]})"
             )
-        z = self.preprocess(chunk)  # (G, step, 6, 6)
-        frames = torch.from_numpy(z.transpose(1, 2, 3, 0))  # (step, 6, 6, G): time-major
+        z = self.preprocess(chunk)  # (G, step, p, q)
+        frames = torch.from_numpy(z.transpose(1, 2, 3, 0))  # (step, p, q, G): time-major
         # Input position 0 is the first window's first sample; earlier samples only
         # moved the filter state on, as do samples older than the newest window when
         # a chunk is longer than a window.
@@ -396,7 +405,7 @@ class StreamingDecoder:
 
         Returns
         -------
-        ndarray of float32, shape (n_grids, window_samples, 6, 6)
+        ndarray of float32, shape (n_grids, window_samples, p, q)
 
         Raises
         ------
@@ -410,7 +419,7 @@ class StreamingDecoder:
             )
         window = (self.n_received - self._first_end) // self.step_samples
         frames = self._input.read(window * self.step_samples, self.window_samples)
-        return frames.permute(3, 0, 1, 2).numpy().copy()  # (G, window, 6, 6)
+        return frames.permute(3, 0, 1, 2).numpy().copy()  # (G, window, p, q)
 
     def reset(self) -> None:
         """Forget the stream: start decoding a new recording as if the decoder were new.

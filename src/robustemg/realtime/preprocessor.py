@@ -26,7 +26,7 @@ import math
 import numpy as np
 import scipy.signal
 
-from ..augment import GRID_SIZE, PATCH_SIZE
+from ..augment import GRID_SIZE, PATCH_SIZE, patch_shape
 from ..preprocess import bandpass_sos
 
 __all__ = ["DEFAULT_MAX_ABS_Z", "CausalPreprocessor", "check_chunk"]
@@ -38,8 +38,12 @@ __all__ = ["DEFAULT_MAX_ABS_Z", "CausalPreprocessor", "check_chunk"]
 DEFAULT_MAX_ABS_Z = 1e6
 
 
-def check_chunk(chunk, n_grids: int, what: str = "chunk") -> np.ndarray:
-    """``chunk`` as an array of real numbers ``(n_grids, n_samples, 8, 8)``, or a clear error.
+def check_chunk(
+    chunk, n_grids: int, what: str = "chunk", grid: tuple[int, int] = (GRID_SIZE, GRID_SIZE)
+) -> np.ndarray:
+    """``chunk`` as an array of real numbers ``(n_grids, n_samples, rows, cols)``, or a clear error.
+
+    ``grid`` is ``(rows, cols)`` of the stream's grids (the database: 8 x 8).
 
     Raises
     ------
@@ -53,10 +57,10 @@ def check_chunk(chunk, n_grids: int, what: str = "chunk") -> np.ndarray:
         raise TypeError(
             f"{what} has dtype {chunk.dtype}; expected real samples (a float or integer array)"
         )
-    if chunk.ndim != 4 or chunk.shape[0] != n_grids or chunk.shape[2:] != (GRID_SIZE, GRID_SIZE):
+    if chunk.ndim != 4 or chunk.shape[0] != n_grids or chunk.shape[2:] != tuple(grid):
         raise ValueError(
             f"{what} has shape {chunk.shape}; expected (n_grids={n_grids}, n_samples, "
-            f"{GRID_SIZE}, {GRID_SIZE})"
+            f"{grid[0]}, {grid[1]})"
         )
     return chunk
 
@@ -70,22 +74,25 @@ class CausalPreprocessor:
         Electrode grids of the stream.
     fs : float
         Sampling rate in Hz.
-    mean, std : array_like, shape (n_grids, 8, 8)
-        Z-score statistics of the prepared training data (finite, ``std > 0``).
+    mean, std : array_like, shape (n_grids, rows, cols)
+        Z-score statistics of the prepared training data (finite, ``std > 0``);
+        their shape is the stream's grids (the database: 8 x 8).
     offset : (int, int)
-        Row and column of the 6x6 patch in the 8x8 grids (resolved).
+        Row and column of the patch in the grids (resolved).
     low_hz, high_hz : float
         Band-pass edges in Hz.
     order : int
         Butterworth order of each edge.
     max_abs_z : float
         Preprocessed values beyond this mark the channel's chunk as out of range.
+    patch : int or (int, int)
+        The patch ``(p, q)`` (an int: square; the paper's 6x6).
 
     Attributes
     ----------
-    dropped : ndarray of bool, shape (n_grids, 6, 6)
+    dropped : ndarray of bool, shape (n_grids, p, q)
         The patch electrodes zeroed in the last chunk (bad samples).
-    dropped_chunks : ndarray of int64, shape (n_grids, 6, 6)
+    dropped_chunks : ndarray of int64, shape (n_grids, p, q)
         Chunks each patch electrode was zeroed in since the last :meth:`reset`.
     """
 
@@ -101,9 +108,12 @@ class CausalPreprocessor:
         high_hz: float,
         order: int,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
+        patch: int | tuple[int, int] = PATCH_SIZE,
     ):
-        expected = (n_grids, GRID_SIZE, GRID_SIZE)
         mean, std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+        if mean.ndim != 3 or mean.shape[0] != n_grids:
+            raise ValueError(f"mean has shape {mean.shape}; expected (n_grids={n_grids}, rows, cols)")
+        expected = mean.shape
         for name, value in (("mean", mean), ("std", std)):
             if value.shape != expected:
                 raise ValueError(f"{name} has shape {value.shape}; expected {expected}")
@@ -116,11 +126,19 @@ class CausalPreprocessor:
         ):
             raise ValueError(f"max_abs_z={max_abs_z!r}: expected a positive number")
         self.n_grids = n_grids
+        self.grid = (int(expected[1]), int(expected[2]))
+        self.patch = patch_shape(patch, "patch")
+        r, c = offset
+        if not (0 <= r <= self.grid[0] - self.patch[0] and 0 <= c <= self.grid[1] - self.patch[1]):
+            raise ValueError(
+                f"offset {tuple(offset)}: the {self.patch[0]}x{self.patch[1]} patch leaves the "
+                f"{self.grid[0]}x{self.grid[1]} grid"
+            )
         self.offset = offset
         self.max_abs_z = float(max_abs_z)
         self.sos = bandpass_sos(fs, low_hz, high_hz, order)
-        r, c = offset
-        sl = (slice(None), slice(r, r + PATCH_SIZE), slice(c, c + PATCH_SIZE))
+        p, q = self.patch
+        sl = (slice(None), slice(r, r + p), slice(c, c + q))
         # Channel order (grid, row, col) of the patch, as the chunks are flattened.
         self.mean = mean[sl].reshape(-1)
         self.std = std[sl].reshape(-1)
@@ -132,7 +150,7 @@ class CausalPreprocessor:
         self._zi: np.ndarray | None = None  # (sections, 2, channels) once a chunk arrived
         self._started = np.zeros(n_channels, dtype=bool)  # channel has a filter state
         self._held = np.zeros(n_channels)  # last raw sample of each channel's last good chunk
-        shape = (self.n_grids, PATCH_SIZE, PATCH_SIZE)
+        shape = (self.n_grids, *self.patch)
         self.dropped = np.zeros(shape, dtype=bool)
         self.dropped_chunks = np.zeros(shape, dtype=np.int64)
 
@@ -141,12 +159,12 @@ class CausalPreprocessor:
 
         Parameters
         ----------
-        chunk : array_like, shape (n_grids, n_samples, 8, 8)
+        chunk : array_like, shape (n_grids, n_samples, rows, cols)
             Raw signal of all electrodes, real numbers.
 
         Returns
         -------
-        ndarray of float32, shape (n_grids, n_samples, 6, 6)
+        ndarray of float32, shape (n_grids, n_samples, p, q)
             The patch, preprocessed; finite, with the electrodes of :attr:`dropped` zero.
 
         Raises
@@ -154,14 +172,15 @@ class CausalPreprocessor:
         TypeError, ValueError
             As :func:`check_chunk`.
         """
-        chunk = check_chunk(chunk, self.n_grids)
+        chunk = check_chunk(chunk, self.n_grids, grid=self.grid)
         n = chunk.shape[1]
         r, c = self.offset
-        patch = chunk[:, :, r : r + PATCH_SIZE, c : c + PATCH_SIZE].astype(np.float64)  # (G, n, 6, 6)
-        flat = patch.transpose(1, 0, 2, 3).reshape(n, -1)  # (n, G*36): time first for sosfilt
+        p, q = self.patch
+        patch = chunk[:, :, r : r + p, c : c + q].astype(np.float64)  # (G, n, p, q)
+        flat = patch.transpose(1, 0, 2, 3).reshape(n, -1)  # (n, G*p*q): time first for sosfilt
         if n == 0:
             self.dropped[:] = False
-            return np.zeros((self.n_grids, 0, PATCH_SIZE, PATCH_SIZE), dtype=np.float32)
+            return np.zeros((self.n_grids, 0, p, q), dtype=np.float32)
         if self._zi is None:
             self._zi = np.zeros((self.sos.shape[0], 2, flat.shape[1]))
         zi, fresh = self._zi, ~self._started
@@ -171,7 +190,7 @@ class CausalPreprocessor:
         # Channels are filtered independently: a bad one cannot spoil the others.
         filtered, zf = scipy.signal.sosfilt(self.sos, flat, axis=0, zi=zi)
         with np.errstate(over="ignore", invalid="ignore"):
-            z = np.abs((filtered - self.mean) / self.std)  # (n, G*36) float64
+            z = np.abs((filtered - self.mean) / self.std)  # (n, G*p*q) float64
             good = np.isfinite(flat).all(axis=0) & (z <= self.max_abs_z).all(axis=0)
         if not good.all():
             bad = ~good
@@ -186,7 +205,7 @@ class CausalPreprocessor:
         self._zi = zf
         self._started |= good
         self._held[good] = flat[-1, good]
-        self.dropped = ~good.reshape(self.n_grids, PATCH_SIZE, PATCH_SIZE)
+        self.dropped = ~good.reshape(self.n_grids, p, q)
         self.dropped_chunks += self.dropped
-        out = z.astype(np.float32).reshape(n, self.n_grids, PATCH_SIZE, PATCH_SIZE)
+        out = z.astype(np.float32).reshape(n, self.n_grids, p, q)
         return np.ascontiguousarray(out.transpose(1, 0, 2, 3))

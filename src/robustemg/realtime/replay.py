@@ -64,7 +64,7 @@ def replay(
     ----------
     decoder : StreamingDecoder
     segments : robustemg.data.Segments
-        Raw (unfiltered) segments, ``emg`` ``(n, n_grids, n_samples, 8, 8)``, with
+        Raw (unfiltered) segments, ``emg`` ``(n, n_grids, n_samples, rows, cols)``, with
         ``context_samples`` on each side of the labelled part.
     speed : float
         1 replays at the recording's pace (a chunk every ``step_samples / fs`` s), 2
