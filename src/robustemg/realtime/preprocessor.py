@@ -112,7 +112,8 @@ class CausalPreprocessor:
     ):
         mean, std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
         if mean.ndim != 3 or mean.shape[0] != n_grids:
-            raise ValueError(f"mean has shape {mean.shape}; expected (n_grids={n_grids}, rows, cols)")
+            want = (n_grids, *mean.shape[-2:]) if mean.ndim >= 2 else "(n_grids, rows, cols)"
+            raise ValueError(f"mean has shape {mean.shape}; expected {want} (n_grids, rows, cols)")
         expected = mean.shape
         for name, value in (("mean", mean), ("std", std)):
             if value.shape != expected:
