@@ -67,7 +67,8 @@ import numpy as np
 
 from ..windows import seconds_to_samples
 from .derivation import CHANNEL_ORDERS, differentiate
-from .loader import EMG_VARIABLES, N_REPETITIONS
+from .geometry import DATABASE_GRID_NAMES, ArrayGeometry
+from .loader import N_REPETITIONS, emg_variables
 from .matfile import USERBLOCK_BYTES, write_mat73_header
 from .segments import N_GESTURES
 
@@ -83,6 +84,7 @@ __all__ = [
     "monopolar_contacts",
     "monopolar_segments",
     "recording_settings",
+    "settings_geometry",
     "simulate_recording",
     "write_subject_file",
 ]
@@ -94,9 +96,11 @@ RECORDINGS = ("differential", "monopolar")
 #: HDF5 root attribute holding the JSON settings a synthetic file was written with.
 SETTINGS_ATTRIBUTE = "robustemg_synthetic"
 
-IED_MM = 10.0  # inter-electrode distance of the 8 x 8 grids
+IED_MM = 10.0  # inter-electrode distance of the grids (the database's 8 x 8)
 N_FORCE = 5  # force channels
-_N_GRIDS = len(EMG_VARIABLES)
+#: The database's array, the simulator's default: settings at these values are
+#: not stored (files written before the array was a setting stay valid).
+_DEFAULT_GRIDS, _DEFAULT_GRID = 2, (8, 8)
 _H_REF_MM = 5.0  # depth at which a MU's amplitude factor is 1
 _DECAY_POWER = 1.5  # amplitude ~ (1 + rho^2/h^2)^(-p/2)
 _BIPHASIC = 0.5  # peak share of the biphasic (propagation) component
@@ -171,6 +175,21 @@ class _Settings:
     recording: str
     channel_order: str
     volume_conductor: str
+    n_grids: int = _DEFAULT_GRIDS
+    grid: tuple[int, int] = _DEFAULT_GRID
+
+    @property
+    def rows(self) -> int:
+        return self.grid[0]
+
+    @property
+    def cols(self) -> int:
+        return self.grid[1]
+
+    @property
+    def n_electrodes(self) -> int:
+        """Electrodes per grid."""
+        return self.grid[0] * self.grid[1]
 
     def __post_init__(self) -> None:
         def fail(name: str, expected: str) -> None:
@@ -205,6 +224,10 @@ class _Settings:
             fail("volume_conductor", f"one of {tuple(VOLUME_CONDUCTORS)}")
         if self.channel_order not in CHANNEL_ORDERS:
             fail("channel_order", f"one of {CHANNEL_ORDERS}")
+        if isinstance(self.n_grids, bool) or not isinstance(self.n_grids, int | np.integer) or self.n_grids < 1:
+            fail("n_grids", "a positive integer (grids of the array)")
+        if len(self.grid) != 2 or not all(n >= 1 for n in self.grid):
+            fail("grid", "[rows, cols]: two positive integers (electrodes per grid)")
         if self.repeat_gesture is not None and not 1 <= self.repeat_gesture <= self.n_gestures:
             fail("repeat_gesture", f"None or a class label in 1..{self.n_gestures}")
         for pair in self.omit:
@@ -247,6 +270,13 @@ def _make_settings(seed: int, kwargs: dict) -> _Settings:
     )
     values["fs"] = float(values["fs"])
     values["omit"] = tuple((int(c), int(r)) for c, r in values["omit"])
+    try:
+        grid = tuple(int(n) for n in values["grid"])
+    except (TypeError, ValueError):
+        raise ValueError(f"grid={values['grid']!r}: expected [rows, cols]: two positive integers") from None
+    if any(g != float(n) for g, n in zip(grid, values["grid"], strict=False)):
+        raise ValueError(f"grid={values['grid']!r}: expected [rows, cols]: two positive integers")
+    values["grid"] = grid
     return _Settings(**values)
 
 
@@ -259,7 +289,27 @@ def recording_settings(seed: int, **kwargs: object) -> dict:
     settings = _make_settings(seed, kwargs)
     values = {f: getattr(settings, f) for f in settings.__dataclass_fields__}
     values["omit"] = [list(pair) for pair in settings.omit]
+    values["grid"] = list(settings.grid)
+    # The database's array is the default and is not stored, so the settings of
+    # a two 8x8 grid file are what they were before the array was a setting.
+    if settings.n_grids == _DEFAULT_GRIDS:
+        del values["n_grids"]
+    if settings.grid == _DEFAULT_GRID:
+        del values["grid"]
     return values
+
+
+def settings_geometry(seed: int = 0, **kwargs: object) -> ArrayGeometry:
+    """The array a subject file written with these settings holds.
+
+    Two grids are named like the database's (extensors, flexors: variables
+    ``emg_extensors``, ``emg_flexors``), any other number ``grid1``, ``grid2``,
+    ... (``emg_grid1``, ...); a monopolar recording has no channel order.
+    """
+    s = _make_settings(seed, kwargs)
+    names = DATABASE_GRID_NAMES if s.n_grids == 2 else tuple(f"grid{g + 1}" for g in range(s.n_grids))
+    order = s.channel_order if s.recording == "differential" else None
+    return ArrayGeometry(s.n_grids, s.rows, s.cols, s.fs, s.recording, names, order)
 
 
 @dataclass(frozen=True)
@@ -277,22 +327,26 @@ class _Anatomy:
     activation: np.ndarray  # (n_gestures, n_comp) gesture drive of each compartment
     delay_s: np.ndarray  # (n_gestures, n_comp) onset delay of each compartment
     force_map: np.ndarray  # (n_comp, N_FORCE)
-    noise_rms: np.ndarray  # (n_grids*64,) per-channel noise level, mV
-    line_amp: np.ndarray  # (n_grids*64,) 50 Hz amplitude, mV
-    line_phase: np.ndarray  # (n_grids*64,) rad
+    noise_rms: np.ndarray  # (n_grids*rows*cols,) per-channel noise level, mV
+    line_amp: np.ndarray  # (n_grids*rows*cols,) 50 Hz amplitude, mV
+    line_phase: np.ndarray  # (n_grids*rows*cols,) rad
     comp_sigma: float  # per-repetition log-gain spread of each compartment
     volume_conductor: str  # key of VOLUME_CONDUCTORS
 
 
 def _draw_anatomy(s: _Settings) -> _Anatomy:
     rng = np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(0,)))
-    n_comp = _N_GRIDS * s.n_compartments
+    n_comp = s.n_grids * s.n_compartments
     conductor = VOLUME_CONDUCTORS[s.volume_conductor]
     fat_mm = rng.uniform(*conductor.fat_mm)
-    # Compartments side by side across the forearm (x), anywhere along it (y).
-    across = np.tile(np.linspace(0.0, 7 * IED_MM, s.n_compartments), _N_GRIDS)
+    # Compartments side by side across the forearm (x, the grid's width),
+    # anywhere in the middle of its length (y, along the fibres: 15..55 mm of
+    # the 70 mm of an 8-row grid, the same share of a longer one; the scale is
+    # exactly 1 there, so the database's draws are unchanged).
+    along = (s.rows - 1) / 7
+    across = np.tile(np.linspace(0.0, (s.cols - 1) * IED_MM, s.n_compartments), s.n_grids)
     comp_x = across + rng.normal(0.0, 4.0, n_comp)
-    comp_y = rng.uniform(1.5 * IED_MM, 5.5 * IED_MM, n_comp)
+    comp_y = rng.uniform(1.5 * IED_MM * along, 5.5 * IED_MM * along, n_comp)
     comp_depth = rng.uniform(*conductor.depth_mm, n_comp)
 
     mu_comp = np.repeat(np.arange(n_comp), s.motor_units)
@@ -323,7 +377,7 @@ def _draw_anatomy(s: _Settings) -> _Anatomy:
     delay_s = rng.uniform(0.0, 0.1, (s.n_gestures, n_comp))
     force_map = rng.gamma(0.5, 1.0, (n_comp, N_FORCE))
 
-    n_ch = _N_GRIDS * 64
+    n_ch = s.n_grids * s.n_electrodes
     noise_rms = s.noise_rms * rng.lognormal(0.0, 0.25, n_ch)
     line_amp = s.powerline_rms * np.sqrt(2.0) * rng.uniform(0.5, 1.5, n_ch)
     line_phase = rng.uniform(0, 2 * np.pi) + rng.normal(0.0, 0.3, n_ch)
@@ -347,14 +401,14 @@ def _draw_anatomy(s: _Settings) -> _Anatomy:
     )
 
 
-def _electrodes_mm() -> tuple[np.ndarray, np.ndarray]:
-    """x (across, = column c) and y (along the fibres, = row r) of the 64 electrodes.
+def _electrodes_mm(n_rows: int = 8, n_cols: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """x (across, = column c) and y (along the fibres, = row r) of a grid's electrodes.
 
-    Channels are ordered ``c * 8 + r``, the order of the files' h5py layout
+    Channels are ordered ``c * rows + r``, the order of the files' h5py layout
     ``[c, r, t]``, so a block reshapes to that layout without a transpose.
     """
-    cols, rows = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
-    return cols.reshape(-1) * IED_MM, rows.reshape(-1) * IED_MM  # (8c, 8r) -> (64,)
+    cols, rows = np.meshgrid(np.arange(n_cols), np.arange(n_rows), indexing="ij")
+    return cols.reshape(-1) * IED_MM, rows.reshape(-1) * IED_MM  # (cols, rows) -> (cols*rows,)
 
 
 def _spike_trains(
@@ -459,9 +513,11 @@ def _mu_sources(
     ]
 
 
-def _spatial_maps(a: _Anatomy, shift_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Amplitude of each MU's two waveform components at its grid's electrodes, (n_mu, 64) each."""
-    ex, ey = _electrodes_mm()
+def _spatial_maps(
+    a: _Anatomy, shift_mm: np.ndarray, grid: tuple[int, int] = _DEFAULT_GRID
+) -> tuple[np.ndarray, np.ndarray]:
+    """Amplitude of each MU's two waveform components at its grid's electrodes, (n_mu, rows*cols) each."""
+    ex, ey = _electrodes_mm(*grid)
     dx = ex[None, :] + shift_mm[a.mu_grid, 0:1] - a.mu_xy[:, 0:1]
     dy = ey[None, :] + shift_mm[a.mu_grid, 1:2] - a.mu_xy[:, 1:2]
     h = a.mu_depth[:, None]
@@ -477,7 +533,7 @@ def _spatial_maps(a: _Anatomy, shift_mm: np.ndarray) -> tuple[np.ndarray, np.nda
 @dataclass
 class _Block:
     start: int
-    emg: np.ndarray  # (n_grids, 8, 8, n) float32 in the files' h5py layout [grid][c, r, t]
+    emg: np.ndarray  # (n_grids, cols, rows, n) float32 in the files' h5py layout [grid][c, r, t]
     labels: np.ndarray  # (4, n) float64: class, repetition, adjusted_class, adjusted_repetition
     force: np.ndarray  # (N_FORCE, n) float64
 
@@ -489,7 +545,7 @@ class _Block:
 def _background(
     s: _Settings, a: _Anatomy, start: int, n: int, rng: np.random.Generator
 ) -> np.ndarray:
-    """Electrode noise plus power-line interference, (n_grids*64, n) float32."""
+    """Electrode noise plus power-line interference, (n_grids*rows*cols, n) float32."""
     out = rng.standard_normal((a.noise_rms.size, n), dtype=np.float32)
     out *= a.noise_rms.astype(np.float32)[:, None]
     if s.powerline_rms > 0:
@@ -523,7 +579,7 @@ def _movement(
     )
     delay = np.clip(a.delay_s[cls - 1] + rng.normal(0.0, 0.02 * v, n_comp), 0.0, None)
     ramp_s = rng.uniform(0.3, 0.8) * rng.uniform(0.8, 1.2, n_comp)
-    shift_mm = rng.normal(0.0, 1.0 * v, (_N_GRIDS, 2))
+    shift_mm = rng.normal(0.0, 1.0 * v, (s.n_grids, 2))
     t_on = onset / s.fs - _LEAD_S + delay  # (n_comp,) start of each compartment's rise
     t_off = offset / s.fs  # every compartment is silent at the adjusted offset
 
@@ -550,14 +606,15 @@ def _movement(
     rate = np.where(mu_drive > 0, np.minimum(_RATE_MIN_HZ + slope * mu_drive, a.mu_rate_max), 0.0)
     spikes = _spike_trains(rate, _COARSE_S, s.fs, hi - lo, rng)
     src_tri, src_bi = _mu_sources(spikes, (tri, bi), half, hi - lo)
-    main, shape = _spatial_maps(a, shift_mm)
+    main, shape = _spatial_maps(a, shift_mm, s.grid)
 
-    emg = _background(s, a, start, n, rng).reshape(_N_GRIDS, 64, n)  # (128, n) -> (grids, 64, n)
-    for g in range(_N_GRIDS):
+    # (grids * k, n) -> (grids, k, n), k = rows * cols electrodes per grid
+    emg = _background(s, a, start, n, rng).reshape(s.n_grids, s.n_electrodes, n)
+    for g in range(s.n_grids):
         sel = a.mu_grid == g
-        maps = np.concatenate([main[sel], shape[sel]], axis=0)  # (2*n_mu_g, 64)
+        maps = np.concatenate([main[sel], shape[sel]], axis=0)  # (2*n_mu_g, k)
         sources = np.concatenate([src_tri[sel], src_bi[sel]], axis=0)  # (2*n_mu_g, n_active)
-        emg[g, :, lo:hi] += maps.T @ sources  # (64, n_active)
+        emg[g, :, lo:hi] += maps.T @ sources  # (k, n_active)
 
     force = rng.normal(0.0, 0.002, (N_FORCE, n))
     t_samples = np.arange(lo, hi) / s.fs
@@ -565,14 +622,14 @@ def _movement(
     for k in range(N_FORCE):
         force[k, lo:hi] += np.interp(t_samples, t[:, 0], coarse_force[:, k])
     return _Block(
-        start=start, emg=emg.reshape(_N_GRIDS, 8, 8, n), labels=labels, force=force
-    )  # 64 -> (8c, 8r)
+        start=start, emg=emg.reshape(s.n_grids, s.cols, s.rows, n), labels=labels, force=force
+    )  # k -> (cols, rows)
 
 
 def _rest(s: _Settings, a: _Anatomy, start: int, n: int, rng: np.random.Generator) -> _Block:
     emg = _background(s, a, start, n, rng).reshape(
-        _N_GRIDS, 8, 8, n
-    )  # (128, n) -> (grids, 8c, 8r, n)
+        s.n_grids, s.cols, s.rows, n
+    )  # (grids * k, n) -> (grids, cols, rows, n)
     return _Block(
         start=start, emg=emg, labels=np.zeros((4, n)), force=rng.normal(0.0, 0.002, (N_FORCE, n))
     )
@@ -608,7 +665,7 @@ def _derive(s: _Settings, block: _Block) -> _Block:
     """The block as the file records it: contacts differentiated unless ``recording`` is monopolar."""
     if s.recording == "monopolar":
         return block
-    # (grids, 8c, 8r, n) -> the derivation's (grids, n, 8r, 8c) and back.
+    # (grids, cols, rows, n) -> the derivation's (grids, n, rows, cols) and back.
     emg = differentiate(block.emg.transpose(0, 3, 2, 1), s.channel_order).transpose(0, 3, 2, 1)
     return _Block(start=block.start, emg=emg, labels=block.labels, force=block.force)
 
@@ -617,6 +674,11 @@ def _blocks(s: _Settings) -> Iterator[_Block]:
     """The recording as written, block by block."""
     for block in _contact_blocks(s):
         yield _derive(s, block)
+
+
+def _kwargs(s: _Settings) -> dict:
+    """The simulator keywords (all but the seed) that made ``s``."""
+    return {f: getattr(s, f) for f in s.__dataclass_fields__ if f != "seed"}
 
 
 def _n_total(s: _Settings) -> int:
@@ -642,6 +704,8 @@ def simulate_recording(
     recording: str = "differential",
     channel_order: str = "column-major",
     volume_conductor: str = "calibrated",
+    n_grids: int = 2,
+    grid: Sequence[int] = (8, 8),
 ) -> dict[str, np.ndarray]:
     """Simulate one subject's session in the database's variables and h5py layout.
 
@@ -698,12 +762,22 @@ def simulate_recording(
         ``"calibrated"`` matches a real array's neighbour correlations,
         ``"smooth"`` is the earlier, more redundant field (with
         ``noise_rms=0.004`` it is simulator version 2's signal).
+    n_grids : int
+        Grids of the array (the database: 2, the extensor and flexor grids).
+    grid : (int, int)
+        Electrodes per grid, ``[rows, cols]`` (rows along the fibres, 10 mm
+        apart like the columns), e.g. ``[16, 4]`` for a FlexEMG-like array.
+        The compartments spread across the grid's width and the middle of its
+        length. The default two 8 x 8 grids give the database's array (and
+        the same signal as before these settings existed).
 
     Returns
     -------
     dict of str to ndarray
-        ``emg_extensors``, ``emg_flexors``: float32 ``(8, 8, N)`` as h5py sees
-        the files, i.e. ``[c, r, t]`` = MATLAB ``emg(t, r, c)``, in mV;
+        ``emg_extensors``, ``emg_flexors`` (two grids; else ``emg_grid1``, ...,
+        see :func:`settings_geometry`): float32 ``(cols, rows, N)`` (``(8, 8, N)``
+        on the database's grids) as h5py sees the files, i.e. ``[c, r, t]`` =
+        MATLAB ``emg(t, r, c)``, in mV;
         ``class``, ``repetition``, ``adjusted_class``, ``adjusted_repetition``:
         float64 ``(1, N)``; ``force``: float64 ``(5, N)`` (MATLAB
         ``[N, 5]``); ``fs``: float64 ``(1, 1)``.
@@ -720,7 +794,8 @@ def simulate_recording(
 
 def _collect(s: _Settings) -> dict[str, np.ndarray]:
     n_total = _n_total(s)
-    out = {name: np.empty((8, 8, n_total), dtype=np.float32) for name in EMG_VARIABLES}
+    variables = emg_variables(settings_geometry(s.seed, **_kwargs(s)))
+    out = {name: np.empty((s.cols, s.rows, n_total), dtype=np.float32) for name in variables}
     label_names = ("class", "repetition", "adjusted_class", "adjusted_repetition")
     out.update({name: np.zeros((1, n_total)) for name in label_names})
     out["force"] = np.empty((N_FORCE, n_total))
@@ -728,7 +803,7 @@ def _collect(s: _Settings) -> dict[str, np.ndarray]:
     with _one_blas_thread():
         for block in _blocks(s):
             a, b = block.start, block.start + block.n
-            for g, name in enumerate(EMG_VARIABLES):
+            for g, name in enumerate(variables):
                 out[name][:, :, a:b] = block.emg[g]
             for k, name in enumerate(label_names):
                 out[name][0, a:b] = block.labels[k]
@@ -757,7 +832,7 @@ def monopolar_contacts(seed: int, start: int, stop: int, **kwargs: object) -> np
 
     Returns
     -------
-    ndarray of float32, shape (n_grids, stop - start, 8, 8)
+    ndarray of float32, shape (n_grids, stop - start, rows, cols)
         The loader's layout ``[grid, t, r, c]`` (grid 0 extensors), in mV.
 
     Raises
@@ -777,11 +852,11 @@ def monopolar_contacts(seed: int, start: int, stop: int, **kwargs: object) -> np
     starts = np.array([_block_start(s, i) for i in range(n_blocks)] + [n_total])
     first = int(np.searchsorted(starts, start, side="right")) - 1
     last = int(np.searchsorted(starts, stop, side="left")) - 1
-    out = np.empty((_N_GRIDS, stop - start, 8, 8), dtype=np.float32)
+    out = np.empty((s.n_grids, stop - start, s.rows, s.cols), dtype=np.float32)
     with _one_blas_thread():
         for block in _contact_blocks(s, range(first, last + 1)):
             a, b = max(start, block.start), min(stop, block.start + block.n)
-            # (grids, 8c, 8r, n) -> (grids, n, 8r, 8c)
+            # (grids, cols, rows, n) -> (grids, n, rows, cols)
             out[:, a - start : b - start] = block.emg[
                 ..., a - block.start : b - block.start
             ].transpose(0, 3, 2, 1)
@@ -807,7 +882,7 @@ def monopolar_segments(
 
     Returns
     -------
-    ndarray of float32, shape (n_segments, n_grids, n_samples, 8, 8)
+    ndarray of float32, shape (n_segments, n_grids, n_samples, rows, cols)
         Monopolar contacts in the layout of :meth:`SubjectReader.read`;
         samples past the recording's edges reflect the segment about its
         edge, as the loader pads them, so differentiating this array gives
@@ -816,7 +891,7 @@ def monopolar_segments(
     s = _make_settings(seed, kwargs)
     n_total = _n_total(s)
     first = np.asarray(first, dtype=np.int64).reshape(-1)
-    out = np.empty((first.size, _N_GRIDS, int(n_samples), 8, 8), dtype=np.float32)
+    out = np.empty((first.size, s.n_grids, int(n_samples), s.rows, s.cols), dtype=np.float32)
     for k, lo in enumerate(first.tolist()):
         hi = lo + int(n_samples)
         a, b = max(lo, 0), min(hi, n_total)
@@ -834,7 +909,7 @@ def write_subject_file(
 
     The file is HDF5 with MATLAB's 512-byte user block and header, one
     contiguous dataset per variable in the h5py shapes of the database
-    (``emg_*`` ``(8, 8, N)``, labels ``(1, N)``, ``force`` ``(5, N)``, ``fs``
+    (``emg_*`` ``(cols, rows, N)``: ``(8, 8, N)`` on the database's grids; labels ``(1, N)``, ``force`` ``(5, N)``, ``fs``
     ``(1, 1)``) with MATLAB class attributes, and the settings as JSON in the
     root attribute ``robustemg_synthetic``. The recording is generated and
     written block by block, so memory stays at one block whatever its length;
@@ -892,7 +967,8 @@ def _write_hdf5(path: Path, s: _Settings, dtype: str, meta_json: str) -> None:
     label_names = ("class", "repetition", "adjusted_class", "adjusted_repetition")
     with h5py.File(path, "w", userblock_size=USERBLOCK_BYTES) as f:
         f.attrs[SETTINGS_ATTRIBUTE] = meta_json
-        emg = [f.create_dataset(name, shape=(8, 8, n_total), dtype=dtype) for name in EMG_VARIABLES]
+        variables = emg_variables(settings_geometry(s.seed, **_kwargs(s)))
+        emg = [f.create_dataset(name, shape=(s.cols, s.rows, n_total), dtype=dtype) for name in variables]
         labels = [
             f.create_dataset(name, shape=(1, n_total), dtype="float64") for name in label_names
         ]

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..data.geometry import DATABASE_GRID_NAMES, ArrayGeometry
+from ..data.geometry import ArrayGeometry
 from .base import Data, Source, register_source
 
 __all__ = ["SyntheticSource", "synthetic_cache_folder", "simulator_geometry"]
@@ -29,17 +29,11 @@ def synthetic_cache_folder(data: Data) -> Path:
 def simulator_geometry(options: dict[str, Any]) -> ArrayGeometry:
     """The array :func:`robustemg.data.synthetic.simulate_recording` writes with ``options``.
 
-    Two grids are named like the database's (extensors, flexors), any other
-    number ``grid1``, ``grid2``, ...; a monopolar recording has no channel order.
+    See :func:`robustemg.data.synthetic.settings_geometry`.
     """
-    from ..data.synthetic import recording_settings
+    from ..data.synthetic import settings_geometry
 
-    s = recording_settings(0, **options)
-    n_grids = int(s.get("n_grids", 2))
-    rows, cols = (int(n) for n in s.get("grid", (8, 8)))
-    names = DATABASE_GRID_NAMES if n_grids == 2 else tuple(f"grid{g + 1}" for g in range(n_grids))
-    order = s["channel_order"] if s["recording"] == "differential" else None
-    return ArrayGeometry(n_grids, rows, cols, float(s["fs"]), s["recording"], names, order)
+    return settings_geometry(0, **options)
 
 
 class SyntheticSource(Source):
