@@ -123,7 +123,7 @@ def ring_index(size: Size = PATCH_SIZE) -> np.ndarray:
 
 
 def ring_sizes(size: Size = PATCH_SIZE) -> tuple[int, ...]:
-    """Electrodes per ring, outer ring first: ``(20, 12, 4)`` for 6x6, ``(36, 20)`` for 14x4."""
+    """Electrodes per ring, outer ring first: ``(20, 12, 4)`` for 6x6, ``(32, 24)`` for 14x4."""
     return tuple(int(n) for n in np.bincount(ring_index(size).ravel()))
 
 
