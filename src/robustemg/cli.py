@@ -667,9 +667,13 @@ def _load_weights(model: Any, state: dict, source: str) -> None:
     except RuntimeError as err:
         lines = [line.strip() for line in str(err).splitlines() if line.strip()]
         detail = lines[1] if len(lines) > 1 else (lines[0] if lines else "")
+        patch = getattr(model, "patch", None)
+        shape = (f"n_grids={model.n_grids}, patch {patch[0]}x{patch[1]} ('augment.patch'), "
+                 if patch is not None else "")
         raise UsageError(
             f"{source}: the weights do not fit a {type(model).__name__} built with these settings "
-            f"({_clip(detail)}); give the grid file and --set values the model was trained with, or use --run"
+            f"({shape}{_clip(detail)}); give the grid file and --set values the model was trained with "
+            "(the same data source, array and patch), or use --run"
         ) from err
 
 
