@@ -573,7 +573,7 @@ def test_plot_dropout_masks_marks_the_dropped_electrodes():
     (ax,) = plots.plot_dropout_masks({0.1: one}).axes
     (red,) = [p for p in ax.patches if p.get_facecolor()[:3] == matplotlib.colors.to_rgb(plots.DROPPED_COLOR)]
     assert red.center == (5, 5)
-    with pytest.raises(ValueError, match="square 2-D bool"):
+    with pytest.raises(ValueError, match=r"must be a 2-D bool array \(rows, cols\)"):
         plots.plot_dropout_masks({0.1: np.zeros((2, 6, 6), bool)})
 
 
@@ -689,3 +689,13 @@ def test_plots_draw_into_given_axes():
     assert plots.plot_rate_boxes(_per_mask(), "cnn3d", "0", ax=single) is single.figure
     with pytest.raises(ValueError, match="ax must hold 3 Axes"):
         plots.plot_training_curves(pd.DataFrame({"epoch": [1], "train_loss": [1.0], "train_acc": [0.1], "lr": [1e-3]}), ax=axes[:2])
+
+
+def test_mask_and_shift_figures_take_rectangular_patches():
+    mask = np.zeros((14, 4), dtype=bool)
+    mask[[0, 5], [0, 3]] = True
+    fig = plots.plot_dropout_masks({0.1: mask})
+    assert len(fig.axes[0].patches) == 56 and "2 dropped" in fig.axes[0].get_title()
+    fig = plots.plot_shift_patches((16, 4), (14, 4))  # rows shift by +/-1, the 4 columns do not
+    assert [a.get_title() for a in fig.axes] == ["offset (0, 0)", "offset (1, 0)", "offset (2, 0)"]
+    assert plots.plot_rms_heatmaps(np.ones((2, 1, 16, 4))).axes[0].get_title() == "gesture 1, grid 1"

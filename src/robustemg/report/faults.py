@@ -135,7 +135,7 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
 
     g, r, c = electrode
     rng = np.random.default_rng(seed)
-    mask = rng.random((segments.n_grids, 8, 8)) < rate
+    mask = rng.random((segments.n_grids, *segments.emg.shape[-2:])) < rate  # the whole grids
     mask[g, r, c] = True
     one = segments.select(np.array([segment]))
     one_contacts = None if contacts is None else np.asarray(contacts)[segment : segment + 1]

@@ -212,7 +212,7 @@ def plot_dropout_masks(
 
     Parameters
     ----------
-    masks_by_rate : mapping float -> bool ndarray, shape (size, size)
+    masks_by_rate : mapping float -> bool ndarray, shape (rows, cols)
         One mask per rate, True = dropped (e.g. ``banks.test[rate][0, 0]``).
     ax : sequence of Axes, optional
         One per rate, in the mapping's order.
@@ -228,28 +228,28 @@ def plot_dropout_masks(
     masks = {}
     for rate, mask in masks_by_rate.items():
         array = np.asarray(mask)
-        if array.ndim != 2 or array.shape[0] != array.shape[1] or array.dtype != np.bool_:
+        if array.ndim != 2 or array.dtype != np.bool_:
             raise ValueError(
-                f"masks_by_rate[{rate}] must be a square 2-D bool array, got {array.dtype} {array.shape}"
+                f"masks_by_rate[{rate}] must be a 2-D bool array (rows, cols), got {array.dtype} {array.shape}"
             )
         masks[rate] = array
     fig, axes = _axes_grid(ax, 1, len(masks), (2.2 * len(masks), 2.6))
     for panel, (rate, mask) in zip(axes[0], masks.items(), strict=True):
-        size = mask.shape[0]
-        for r in range(size):
-            for c in range(size):
+        n_rows, n_cols = mask.shape
+        for r in range(n_rows):
+            for c in range(n_cols):
                 # Row 0 at the top, as the grid is printed.
                 panel.add_patch(
                     Circle(
-                        (c, size - 1 - r),
+                        (c, n_rows - 1 - r),
                         0.38,
                         facecolor=DROPPED_COLOR if mask[r, c] else FUNCTIONAL_COLOR,
                         edgecolor="black",
                         linewidth=0.8,
                     )
                 )
-        panel.set_xlim(-0.6, size - 0.4)
-        panel.set_ylim(-0.6, size - 0.4)
+        panel.set_xlim(-0.6, n_cols - 0.4)
+        panel.set_ylim(-0.6, n_rows - 0.4)
         panel.set_aspect("equal")
         panel.set_axis_off()
         panel.set_title(f"{rate_label(rate)} ({int(mask.sum())} dropped)", fontsize="small")
@@ -355,12 +355,12 @@ def gesture_rms(segments: Segments) -> np.ndarray:
     Parameters
     ----------
     segments : robustemg.data.Segments
-        ``emg`` of shape (n_segments, n_grids, n_samples, 8, 8); context samples are
+        ``emg`` of shape (n_segments, n_grids, n_samples, rows, cols); context samples are
         left out.
 
     Returns
     -------
-    ndarray of float64, shape (max gesture + 1, n_grids, 8, 8)
+    ndarray of float64, shape (max gesture + 1, n_grids, rows, cols)
         Over all segments of a gesture and their samples; NaN for a gesture with no
         segment.
     """
@@ -381,7 +381,7 @@ def plot_rms_heatmaps(
     rms: np.ndarray,
     gestures: Sequence[int] | None = None,
     *,
-    grid_names: Sequence[str] = GRID_NAMES,
+    grid_names: Sequence[str] | None = None,
     ax: np.ndarray | Sequence[Axes] | None = None,
 ) -> Figure:
     """RMS of every electrode as a heat map, one row per gesture, one column per grid.
@@ -393,8 +393,8 @@ def plot_rms_heatmaps(
     gestures : sequence of int, optional
         0-based gesture indices to show (titled 1-based, as in the database);
         default the first min(4, n_gestures).
-    grid_names : sequence of str
-        One per grid (default extensors, flexors).
+    grid_names : sequence of str, optional
+        One per grid (default: extensors, flexors for two grids, else grid 1, grid 2, ...).
     ax : array of Axes, shape (n_shown, n_grids), optional
 
     Returns
@@ -406,6 +406,8 @@ def plot_rms_heatmaps(
     if rms.ndim != 4:
         raise ValueError(f"rms must have shape (n_gestures, n_grids, rows, cols), got {rms.shape}")
     n_gestures, n_grids = rms.shape[:2]
+    if grid_names is None:
+        grid_names = GRID_NAMES if n_grids == len(GRID_NAMES) else [f"grid {g + 1}" for g in range(n_grids)]
     if len(grid_names) != n_grids:
         raise ValueError(f"grid_names must have {n_grids} entries (one per grid), got {list(grid_names)}")
     shown = list(range(min(4, n_gestures))) if gestures is None else [int(g) for g in gestures]
@@ -590,12 +592,16 @@ def plot_label_timeline(
 
 
 def plot_shift_patches(
-    grid_size: int = 8, patch_size: int = 6, *, ax: np.ndarray | Sequence[Axes] | None = None
+    grid_size: int | tuple[int, int] = 8,
+    patch_size: int | tuple[int, int] = 6,
+    *,
+    ax: np.ndarray | Sequence[Axes] | None = None,
 ) -> Figure:
-    """The electrode-shift patches: each ``patch_size`` square cut from the grid (9 for 6 of 8).
+    """The electrode-shift patches: each patch cut from the grid (9 for 6x6 of 8x8, 3 for 14x4 of 16x4).
 
     Offsets come from :func:`robustemg.augment.shift_offsets` (the one owner of that
-    decision); panel (r, c) shows the patch at row offset r, column offset c.
+    decision); panel (i, j) shows the patch at the i-th row offset and j-th column
+    offset. Sizes are ints (square) or ``(rows, cols)``.
 
     Returns
     -------
@@ -603,30 +609,34 @@ def plot_shift_patches(
         One panel per offset: the grid's electrodes as dots, the patch's filled, and
         one rectangle around the patch.
     """
-    from robustemg.augment import shift_offsets
+    from robustemg.augment import patch_shape, shift_offsets
 
-    offsets = shift_offsets(grid_size, patch_size)
-    span = grid_size - patch_size + 1
-    fig, axes = _axes_grid(ax, span, span, (2.0 * span, 2.0 * span))
-    rows, cols = np.meshgrid(np.arange(grid_size), np.arange(grid_size), indexing="ij")  # (grid, grid)
+    (n_rows, n_cols), (p, q) = patch_shape(grid_size, "grid_size"), patch_shape(patch_size, "patch_size")
+    offsets = shift_offsets((n_rows, n_cols), (p, q))
+    row_offsets = sorted({r for r, _ in offsets})
+    col_offsets = sorted({c for _, c in offsets})
+    fig, axes = _axes_grid(
+        ax, len(row_offsets), len(col_offsets), (2.0 * len(col_offsets), 2.0 * len(row_offsets))
+    )
+    rows, cols = np.meshgrid(np.arange(n_rows), np.arange(n_cols), indexing="ij")  # (rows, cols)
     for r0, c0 in offsets:
-        panel = axes[r0, c0]
-        inside = (rows >= r0) & (rows < r0 + patch_size) & (cols >= c0) & (cols < c0 + patch_size)
+        panel = axes[row_offsets.index(r0), col_offsets.index(c0)]
+        inside = (rows >= r0) & (rows < r0 + p) & (cols >= c0) & (cols < c0 + q)
         # y = -row so that row 0 is at the top.
         panel.scatter(cols[~inside], -rows[~inside], s=12, color="lightgray")
         panel.scatter(cols[inside], -rows[inside], s=12, color="tab:blue")
         panel.add_patch(
             Rectangle(
-                (c0 - 0.5, -(r0 + patch_size - 0.5)),
-                patch_size,
-                patch_size,
+                (c0 - 0.5, -(r0 + p - 0.5)),
+                q,
+                p,
                 fill=False,
                 edgecolor="tab:blue",
                 linewidth=1.5,
             )
         )
-        panel.set_xlim(-0.8, grid_size - 0.2)
-        panel.set_ylim(-grid_size + 0.2, 0.8)
+        panel.set_xlim(-0.8, n_cols - 0.2)
+        panel.set_ylim(-n_rows + 0.2, 0.8)
         panel.set_aspect("equal")
         panel.set_xticks([])
         panel.set_yticks([])
