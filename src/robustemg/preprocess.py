@@ -260,7 +260,7 @@ class PreparedSubject:
         Filtered, context cropped, z-scored with the training statistics and
         rectified (unless prepared with ``rectified=False``); ``emg`` float32 C-contiguous ``(n, n_grids, n_samples, 8,
         8)``; ``context_samples`` 0.
-    mean, std : ndarray of float32, shape (n_grids, 8, 8)
+    mean, std : ndarray of float32, shape (n_grids, rows, cols)
         The z-score statistics, fitted on ``train`` (after filtering).
     low_hz, high_hz : float
         The pass band.

@@ -3,9 +3,9 @@
 Two modes optimise the same objective (the mean per-window loss) with different
 batch composition:
 
-- ``"windows"``: batches of windows ``(batch, n_grids, window_samples, 6, 6)``
+- ``"windows"``: batches of windows ``(batch, n_grids, window_samples, p, q)``
   through ``model.forward``; the paper's formulation.
-- ``"sequence"``: batches of whole segments ``(batch, n_grids, n_samples, 6, 6)``
+- ``"sequence"``: batches of whole segments ``(batch, n_grids, n_samples, p, q)``
   through ``model.forward_windows``: every window of a segment is scored from one
   pass of the convolutional trunk, so the 95% overlap between windows is computed
   once. Each batch holds all windows of ``batch`` segments.
@@ -213,9 +213,9 @@ class Trainer:
         Parameters
         ----------
         train_loader : robustemg.datasets.BatchLoader
-            Yields ``(x, y)``: windows mode ``x (B, n_grids, window_samples, 6, 6)``,
-            ``y (B,)``; sequence mode ``x (B, n_grids, n_samples, 6, 6)``,
-            ``y (B, n_windows)``; span mode ``x (B, n_grids, span_samples, 6, 6)``,
+            Yields ``(x, y)``: windows mode ``x (B, n_grids, window_samples, p, q)``,
+            ``y (B,)``; sequence mode ``x (B, n_grids, n_samples, p, q)``,
+            ``y (B, n_windows)``; span mode ``x (B, n_grids, span_samples, p, q)``,
             ``y (B, span_windows)``. Must have ``set_epoch(epoch)``.
         val_loader : BatchLoader, optional
             Segment batches (sequence layout) of whole validation repetitions.
