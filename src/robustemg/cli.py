@@ -95,16 +95,54 @@ def _store_lines(tracking_uri: str) -> list[str]:
     return lines
 
 
-def _runs_table_lines(report: Any) -> list[str]:
-    """Where to see the grid in the MLflow UI: the runs table link and the one-grid filter."""
-    from .tracking import get_or_create_experiment, runs_table_url
+def _runs_table_lines(report: Any, rates: Any = None, summary: bool = False) -> list[str]:
+    """Where to see the grid in the MLflow UI: the runs-table link, opened on the accuracy view.
+
+    The experiment's saved view ``accuracy`` is (re)written with the grid's ``rates``
+    first, so the link opens with the grid's ``acc_*`` columns shown.
+    """
+    from .tracking import (
+        SUMMARY_VIEW,
+        get_or_create_experiment,
+        make_client,
+        runs_table_url,
+        set_accuracy_view,
+    )
 
     experiment_id = report.experiment_id or get_or_create_experiment(report.grid_name, report.tracking_uri)
-    return [
-        f"  runs table:   {runs_table_url(report.tracking_uri, experiment_id)}",
-        f"                (search tags.grid = '{report.grid_name}'; Columns: add acc_0..acc_75; "
-        "expand a parent row to see its runs)",
-    ]
+    if rates is not None:
+        set_accuracy_view(make_client(report.tracking_uri), experiment_id, rates)
+    lines = [f"  runs table:   {runs_table_url(report.tracking_uri, experiment_id)}",
+             "                (the training runs with acc_0..acc_75; Views menu: 'accuracy by run'"
+             + (", 'summary: headline accuracy'" if summary else "") + ")"]
+    if summary:
+        lines.insert(1, f"  summary view: {runs_table_url(report.tracking_uri, experiment_id, view=SUMMARY_VIEW)}")
+    return lines
+
+
+def _headline_lines(grid: Any, tracking_uri: str, per_mask: Any = None) -> list[str]:
+    """The accuracy table (models x augmentations x rates, markers beside) of the grid's finished runs.
+
+    Never fails the command: a table that cannot be made is one line saying why.
+    """
+    from .report.headline import format_headline
+
+    try:
+        missing = []
+        if per_mask is None:
+            from .orchestration.summary import load_grid_results
+
+            results = load_grid_results(grid, tracking_uri=tracking_uri)
+            per_mask, missing = results.per_mask, results.missing
+        if per_mask.empty:
+            return ["", f"grid '{grid.name}': no finished run yet, so no accuracy table"]
+        lines = ["", format_headline(per_mask, unit=grid.stats.unit)]
+        if missing:
+            lines.append(f"({len(missing)} of {len(grid.runs)} runs have no finished result: "
+                         + ", ".join(k.name for k in missing[:6]) + (", ..." if len(missing) > 6 else "") + ")")
+        return lines
+    except Exception as err:  # the runs ran; a table that cannot be drawn is not a failed grid
+        return ["", f"(no accuracy table: {type(err).__name__}: {err})"]
 
 
 # --------------------------------------------------------------------------- grid
@@ -241,12 +279,19 @@ def cmd_grid(args: argparse.Namespace) -> int:
     if report.store_error:
         _error("grid", report.store_error)
         return EXIT_USAGE
-    print("\n".join(_runs_table_lines(report)))
+    if not report.interrupted:
+        print("\n".join(_headline_lines(grid, report.tracking_uri)))
+    print("\n".join(_runs_table_lines(report, grid.settings["evaluate"]["rates"])))
     if report.stopped:
         _error("grid", report.stopped)
     if report.interrupted:
         how = "interrupted" if report.signal is None else f"terminated by {signal.Signals(report.signal).name}"
-        _error("grid", f"{how}; the running child is marked KILLED, rerun the same command to resume")
+        killed = [o for o in report.outcomes if o.status == "KILLED"]
+        if killed:
+            what = f"run {killed[-1].key.name} ({killed[-1].run_id}) is marked KILLED"
+        else:  # the interrupt came before a run was created (start-up, planning, a kernel start)
+            what = "no run had started"
+        _error("grid", f"{how}; {what}; rerun the same command to resume")
         return 128 + (report.signal or signal.SIGINT)
     if report.failed:
         _error("grid", f"{len(report.failed)} run(s) failed:")
@@ -294,6 +339,12 @@ def cmd_summary(args: argparse.Namespace) -> int:
     print(f"  outputs:      {outcome.output_dir}")
     print(f"  MLflow run:   {outcome.run_id} (experiment '{grid.name}')")
     print("\n".join(_store_lines(outcome.tracking_uri)))
+    table = Path(outcome.output_dir) / "per_mask.csv"
+    if outcome.status == "FINISHED" and table.is_file():
+        import pandas as pd
+
+        print("\n".join(_headline_lines(grid, outcome.tracking_uri, pd.read_csv(table))))
+    print("\n".join(_runs_table_lines(outcome, grid.settings["evaluate"]["rates"], summary=True)))
     if outcome.status != "FINISHED":
         last = (outcome.error or "").strip().splitlines()
         _error("summary", f"the summary notebook failed: {last[-1] if last else outcome.status}")

@@ -37,6 +37,15 @@ if TYPE_CHECKING:  # heavy imports only for type checkers; mlflow is imported la
     from .config import Grid
 
 __all__ = [
+    "SAVED_VIEW_PREFIX",
+    "ACCURACY_VIEW",
+    "SUMMARY_VIEW",
+    "saved_view_value",
+    "accuracy_view_state",
+    "summary_view_state",
+    "set_saved_view",
+    "set_accuracy_view",
+    "quiet_artifact_downloads",
     "TERMINAL_STATUSES",
     "StoreError",
     "store_operation",
@@ -234,6 +243,21 @@ def store_operation(tracking_uri: str, what: str) -> Iterator[None]:
         ) from err
 
 
+@contextmanager
+def quiet_artifact_downloads() -> Iterator[None]:
+    """Turn off MLflow's per-download tqdm bar (in a notebook each is a ``Downloading artifacts`` widget)."""
+    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
+    before = os.environ.get(name)
+    os.environ[name] = "false"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before
+
+
 def safe_name(name: str) -> str:
     """``name`` with anything but letters, digits, ``._-`` replaced, for folder names."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "experiment"
@@ -244,7 +268,8 @@ def get_or_create_experiment(name: str, tracking_uri: str) -> str:
 
     For a SQLite store the experiment's artifact location is
     ``<store folder>/artifacts/<name>``: without it MLflow would put artifacts
-    in ``./mlruns`` relative to whatever the cwd happens to be.
+    in ``./mlruns`` relative to whatever the cwd happens to be. The experiment
+    gets the saved view :data:`ACCURACY_VIEW` the runs-table links open.
     """
     from mlflow.exceptions import MlflowException
 
@@ -257,12 +282,18 @@ def get_or_create_experiment(name: str, tracking_uri: str) -> str:
             client.restore_experiment(experiment.experiment_id)
         if experiment.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:
             client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+        if SAVED_VIEW_PREFIX + ACCURACY_VIEW not in experiment.tags:
+            set_accuracy_view(client, experiment.experiment_id)
         return experiment.experiment_id
     root = artifact_root(tracking_uri)
     location = None if root is None else (root / safe_name(name)).as_uri()
     try:
         return client.create_experiment(
-            name, artifact_location=location, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}
+            name, artifact_location=location, tags={
+                EXPERIMENT_KIND_TAG: EXPERIMENT_KIND,
+                # The view the printed runs-table links open (the grid rewrites it with its rates).
+                SAVED_VIEW_PREFIX + ACCURACY_VIEW: saved_view_value("accuracy by run", accuracy_view_state()),
+            }
         )
     except MlflowException:
         # Another process (a parallel grid, a Dask worker) created it meanwhile.
@@ -272,15 +303,93 @@ def get_or_create_experiment(name: str, tracking_uri: str) -> str:
         return experiment.experiment_id
 
 
-def runs_table_url(tracking_uri: str, experiment_id: str, ui_url: str = DEFAULT_UI_URL) -> str:
-    """The MLflow UI's runs table of an experiment: ``<ui>/#/experiments/<id>/runs?workflowType=machine_learning``.
+#: Experiment tags under this prefix are the MLflow UI's saved views of the runs table
+#: (MLflow 3.18: listed in the runs page's *Views* menu, opened by ``?viewStateShareKey=<id>``).
+SAVED_VIEW_PREFIX = "mlflow.sharedViewState."
+#: The saved view the printed runs-table links open: training runs, accuracy columns.
+ACCURACY_VIEW = "accuracy"
+#: The saved view of the summary runs and their headline metrics.
+SUMMARY_VIEW = "summary"
+_DEFAULT_RATES = (0.0, 0.1, 0.25, 0.5, 0.75)
+_RUN_NAME_COLUMN = "attributes.`Run Name`"
 
+
+def _metric_column(name: str) -> str:
+    return f"metrics.`{name}`"
+
+
+def saved_view_value(name: str, state: Mapping[str, Any], created_ms: int | None = None) -> str:
+    """The tag value of a saved view: MLflow 3.18's envelope ``{name, createdAt, updatedAt, state}``.
+
+    ``state`` holds the runs table's search facets (``searchFilter``, ``orderByKey``,
+    ``orderByAsc``) and UI state (``selectedColumns``, ``columnOrder``, ``columnWidths``);
+    the UI reads it as JSON text. A column width applies only to a column listed in
+    ``columnOrder`` (MLflow's runs table applies widths through the order list).
+    """
+    now = int(time.time() * 1000)
+    created = now if created_ms is None else created_ms
+    return json.dumps({"name": name, "createdAt": created, "updatedAt": now,
+                       "state": json.dumps(dict(state), sort_keys=True)})
+
+
+def accuracy_view_state(rates: Iterable[float] = _DEFAULT_RATES) -> dict[str, Any]:
+    """The accuracy view: every training run (``tags.kind = 'run'``) by name, ``acc_<rate>`` columns.
+
+    The run-name column is widened so ``capsnet3d-augcombined-s1`` is not cut.
+    """
+    # The names of robustemg.experiment.rate_metric_name (not imported: it pulls in torch).
+    columns = [_metric_column(f"acc_{round(float(r) * 100):d}") for r in sorted(rates)]
+    return {"searchFilter": "tags.kind = 'run'", "orderByKey": "tags.`mlflow.runName`", "orderByAsc": True,
+            "selectedColumns": columns + ["tags.`model`", "tags.`augmentation`", "tags.`subject`"],
+            "columnOrder": [_RUN_NAME_COLUMN], "columnWidths": {_RUN_NAME_COLUMN: 250}}
+
+
+def summary_view_state(metric_names: Iterable[str]) -> dict[str, Any]:
+    """The summary view: the summary runs, newest first, with the given headline metric columns."""
+    return {"searchFilter": "tags.kind = 'summary'", "orderByKey": "attributes.start_time", "orderByAsc": False,
+            "selectedColumns": [_metric_column(m) for m in metric_names],
+            "columnOrder": [_RUN_NAME_COLUMN], "columnWidths": {_RUN_NAME_COLUMN: 230}}
+
+
+def set_saved_view(client: MlflowClient, experiment_id: str, view_id: str, name: str,
+                   state: Mapping[str, Any]) -> None:
+    """Create or update saved view ``view_id`` of an experiment (written only when its state changed)."""
+    key = SAVED_VIEW_PREFIX + view_id
+    current = client.get_experiment(experiment_id).tags.get(key)
+    created = None
+    if current is not None:
+        try:
+            old = json.loads(current)
+            if json.loads(old["state"]) == json.loads(json.dumps(dict(state))) and old.get("name") == name:
+                return
+            created = int(old["createdAt"])
+        except (ValueError, KeyError, TypeError):  # a view edited into something else: rewrite it
+            pass
+    client.set_experiment_tag(experiment_id, key, saved_view_value(name, state, created))
+
+
+def set_accuracy_view(client: MlflowClient, experiment_id: str, rates: Iterable[float] | None = None) -> None:
+    """The experiment's accuracy view (:func:`accuracy_view_state`); ``rates`` None keeps an existing one."""
+    if rates is None:
+        if SAVED_VIEW_PREFIX + ACCURACY_VIEW in client.get_experiment(experiment_id).tags:
+            return
+        rates = _DEFAULT_RATES
+    set_saved_view(client, experiment_id, ACCURACY_VIEW, "accuracy by run", accuracy_view_state(rates))
+
+
+def runs_table_url(tracking_uri: str, experiment_id: str, ui_url: str = DEFAULT_UI_URL,
+                   view: str | None = ACCURACY_VIEW) -> str:
+    """The MLflow UI's runs table of an experiment, opened on a saved view.
+
+    ``<ui>/#/experiments/<id>/runs?viewStateShareKey=accuracy&workflowType=machine_learning``.
     An http(s) tracking URI is itself the UI; a SQLite store is seen through
-    ``make ui`` at ``ui_url``.
+    ``make ui`` at ``ui_url``. ``view`` None: the plain table.
     """
     base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else ui_url
-    # workflowType picks the UI's "Model training" mode; without it MLflow 3 opens its GenAI pages.
-    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
+    # workflowType picks the UI's "Model training" mode; without it MLflow 3 opens its GenAI pages
+    # (MLflow 3.18 ignores the experiment's mlflow.experimentKind tag for this).
+    query = ("" if view is None else f"viewStateShareKey={view}&") + "workflowType=machine_learning"
+    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs?{query}"
 
 
 def git_tags(path: str | os.PathLike | None = None) -> dict[str, str]:

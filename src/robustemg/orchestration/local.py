@@ -24,6 +24,7 @@ from ..tracking import StoreError, make_client, store_operation
 from .claims import KeyClaims
 from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
+from .progress import StageWatcher
 from .runs import (
     GridReport,
     PlannedRun,
@@ -146,7 +147,14 @@ def run_grid(
             kernel_name=kernel_name, cell_timeout_s=cell_timeout_s, log_output=log_output,
             previous_run_id=planned.previous_run_id,
         )
-        outcome = execute_run(task)
+        if progress:
+            # The running run's stage and epoch beside its name on the bar (the bar itself moves per run).
+            epochs = grid.run_config(planned.key)["train"].get("epochs")
+            with StageWatcher(task.output_notebook, client, running[1],
+                              lambda text: bar.set_postfix_str(f"{planned.key.name}: {text}"), epochs=epochs):
+                outcome = execute_run(task)
+        else:
+            outcome = execute_run(task)
         running.clear()
         claims.release(planned.key, planned.param_hash)
         outcomes[planned.key] = outcome

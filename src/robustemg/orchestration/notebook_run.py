@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["NotebookRun", "papermill_output_path", "open_notebook_run"]
+__all__ = ["NotebookRun", "papermill_output_path", "parse_overrides", "open_notebook_run"]
 
 
 @dataclass
@@ -113,6 +113,42 @@ def _start_watcher(run_id: str, tracking_uri: str, notebook: Path | None) -> Non
                      stderr=subprocess.DEVNULL, start_new_session=True, env=os.environ.copy())
 
 
+def parse_overrides(value: Any) -> dict:
+    """The notebook's ``overrides`` parameter as a mapping.
+
+    ``papermill -p overrides '{"train.epochs": 1}'`` passes a string (``-y``/``-f``
+    pass YAML, which arrives as a dict): a string is read as YAML (JSON is YAML) and
+    must give a mapping. None and ``""`` mean no overrides.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the parameter, what it got and the expected form.
+    """
+    import yaml
+
+    from ..config import ConfigError
+
+    expected = 'expected a mapping of settings, e.g. {"train.epochs": 2} (papermill: -p overrides \'{"train.epochs": 2}\')'
+    if value is None:
+        return {}
+    if isinstance(value, str):
+        if not value.strip():
+            return {}
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError as err:
+            first = str(err).splitlines()[0]
+            raise ConfigError(f"overrides = {value!r}: not YAML/JSON ({first}); {expected}") from None
+        value = parsed
+    if not isinstance(value, dict):
+        raise ConfigError(f"overrides = {value!r} ({type(value).__name__}): {expected}")
+    bad = [k for k in value if not isinstance(k, str)]
+    if bad:
+        raise ConfigError(f"overrides: keys {bad} are not setting names; {expected}")
+    return value
+
+
 def open_notebook_run(
     params_file: str,
     *,
@@ -132,8 +168,10 @@ def open_notebook_run(
     ----------
     params_file : str
         Grid file, relative to the working directory, the repository or ``notebooks/``.
-    model, augmentation, subject, overrides
+    model, augmentation, subject
         The run.
+    overrides : mapping or str, optional
+        Settings to change; a YAML/JSON string (papermill ``-p``) is parsed (:func:`parse_overrides`).
     tracking_uri : str, optional
     run_id : str, optional
         The grid's child run; None creates a first-class run here.
@@ -154,7 +192,8 @@ def open_notebook_run(
     from .standalone import open_standalone_run, resolve_params_file
 
     path = resolve_params_file(params_file)
-    config = load_run_config(path, model=model, augmentation=augmentation, subject=subject, overrides=overrides)
+    config = load_run_config(path, model=model, augmentation=augmentation, subject=subject,
+                             overrides=parse_overrides(overrides))
     if run_id:
         logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id, experiment_name=config["grid"])
         notebook = None

@@ -9,11 +9,8 @@ every file it wrote.
 
 from __future__ import annotations
 
-import os
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +22,7 @@ from ..tracking import (
     get_or_create_experiment,
     git_tags,
     make_client,
+    quiet_artifact_downloads,
     resolve_tracking_uri,
     safe_name,
     search_all_runs,
@@ -50,6 +48,11 @@ __all__ = [
     "run_summary",
     "NothingToSummarise",
     "finished_run_ids",
+    "summary_run_name",
+    "summary_run_tags",
+    "summary_output_dir",
+    "open_summary_run",
+    "log_headline",
 ]
 
 #: Artifact of each child run with one row per (rate, mask).
@@ -93,19 +96,8 @@ class GridResults:
         return not self.missing
 
 
-@contextmanager
-def _quiet_downloads() -> Iterator[None]:
-    """Turn off MLflow's per-download tqdm bar (one per run would flood a notebook)."""
-    name = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
-    before = os.environ.get(name)
-    os.environ[name] = "false"
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = before
+# The name run_lookup imports; the context manager lives in tracking (report/ uses it too).
+_quiet_downloads = quiet_artifact_downloads
 
 
 def _read_per_mask(client: MlflowClient, run: Run, key: RunKey, tmp: Path) -> pd.DataFrame:
@@ -266,6 +258,79 @@ class SummaryOutcome:
     error: str | None = None
 
 
+def summary_run_name() -> str:
+    """``summary YYYY-MM-DD HH:MM:SS``: the summary run's name, whoever starts it."""
+    return f"summary {time.strftime('%Y-%m-%d %H:%M:%S')}"
+
+
+def summary_run_tags(grid: Grid, launcher: str | None = None) -> dict[str, str]:
+    """The summary run's tags (``kind=summary``, the grid, git, the driver; ``launcher`` when not the CLI)."""
+    tags = {"kind": "summary", "grid": grid.name, "grid_file": str(grid.path), **git_tags(), **driver_tags()}
+    if launcher is not None:
+        tags["launcher"] = launcher
+    return tags
+
+
+def summary_output_dir(grid: Grid, run_id: str, output_root: str | Path | None = None) -> Path:
+    """``<output root>/<grid>/summary-<run id[:8]>``: where a summary writes its tables and plots."""
+    return output_root_path(output_root) / safe_name(grid.name) / f"summary-{run_id[:8]}"
+
+
+def open_summary_run(grid: Grid, *, tracking_uri: str | None = None, run_id: str | None = None,
+                     output_dir: str | Path | None = None):
+    """The summary notebook's run and output folder, the same whether the CLI or a person starts it.
+
+    With ``run_id`` (the ``summary`` command) the notebook logs into that run; without
+    it (JupyterLab, nbconvert, papermill by hand) a run is created here with the CLI's
+    name (:func:`summary_run_name`) and tags, ``launcher`` saying what started it.
+
+    Returns
+    -------
+    (RunLogger, Path)
+        The run's logger (``owns_run`` True when created here: the notebook logs its
+        outputs and ends it) and the output folder (created;
+        default :func:`summary_output_dir`).
+    """
+    from ..tracking import RunLogger
+    from .notebook_run import papermill_output_path
+
+    uri = resolve_tracking_uri(tracking_uri, grid)
+    if run_id:
+        logger = RunLogger.open(tracking_uri=uri, run_id=run_id, experiment_name=grid.name)
+    else:
+        launcher = "papermill" if papermill_output_path() is not None else "jupyter"
+        logger = RunLogger.open(tracking_uri=uri, experiment_name=grid.name, run_name=summary_run_name(),
+                                tags=summary_run_tags(grid, launcher))
+    out = Path(output_dir) if output_dir else summary_output_dir(grid, logger.run_id)
+    out.mkdir(parents=True, exist_ok=True)
+    return logger, out
+
+
+def log_headline(logger: Any, grid: Grid, per_mask: pd.DataFrame) -> str:
+    """Log the headline accuracies into the summary run and return the headline table's text.
+
+    The metrics are :func:`robustemg.report.headline.headline_metrics`
+    (``acc_<model>_aug<augmentation>_<rate>``); the experiment's saved view
+    :data:`robustemg.tracking.SUMMARY_VIEW` shows the summary runs with the
+    combined-augmentation columns (every column when the grid has no combined model).
+    """
+    from ..report.headline import format_headline, headline_metrics
+    from ..tracking import (
+        SUMMARY_VIEW,
+        get_or_create_experiment,
+        set_saved_view,
+        summary_view_state,
+    )
+
+    metrics = headline_metrics(per_mask)
+    logger.log_metrics(metrics)
+    shown = [m for m in metrics if "_augcombined_" in m] or list(metrics)
+    experiment_id = get_or_create_experiment(grid.name, logger.tracking_uri)
+    set_saved_view(logger.client, experiment_id, SUMMARY_VIEW, "summary: headline accuracy",
+                   summary_view_state(shown))
+    return format_headline(per_mask, unit=grid.stats.unit)
+
+
 def run_summary(
     grid: Grid,
     *,
@@ -300,10 +365,9 @@ def run_summary(
     with store_operation(uri, "create the summary run"):
         client = make_client(uri)
         experiment_id = get_or_create_experiment(grid.name, uri)
-        tags = {"kind": "summary", "grid": grid.name, "grid_file": str(grid.path), **git_tags(), **driver_tags()}
-        run = client.create_run(experiment_id, tags=tags, run_name=f"summary {time.strftime('%Y-%m-%d %H:%M:%S')}")
+        run = client.create_run(experiment_id, tags=summary_run_tags(grid), run_name=summary_run_name())
     run_id = run.info.run_id
-    out_dir = output_root_path(output_root) / safe_name(grid.name) / f"summary-{run_id[:8]}"
+    out_dir = summary_output_dir(grid, run_id, output_root)
     out_dir.mkdir(parents=True, exist_ok=True)
     notebook = out_dir / grid.summary_notebook.name
     parameters: dict[str, Any] = {"params_file": str(grid.path), "tracking_uri": uri, "output_dir": str(out_dir)}

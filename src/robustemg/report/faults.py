@@ -29,13 +29,13 @@ def load_fault_results(results: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
     """
     from mlflow.exceptions import MlflowException
 
-    from ..tracking import make_client
+    from ..tracking import make_client, quiet_artifact_downloads
 
     frames: dict[str, list[pd.DataFrame]] = {a: [] for a in FAULT_ARTIFACTS}
     if len(results.runs) == 0:
         return pd.DataFrame(), pd.DataFrame()
     client = make_client(results.tracking_uri)
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, quiet_artifact_downloads():
         for i, row in enumerate(results.runs.itertuples(index=False)):
             for artifact in FAULT_ARTIFACTS:
                 dst = Path(tmp) / f"{i}-{artifact.replace('/', '-')}"
