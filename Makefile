@@ -13,6 +13,7 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	$(PY) -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "Python (robustemg)" >/dev/null
+	$(PY) -c "from robustemg.orchestration.kernel import ensure_kernel; ensure_kernel()"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -42,8 +43,14 @@ ui: $(STAMP)
 	$(PY) -m robustemg ui
 
 ## JupyterLab on the repository: notebooks/ and the executed run notebooks under outputs/.
+## As root (containers, many lab machines) Jupyter refuses to start without --allow-root: added, and said.
 lab: $(STAMP)
-	$(VENV)/bin/jupyter lab --notebook-dir=$(CURDIR)
+	@if [ "$$(id -u)" = 0 ]; then \
+	  echo "make lab: running as root, so JupyterLab is started with --allow-root"; \
+	  $(VENV)/bin/jupyter lab --notebook-dir=$(CURDIR) --allow-root; \
+	else \
+	  $(VENV)/bin/jupyter lab --notebook-dir=$(CURDIR); \
+	fi
 
 clean-runs:
 	rm -rf mlruns/mlflow.db mlruns/artifacts outputs

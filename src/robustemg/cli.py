@@ -231,6 +231,12 @@ def _check_tracking_option(uri: str | None) -> None:
             raise UsageError(str(err).replace(f"'{name}'", name, 1)) from err
 
 
+def _finished_phrase(n: int, selected: bool) -> str:
+    """``the 1 selected run is`` / ``all 4 runs are``: the subject of the "already finished" line."""
+    which = "selected " if selected else ""
+    return f"the 1 {which}run is" if n == 1 else f"all {n} {which}runs are"
+
+
 def cmd_grid(args: argparse.Namespace) -> int:
     """Run a grid; print the outcome table; 1 if any run failed."""
     from .orchestration.runs import format_outcomes
@@ -270,8 +276,8 @@ def cmd_grid(args: argparse.Namespace) -> int:
         print("\n".join(_store_lines(report.tracking_uri)))
         return EXIT_OK
     if report.parent_run_id is None:
-        print(f"\ngrid '{grid.name}': all {len(report.plan)} runs already finished with these "
-              "parameters; nothing to run (no parent run added; --force reruns them)")
+        print(f"\ngrid '{grid.name}': {_finished_phrase(len(report.plan), bool(args.only))} already finished "
+              "with these parameters; nothing to run (no parent run added; --force reruns them)")
     else:
         print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status})")
     print(format_outcomes(report.outcomes))

@@ -6,11 +6,38 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "ensure_kernel", "kernel_extra_arguments"]
+__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "QUIET_FLAG", "ensure_kernel", "quiet_kernel_spec",
+           "kernel_extra_arguments"]
 
 #: The Jupyter kernel every notebook runs on: the project's venv.
 KERNEL_NAME = "robustemg"
 KERNEL_DISPLAY_NAME = "Python (robustemg)"
+#: Kernel flag that keeps ipykernel 7's start-up warning ("Kernel is running over TCP without
+#: encryption", printed by every papermill, nbconvert and JupyterLab start) off the terminal.
+QUIET_FLAG = "--IPKernelApp.log_level=ERROR"
+
+
+def quiet_kernel_spec(resource_dir: str | Path) -> bool:
+    """Add :data:`QUIET_FLAG` to an IPython kernel spec's ``argv`` (its ``kernel.json``).
+
+    The kernels papermill, nbconvert and JupyterLab start from the spec then print
+    no TCP-encryption warning; errors still show. Other kernels are left alone.
+
+    Returns
+    -------
+    bool
+        Whether the file was changed.
+    """
+    import json
+
+    path = Path(resource_dir) / "kernel.json"
+    spec = json.loads(path.read_text(encoding="utf-8"))
+    argv = spec.get("argv", [])
+    if not any("ipykernel" in a for a in argv) or any(a.startswith("--IPKernelApp.log_level") for a in argv):
+        return False
+    spec["argv"] = [*argv, QUIET_FLAG]
+    path.write_text(json.dumps(spec, indent=1) + "\n", encoding="utf-8")
+    return True
 
 
 def ensure_kernel(name: str = KERNEL_NAME) -> str:
@@ -33,6 +60,11 @@ def ensure_kernel(name: str = KERNEL_NAME) -> str:
         spec = manager.get_kernel_spec(name)
         exe = Path(spec.argv[0]) if spec.argv else None
         if exe is None or not exe.is_absolute() or exe.exists():
+            if name == KERNEL_NAME:
+                try:
+                    quiet_kernel_spec(spec.resource_dir)
+                except (OSError, ValueError):  # a read-only or odd spec: the warning stays, nothing breaks
+                    pass
             return spec.resource_dir
     except NoSuchKernel:
         pass
@@ -45,7 +77,10 @@ def ensure_kernel(name: str = KERNEL_NAME) -> str:
         raise RuntimeError(
             f"kernel {name!r} is not registered and `{' '.join(command)}` failed: {done.stderr.strip()}"
         )
-    return KernelSpecManager().get_kernel_spec(name).resource_dir
+    folder = KernelSpecManager().get_kernel_spec(name).resource_dir
+    if name == KERNEL_NAME:
+        quiet_kernel_spec(folder)
+    return folder
 
 
 
@@ -61,5 +96,6 @@ def kernel_extra_arguments(kernel_name: str) -> list[str]:
         argv = KernelSpecManager().get_kernel_spec(kernel_name).argv
     except NoSuchKernel:
         return []
-    return ["--IPKernelApp.log_level=ERROR"] if any("ipykernel" in a for a in argv) else []
+    quiet = any("ipykernel" in a for a in argv) and not any(a.startswith("--IPKernelApp.log_level") for a in argv)
+    return [QUIET_FLAG] if quiet else []
 

@@ -57,7 +57,7 @@ def evaluate_logged_run(
 
     uri = resolve_tracking_uri(tracking_uri)
     client = make_client(uri)
-    run = get_run(client, run_id, uri)
+    run = get_run(client, run_id, uri, option="--run-id")
     if params is None:
         cfg = run_config(run)
     else:

@@ -59,24 +59,29 @@ def notebook_parameters(path: str | Path) -> list[str]:
         If the file is missing or not a notebook, no cell is tagged
         ``parameters``, or that cell is not valid Python.
     """
-    import nbformat
+    import json
 
     path = Path(path)
     if not path.is_file():
         raise NotebookError(f"notebook = {str(path)!r}: no such file")
+    # Plain JSON, not nbformat: importing nbformat (jsonschema and its format grammars) takes
+    # 10 s on a loaded 2-core machine, most of what a finished grid's "nothing to do" cost.
     try:
-        nb = nbformat.read(path, as_version=4)
-    except Exception as err:  # nbformat raises several unrelated types for a bad file
+        nb = json.loads(path.read_text(encoding="utf-8"))
+        if nb.get("nbformat") != 4 or not isinstance(nb.get("cells"), list):
+            raise ValueError(f"expected nbformat 4 with a list of cells, found nbformat {nb.get('nbformat')!r}")
+    except (OSError, ValueError, AttributeError) as err:
         raise NotebookError(f"notebook = {str(path)!r}: not a readable .ipynb ({err})") from err
-    cells = [c for c in nb.cells if "parameters" in c.get("metadata", {}).get("tags", [])]
+    cells = [c for c in nb["cells"] if isinstance(c, dict) and "parameters" in c.get("metadata", {}).get("tags", [])]
     if not cells:
         raise NotebookError(
             f"notebook = {str(path)!r}: no cell is tagged 'parameters'; papermill injects the run's "
             "parameters after that cell (in JupyterLab: select the cell, open the property "
             "inspector, add the tag 'parameters')"
         )
+    source = cells[0].get("source", "")
     try:
-        tree = ast.parse(cells[0].source)
+        tree = ast.parse(source if isinstance(source, str) else "".join(source))
     except SyntaxError as err:
         raise NotebookError(f"notebook = {str(path)!r}: the parameters cell is not valid Python ({err})") from err
     names: list[str] = []

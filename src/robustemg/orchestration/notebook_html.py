@@ -11,9 +11,18 @@ if TYPE_CHECKING:
 
 __all__ = ["notebook_to_html", "log_notebook_html"]
 
+# nbconvert's classic page with its <head> scripts dropped: jQuery, require.js, mermaid and MathJax
+# load from CDNs (offline the page waits for each to time out) and these notebooks use none of them
+# (no widgets, no mermaid diagrams, no math); the CSS stays inlined.
+_TEMPLATE = "robustemg_no_cdn.html.j2"
+_NO_CDN = """{%- extends 'index.html.j2' -%}
+{%- block html_head_js -%}{%- endblock html_head_js -%}
+{%- block html_head_js_mathjax -%}{%- endblock html_head_js_mathjax -%}
+"""
+
 
 def notebook_to_html(notebook: str | Path, html_path: str | Path) -> Path:
-    """Convert an executed notebook to a self-contained HTML page with nbconvert.
+    """Convert an executed notebook to a self-contained HTML page with nbconvert (no CDN scripts).
 
     Parameters
     ----------
@@ -28,10 +37,13 @@ def notebook_to_html(notebook: str | Path, html_path: str | Path) -> Path:
         ``html_path``.
     """
     import nbformat
+    from jinja2 import DictLoader
     from nbconvert import HTMLExporter
 
     nb = nbformat.read(Path(notebook), as_version=4)
-    body, _ = HTMLExporter(template_name="classic").from_notebook_node(nb)
+    exporter = HTMLExporter(template_name="classic", extra_loaders=[DictLoader({_TEMPLATE: _NO_CDN})],
+                            template_file=_TEMPLATE)
+    body, _ = exporter.from_notebook_node(nb)
     html_path = Path(html_path)
     html_path.write_text(body, encoding="utf-8")
     return html_path

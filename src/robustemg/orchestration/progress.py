@@ -34,24 +34,24 @@ def notebook_stage(path: str | Path) -> str | None:
     Returns
     -------
     str or None
-        The text of the last markdown heading above the running cell (without the
-        ``#``), else ``"cell N"`` (1-based among all cells).
+        The text of the last section heading (``##`` or deeper) above the running
+        cell, without the ``#``; ``"starting"`` above the first one.
     """
     try:
         cells = json.loads(Path(path).read_text(encoding="utf-8"))["cells"]
     except (OSError, ValueError, KeyError, TypeError):  # absent or half-written: no stage yet
         return None
     heading = None
-    for number, cell in enumerate(cells, start=1):
+    for cell in cells:
         if cell.get("cell_type") == "markdown":
             source = "".join(cell.get("source", ""))
             for line in source.splitlines():
-                if line.startswith("#"):
+                if line.startswith("##"):  # section headings; the notebook's title says no stage
                     heading = line.lstrip("#").strip()
                     break
         status = cell.get("metadata", {}).get("papermill", {}).get("status")
         if status == "running":
-            return heading or f"cell {number}"
+            return heading or "starting"
     return None
 
 

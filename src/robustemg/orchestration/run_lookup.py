@@ -46,14 +46,14 @@ def parse_run_reference(text: str) -> tuple[str, str]:
     raise ConfigError(f"--run {text!r}: expected a 32-hex-digit MLflow run id or a runs:/<run id>[/path] URI")
 
 
-def get_run(client: MlflowClient, run_id: str, tracking_uri: str) -> Run:
-    """The run, or a ConfigError naming the store when it does not exist there."""
+def get_run(client: MlflowClient, run_id: str, tracking_uri: str, option: str = "--run") -> Run:
+    """The run, or a ConfigError naming ``option`` (the command's flag) and the store when it does not exist there."""
     from mlflow.exceptions import MlflowException
 
     try:
         return client.get_run(run_id)
     except MlflowException as err:
-        raise ConfigError(f"--run {run_id}: no such run in the store {tracking_uri}") from err
+        raise ConfigError(f"{option} {run_id}: no such run in the store {tracking_uri}") from err
 
 
 def _logged_settings(run: Run) -> dict[str, Any]:
