@@ -353,8 +353,10 @@ def test_ui_workers_follow_the_core_count():
 def test_runs_table_url():
     from robustemg.tracking import runs_table_url
 
-    assert runs_table_url("sqlite:////x/mlflow.db", "3") == "http://127.0.0.1:5000/#/experiments/3/runs?workflowType=machine_learning"
-    assert runs_table_url("http://h:5055/", "3") == "http://h:5055/#/experiments/3/runs?workflowType=machine_learning"
+    view = "viewStateShareKey=accuracy&workflowType=machine_learning"
+    assert runs_table_url("sqlite:////x/mlflow.db", "3") == f"http://127.0.0.1:5000/#/experiments/3/runs?{view}"
+    assert runs_table_url("http://h:5055/", "3") == f"http://h:5055/#/experiments/3/runs?{view}"
+    assert runs_table_url("http://h:5055/", "3", view=None) == "http://h:5055/#/experiments/3/runs?workflowType=machine_learning"
 
 
 # --------------------------------------------------------------------------- item 4: summary
