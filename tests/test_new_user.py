@@ -8,7 +8,6 @@ import http.server
 import json
 import socket
 import threading
-from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -31,7 +30,12 @@ def _view(client, experiment_id, view_id):
 
 
 def test_a_new_experiment_has_the_accuracy_view_the_link_opens(tmp_path, sqlite_store):
-    from robustemg.tracking import ACCURACY_VIEW, get_or_create_experiment, make_client, runs_table_url
+    from robustemg.tracking import (
+        ACCURACY_VIEW,
+        get_or_create_experiment,
+        make_client,
+        runs_table_url,
+    )
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     experiment_id = get_or_create_experiment("smoke", uri)
@@ -48,7 +52,12 @@ def test_a_new_experiment_has_the_accuracy_view_the_link_opens(tmp_path, sqlite_
 
 def test_the_accuracy_view_follows_the_grids_rates_and_is_rewritten_only_when_it_changes(tmp_path, sqlite_store):
     from robustemg.experiment import rate_metric_name
-    from robustemg.tracking import ACCURACY_VIEW, get_or_create_experiment, make_client, set_accuracy_view
+    from robustemg.tracking import (
+        ACCURACY_VIEW,
+        get_or_create_experiment,
+        make_client,
+        set_accuracy_view,
+    )
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     client = make_client(uri)
