@@ -131,9 +131,13 @@ def test_ui_on_a_port_our_ui_holds_prints_its_links_and_exits_0(tmp_path, sqlite
     get_or_create_experiment("smoke", uri)
     from robustemg.tracking import make_client
 
-    experiments = [{"experiment_id": e.experiment_id, "name": e.name} for e in make_client(uri).search_experiments()]
+    experiments = [{"experiment_id": e.experiment_id, "name": e.name, "creation_time": e.creation_time}
+                   for e in make_client(uri).search_experiments()]
     port = fake_server({"/health": "OK", "/ajax-api/2.0/mlflow/experiments/search": json.dumps({"experiments": experiments})})
     assert existing_ui(f"http://127.0.0.1:{port}", uri) == "ours"
+    other_store = sqlite_store(tmp_path / "other" / "mlflow.db")  # same ids and names, made at another time
+    get_or_create_experiment("smoke", other_store)
+    assert existing_ui(f"http://127.0.0.1:{port}", other_store) == "mlflow"
     assert main(["ui", "--tracking-uri", uri, "--port", str(port)]) == 0
     out = capsys.readouterr().out
     assert f"already up on http://127.0.0.1:{port}" in out

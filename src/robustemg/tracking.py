@@ -345,10 +345,15 @@ def accuracy_view_state(rates: Iterable[float] = _DEFAULT_RATES) -> dict[str, An
 
 
 def summary_view_state(metric_names: Iterable[str]) -> dict[str, Any]:
-    """The summary view: the summary runs, newest first, with the given headline metric columns."""
+    """The summary view: the summary runs, newest first, with the given headline metric columns.
+
+    The metric columns are widened to show names like ``acc_capsnet3d_augcombined_75`` whole.
+    """
+    names = list(metric_names)
+    columns = [_metric_column(m) for m in names]
+    widths = {_RUN_NAME_COLUMN: 230, **{c: 7 * len(m) + 40 for c, m in zip(columns, names, strict=True)}}
     return {"searchFilter": "tags.kind = 'summary'", "orderByKey": "attributes.start_time", "orderByAsc": False,
-            "selectedColumns": [_metric_column(m) for m in metric_names],
-            "columnOrder": [_RUN_NAME_COLUMN], "columnWidths": {_RUN_NAME_COLUMN: 230}}
+            "selectedColumns": columns, "columnOrder": [_RUN_NAME_COLUMN, *columns], "columnWidths": widths}
 
 
 def set_saved_view(client: MlflowClient, experiment_id: str, view_id: str, name: str,

@@ -108,7 +108,7 @@ def existing_ui(url: str, tracking_uri: str) -> str:
     """What answers on ``url``: ``"ours"`` (an MLflow UI on this store), ``"mlflow"`` (another store), ``"other"``.
 
     An MLflow server answers ``/health`` with ``OK``; it shows this store when its
-    experiments (id and name) are this store's.
+    experiments (id, name and creation time: two stores share ids and names) are this store's.
     """
     import json
 
@@ -118,7 +118,8 @@ def existing_ui(url: str, tracking_uri: str) -> str:
     if body is None:
         return "mlflow"
     try:
-        theirs = {(e["experiment_id"], e["name"]) for e in json.loads(body).get("experiments", [])}
+        theirs = {(e["experiment_id"], e["name"], int(e.get("creation_time", -1)))
+                  for e in json.loads(body).get("experiments", [])}
     except (ValueError, KeyError, TypeError):
         return "mlflow"
     from .tracking import make_client, sqlite_db_path
@@ -126,7 +127,7 @@ def existing_ui(url: str, tracking_uri: str) -> str:
     db = sqlite_db_path(tracking_uri)
     if db is not None and not db.exists():
         return "mlflow"
-    ours = {(e.experiment_id, e.name) for e in make_client(tracking_uri).search_experiments()}
+    ours = {(e.experiment_id, e.name, int(e.creation_time or -1)) for e in make_client(tracking_uri).search_experiments()}
     return "ours" if theirs == ours else "mlflow"
 
 

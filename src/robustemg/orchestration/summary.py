@@ -9,6 +9,7 @@ every file it wrote.
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -32,6 +33,7 @@ from ..tracking import (
 )
 from .kernel import KERNEL_NAME, ensure_kernel
 from .notebook import check_notebook, execute_notebook
+from .progress import StageWatcher
 from .runs import RESULT_ARTIFACT, close_run, output_root_path
 from .stale import driver_tags
 
@@ -374,12 +376,19 @@ def run_summary(
     if "run_id" in declared:
         parameters["run_id"] = run_id
     start = time.monotonic()
+
+    def stage(text: str) -> None:
+        # A line per stage (the notebook's section headings): a summary runs for half a minute or more.
+        print(f"summary '{grid.name}': {text} ({time.monotonic() - start:.0f} s)", file=sys.stderr, flush=True)
+
+    stage(f"executing {grid.summary_notebook.name} into run {run_id[:8]} (kernel start)")
     try:
-        execute_notebook(
-            grid.summary_notebook, notebook, parameters,
-            cwd=grid.summary_notebook.parent, kernel_name=kernel_name,
-            cell_timeout_s=cell_timeout_s, log_output=log_output,
-        )
+        with StageWatcher(notebook, client, run_id, stage, interval_s=1.0):
+            execute_notebook(
+                grid.summary_notebook, notebook, parameters,
+                cwd=grid.summary_notebook.parent, kernel_name=kernel_name,
+                cell_timeout_s=cell_timeout_s, log_output=log_output,
+            )
     except KeyboardInterrupt as interrupt:
         close_run(client, run_id, notebook, "KILLED", interrupt)
         raise
@@ -387,6 +396,7 @@ def run_summary(
         _log_outputs(client, run_id, out_dir, skip=notebook)
         status, error = close_run(client, run_id, notebook, "FAILED", err)
     else:
+        stage(f"logging {sum(p.is_file() for p in out_dir.rglob('*'))} files to run {run_id[:8]}")
         _log_outputs(client, run_id, out_dir, skip=notebook)
         status, error = close_run(client, run_id, notebook, "FINISHED", None)
     return SummaryOutcome(
