@@ -32,7 +32,12 @@ def fill_store(uri: str) -> tuple[str, str]:
     from robustemg.config import load_grid
     from robustemg.orchestration.summary import log_headline, summary_run_name, summary_run_tags
     from robustemg.paths import repo_root
-    from robustemg.tracking import RunLogger, get_or_create_experiment, make_client, set_accuracy_view
+    from robustemg.tracking import (
+        RunLogger,
+        get_or_create_experiment,
+        make_client,
+        set_accuracy_view,
+    )
 
     grid = load_grid(repo_root() / "params" / "smoke.yaml")
     client = make_client(uri)
