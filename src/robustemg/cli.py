@@ -136,7 +136,8 @@ def _headline_lines(grid: Any, tracking_uri: str, per_mask: Any = None) -> list[
             per_mask, missing = results.per_mask, results.missing
         if per_mask.empty:
             return ["", f"grid '{grid.name}': no finished run yet, so no accuracy table"]
-        lines = ["", format_headline(per_mask, unit=grid.stats.unit)]
+        lines = [""] + ([f"grid '{grid.name}': {grid.description}"] if grid.description else [])
+        lines.append(format_headline(per_mask, unit=grid.stats.unit))
         if missing:
             lines.append(f"({len(missing)} of {len(grid.runs)} runs have no finished result: "
                          + ", ".join(k.name for k in missing[:6]) + (", ..." if len(missing) > 6 else "") + ")")
