@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "QUIET_FLAG", "ensure_kernel", "quiet_kernel_spec",
+__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "QUIET_FLAG", "DRIVER_FLAG", "ensure_kernel", "quiet_kernel_spec",
            "kernel_extra_arguments"]
 
 #: The Jupyter kernel every notebook runs on: the project's venv.
@@ -15,6 +15,8 @@ KERNEL_DISPLAY_NAME = "Python (robustemg)"
 #: Kernel flag that keeps ipykernel 7's start-up warning ("Kernel is running over TCP without
 #: encryption", printed by every papermill, nbconvert and JupyterLab start) off the terminal.
 QUIET_FLAG = "--IPKernelApp.log_level=ERROR"
+#: The level of the kernels the grid and the summary start (see :func:`kernel_extra_arguments`).
+DRIVER_FLAG = "--IPKernelApp.log_level=CRITICAL"
 
 
 def quiet_kernel_spec(resource_dir: str | Path) -> bool:
@@ -85,10 +87,13 @@ def ensure_kernel(name: str = KERNEL_NAME) -> str:
 
 
 def kernel_extra_arguments(kernel_name: str) -> list[str]:
-    """Silence an IPython kernel's own warnings (one TCP-encryption warning per start).
+    """The kernel log level of the notebooks the grid and the summary execute: CRITICAL.
 
-    Twelve identical warnings per grid would bury the outcome table; errors
-    still show. Other kernels get no extra arguments.
+    Above the kernel spec's ERROR (:data:`QUIET_FLAG`): when a grid is interrupted its
+    driver shuts the kernel down mid-cell, and the kernel logs the reply it can no longer
+    send as a 14-line ``ZMQError: Socket operation on non-socket`` traceback on the
+    terminal. Nothing is lost: errors in cells reach the executed notebook, a dead kernel
+    is reported by nbclient. Kernels other than IPython's get no extra arguments.
     """
     from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
 
@@ -96,6 +101,5 @@ def kernel_extra_arguments(kernel_name: str) -> list[str]:
         argv = KernelSpecManager().get_kernel_spec(kernel_name).argv
     except NoSuchKernel:
         return []
-    quiet = any("ipykernel" in a for a in argv) and not any(a.startswith("--IPKernelApp.log_level") for a in argv)
-    return [QUIET_FLAG] if quiet else []
-
+    # Given after the spec's own flags, so this level wins over the spec's ERROR.
+    return [DRIVER_FLAG] if any("ipykernel" in a for a in argv) else []
