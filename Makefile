@@ -13,7 +13,7 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	$(PY) -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "Python (robustemg)" >/dev/null
-	$(PY) -c "from robustemg.orchestration.kernel import ensure_kernel; ensure_kernel()"
+	$(PY) -c "from robustemg.orchestration.kernel import ensure_kernel, quiet_kernel_spec; quiet_kernel_spec(ensure_kernel())"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -97,6 +97,21 @@ def test_rerun_skips_finished_runs(smoke_grid):
 
 
 @pytest.mark.slow
+def test_grid_command_on_a_finished_grid_prints_the_accuracy_table_and_link(smoke_grid, capsys):
+    from robustemg.cli import main
+
+    grid, uri, _, tmp = smoke_grid
+    assert main(["grid", str(grid.path), "--tracking-uri", uri, "--output-dir", str(tmp / "outputs3"),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "all 4 runs are already finished" in out
+    assert "| model | augmentation | 0% | 10% | 25% | 50% | 75% |" in out
+    assert "| CNN3D | 0% Augmentation |" in out and "| CapsNet3D | Combined |" in out
+    assert out.rstrip().splitlines()[-2].strip().startswith("runs table:")
+    assert "viewStateShareKey=accuracy&workflowType=machine_learning" in out
+
+
+@pytest.mark.slow
 def test_summary_builds_the_paper_tables(smoke_grid):
     grid, uri, _, tmp = smoke_grid
     outcome = run_summary(grid, tracking_uri=uri, output_root=tmp / "summary")
@@ -108,6 +123,10 @@ def test_summary_builds_the_paper_tables(smoke_grid):
         for kind in ("accuracy", "significance"):
             assert any(f.endswith(f"{model}_{kind}.md") for f in files), files
         assert any(f.endswith(f"{model}_lines.png") for f in files)
+    metrics = client.get_run(outcome.run_id).data.metrics  # the headline figures, for the UI
+    assert {f"acc_{m}_aug{a}_{r}" for m in ("cnn3d", "capsnet3d") for a in ("0", "combined")
+            for r in (0, 10, 25, 50, 75)} <= set(metrics)
+    assert client.get_run(outcome.run_id).info.run_name.startswith("summary ")
     table = next(local.rglob("cnn3d_accuracy.md")).read_text()
     assert "0% Augmentation" in table and "Combined" in table and "75%" in table
     # The significance table's markers, recomputed here from the per-mask accuracies it

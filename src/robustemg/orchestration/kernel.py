@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "QUIET_FLAG", "DRIVER_FLAG", "ensure_kernel", "quiet_kernel_spec",
+__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "QUIET_FLAG", "ensure_kernel", "quiet_kernel_spec",
            "kernel_extra_arguments"]
 
 #: The Jupyter kernel every notebook runs on: the project's venv.
@@ -15,8 +15,6 @@ KERNEL_DISPLAY_NAME = "Python (robustemg)"
 #: Kernel flag that keeps ipykernel 7's start-up warning ("Kernel is running over TCP without
 #: encryption", printed by every papermill, nbconvert and JupyterLab start) off the terminal.
 QUIET_FLAG = "--IPKernelApp.log_level=ERROR"
-#: The level of the kernels the grid and the summary start (see :func:`kernel_extra_arguments`).
-DRIVER_FLAG = "--IPKernelApp.log_level=CRITICAL"
 
 
 def quiet_kernel_spec(resource_dir: str | Path) -> bool:
@@ -24,6 +22,9 @@ def quiet_kernel_spec(resource_dir: str | Path) -> bool:
 
     The kernels papermill, nbconvert and JupyterLab start from the spec then print
     no TCP-encryption warning; errors still show. Other kernels are left alone.
+    ``make install`` runs it once; :func:`ensure_kernel` does not (the spec may be
+    shared by checkouts whose drivers pass the flag themselves, and ipykernel
+    refuses it twice).
 
     Returns
     -------
@@ -62,11 +63,6 @@ def ensure_kernel(name: str = KERNEL_NAME) -> str:
         spec = manager.get_kernel_spec(name)
         exe = Path(spec.argv[0]) if spec.argv else None
         if exe is None or not exe.is_absolute() or exe.exists():
-            if name == KERNEL_NAME:
-                try:
-                    quiet_kernel_spec(spec.resource_dir)
-                except (OSError, ValueError):  # a read-only or odd spec: the warning stays, nothing breaks
-                    pass
             return spec.resource_dir
     except NoSuchKernel:
         pass
@@ -79,21 +75,17 @@ def ensure_kernel(name: str = KERNEL_NAME) -> str:
         raise RuntimeError(
             f"kernel {name!r} is not registered and `{' '.join(command)}` failed: {done.stderr.strip()}"
         )
-    folder = KernelSpecManager().get_kernel_spec(name).resource_dir
-    if name == KERNEL_NAME:
-        quiet_kernel_spec(folder)
-    return folder
+    return KernelSpecManager().get_kernel_spec(name).resource_dir
 
 
 
 def kernel_extra_arguments(kernel_name: str) -> list[str]:
-    """The kernel log level of the notebooks the grid and the summary execute: CRITICAL.
+    """Silence an IPython kernel's own warnings (one TCP-encryption warning per start).
 
-    Above the kernel spec's ERROR (:data:`QUIET_FLAG`): when a grid is interrupted its
-    driver shuts the kernel down mid-cell, and the kernel logs the reply it can no longer
-    send as a 14-line ``ZMQError: Socket operation on non-socket`` traceback on the
-    terminal. Nothing is lost: errors in cells reach the executed notebook, a dead kernel
-    is reported by nbclient. Kernels other than IPython's get no extra arguments.
+    Twelve identical warnings per grid would bury the outcome table; errors
+    still show. Nothing when the kernel spec already sets a log level
+    (:func:`quiet_kernel_spec`): ipykernel refuses a second ``log_level`` and the
+    kernel dies before its first cell. Other kernels get no extra arguments.
     """
     from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
 
@@ -101,5 +93,5 @@ def kernel_extra_arguments(kernel_name: str) -> list[str]:
         argv = KernelSpecManager().get_kernel_spec(kernel_name).argv
     except NoSuchKernel:
         return []
-    # Given after the spec's own flags, so this level wins over the spec's ERROR.
-    return [DRIVER_FLAG] if any("ipykernel" in a for a in argv) else []
+    quiet = any("ipykernel" in a for a in argv) and not any(a.startswith("--IPKernelApp.log_level") for a in argv)
+    return [QUIET_FLAG] if quiet else []

@@ -15,7 +15,8 @@ import shutil
 import tempfile
 import time
 import traceback
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -199,13 +200,73 @@ def execute_notebook(
     folder = tempfile.mkdtemp(prefix=f"{KERNEL_DIR_PREFIX}{os.getpid()}-")
     config = Config({"KernelManager": {"connection_file": os.path.join(folder, "kernel.json")}})
     try:
-        return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
-                        start_timeout_s, max_tries, log_output, extra_arguments, config)
+        with _kill_kernels_on_signal(folder):
+            return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
+                            start_timeout_s, max_tries, log_output, extra_arguments, config)
     finally:
         # A kernel start cut short by an interrupt leaves a kernel running that writes its
         # connection file when it comes up: stop it before removing the folder.
         _stop_kernels_using(folder)
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def _kernels_using(folder: str) -> list:
+    """This process's child processes whose command line names ``folder`` (the kernel of this notebook)."""
+    import psutil
+
+    found = []
+    for child in psutil.Process().children(recursive=True):
+        try:
+            if any(folder in part for part in child.cmdline()):
+                found.append(child)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return found
+
+
+@contextmanager
+def _kill_kernels_on_signal(folder: str) -> Iterator[None]:
+    """On Ctrl-C, SIGTERM or SIGHUP kill this notebook's kernel first, then do what the signal did.
+
+    Otherwise nbclient shuts the kernel down gracefully mid-cell, and the kernel logs
+    the reply it can no longer send as a 14-line ``ZMQError: Socket operation on
+    non-socket`` traceback on the terminal. The run is being ended KILLED anyway.
+    Only in the main thread (signal handlers live there; a Dask worker's thread keeps
+    the default behaviour).
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    previous = {s: signal.getsignal(s) for s in signals}
+
+    def handler(signum, frame):
+        for kernel in _kernels_using(folder):
+            try:
+                kernel.kill()
+            except Exception:  # gone already
+                pass
+        before = previous[signum]
+        if callable(before):
+            return before(signum, frame)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt  # Python's default for SIGINT
+        signal.signal(signum, signal.SIG_DFL)  # the others' default ends the process: let it
+        os.kill(os.getpid(), signum)
+        return None
+
+    for s in signals:
+        if previous[s] is not None and previous[s] != signal.SIG_IGN:
+            signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s in signals:
+            if previous[s] is not None and previous[s] != signal.SIG_IGN:
+                signal.signal(s, previous[s])
 
 
 def _stop_kernels_using(folder: str, timeout_s: float = 10.0) -> None:
