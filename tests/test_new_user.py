@@ -366,3 +366,29 @@ def test_summary_notebook_opens_clean_in_jupyterlab():
     assert ours == theirs
     source = "".join("".join(c["source"]) for c in raw["cells"])
     assert "open_summary_run(" in source and "tempfile" not in source and "log_headline(" in source
+
+
+def test_an_interrupt_kills_the_notebooks_kernel_before_raising(tmp_path):
+    """Ctrl-C during a notebook: its kernel (found by its connection folder) is killed, then KeyboardInterrupt."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from robustemg.orchestration.notebook import _kill_kernels_on_signal
+
+    folder = str(tmp_path / "robustemg-kernel-test")
+    kernel = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", folder])
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", str(tmp_path / "elsewhere")])
+    try:
+        with pytest.raises(KeyboardInterrupt), _kill_kernels_on_signal(folder):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)  # the handler runs here
+        assert kernel.wait(timeout=10) == -signal.SIGKILL
+        assert other.poll() is None  # not this notebook's
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    finally:
+        for p in (kernel, other):
+            p.kill()
+            p.wait()
