@@ -392,3 +392,18 @@ def test_an_interrupt_kills_the_notebooks_kernel_before_raising(tmp_path):
         for p in (kernel, other):
             p.kill()
             p.wait()
+
+
+def test_asyncio_report_of_a_killed_kernels_task_is_dropped_and_others_kept():
+    import logging
+
+    from nbclient.exceptions import DeadKernelError
+
+    from robustemg.orchestration.notebook import _keep_record
+
+    def record(exc, msg="Task exception was never retrieved"):
+        return logging.LogRecord("asyncio", logging.ERROR, "x", 1, msg, None, (type(exc), exc, None))
+
+    assert not _keep_record(record(DeadKernelError("Kernel died")))
+    assert _keep_record(record(RuntimeError("other")))
+    assert _keep_record(record(DeadKernelError("Kernel died"), "something else"))

@@ -224,6 +224,24 @@ def _kernels_using(folder: str) -> list:
     return found
 
 
+def _keep_record(record: Any) -> bool:
+    """False for asyncio's "Task exception was never retrieved" about a DeadKernelError (a logging filter)."""
+    exc = record.exc_info[1] if record.exc_info else None
+    return not (type(exc).__name__ == "DeadKernelError" and "never retrieved" in record.getMessage())
+
+
+def _quiet_dead_kernel_task() -> None:
+    """Drop asyncio's report of nbclient's cell task that a killed kernel failed (5 lines at exit).
+
+    The kernel was killed on purpose (:func:`_kill_kernels_on_signal`); the run says KILLED.
+    """
+    import logging
+
+    log = logging.getLogger("asyncio")
+    if _keep_record not in log.filters:
+        log.addFilter(_keep_record)
+
+
 @contextmanager
 def _kill_kernels_on_signal(folder: str) -> Iterator[None]:
     """On Ctrl-C, SIGTERM or SIGHUP kill this notebook's kernel first, then do what the signal did.
@@ -244,7 +262,10 @@ def _kill_kernels_on_signal(folder: str) -> Iterator[None]:
     previous = {s: signal.getsignal(s) for s in signals}
 
     def handler(signum, frame):
-        for kernel in _kernels_using(folder):
+        kernels = _kernels_using(folder)
+        if kernels:
+            _quiet_dead_kernel_task()
+        for kernel in kernels:
             try:
                 kernel.kill()
             except Exception:  # gone already
