@@ -6,11 +6,41 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "ensure_kernel", "kernel_extra_arguments"]
+__all__ = ["KERNEL_NAME", "KERNEL_DISPLAY_NAME", "QUIET_FLAG", "ensure_kernel", "quiet_kernel_spec",
+           "kernel_extra_arguments"]
 
 #: The Jupyter kernel every notebook runs on: the project's venv.
 KERNEL_NAME = "robustemg"
 KERNEL_DISPLAY_NAME = "Python (robustemg)"
+#: Kernel flag that keeps ipykernel 7's start-up warning ("Kernel is running over TCP without
+#: encryption", printed by every papermill, nbconvert and JupyterLab start) off the terminal.
+QUIET_FLAG = "--IPKernelApp.log_level=ERROR"
+
+
+def quiet_kernel_spec(resource_dir: str | Path) -> bool:
+    """Add :data:`QUIET_FLAG` to an IPython kernel spec's ``argv`` (its ``kernel.json``).
+
+    The kernels papermill, nbconvert and JupyterLab start from the spec then print
+    no TCP-encryption warning; errors still show. Other kernels are left alone.
+    ``make install`` runs it once; :func:`ensure_kernel` does not (the spec may be
+    shared by checkouts whose drivers pass the flag themselves, and ipykernel
+    refuses it twice).
+
+    Returns
+    -------
+    bool
+        Whether the file was changed.
+    """
+    import json
+
+    path = Path(resource_dir) / "kernel.json"
+    spec = json.loads(path.read_text(encoding="utf-8"))
+    argv = spec.get("argv", [])
+    if not any("ipykernel" in a for a in argv) or any(a.startswith("--IPKernelApp.log_level") for a in argv):
+        return False
+    spec["argv"] = [*argv, QUIET_FLAG]
+    path.write_text(json.dumps(spec, indent=1) + "\n", encoding="utf-8")
+    return True
 
 
 def ensure_kernel(name: str = KERNEL_NAME) -> str:
@@ -53,7 +83,9 @@ def kernel_extra_arguments(kernel_name: str) -> list[str]:
     """Silence an IPython kernel's own warnings (one TCP-encryption warning per start).
 
     Twelve identical warnings per grid would bury the outcome table; errors
-    still show. Other kernels get no extra arguments.
+    still show. Nothing when the kernel spec already sets a log level
+    (:func:`quiet_kernel_spec`): ipykernel refuses a second ``log_level`` and the
+    kernel dies before its first cell. Other kernels get no extra arguments.
     """
     from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
 
@@ -61,5 +93,5 @@ def kernel_extra_arguments(kernel_name: str) -> list[str]:
         argv = KernelSpecManager().get_kernel_spec(kernel_name).argv
     except NoSuchKernel:
         return []
-    return ["--IPKernelApp.log_level=ERROR"] if any("ipykernel" in a for a in argv) else []
-
+    quiet = any("ipykernel" in a for a in argv) and not any(a.startswith("--IPKernelApp.log_level") for a in argv)
+    return [QUIET_FLAG] if quiet else []

@@ -15,7 +15,8 @@ import shutil
 import tempfile
 import time
 import traceback
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -59,24 +60,29 @@ def notebook_parameters(path: str | Path) -> list[str]:
         If the file is missing or not a notebook, no cell is tagged
         ``parameters``, or that cell is not valid Python.
     """
-    import nbformat
+    import json
 
     path = Path(path)
     if not path.is_file():
         raise NotebookError(f"notebook = {str(path)!r}: no such file")
+    # Plain JSON, not nbformat: importing nbformat (jsonschema and its format grammars) takes
+    # 10 s on a loaded 2-core machine, most of what a finished grid's "nothing to do" cost.
     try:
-        nb = nbformat.read(path, as_version=4)
-    except Exception as err:  # nbformat raises several unrelated types for a bad file
+        nb = json.loads(path.read_text(encoding="utf-8"))
+        if nb.get("nbformat") != 4 or not isinstance(nb.get("cells"), list):
+            raise ValueError(f"expected nbformat 4 with a list of cells, found nbformat {nb.get('nbformat')!r}")
+    except (OSError, ValueError, AttributeError) as err:
         raise NotebookError(f"notebook = {str(path)!r}: not a readable .ipynb ({err})") from err
-    cells = [c for c in nb.cells if "parameters" in c.get("metadata", {}).get("tags", [])]
+    cells = [c for c in nb["cells"] if isinstance(c, dict) and "parameters" in c.get("metadata", {}).get("tags", [])]
     if not cells:
         raise NotebookError(
             f"notebook = {str(path)!r}: no cell is tagged 'parameters'; papermill injects the run's "
             "parameters after that cell (in JupyterLab: select the cell, open the property "
             "inspector, add the tag 'parameters')"
         )
+    source = cells[0].get("source", "")
     try:
-        tree = ast.parse(cells[0].source)
+        tree = ast.parse(source if isinstance(source, str) else "".join(source))
     except SyntaxError as err:
         raise NotebookError(f"notebook = {str(path)!r}: the parameters cell is not valid Python ({err})") from err
     names: list[str] = []
@@ -194,13 +200,94 @@ def execute_notebook(
     folder = tempfile.mkdtemp(prefix=f"{KERNEL_DIR_PREFIX}{os.getpid()}-")
     config = Config({"KernelManager": {"connection_file": os.path.join(folder, "kernel.json")}})
     try:
-        return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
-                        start_timeout_s, max_tries, log_output, extra_arguments, config)
+        with _kill_kernels_on_signal(folder):
+            return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
+                            start_timeout_s, max_tries, log_output, extra_arguments, config)
     finally:
         # A kernel start cut short by an interrupt leaves a kernel running that writes its
         # connection file when it comes up: stop it before removing the folder.
         _stop_kernels_using(folder)
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def _kernels_using(folder: str) -> list:
+    """This process's child processes whose command line names ``folder`` (the kernel of this notebook)."""
+    import psutil
+
+    found = []
+    for child in psutil.Process().children(recursive=True):
+        try:
+            if any(folder in part for part in child.cmdline()):
+                found.append(child)
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return found
+
+
+def _keep_record(record: Any) -> bool:
+    """False for asyncio's "Task exception was never retrieved" about a DeadKernelError (a logging filter)."""
+    exc = record.exc_info[1] if record.exc_info else None
+    return not (type(exc).__name__ == "DeadKernelError" and "never retrieved" in record.getMessage())
+
+
+def _quiet_dead_kernel_task() -> None:
+    """Drop asyncio's report of nbclient's cell task that a killed kernel failed (5 lines at exit).
+
+    The kernel was killed on purpose (:func:`_kill_kernels_on_signal`); the run says KILLED.
+    """
+    import logging
+
+    log = logging.getLogger("asyncio")
+    if _keep_record not in log.filters:
+        log.addFilter(_keep_record)
+
+
+@contextmanager
+def _kill_kernels_on_signal(folder: str) -> Iterator[None]:
+    """On Ctrl-C, SIGTERM or SIGHUP kill this notebook's kernel first, then do what the signal did.
+
+    Otherwise nbclient shuts the kernel down gracefully mid-cell, and the kernel logs
+    the reply it can no longer send as a 14-line ``ZMQError: Socket operation on
+    non-socket`` traceback on the terminal. The run is being ended KILLED anyway.
+    Only in the main thread (signal handlers live there; a Dask worker's thread keeps
+    the default behaviour).
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    previous = {s: signal.getsignal(s) for s in signals}
+
+    def handler(signum, frame):
+        kernels = _kernels_using(folder)
+        if kernels:
+            _quiet_dead_kernel_task()
+        for kernel in kernels:
+            try:
+                kernel.kill()
+            except Exception:  # gone already
+                pass
+        before = previous[signum]
+        if callable(before):
+            return before(signum, frame)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt  # Python's default for SIGINT
+        signal.signal(signum, signal.SIG_DFL)  # the others' default ends the process: let it
+        os.kill(os.getpid(), signum)
+        return None
+
+    for s in signals:
+        if previous[s] is not None and previous[s] != signal.SIG_IGN:
+            signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s in signals:
+            if previous[s] is not None and previous[s] != signal.SIG_IGN:
+                signal.signal(s, previous[s])
 
 
 def _stop_kernels_using(folder: str, timeout_s: float = 10.0) -> None:
