@@ -71,6 +71,8 @@ def test_only_filters_axes_and_rejects_non_matching(tmp_path):
         (GOOD + "evaluate: {rates: [0.1, 0.5]}\n", r"includes 0"),
         (GOOD.replace("lr: 1", "patience: 3"), r"patience' needs"),
         (GOOD + "augment: {mask_grids: both}\n", r"one of \['shared', 'independent'\]"),
+        (GOOD + "preprocess: {notch_hz: -60}\n", r"'preprocess.notch_hz' = -60.0: expected a value > 0"),
+        (GOOD + "preprocess: {notch_hz: mains}\n", r"'preprocess.notch_hz' = 'mains': expected int or float"),
         ("grid: [1, 2]\n", r"'grid' section missing"),
         ("- a\n- b\n", r"expected a mapping"),
         ("grid: {model: [cnn3d\n", r"not valid YAML"),
@@ -153,3 +155,10 @@ def test_per_model_sections_override_the_shared_settings(tmp_path):
     ]:
         with pytest.raises(ConfigError, match=pattern):
             load_grid(write(tmp_path, GOOD + bad + "\n"))
+
+
+def test_notch_defaults_off_and_is_passed_as_a_number(tmp_path):
+    cfg = load_grid(write(tmp_path, GOOD)).run_config(RunKey("cnn3d", "0", 1))
+    assert cfg["preprocess"]["notch_hz"] is None and cfg["preprocess"]["notch_q"] == 30.0
+    on = load_grid(write(tmp_path, GOOD + "preprocess: {notch_hz: 60}\n")).run_config(RunKey("cnn3d", "0", 1))
+    assert on["preprocess"]["notch_hz"] == 60.0 and config_hash(on) != config_hash(cfg)

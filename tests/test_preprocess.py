@@ -179,3 +179,56 @@ def test_pieces_work_on_streaming_chunks():
     np.testing.assert_allclose(s, chunk.std(axis=1), rtol=1e-5)
     with pytest.raises(ValueError, match=r"mean \(3, 8, 8\)"):
         apply_zscore(chunk, np.zeros((3, 8, 8)), np.ones((3, 8, 8)))
+
+
+# ----------------------------------------------------------------------------- mains notch
+
+
+def test_notch_sections_sit_on_every_harmonic_below_nyquist():
+    sos = preprocess.notch_sos(1000.0, 60.0, q=30.0)
+    assert sos.shape == (8, 6)  # 60, 120, ..., 480 Hz
+    freqs = [60.0 * k for k in range(1, 9)]
+    _, h = scipy.signal.sosfreqz(sos, worN=freqs + [90.0, 330.0], fs=1000.0)
+    assert np.abs(h[:8]).max() < 1e-6  # a zero on each harmonic
+    assert np.abs(h[8:]).min() > 0.95  # between harmonics the gain stays near 1
+    # Each section is scipy's iirnotch at its harmonic with the same Q.
+    b, a = scipy.signal.iirnotch(180.0, 30.0, fs=1000.0)
+    np.testing.assert_allclose(sos[2], np.concatenate([b, a]))
+    assert preprocess.notch_sos(1000.0, 50.0).shape == (9, 6)  # 50..450
+    with pytest.raises(ValueError, match="Nyquist"):
+        preprocess.notch_sos(1000.0, 600.0)
+
+
+def test_bandpass_with_notch_removes_mains_keeps_the_rest_and_stays_zero_phase():
+    fs, n, crop = 1000.0, 4000, 1000
+    t = np.arange(n) / fs
+    phases = np.linspace(0, np.pi, 64).reshape(8, 8)
+    signal = np.sin(2 * np.pi * 100.0 * t[:, None, None] + phases)
+    mains = 2.0 * np.sin(2 * np.pi * 60.0 * t)[:, None, None] + np.sin(2 * np.pi * 180.0 * t)[:, None, None]
+    x = (signal + mains)[None]  # (1, n, 8, 8)
+    got = bandpass(x, fs, high_hz=450.0, notch_hz=60.0, crop_samples=crop)
+    plain = bandpass(signal[None], fs, high_hz=450.0, crop_samples=crop)
+    tc = t[crop : n - crop]
+    for f in (60.0, 180.0):
+        design = np.stack([np.sin(2 * np.pi * f * tc), np.cos(2 * np.pi * f * tc)], axis=1)
+        coef, *_ = np.linalg.lstsq(design, got[0].reshape(tc.size, 64), rcond=None)
+        assert np.hypot(*coef).max() < 1e-3, f"{f} Hz left in the signal"
+    # The 100 Hz component: what the band-pass alone gives, times the notches' |H|^2 (zero phase).
+    _, h = scipy.signal.sosfreqz(preprocess.notch_sos(fs, 60.0), worN=[100.0], fs=fs)
+    np.testing.assert_allclose(got[0], plain[0] * np.abs(h[0]) ** 2, atol=2e-3)
+    # notch_hz None is the band-pass alone, to the bit.
+    np.testing.assert_array_equal(bandpass(x, fs, high_hz=450.0, crop_samples=crop),
+                                  bandpass(x, fs, high_hz=450.0, notch_hz=None, crop_samples=crop))
+
+
+def test_prepare_subject_with_notch_matches_a_cascade_reference():
+    seg = random_segments(3)
+    prepared = prepare_subject(seg, notch_hz=50.0, notch_q=20.0)
+    assert prepared.notch_hz == 50.0 and prepared.filter_kwargs["notch_q"] == 20.0
+    sos = np.concatenate([scipy.signal.butter(4, [10, 500], btype="band", fs=FS, output="sos")]
+                         + [np.concatenate(scipy.signal.iirnotch(50.0 * k, 20.0, fs=FS))[None]
+                            for k in range(1, 21)])
+    y = scipy.signal.sosfiltfilt(sos, seg.emg[0, 1, :, 2, 5].astype(np.float64))[40:-40]
+    train_0 = np.abs((y - prepared.mean[1, 2, 5]) / prepared.std[1, 2, 5])
+    np.testing.assert_allclose(prepared.train.emg[0, 1, :, 2, 5], train_0, rtol=1e-4, atol=1e-4)
+    assert not np.allclose(prepared.train.emg, prepare_subject(seg).train.emg)

@@ -33,7 +33,7 @@ from .preprocess import (
     _normalise_in_place,
     _split_index,
     _splits,
-    bandpass_sos,
+    filter_sos,
 )
 from .windows import n_windows
 
@@ -49,6 +49,8 @@ def prepare_subject(
     high_hz: float = 500.0,
     order: int = 4,
     rectified: bool = True,
+    notch_hz: float | None = None,
+    notch_q: float = 30.0,
 ) -> PreparedSubject:
     """Band-pass, crop the context, z-score with training statistics, rectify.
 
@@ -63,6 +65,8 @@ def prepare_subject(
         empty.
     low_hz, high_hz, order
         The band-pass, see :func:`robustemg.preprocess.bandpass_sos`.
+    notch_hz, notch_q
+        The mains notch, see :func:`robustemg.preprocess.notch_sos`.
     rectified : bool
         Rectify after the z-score (the networks' input); False keeps the signed
         signal that time-domain features such as zero crossings need.
@@ -82,10 +86,11 @@ def prepare_subject(
     robustemg.preprocess.load_prepared_subject : the same result straight from a
         file, without holding the loaded segments (the path runs use).
     """
-    bandpass_sos(segments.fs, low_hz, high_hz, order)  # validate before any work
+    filter_sos(segments.fs, low_hz, high_hz, order, notch_hz, notch_q)  # validate before any work
     train_reps, test_reps = _splits(train_repetitions, test_repetitions)
     train_idx, test_idx = _split_index(segments.repetition, train_reps, test_reps, segments.subject)
-    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
+    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order, "notch_hz": notch_hz,
+            "notch_q": notch_q}
     train_emg = _filtered(segments, train_idx, segments.fs, **band)
     test_emg = _filtered(segments, test_idx, segments.fs, **band)
     mean, std = _normalise_in_place(train_emg, test_emg, rectified)
@@ -107,6 +112,8 @@ def prepare_subject(
         low_hz=float(low_hz),
         high_hz=float(high_hz),
         order=int(order),
+        notch_hz=None if notch_hz is None else float(notch_hz),
+        notch_q=float(notch_q),
     )
 
 

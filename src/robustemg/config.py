@@ -170,6 +170,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "low_hz": Field(_NUM, 10.0, "band-pass low edge, Hz", _positive),
         "high_hz": Field(_NUM, 500.0, "band-pass high edge, Hz", _positive),
         "order": Field((int,), 4, "Butterworth order", _positive),
+        "notch_hz": Field(
+            _NUM, None, "mains notch (with its harmonics below fs/2), Hz; null: none", _positive,
+            nullable=True,
+        ),
+        "notch_q": Field(_NUM, 30.0, "quality factor of each mains notch", _positive),
         "train_repetitions": Field((list,), [1, 3, 4], "training repetitions", _repetitions),
         "test_repetitions": Field((list,), [2, 5], "test repetitions", _repetitions),
     },

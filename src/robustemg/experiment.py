@@ -172,6 +172,8 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "low_hz": pre["low_hz"],
         "high_hz": pre["high_hz"],
         "order": pre["order"],
+        "notch_hz": pre["notch_hz"],
+        "notch_q": pre["notch_q"],
         # Zero crossings and slope-sign changes need the signed signal; zeroing an
         # electrode is the same dropout either way.
         "rectified": cfg.get("model") != LDA,

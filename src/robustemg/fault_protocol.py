@@ -114,8 +114,7 @@ def _check_handlings(handlings: Sequence[str]) -> tuple[str, ...]:
 
 def _preprocess(raw: np.ndarray, prepared: PreparedSubject, fs: float, context: int) -> np.ndarray:
     """Band-pass with the context cropped, z-score with the training statistics (signed)."""
-    band = bandpass(raw, fs, low_hz=prepared.low_hz, high_hz=prepared.high_hz, order=prepared.order,
-                    crop_samples=context)
+    band = bandpass(raw, fs, **prepared.filter_kwargs, crop_samples=context)
     return apply_zscore(band, prepared.mean, prepared.std, out=band)
 
 

@@ -35,8 +35,10 @@ __all__ = [
     "apply_zscore",
     "bandpass",
     "bandpass_sos",
+    "filter_sos",
     "fit_zscore",
     "load_prepared_subject",
+    "notch_sos",
     "rectify",
 ]
 
@@ -92,6 +94,63 @@ def bandpass_sos(
     return scipy.signal.butter(int(order), [low_hz, high_hz], btype="band", fs=fs, output="sos")
 
 
+def notch_sos(fs: float, notch_hz: float, q: float = 30.0) -> np.ndarray:
+    """Second-order sections of a mains notch at ``notch_hz`` and each harmonic below ``fs / 2``.
+
+    One ``scipy.signal.iirnotch`` per harmonic ``k * notch_hz`` (``k = 1, 2, ...``;
+    -3 dB width ``k * notch_hz / q``, so every harmonic's notch has the same ``q``),
+    as one second-order section each.
+
+    Parameters
+    ----------
+    fs : float
+        Sampling rate in Hz.
+    notch_hz : float
+        Mains frequency (50 or 60 Hz), below ``fs / 2``.
+    q : float
+        Quality factor of each notch.
+
+    Returns
+    -------
+    ndarray, shape (n_harmonics, 6)
+
+    Raises
+    ------
+    ValueError
+        If ``notch_hz`` is not in ``(0, fs / 2)`` or ``q`` is not positive.
+    """
+    if not 0 < notch_hz < fs / 2:
+        raise ValueError(
+            f"notch_hz={notch_hz} at fs={fs:g} Hz: expected a mains frequency between 0 and "
+            f"the Nyquist frequency fs/2 = {fs / 2:g} Hz"
+        )
+    if not q > 0:
+        raise ValueError(f"notch_q={q}: expected a positive quality factor")
+    sections = []
+    for k in range(1, int(np.ceil(fs / 2 / notch_hz))):
+        f0 = k * notch_hz
+        if f0 >= fs / 2:
+            break
+        b, a = scipy.signal.iirnotch(f0, q, fs=fs)
+        sections.append(np.concatenate([b, a]))
+    return np.asarray(sections, dtype=np.float64)
+
+
+def filter_sos(
+    fs: float,
+    low_hz: float = 10.0,
+    high_hz: float = 500.0,
+    order: int = 4,
+    notch_hz: float | None = None,
+    notch_q: float = 30.0,
+) -> np.ndarray:
+    """The band-pass's sections followed by the notches' (none when ``notch_hz`` is None)."""
+    sos = bandpass_sos(fs, low_hz, high_hz, order)
+    if notch_hz is None:
+        return sos
+    return np.concatenate([sos, notch_sos(fs, notch_hz, notch_q)])
+
+
 def bandpass(
     x: np.ndarray,
     fs: float,
@@ -99,10 +158,12 @@ def bandpass(
     low_hz: float = 10.0,
     high_hz: float = 500.0,
     order: int = 4,
+    notch_hz: float | None = None,
+    notch_q: float = 30.0,
     crop_samples: int = 0,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Zero-phase band-pass along the time axis, then crop both ends.
+    """Zero-phase band-pass (and mains notch) along the time axis, then crop both ends.
 
     Parameters
     ----------
@@ -113,6 +174,9 @@ def bandpass(
         Sampling rate in Hz.
     low_hz, high_hz, order
         See :func:`bandpass_sos`.
+    notch_hz, notch_q : float
+        Mains notch and its harmonics (:func:`notch_sos`), in the same zero-phase
+        pass; None (the default) for none.
     crop_samples : int
         Samples dropped from each end after filtering (the context loaded
         around each segment so the filter's edge transients fall outside it).
@@ -135,7 +199,7 @@ def bandpass(
         raise ValueError(
             f"crop_samples={crop_samples}: expected 0 <= 2*crop_samples < n_times={n_times}"
         )
-    sos = bandpass_sos(fs, low_hz, high_hz, order)
+    sos = filter_sos(fs, low_hz, high_hz, order, notch_hz, notch_q)
     lead = x.shape[:-3]
     n_out = n_times - 2 * crop_samples
     if out is None:
@@ -262,6 +326,8 @@ class PreparedSubject:
         The pass band.
     order : int
         The Butterworth order.
+    notch_hz, notch_q : float or None, float
+        The mains notch (None: none), see :func:`notch_sos`.
     """
 
     train: Segments
@@ -271,6 +337,14 @@ class PreparedSubject:
     low_hz: float = 10.0
     high_hz: float = 500.0
     order: int = 4
+    notch_hz: float | None = None
+    notch_q: float = 30.0
+
+    @property
+    def filter_kwargs(self) -> dict[str, float | int | None]:
+        """The filter's keyword arguments of :func:`bandpass`, to filter more data the same way."""
+        return {"low_hz": self.low_hz, "high_hz": self.high_hz, "order": self.order,
+                "notch_hz": self.notch_hz, "notch_q": self.notch_q}
 
 
 def _repetitions(name: str, reps: Iterable[int]) -> tuple[int, ...]:
@@ -352,6 +426,8 @@ def load_prepared_subject(
     order: int = 4,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
     rectified: bool = True,
+    notch_hz: float | None = None,
+    notch_q: float = 30.0,
 ) -> PreparedSubject:
     """Band-pass, crop the context, z-score with training statistics, rectify: a subject file.
 
@@ -386,6 +462,9 @@ def load_prepared_subject(
         with 0.25 s context).
     rectified : bool
         As :func:`prepare_subject`.
+    notch_hz, notch_q : float or None, float
+        Mains notch with its harmonics in the same zero-phase filter (:func:`notch_sos`);
+        None (the default) for none.
 
     Returns
     -------
@@ -414,13 +493,14 @@ def load_prepared_subject(
     ):
         raise ValueError(f"chunk_segments={chunk_segments}: expected a positive integer")
     chunk_segments = int(chunk_segments)
-    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order}
+    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order,
+            "notch_hz": notch_hz, "notch_q": notch_q}
     path = Path(path)
     with open_subject(
         path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject
     ) as reader:
         table = reader.table
-        bandpass_sos(table.fs, low_hz, high_hz, order)  # validate before reading signal
+        filter_sos(table.fs, low_hz, high_hz, order, notch_hz, notch_q)  # validate before reading signal
         train_idx, test_idx = _split_index(table.repetition, train_reps, test_reps, table.subject)
         n_out = table.n_samples - 2 * table.context_samples
         outputs = [
@@ -477,4 +557,6 @@ def load_prepared_subject(
         low_hz=float(low_hz),
         high_hz=float(high_hz),
         order=int(order),
+        notch_hz=None if notch_hz is None else float(notch_hz),
+        notch_q=float(notch_q),
     )

@@ -146,8 +146,8 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
     for row, fault in zip(axes, FAULT_TYPES, strict=True):
         faulted = inject_fault(one.emg, fault, mask, fs=fs, seed=seed, derivation=derivation,
                                contacts=one_contacts, ranges=ranges)
-        z = apply_zscore(bandpass(faulted.emg, fs, low_hz=prepared.low_hz, high_hz=prepared.high_hz,
-                                  order=prepared.order, crop_samples=ctx), prepared.mean, prepared.std)
+        z = apply_zscore(bandpass(faulted.emg, fs, **prepared.filter_kwargs, crop_samples=ctx),
+                         prepared.mean, prepared.std)
         if fault == "zero":
             z = np.where(faulted.affected[:, None], np.float32(0), z)  # the dropout acts after preprocessing
         report = monitor.score(faulted.emg)
