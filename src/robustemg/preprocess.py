@@ -19,15 +19,15 @@ so the loaded segments (with context) never exist whole.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.signal
 
-from .data.loader import EMG_VARIABLES, DatabaseWarning, open_subject
+from .data.loader import DatabaseWarning, open_subject
 from .data.segments import Segments
 
 __all__ = [
@@ -428,6 +428,7 @@ def load_prepared_subject(
     rectified: bool = True,
     notch_hz: float | None = None,
     notch_q: float = 30.0,
+    opener: Callable[..., Any] | None = None,
 ) -> PreparedSubject:
     """Band-pass, crop the context, z-score with training statistics, rectify: a subject file.
 
@@ -465,6 +466,13 @@ def load_prepared_subject(
     notch_hz, notch_q : float or None, float
         Mains notch with its harmonics in the same zero-phase filter (:func:`notch_sos`);
         None (the default) for none.
+    opener : callable, optional
+        Opens the file: called as :func:`robustemg.data.open_subject` is
+        (``path`` and the keywords ``duration_s``, ``context_s``, ``labels``,
+        ``fs``, ``subject``), it returns a reader of that interface whose
+        ``table.geometry`` gives the array's shape; a data source's
+        :meth:`robustemg.sources.Source.opener`. Default
+        :func:`robustemg.data.open_subject` (the database's format and array).
 
     Returns
     -------
@@ -496,15 +504,16 @@ def load_prepared_subject(
     band = {"low_hz": low_hz, "high_hz": high_hz, "order": order,
             "notch_hz": notch_hz, "notch_q": notch_q}
     path = Path(path)
-    with open_subject(
+    with (opener or open_subject)(
         path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject
     ) as reader:
         table = reader.table
+        geometry = table.geometry
         filter_sos(table.fs, low_hz, high_hz, order, notch_hz, notch_q)  # validate before reading signal
         train_idx, test_idx = _split_index(table.repetition, train_reps, test_reps, table.subject)
         n_out = table.n_samples - 2 * table.context_samples
         outputs = [
-            np.empty((index.size, len(EMG_VARIABLES), n_out, 8, 8), dtype=np.float32)
+            np.empty((index.size, geometry.n_grids, n_out, *geometry.shape), dtype=np.float32)
             for index in (train_idx, test_idx)
         ]
         # For every segment: which output (0 train, 1 test, -1 neither) and its row there.
@@ -514,7 +523,7 @@ def load_prepared_subject(
             split_of[index], row_of[index] = k, np.arange(index.size)
         wanted = np.flatnonzero(split_of >= 0)  # file order
         raw = np.empty(
-            (min(chunk_segments, wanted.size), len(EMG_VARIABLES), table.n_samples, 8, 8),
+            (min(chunk_segments, wanted.size), geometry.n_grids, table.n_samples, *geometry.shape),
             dtype=np.float32,
         )
         for start in range(0, wanted.size, chunk_segments):
@@ -547,6 +556,7 @@ def load_prepared_subject(
             subject=table.subject,
             context_samples=0,
             skipped=table.skipped,
+            geometry=geometry,
         )
 
     return PreparedSubject(
