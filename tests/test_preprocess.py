@@ -202,10 +202,10 @@ def test_notch_sections_sit_on_every_harmonic_below_nyquist():
 def test_bandpass_with_notch_removes_mains_keeps_the_rest_and_stays_zero_phase():
     fs, n, crop = 1000.0, 4000, 1000
     t = np.arange(n) / fs
-    phases = np.linspace(0, np.pi, 64).reshape(8, 8)
+    phases = np.linspace(0, np.pi, 64).reshape(16, 4)
     signal = np.sin(2 * np.pi * 100.0 * t[:, None, None] + phases)
     mains = 2.0 * np.sin(2 * np.pi * 60.0 * t)[:, None, None] + np.sin(2 * np.pi * 180.0 * t)[:, None, None]
-    x = (signal + mains)[None]  # (1, n, 8, 8)
+    x = (signal + mains)[None]  # (1, n, 16, 4): any electrode array
     got = bandpass(x, fs, high_hz=450.0, notch_hz=60.0, crop_samples=crop)
     plain = bandpass(signal[None], fs, high_hz=450.0, crop_samples=crop)
     tc = t[crop : n - crop]

@@ -154,8 +154,10 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "labels": data["labels"],
     }
     prepare = {
-        "train_repetitions": tuple(pre["train_repetitions"]),
-        "test_repetitions": tuple(pre["test_repetitions"]),
+        # The source's splits: the database's are preprocess.*_repetitions; a dataset
+        # recorded in sessions (flexemg) names its training and test trials itself.
+        **dict(zip(("train_repetitions", "test_repetitions"),
+                   source.splits(data, int(cfg["subject"]), pre), strict=True)),
         "low_hz": pre["low_hz"],
         "high_hz": pre["high_hz"],
         "order": pre["order"],
@@ -372,10 +374,58 @@ def evaluate_model(
         "offsets": cfg["evaluate"]["offsets"],
         "progress": progress,
     }
-    if isinstance(model, LDADecoder):
-        # Clean features once, then one matrix product per mask and shift.
-        return evaluate_dropout_lda(model, run.prepared.test, banks, **protocol)
-    return evaluate_dropout(model, run.prepared.test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
+    source = get_source(cfg["data"]["source"])
+    groups = source.test_groups(cfg["data"], int(cfg["subject"]), run.prepared.test)
+
+    def score(test: Segments) -> ProtocolResult:
+        if isinstance(model, LDADecoder):
+            # Clean features once, then one matrix product per mask and shift.
+            return evaluate_dropout_lda(model, test, banks, **protocol)
+        return evaluate_dropout(model, test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
+
+    if groups is None:
+        return score(run.prepared.test)
+    return GroupedProtocolResult.combine(
+        {name: score(run.prepared.test.select(index)) for name, index in groups.items()},
+        primary=source.primary_group(cfg["data"], int(cfg["subject"])),
+    )
+
+
+@dataclass
+class GroupedProtocolResult(ProtocolResult):
+    """The dropout protocol scored on several test groups (a source's test sessions).
+
+    ``per_mask`` holds every group's rows with a ``test_session`` column; ``confusion``
+    and :attr:`accuracy_by_rate` (the run's ``acc_<rate>``) are the primary group's
+    (the training session's own test trials); :attr:`accuracy_by_group` gives each.
+    """
+
+    primary: int | None = None
+    confusion_by_group: dict[int, dict[float, np.ndarray]] = field(default_factory=dict)
+
+    @classmethod
+    def combine(cls, results: dict[int, ProtocolResult], primary: int | None) -> GroupedProtocolResult:
+        """One result from each group's; ``primary`` must be one of them (else the first)."""
+        if primary not in results:
+            primary = next(iter(results))
+        per_mask = pd.concat(
+            [r.per_mask.assign(test_session=g) for g, r in results.items()], ignore_index=True
+        )
+        return cls(per_mask=per_mask, confusion=results[primary].confusion, primary=primary,
+                   confusion_by_group={g: r.confusion for g, r in results.items()})
+
+    @property
+    def accuracy_by_rate(self) -> dict[float, float]:
+        return self.accuracy_by_group[self.primary]
+
+    @property
+    def accuracy_by_group(self) -> dict[int, dict[float, float]]:
+        """``{group: {rate: mean over masks}}``."""
+        means = self.per_mask.groupby(["test_session", "rate"])["accuracy"].mean()
+        out: dict[int, dict[float, float]] = {}
+        for (g, rate), acc in means.items():
+            out.setdefault(int(g), {})[float(rate)] = float(acc)
+        return out
 
 
 def rate_metric_name(rate: float) -> str:
@@ -401,8 +451,13 @@ def log_run(
     (``model/lda.npz`` for the LDA).
     """
     per_mask = protocol.per_mask.assign(model=cfg["model"], augmentation=cfg["augmentation"])
-    per_mask = per_mask[["model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows"]]
+    grouped = isinstance(protocol, GroupedProtocolResult)
+    per_mask = per_mask[["model", "augmentation", "subject", *(["test_session"] if grouped else []),
+                         "rate", "mask", "accuracy", "n_windows"]]
     logger.log_metrics({rate_metric_name(r): a for r, a in protocol.accuracy_by_rate.items()})
+    if grouped:  # e.g. acc_10_test3: each test session's mean at each rate
+        logger.log_metrics({f"{rate_metric_name(r)}_test{g}": a
+                            for g, by_rate in protocol.accuracy_by_group.items() for r, a in by_rate.items()})
     logger.log_metrics(
         {
             "n_parameters": float(sum(p.numel() for p in model.parameters())),

@@ -192,9 +192,10 @@ def bandpass(
         C-contiguous; ``out`` if given.
     """
     x = np.asarray(x)
-    if x.ndim < 3 or x.shape[-2:] != (8, 8):
-        raise ValueError(f"x: expected shape (..., n_times, 8, 8), got {x.shape}")
-    n_times = x.shape[-3]
+    if x.ndim < 3:
+        raise ValueError(f"x: expected shape (..., n_times, rows, cols), got {x.shape}")
+    n_times, grid = x.shape[-3], tuple(x.shape[-2:])  # any electrode array (rows, cols)
+    n_el = grid[0] * grid[1]
     if not (0 <= crop_samples and 2 * crop_samples < n_times):
         raise ValueError(
             f"crop_samples={crop_samples}: expected 0 <= 2*crop_samples < n_times={n_times}"
@@ -203,15 +204,15 @@ def bandpass(
     lead = x.shape[:-3]
     n_out = n_times - 2 * crop_samples
     if out is None:
-        out = np.empty((*lead, n_out, 8, 8), dtype=np.float32)
-    elif out.shape != (*lead, n_out, 8, 8) or out.dtype != np.float32 or not out.flags.c_contiguous:
+        out = np.empty((*lead, n_out, *grid), dtype=np.float32)
+    elif out.shape != (*lead, n_out, *grid) or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError(
-            f"out: expected a C-contiguous float32 array of shape {(*lead, n_out, 8, 8)}, got "
+            f"out: expected a C-contiguous float32 array of shape {(*lead, n_out, *grid)}, got "
             f"{out.dtype} {out.shape}{'' if out.flags.c_contiguous else ' (not C-contiguous)'}"
         )
-    flat = x.reshape(-1, n_times, 64)  # (..., n_times, 8, 8) -> (n_lead, n_times, 64)
-    flat_out = out.reshape(-1, n_out, 64)  # (..., n_out, 8, 8) -> (n_lead, n_out, 64), a view
-    step = max(1, _BLOCK_VALUES // (n_times * 64))
+    flat = x.reshape(-1, n_times, n_el)  # (..., n_times, rows, cols) -> (n_lead, n_times, n_el)
+    flat_out = out.reshape(-1, n_out, n_el)  # a view of out
+    step = max(1, _BLOCK_VALUES // (n_times * n_el))
     for i in range(0, flat.shape[0], step):
         # Time last and contiguous: sosfiltfilt runs its C loop along the last axis.
         block = np.ascontiguousarray(flat[i : i + step].transpose(0, 2, 1), dtype=np.float64)
@@ -223,9 +224,9 @@ def bandpass(
 
 
 def _channel_axes(x: np.ndarray) -> tuple[int, ...]:
-    """Axes reduced over for per-channel statistics of ``(..., n_grids, n_times, 8, 8)``."""
-    if x.ndim < 4 or x.shape[-2:] != (8, 8):
-        raise ValueError(f"x: expected shape (..., n_grids, n_times, 8, 8), got {x.shape}")
+    """Axes reduced over for per-channel statistics of ``(..., n_grids, n_times, rows, cols)``."""
+    if x.ndim < 4:
+        raise ValueError(f"x: expected shape (..., n_grids, n_times, rows, cols), got {x.shape}")
     return (*range(x.ndim - 4), x.ndim - 3)
 
 
@@ -253,7 +254,7 @@ def fit_zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     x = np.asarray(x)
     axes = _channel_axes(x)
-    count = x.size // (x.shape[-4] * 64)
+    count = x.size // (x.shape[-4] * x.shape[-2] * x.shape[-1])
     if count == 0:
         raise ValueError(f"x: no samples to fit z-score statistics on (shape {x.shape})")
     blocks = [x] if x.ndim == 4 else [x[i : i + 16] for i in range(0, x.shape[0], 16)]
@@ -292,9 +293,10 @@ def apply_zscore(
     ndarray of float32, shape of ``x``
     """
     _channel_axes(x)
-    if mean.shape != (x.shape[-4], 8, 8) or std.shape != mean.shape:
+    expected = (x.shape[-4], *x.shape[-2:])
+    if mean.shape != expected or std.shape != mean.shape:
         raise ValueError(
-            f"mean {mean.shape}, std {std.shape}: expected ({x.shape[-4]}, 8, 8) for x of shape {x.shape}"
+            f"mean {mean.shape}, std {std.shape}: expected {expected} for x of shape {x.shape}"
         )
     centre = np.expand_dims(mean.astype(np.float32), -3)  # (n_grids, 8, 8) -> (n_grids, 1, 8, 8)
     scale = np.expand_dims(1.0 / std.astype(np.float32), -3)
@@ -397,8 +399,9 @@ def _normalise_in_place(
 def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: float) -> np.ndarray:
     """Band-passed, context-cropped emg of ``segments[index]``, a block of segments at a time."""
     n_out = segments.labelled_samples
-    out = np.empty((index.size, segments.n_grids, n_out, 8, 8), dtype=np.float32)
-    step = max(1, _BLOCK_VALUES // (segments.n_grids * segments.n_samples * 64))
+    grid = segments.emg.shape[-2:]
+    out = np.empty((index.size, segments.n_grids, n_out, *grid), dtype=np.float32)
+    step = max(1, _BLOCK_VALUES // (segments.n_grids * segments.n_samples * grid[0] * grid[1]))
     for i in range(0, index.size, step):
         rows = index[i : i + step]
         bandpass(

@@ -6,8 +6,8 @@ is, how to read it, what to check before a grid, the contacts behind a
 differential recording) asks the entry through :func:`get_source` rather
 than testing the name. See ``docs/adding-a-dataset.md``.
 
-Registered here: ``database`` (:mod:`.database`) and ``synthetic``
-(:mod:`.synthetic`). A new dataset is a module beside them that subclasses
+Registered here: ``database`` (:mod:`.database`), ``synthetic``
+(:mod:`.synthetic`) and ``flexemg`` (:mod:`.flexemg`). A new dataset is a module beside them that subclasses
 :class:`Source`, calls :func:`register_source`, and is imported below.
 """
 
@@ -20,8 +20,12 @@ __all__ = [
     "Source",
     "UnknownSourceError",
     "database",
+    "flexemg",
     "get_source",
     "register_source",
     "source_names",
     "synthetic",
 ]
+
+# Registered after the built-in two (source_names() keeps the registration order).
+from . import flexemg  # noqa: E402

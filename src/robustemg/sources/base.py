@@ -151,6 +151,23 @@ class Source:
             geometry=self.geometry(data, subject),
         )
 
+    # -- splits ------------------------------------------------------------------------
+
+    def splits(self, data: Data, subject: int, preprocess: Data) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The repetitions a run trains and tests on; default ``preprocess.train/test_repetitions``."""
+        return tuple(preprocess["train_repetitions"]), tuple(preprocess["test_repetitions"])
+
+    def test_groups(self, data: Data, subject: int, test: Any) -> dict[int, np.ndarray] | None:
+        """Parts of the prepared test segments scored apart (e.g. test sessions), or None: one part.
+
+        ``{name: positions in test}``; the per-mask table gets a ``test_session`` column.
+        """
+        return None
+
+    def primary_group(self, data: Data, subject: int) -> int | None:
+        """The test group whose scores are the run's ``acc_<rate>`` (None: no groups)."""
+        return None
+
     # -- pre-flight --------------------------------------------------------------------
 
     def preflight_files(self, data: Data, subject: int) -> list[Path]:
