@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 KERNEL := robustemg
 
-.PHONY: install demo test test-fast bench lint ui lab clean-runs
+.PHONY: install demo demo-real test test-fast bench lint ui lab clean-runs
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,14 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m robustemg grid params/demo.yaml
 	$(PY) -m robustemg summary params/demo.yaml
+
+## The same grid on real recordings: FlexEMG subject 1 (fetched into data/flexemg, or
+## $ROBUSTEMG_FLEXEMG, when missing; the fetch checks every file and does nothing when all
+## are in place), then the summary.
+demo-real: $(STAMP)
+	$(PY) -m robustemg data fetch flexemg --subject 1
+	$(PY) -m robustemg grid params/flexemg.yaml
+	$(PY) -m robustemg summary params/flexemg.yaml
 
 ## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included.
 test: $(STAMP)
