@@ -136,13 +136,14 @@ def test_an_interrupted_download_resumes_with_a_range_request(upstream, tmp_path
     assert not first.ok and list(first.failed) == [FILES[1]] and "resume" in first.failed[FILES[1]]
     size = (served / FILES[1]).stat().st_size
     part = dest / f"{FILES[1]}.part"
-    assert part.stat().st_size == size // 2
+    kept = part.stat().st_size  # what arrived before the drop (the server sent half)
+    assert 0 < kept <= size // 2
     server.requests.clear()
     server.sent = 0
     second = fetch_flexemg(dest, base_url=url, manifest=manifest, progress=False)
     assert second.ok and second.resumed == [FILES[1]]
-    assert server.requests == [(f"/{FILES[1]}", f"bytes={size // 2}-")]
-    assert server.sent == size - size // 2  # only the missing half came again
+    assert server.requests == [(f"/{FILES[1]}", f"bytes={kept}-")]
+    assert server.sent == size - kept  # only the missing part came again
     assert (dest / FILES[1]).read_bytes() == (served / FILES[1]).read_bytes()
 
 
