@@ -167,9 +167,10 @@ def bandpass(
 
     Parameters
     ----------
-    x : ndarray, shape (..., n_times, 8, 8)
+    x : ndarray, shape (..., n_times, rows, cols)
         Signal with time third from last, e.g. segments ``(n_segments,
-        n_grids, n_times, 8, 8)`` or a chunk ``(n_grids, n_times, 8, 8)``.
+        n_grids, n_times, 8, 8)`` or a chunk ``(n_grids, n_times, 8, 8)`` (any grid:
+        the last two axes are the electrodes).
     fs : float
         Sampling rate in Hz.
     low_hz, high_hz, order
@@ -182,13 +183,13 @@ def bandpass(
         around each segment so the filter's edge transients fall outside it).
         ``sosfiltfilt`` itself extends each end by odd reflection of
         ``3 * (2 * len(sos) + 1)`` samples.
-    out : ndarray of float32, shape (..., n_times - 2 * crop_samples, 8, 8), optional
+    out : ndarray of float32, shape (..., n_times - 2 * crop_samples, rows, cols), optional
         C-contiguous array to write into (e.g. rows of a preallocated
         output), not overlapping ``x``.
 
     Returns
     -------
-    ndarray of float32, shape (..., n_times - 2 * crop_samples, 8, 8)
+    ndarray of float32, shape (..., n_times - 2 * crop_samples, rows, cols)
         C-contiguous; ``out`` if given.
     """
     x = np.asarray(x)
@@ -246,11 +247,11 @@ def fit_zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Parameters
     ----------
-    x : ndarray, shape (..., n_grids, n_times, 8, 8)
+    x : ndarray, shape (..., n_grids, n_times, rows, cols)
 
     Returns
     -------
-    mean, std : ndarray of float32, shape (n_grids, 8, 8)
+    mean, std : ndarray of float32, shape (n_grids, rows, cols)
     """
     x = np.asarray(x)
     axes = _channel_axes(x)
@@ -260,7 +261,7 @@ def fit_zscore(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     blocks = [x] if x.ndim == 4 else [x[i : i + 16] for i in range(0, x.shape[0], 16)]
     mean = sum(np.sum(b, axis=axes, dtype=np.float64) for b in blocks) / count
     # Two passes: the sum of squared deviations is exact where E[x^2]-E[x]^2 is not.
-    centre = np.expand_dims(mean, -3)  # (n_grids, 8, 8) -> (n_grids, 1, 8, 8)
+    centre = np.expand_dims(mean, -3)  # (n_grids, rows, cols) -> (n_grids, 1, rows, cols)
     var = sum(np.sum(_squared_deviation(b, centre), axis=axes) for b in blocks) / count
     std = np.sqrt(var)
     flat = std < _FLAT_STD
@@ -282,8 +283,8 @@ def apply_zscore(
 
     Parameters
     ----------
-    x : ndarray, shape (..., n_grids, n_times, 8, 8)
-    mean, std : ndarray, shape (n_grids, 8, 8)
+    x : ndarray, shape (..., n_grids, n_times, rows, cols)
+    mean, std : ndarray, shape (n_grids, rows, cols)
         From :func:`fit_zscore`.
     out : ndarray of float32, optional
         Where to write (may be ``x`` itself to work in place).
@@ -298,7 +299,7 @@ def apply_zscore(
         raise ValueError(
             f"mean {mean.shape}, std {std.shape}: expected {expected} for x of shape {x.shape}"
         )
-    centre = np.expand_dims(mean.astype(np.float32), -3)  # (n_grids, 8, 8) -> (n_grids, 1, 8, 8)
+    centre = np.expand_dims(mean.astype(np.float32), -3)  # (n_grids, rows, cols) -> (n_grids, 1, rows, cols)
     scale = np.expand_dims(1.0 / std.astype(np.float32), -3)
     if out is None:
         out = np.empty(x.shape, dtype=np.float32)
