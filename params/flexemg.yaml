@@ -3,9 +3,9 @@
 # data/flexemg; data.folder or $ROBUSTEMG_FLEXEMG point elsewhere). docs/flexemg.md.
 # - one 16x4 monopolar array at 1 kHz; 4 held gestures (5 s each) and the trial's
 #   leading rest as a fifth class; every span minus 0.5 s at both ends (4 s segments);
-# - subject 11 = subject 1 trained on session 1, 13 = trained on session 3: each run
-#   trains (and fits its z-score) on its session's 10 Train trials and is tested on the
-#   Test trials of sessions 1, 2 and 3, each scored apart (per_mask.test_session);
+# - grid.session: the training session (1 or 3; run names cnn3d-aug0-s1-train3): each
+#   run trains (and fits its z-score) on its session's 10 Train trials and is tested on
+#   the Test trials of sessions 1, 2 and 3, each scored apart (per_mask.test_session);
 # - band-pass 10-450 Hz (500 Hz is the Nyquist frequency at 1 kHz); no mains notch: on
 #   these recordings it moved an RMS+LDA decoder by 0.0 points within session and
 #   +1 to +3 points across sessions (bench/flexemg_notch.py, docs/flexemg.md);
@@ -16,7 +16,8 @@ description: Paper grid on FlexEMG subject 1 (real 16x4 recordings), both traini
 grid:
   model: [cnn3d, capsnet3d, lda]
   augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
-  subject: [11, 13]
+  subject: [1]
+  session: [1, 3]
 data:
   source: flexemg
   context_s: 0.25

@@ -339,6 +339,8 @@ def add_run(subparsers: Any) -> None:
     p.add_argument("--model", required=True, help="cnn3d, capsnet3d or lda")
     p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
     p.add_argument("--subject", required=True, type=_subject_number, help="subject number (1-based: s1.mat)")
+    p.add_argument("--session", type=_subject_number, help="training session, for a grid with grid.session "
+                   "(default: its only one)")
     p.add_argument("--params", help="grid file whose settings to use (default params/demo.yaml)")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--synthetic", action="store_true", help="use synthetic data (--source synthetic)")
@@ -382,7 +384,7 @@ def _run_config(args: argparse.Namespace) -> dict:
     overrides.update(parse_assignments(args.overrides, option="--set"))
     return load_run_config(
         _params_file(args.params), model=args.model, augmentation=args.augmentation,
-        subject=args.subject, overrides=overrides,
+        subject=args.subject, session=getattr(args, "session", None), overrides=overrides,
     )
 
 

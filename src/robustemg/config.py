@@ -45,6 +45,7 @@ from .stats import UNIT_MASK, UNIT_SUBJECT, UNITS
 __all__ = [
     "ConfigError",
     "RunKey",
+    "run_key",
     "Grid",
     "StatsSettings",
     "SCHEMA",
@@ -304,6 +305,9 @@ _TOP_LEVEL = {
     **{section: f"settings section ({', '.join(fields)})" for section, fields in SCHEMA.items()},
 }
 _GRID_AXES = ("model", "augmentation", "subject")
+#: Axes a grid may add: ``session``, the training session of a source recorded in sessions
+#: (absent: the run has no session, its name, key, config and hash are as before).
+_OPTIONAL_AXES = ("session",)
 
 
 def default_config() -> dict[str, dict[str, Any]]:
@@ -473,16 +477,44 @@ def config_hash(cfg: Mapping[str, Any]) -> str:
 
 @dataclass(frozen=True, order=True)
 class RunKey:
-    """One cell of the grid: (model, augmentation, subject)."""
+    """One cell of the grid: (model, augmentation, subject[, training session]).
+
+    ``session`` is the training session of a source recorded in sessions
+    (``grid.session``, e.g. FlexEMG); None for a source without sessions, whose
+    runs' names, configs and hashes do not mention it.
+    """
 
     model: str
     augmentation: str
     subject: int
+    session: int | None = None
 
     @property
     def name(self) -> str:
-        """A readable run name, e.g. ``capsnet3d-aug0.5-s1``."""
-        return f"{self.model}-aug{self.augmentation}-s{self.subject}"
+        """A readable run name, e.g. ``capsnet3d-aug0.5-s1``, ``cnn3d-aug0-s1-train3``."""
+        base = f"{self.model}-aug{self.augmentation}-s{self.subject}"
+        return base if self.session is None else f"{base}-train{self.session}"
+
+    @property
+    def ident(self) -> tuple[str, str, str, str]:
+        """``(model, augmentation, subject, session)`` as the runs' tags spell them ("" for no session)."""
+        return (self.model, self.augmentation, str(self.subject),
+                "" if self.session is None else str(self.session))
+
+    @property
+    def tags(self) -> dict[str, str]:
+        """The key's MLflow tags: model, augmentation, subject, and session where there is one."""
+        out = {"model": self.model, "augmentation": self.augmentation, "subject": str(self.subject)}
+        if self.session is not None:
+            out["session"] = str(self.session)
+        return out
+
+
+def run_key(cfg: Mapping[str, Any]) -> RunKey:
+    """The :class:`RunKey` of a resolved run config (``session`` only where the config has one)."""
+    session = cfg.get("session")
+    return RunKey(str(cfg["model"]), str(cfg["augmentation"]), int(cfg["subject"]),
+                  None if session is None else int(session))
 
 
 @dataclass(frozen=True)
@@ -563,6 +595,8 @@ class Grid:
         """The fully resolved, JSON-able config of one run (``per_model`` settings applied)."""
         cfg = copy.deepcopy(self.per_model.get(key.model, self.settings))
         cfg.update(model=key.model, augmentation=key.augmentation, subject=key.subject)
+        if key.session is not None:  # absent otherwise: configs and hashes of session-less grids unchanged
+            cfg["session"] = key.session
         cfg["grid"] = self.name
         return cfg
 
@@ -607,8 +641,34 @@ def _axis(raw_grid: Mapping, axis: str, path: Path) -> list:
         return values
     bad = [v for v in values if not isinstance(v, int) or isinstance(v, bool) or v < 1]
     if bad:
-        raise ConfigError(f"{path}: 'grid.subject' has {bad}; expected subject numbers >= 1")
+        what = "training session numbers" if axis == "session" else "subject numbers"
+        raise ConfigError(f"{path}: 'grid.{axis}' has {bad}; expected {what} >= 1")
     return values
+
+
+def _check_sessions(axes: dict[str, list], settings: dict[str, Any], path: Path) -> None:
+    """``grid.session`` against the source's training sessions (per subject); refused on a source without sessions."""
+    source = get_source(settings["data"]["source"])
+    for subject in axes["subject"]:
+        declared = tuple(source.train_sessions(settings["data"], subject))
+        if "session" not in axes:
+            if declared:
+                raise ConfigError(
+                    f"{path}: data source {source.name!r} is recorded in sessions: 'grid.session' must list "
+                    f"the training sessions to run, from {list(declared)} (subject {subject})"
+                )
+            continue
+        if not declared:
+            raise ConfigError(
+                f"{path}: 'grid.session' = {axes['session']}: data source {source.name!r} has no sessions; "
+                "remove 'grid.session'"
+            )
+        bad = [s for s in axes["session"] if s not in declared]
+        if bad:
+            raise ConfigError(
+                f"{path}: 'grid.session' has {bad}: subject {subject} of data source {source.name!r} has "
+                f"training sessions {list(declared)}"
+            )
 
 
 def _augmentation_name(value: Any) -> str:
@@ -678,17 +738,19 @@ def load_grid(
     raw_grid = raw.get("grid")
     if not isinstance(raw_grid, dict):
         raise ConfigError(f"{path}: 'grid' section missing; it needs {', '.join(_GRID_AXES)} lists")
-    extra_axes = set(raw_grid) - set(_GRID_AXES)
+    extra_axes = set(raw_grid) - set(_GRID_AXES) - set(_OPTIONAL_AXES)
     if extra_axes:
-        raise ConfigError(f"{path}: unknown grid axis {sorted(extra_axes)}; valid axes: {', '.join(_GRID_AXES)}")
+        raise ConfigError(f"{path}: unknown grid axis {sorted(extra_axes)}; valid axes: "
+                          f"{', '.join(_GRID_AXES + _OPTIONAL_AXES)}")
     axes = {axis: _axis(raw_grid, axis, path) for axis in _GRID_AXES}
+    axes.update({axis: _axis(raw_grid, axis, path) for axis in _OPTIONAL_AXES if axis in raw_grid})
     # From the file's subjects, before --only: the summary reads the whole grid.
     stats = _stats_settings(raw.get("stats"), axes["subject"], path)
 
     if only:
         for axis, wanted in only.items():
             if axis not in axes:
-                raise ConfigError(f"--only {axis}=...: unknown axis; valid axes: {', '.join(_GRID_AXES)}")
+                raise ConfigError(f"--only {axis}=...: unknown axis; valid axes: {', '.join(axes)}")
             as_str = {_augmentation_name(w) if axis == "augmentation" else str(w) for w in wanted}
             kept = [v for v in axes[axis] if str(v) in as_str]
             if not kept:
@@ -707,9 +769,11 @@ def load_grid(
     probe = {**settings, "model": axes["model"][0], "augmentation": axes["augmentation"][0]}
     validate_config(probe, source=path)
     per_model = _per_model_settings(raw.get("per_model"), settings, path)
+    _check_sessions(axes, settings, path)
 
     runs = [
-        RunKey(m, a, s) for m in axes["model"] for a in axes["augmentation"] for s in axes["subject"]
+        RunKey(m, a, s, k) for m in axes["model"] for a in axes["augmentation"] for s in axes["subject"]
+        for k in axes.get("session", [None])
     ]
     grid = Grid(
         name=str(raw.get("name") or path.stem),
@@ -737,6 +801,7 @@ def load_run_config(
     model: str,
     augmentation: str,
     subject: int,
+    session: int | None = None,
     overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The resolved config of one run of a grid file, with overrides applied.
@@ -746,6 +811,14 @@ def load_run_config(
     is accepted and validated).
     """
     grid = load_grid(params_file)
-    key = RunKey(model, _augmentation_name(augmentation), int(subject))
+    sessions = grid.axes.get("session")
+    if session is None and sessions:
+        if len(sessions) > 1:
+            raise ConfigError(f"{grid.path}: 'grid.session' has {sessions}: name the run's training session")
+        session = sessions[0]
+    if session is not None and not sessions:
+        raise ConfigError(f"{grid.path}: session={session} was asked for but the grid has no 'grid.session' "
+                          f"(data source {grid.settings['data']['source']!r})")
+    key = RunKey(model, _augmentation_name(augmentation), int(subject), None if session is None else int(session))
     cfg = grid.run_config(key)
     return apply_overrides(cfg, overrides, source=str(grid.path))

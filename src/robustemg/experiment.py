@@ -203,12 +203,12 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         # electrode is the same dropout either way.
         "rectified": cfg.get("model") != LDA,
     }
-    prepared = load_prepared_subject(path, **load, **prepare, opener=source.opener(data, cfg["subject"]))
+    prepared = load_prepared_subject(path, **load, **prepare, opener=source.opener(data, cfg["subject"], train_session=cfg.get("session")))
     seconds = {"load_prepare": time.perf_counter() - t0}
     segments = None
     if keep_segments:
         t1 = time.perf_counter()
-        segments = source.load_segments(path, data, cfg["subject"])
+        segments = source.load_segments(path, data, cfg["subject"], train_session=cfg.get("session"))
         seconds["load"] = time.perf_counter() - t1
     fs = prepared.train.fs
     declared = run_geometry(cfg)
@@ -434,7 +434,7 @@ def evaluate_model(
         return score(run.prepared.test)
     return GroupedProtocolResult.combine(
         {name: score(run.prepared.test.select(index)) for name, index in groups.items()},
-        primary=source.primary_group(cfg["data"], int(cfg["subject"])),
+        primary=source.primary_group(cfg["data"], int(cfg["subject"]), train_session=cfg.get("session")),
     )
 
 

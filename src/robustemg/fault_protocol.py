@@ -388,7 +388,8 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
     t0 = time.perf_counter()
     f = cfg["faults"]
     data, pre = cfg["data"], cfg["preprocess"]
-    segments = get_source(data["source"]).load_segments(run.path, data, cfg.get("subject"))
+    segments = get_source(data["source"]).load_segments(run.path, data, cfg.get("subject"),
+                                                          train_session=cfg.get("session"))
     raw_test = segments.select_repetitions(pre["test_repetitions"])
     raw_train = segments.select_repetitions(pre["train_repetitions"])
     derivation = recording_derivation(cfg)

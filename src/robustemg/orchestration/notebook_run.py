@@ -119,6 +119,7 @@ def open_notebook_run(
     model: str,
     augmentation: str,
     subject: int,
+    session: int | None = None,
     overrides: dict | None = None,
     tracking_uri: str | None = None,
     run_id: str | None = None,
@@ -134,6 +135,8 @@ def open_notebook_run(
         Grid file, relative to the working directory, the repository or ``notebooks/``.
     model, augmentation, subject, overrides
         The run.
+    session : int, optional
+        The training session, for a grid with ``grid.session`` (None: its only one, or none).
     tracking_uri : str, optional
     run_id : str, optional
         The grid's child run; None creates a first-class run here.
@@ -148,13 +151,14 @@ def open_notebook_run(
     -------
     NotebookRun
     """
-    from ..config import RunKey, load_run_config
+    from ..config import load_run_config, run_key
     from ..tracking import RunLogger, safe_name
     from .runs import output_root_path
     from .standalone import open_standalone_run, resolve_params_file
 
     path = resolve_params_file(params_file)
-    config = load_run_config(path, model=model, augmentation=augmentation, subject=subject, overrides=overrides)
+    config = load_run_config(path, model=model, augmentation=augmentation, subject=subject, session=session,
+                             overrides=overrides)
     if run_id:
         logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id, experiment_name=config["grid"])
         notebook = None
@@ -163,7 +167,7 @@ def open_notebook_run(
         launcher = "papermill" if notebook is not None or output_notebook else "jupyter"
         logger = open_standalone_run(config, path, tracking_uri=tracking_uri, launcher=launcher)
         if output_dir is None:
-            key = RunKey(config["model"], config["augmentation"], int(config["subject"]))
+            key = run_key(config)
             output_dir = str(output_root_path(None) / safe_name(config["grid"]) / f"{key.name}-{logger.run_id[:8]}")
         if watch if watch is not None else _in_kernel():
             _start_watcher(logger.run_id, logger.tracking_uri, notebook)

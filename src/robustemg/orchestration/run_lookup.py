@@ -86,7 +86,8 @@ def run_config(run: Run) -> dict[str, Any]:
         raise ConfigError(f"run {run.info.run_id}: its grid file {tags['grid_file']} no longer exists")
     cfg = load_run_config(
         tags["grid_file"], model=tags["model"], augmentation=tags["augmentation"],
-        subject=int(tags["subject"]), overrides=_logged_settings(run),
+        subject=int(tags["subject"]), session=int(tags["session"]) if tags.get("session") else None,
+        overrides=_logged_settings(run),
     )
     expected = tags.get("param_hash")
     if expected and config_hash(cfg) != expected:

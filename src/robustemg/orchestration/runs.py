@@ -129,8 +129,8 @@ class RunTask:
     previous_run_id: str | None = None
 
     def parameters(self) -> dict[str, Any]:
-        """The papermill parameters (the names of :data:`RUN_PARAMETERS`)."""
-        return {
+        """The papermill parameters (the names of :data:`RUN_PARAMETERS`, and ``session`` where the key has one)."""
+        out = {
             "params_file": self.params_file,
             "model": self.key.model,
             "augmentation": self.key.augmentation,
@@ -140,6 +140,9 @@ class RunTask:
             "run_id": self.run_id,
             "output_dir": self.output_dir,
         }
+        if self.key.session is not None:  # a session-less run's parameters stay as they were
+            out["session"] = int(self.key.session)
+        return out
 
     @property
     def output_notebook(self) -> Path:
@@ -338,12 +341,13 @@ def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[Pla
     by_key: dict[tuple, list] = {}
     for run in runs:  # newest first
         tags = run.data.tags
-        by_key.setdefault((tags.get("model"), tags.get("augmentation"), tags.get("subject")), []).append(run)
+        ident = (tags.get("model"), tags.get("augmentation"), tags.get("subject"), tags.get("session", ""))
+        by_key.setdefault(ident, []).append(run)
 
     plan = []
     for key in grid.runs:
         param_hash = config_hash(grid.run_config(key))
-        history = by_key.get((key.model, key.augmentation, str(key.subject)), [])
+        history = by_key.get(key.ident, [])
         same = [r for r in history if r.data.tags.get("param_hash") == param_hash]
         previous = same[0] if same else None
         previous_id = previous.info.run_id if previous else None
@@ -382,6 +386,8 @@ def finished_run(
              f"and tags.augmentation = '{key.augmentation}' and tags.subject = '{key.subject}' "
              f"and tags.param_hash = '{planned.param_hash}'")
     for run in search_all_runs(client, [experiment_id], query):  # newest first
+        if run.data.tags.get("session", "") != key.ident[3]:
+            continue
         if since_ms is not None and (run.info.start_time or 0) < since_ms:
             return None
         if has_result(client, run.info.run_id):
@@ -431,9 +437,7 @@ def create_child_run(
         "kind": "run",
         "grid": grid.name,
         "grid_file": str(grid.path),
-        "model": key.model,
-        "augmentation": key.augmentation,
-        "subject": str(key.subject),
+        **key.tags,  # model, augmentation, subject (and session where the key has one)
         "run_key": key.name,
         "param_hash": param_hash or config_hash(grid.run_config(key)),
         **git_tags(),

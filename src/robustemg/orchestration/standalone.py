@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, RunKey, config_hash
+from ..config import ConfigError, config_hash, run_key
 from ..paths import repo_root
 
 __all__ = ["LAUNCHERS", "resolve_params_file", "standalone_run_tags", "open_standalone_run"]
@@ -57,14 +57,12 @@ def standalone_run_tags(cfg: dict[str, Any], grid_file: str | os.PathLike, launc
 
     if launcher not in LAUNCHERS:
         raise ValueError(f"launcher = {launcher!r}: expected one of {list(LAUNCHERS)}")
-    key = RunKey(cfg["model"], cfg["augmentation"], int(cfg["subject"]))
+    key = run_key(cfg)
     return {
         "kind": "run",
         "grid": cfg["grid"],
         "grid_file": str(grid_file),
-        "model": key.model,
-        "augmentation": key.augmentation,
-        "subject": str(key.subject),
+        **key.tags,  # model, augmentation, subject (and session where the run has one)
         "run_key": key.name,
         "param_hash": config_hash(cfg),
         "launcher": launcher,
@@ -83,6 +81,6 @@ def open_standalone_run(cfg: dict[str, Any], grid_file: str | os.PathLike, *, tr
     from ..tracking import RunLogger, resolve_tracking_uri
 
     uri = resolve_tracking_uri(tracking_uri, load_grid(grid_file))
-    key = RunKey(cfg["model"], cfg["augmentation"], int(cfg["subject"]))
+    key = run_key(cfg)
     return RunLogger.open(uri, experiment_name=cfg["grid"], run_name=key.name,
                           tags=standalone_run_tags(cfg, grid_file, launcher))

@@ -127,10 +127,13 @@ def _read_per_mask(client: MlflowClient, run: Run, key: RunKey, tmp: Path) -> pd
             f"expected {list(_PER_MASK_REQUIRED)}"
         )
     # The run's key is the truth (its tags); the CSV need not repeat it.
-    frame = frame.drop(columns=[c for c in ("model", "augmentation", "subject") if c in frame.columns])
+    frame = frame.drop(columns=[c for c in ("model", "augmentation", "subject", "train_session")
+                                if c in frame.columns])
     frame.insert(0, "model", key.model)
     frame.insert(1, "augmentation", key.augmentation)
     frame.insert(2, "subject", int(key.subject))
+    if key.session is not None:  # a grid with sessions: which session the run trained on
+        frame.insert(3, "train_session", int(key.session))
     return frame
 
 
@@ -177,13 +180,14 @@ def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridRes
     latest: dict[tuple[str, str, str, str], Run] = {}
     for run in runs:
         tags = run.data.tags
-        ident = (tags.get("model"), tags.get("augmentation"), tags.get("subject"), tags.get("param_hash"))
+        ident = (tags.get("model"), tags.get("augmentation"), tags.get("subject"), tags.get("session", ""),
+                 tags.get("param_hash"))
         latest.setdefault(ident, run)
 
     chosen: list[tuple[RunKey, Run]] = []
     missing: list[RunKey] = []
     for key in grid.runs:
-        ident = (key.model, key.augmentation, str(key.subject), config_hash(grid.run_config(key)))
+        ident = (*key.ident, config_hash(grid.run_config(key)))
         if ident in latest:
             chosen.append((key, latest[ident]))
         else:
@@ -194,6 +198,8 @@ def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridRes
     frame.insert(1, "augmentation", [k.augmentation for k, _ in chosen])
     frame.insert(2, "subject", pd.Series([int(k.subject) for k, _ in chosen], dtype="int64"))
     frame.insert(3, "run_key", [k.name for k, _ in chosen])
+    if "session" in grid.axes:
+        frame.insert(3, "train_session", pd.Series([int(k.session) for k, _ in chosen], dtype="int64"))
 
     if chosen:
         with tempfile.TemporaryDirectory() as tmp:
@@ -225,13 +231,14 @@ def finished_run_ids(grid: Grid, tracking_uri: str) -> list[str]:
     experiment = client.get_experiment_by_name(grid.name)
     if experiment is None:
         return []
-    wanted = {(k.model, k.augmentation, str(k.subject), config_hash(grid.run_config(k))) for k in grid.runs}
+    wanted = {(*k.ident, config_hash(grid.run_config(k))) for k in grid.runs}
     runs = search_all_runs(
         client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
     )
     return [
         r.info.run_id for r in runs
-        if tuple(r.data.tags.get(t) for t in ("model", "augmentation", "subject", "param_hash")) in wanted
+        if (*(r.data.tags.get(t) for t in ("model", "augmentation", "subject")), r.data.tags.get("session", ""),
+            r.data.tags.get("param_hash")) in wanted
     ]
 
 

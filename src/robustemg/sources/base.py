@@ -86,6 +86,16 @@ class Source:
         """
         return ()
 
+    def train_sessions(self, data: Data, subject: int) -> tuple[int, ...]:
+        """The subject's sessions a run may train on (the grid's ``session`` axis), or ``()``.
+
+        A source that returns sessions here needs ``grid.session``; one that
+        returns ``()`` (the default) refuses it. The run's session reaches
+        :meth:`opener`, :meth:`load_segments` and :meth:`primary_group` as
+        ``train_session`` (None for a source without sessions).
+        """
+        return ()
+
     def n_classes(self, data: Data, gestures: np.ndarray) -> int:
         """Classes a model of this dataset predicts, given the loaded 0-based gestures.
 
@@ -128,7 +138,8 @@ class Source:
         """The subject's file, made first where the source makes its files (the simulator)."""
         return self.subject_file(data, subject, session)
 
-    def opener(self, data: Data, subject: int | None = None) -> Callable[..., Any]:
+    def opener(self, data: Data, subject: int | None = None, *,
+               train_session: int | None = None) -> Callable[..., Any]:
         """A function like :func:`robustemg.data.open_subject` for this source's files.
 
         Called as ``opener(path, duration_s=, context_s=, labels=, fs=, subject=)``;
@@ -142,7 +153,8 @@ class Source:
 
         return partial(open_subject, geometry=self.geometry(data, subject))
 
-    def load_segments(self, path: str | os.PathLike, data: Data, subject: int | None = None) -> Any:
+    def load_segments(self, path: str | os.PathLike, data: Data, subject: int | None = None, *,
+                      train_session: int | None = None) -> Any:
         """The subject's raw labelled segments (with context), a :class:`robustemg.data.Segments`."""
         from ..data.loader import load_subject
 
@@ -164,7 +176,7 @@ class Source:
         """
         return None
 
-    def primary_group(self, data: Data, subject: int) -> int | None:
+    def primary_group(self, data: Data, subject: int, *, train_session: int | None = None) -> int | None:
         """The test group whose scores are the run's ``acc_<rate>`` (None: no groups)."""
         return None
 

@@ -5,10 +5,9 @@ flexemg``; where it is: ``data.folder``, else ``$ROBUSTEMG_FLEXEMG``, else
 ``<repo>/data/flexemg``) with :mod:`robustemg.data.flexemg`.
 
 A run is one (model, augmentation, subject, **training session**): the grid's
-``subject`` axis names both as a two-digit code ``10 * subject + session``
-(11 = subject 1 trained on session 1, 13 = subject 1 on session 3; sessions 1 and
-3 have training trials, session 2 only test trials), so the grid machinery keeps
-its (model, augmentation, subject) cells. Each run
+``subject`` axis names the subject (1-3) and its ``session`` axis the training
+session (1 or 3: sessions 1 and 3 have training trials, session 2 only test
+trials); run names read e.g. ``cnn3d-aug0-s1-train3``. Each run
 
 - fits the z-score and trains on the training session's ``Train`` trials (all 10);
 - is tested on the ``Test`` trials of every session in ``data.flexemg.test_sessions``
@@ -41,7 +40,6 @@ __all__ = [
     "FlexEMGReader",
     "FlexEMGSource",
     "TRAIN_SESSIONS",
-    "decode_run_subject",
     "open_flexemg",
     "test_repetition",
 ]
@@ -57,23 +55,23 @@ TRAIN_SESSIONS = tuple(s for s, splits in fx.SESSIONS.items() if "train" in spli
 OPTIONS: dict[str, Any] = {"trim_s": 0.5, "include_rest": True, "test_sessions": [1, 2, 3]}
 
 
-def decode_run_subject(code: int) -> tuple[int, int]:
-    """``(subject, training session)`` of a grid subject code ``10 * subject + session``.
+def check_run_subject(subject: Any, train_session: Any) -> tuple[int, int]:
+    """``(subject, training session)`` as ints, checked against the dataset.
 
     Raises
     ------
     ValueError
-        For a code that names no FlexEMG subject or no session with training trials.
+        For a subject FlexEMG does not hold or a session without training trials
+        (None included: a flexemg run needs ``grid.session``).
     """
-    code = int(code)
-    subject, session = divmod(code, 10)
-    if subject not in fx.SUBJECTS or session not in TRAIN_SESSIONS:
-        valid = [10 * s + k for s in fx.SUBJECTS for k in TRAIN_SESSIONS]
+    if subject is None or int(subject) not in fx.SUBJECTS:
+        raise ValueError(f"subject {subject!r}: FlexEMG holds subjects {list(fx.SUBJECTS)}")
+    if train_session is None or int(train_session) not in TRAIN_SESSIONS:
         raise ValueError(
-            f"subject {code}: a flexemg run's subject is 10 * subject + training session, one of "
-            f"{valid} (subjects {list(fx.SUBJECTS)}, training sessions {list(TRAIN_SESSIONS)})"
+            f"training session {train_session!r}: a flexemg run trains on one of the sessions with "
+            f"training trials, {list(TRAIN_SESSIONS)} ('grid.session')"
         )
-    return subject, session
+    return int(subject), int(train_session)
 
 
 def test_repetition(session: int, trial: np.ndarray | int) -> np.ndarray | int:
@@ -94,9 +92,9 @@ class FlexEMGReader:
     reader opens; ``read`` copies rows.
     """
 
-    def __init__(self, root: Path, run_subject: int, *, context_s: float, trim_s: float,
+    def __init__(self, root: Path, subject: int, train_session: int, *, context_s: float, trim_s: float,
                  include_rest: bool, test_sessions: tuple[int, ...], subject_name: str | None) -> None:
-        subject, train_session = decode_run_subject(run_subject)
+        subject, train_session = check_run_subject(subject, train_session)
         self.path = Path(root)
         parts = [(fx.read_session(root, subject, train_session, "train", trim_s=trim_s,
                                   context_s=context_s, include_rest=include_rest), None)]
@@ -142,7 +140,7 @@ class FlexEMGReader:
         return out
 
 
-def open_flexemg(path: str | os.PathLike, *, run_subject: int, options: dict[str, Any],
+def open_flexemg(path: str | os.PathLike, *, run_subject: int, train_session: int, options: dict[str, Any],
                  duration_s: float | None = None, context_s: float = 0.25, labels: str | None = None,
                  fs: float | None = None, subject: str | None = None) -> FlexEMGReader:
     """An opener (as :func:`robustemg.data.open_subject` is called) of a run's FlexEMG trials.
@@ -153,7 +151,7 @@ def open_flexemg(path: str | os.PathLike, *, run_subject: int, options: dict[str
     if fs is not None and float(fs) != fx.FLEXEMG_FS:
         raise DatabaseError(f"{path}: fs={fs} was asked for; FlexEMG is recorded at {fx.FLEXEMG_FS:g} Hz")
     return FlexEMGReader(
-        Path(path), run_subject, context_s=context_s, trim_s=float(options["trim_s"]),
+        Path(path), run_subject, train_session, context_s=context_s, trim_s=float(options["trim_s"]),
         include_rest=bool(options["include_rest"]),
         test_sessions=tuple(int(s) for s in options["test_sessions"]), subject_name=subject,
     )
@@ -163,8 +161,8 @@ class FlexEMGSource(Source):
     """``data.source: flexemg``: see the module docstring for the runs' subjects and splits."""
 
     name = "flexemg"
-    description = ("FlexEMG (Moin et al. 2018, GPL-3.0): one 16x4 monopolar array at 1 kHz; "
-                   "subject = 10 * subject + training session")
+    description = ("FlexEMG (Moin et al. 2018, GPL-3.0): one 16x4 monopolar array at 1 kHz, "
+                   "subjects 1-3, training sessions 1 and 3 (grid.session)")
     options_key = "flexemg"
     folder_env = "ROBUSTEMG_FLEXEMG"
     recorded = True
@@ -173,11 +171,15 @@ class FlexEMGSource(Source):
         return FLEXEMG_GEOMETRY
 
     def subjects(self, data: Data) -> tuple[int, ...]:
-        return tuple(10 * s + k for s in fx.SUBJECTS for k in TRAIN_SESSIONS)
+        return fx.SUBJECTS
+
+    def train_sessions(self, data: Data, subject: int) -> tuple[int, ...]:
+        """Sessions 1 and 3 (session 2 has test trials only)."""
+        return TRAIN_SESSIONS
 
     def sessions(self, data: Data, subject: int) -> tuple[str, ...]:
-        _, train_session = decode_run_subject(subject)
-        return (f"train{train_session}", *(f"test{s}" for s in _options(data)["test_sessions"]))
+        """The subject's folders: ``train<s>`` for each training session, ``test<s>`` for each test session."""
+        return (*(f"train{s}" for s in TRAIN_SESSIONS), *(f"test{s}" for s in _options(data)["test_sessions"]))
 
     def n_classes(self, data: Data, gestures: np.ndarray) -> int:
         return len(fx.class_names(bool(_options(data)["include_rest"])))
@@ -217,13 +219,12 @@ class FlexEMGSource(Source):
         return flexemg_folder(data.get("folder"))
 
     def subject_file(self, data: Data, subject: int, session: str | None = None) -> Path:
-        """The FlexEMG root (all of a run's trials are read from it); with ``session``, that folder."""
-        subject_number, train_session = decode_run_subject(subject)
+        """The FlexEMG root (all of a run's trials are read from it); with ``session`` (``train3``, ``test2``), that folder."""
         root = self.folder(data)
         if session is None:
             return root
-        split, number = ("train", train_session) if session.startswith("train") else ("test", int(session[4:]))
-        return fx.session_folder(root, subject_number, number, split)
+        split, number = ("train", int(session[5:])) if session.startswith("train") else ("test", int(session[4:]))
+        return fx.session_folder(root, int(subject), number, split)
 
     def splits(self, data: Data, subject: int, preprocess: Data) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Training trials 1..10 of the training session; test trials ``100 * session + trial``."""
@@ -236,17 +237,18 @@ class FlexEMGSource(Source):
         session = np.asarray(test.repetition) // 100
         return {int(s): np.flatnonzero(session == s) for s in _options(data)["test_sessions"]}
 
-    def primary_group(self, data: Data, subject: int) -> int:
+    def primary_group(self, data: Data, subject: int, *, train_session: int | None = None) -> int:
         """The test session whose scores are the run's ``acc_<rate>``: the training session."""
-        return decode_run_subject(subject)[1]
+        return check_run_subject(subject, train_session)[1]
 
-    def opener(self, data: Data, subject: int | None = None) -> Callable[..., Any]:
-        if subject is None:
-            raise ValueError("a flexemg opener needs the run's subject (10 * subject + training session)")
-        return partial(open_flexemg, run_subject=int(subject), options=_options(data))
+    def opener(self, data: Data, subject: int | None = None, *,
+               train_session: int | None = None) -> Callable[..., Any]:
+        subject, train_session = check_run_subject(subject, train_session)
+        return partial(open_flexemg, run_subject=subject, train_session=train_session, options=_options(data))
 
-    def load_segments(self, path: str | os.PathLike, data: Data, subject: int | None = None) -> Segments:
-        with self.opener(data, subject)(path, context_s=data["context_s"]) as reader:
+    def load_segments(self, path: str | os.PathLike, data: Data, subject: int | None = None, *,
+                      train_session: int | None = None) -> Segments:
+        with self.opener(data, subject, train_session=train_session)(path, context_s=data["context_s"]) as reader:
             emg = reader.read(np.arange(reader.table.n_segments))
             table = reader.table
         return Segments(emg=emg, gesture=table.gesture, repetition=table.repetition, fs=table.fs,
