@@ -432,10 +432,81 @@ def evaluate_model(
 
     if groups is None:
         return score(run.prepared.test)
-    return GroupedProtocolResult.combine(
+    result = GroupedProtocolResult.combine(
         {name: score(run.prepared.test.select(index)) for name, index in groups.items()},
         primary=source.primary_group(cfg["data"], int(cfg["subject"]), train_session=cfg.get("session")),
     )
+    result.per_offset = clean_offset_table(cfg, run, model, banks, groups)
+    return result
+
+
+def clean_offset_table(
+    cfg: dict[str, Any], run: RunData, model: torch.nn.Module, banks: augment.MaskBanks,
+    groups: dict[int, np.ndarray],
+) -> pd.DataFrame:
+    """Clean (0 %) accuracy at each shift offset alone, per test group (session).
+
+    The cross-session table's "tested at the centre patch", "mean over the shifts"
+    (the protocol's way) and "best shift" (an array moved by a row) come from it.
+    One clean pass per offset and session, next to the protocol's masks x offsets.
+
+    Returns
+    -------
+    DataFrame
+        Columns ``test_session, row, col, centre, accuracy, train_offsets``
+        (``train_offsets``: the run's ``augment.train_offsets``, "all" or "center").
+    """
+    grid = run.prepared.test.emg.shape[-2:]
+    offsets = augment.resolve_offsets(run_offsets(cfg, "all"), grid, run.patch)
+    centre = tuple(augment.resolve_offsets("center", grid, run.patch)[0])
+    protocol = {"window_samples": run.window_samples, "step_samples": run.step_samples,
+                "rates": [0.0], "progress": False}
+    rows = []
+    for name, index in groups.items():
+        test = run.prepared.test.select(index)
+        for r, c in offsets:
+            if isinstance(model, LDADecoder):
+                one = evaluate_dropout_lda(model, test, banks, offsets=[(r, c)], **protocol)
+            else:
+                one = evaluate_dropout(model, test, banks, offsets=[(r, c)],
+                                       batch_size=cfg["evaluate"]["batch_size"], **protocol)
+            rows.append({"test_session": int(name), "row": int(r), "col": int(c),
+                         "centre": (int(r), int(c)) == centre,
+                         "accuracy": float(one.per_mask["accuracy"].iloc[0]),
+                         "train_offsets": cfg["augment"]["train_offsets"]})
+    return pd.DataFrame(rows)
+
+
+def score_centre_trained_twin(
+    cfg: dict[str, Any], run: RunData, banks: augment.MaskBanks, protocol: ProtocolResult,
+    *, progress: bool = False,
+) -> pd.DataFrame | None:
+    """Train the run's model again at the centre patch only and add its clean per-offset scores.
+
+    For the augmentations the source names (:meth:`robustemg.sources.Source.centre_twin_augmentations`,
+    flexemg's ``data.flexemg.centre_trained_twin``) on a source with test sessions, when the run itself trains with shifts (``augment.train_offsets:
+    all``): the same model, augmentation, data and seed with ``train_offsets:
+    center``, scored by :func:`clean_offset_table`; its rows are appended to
+    ``protocol.per_offset`` (``train_offsets`` = "center"): the cross-session table's
+    "trained without shift". The twin is not logged as a model.
+
+    Returns
+    -------
+    DataFrame or None
+        The twin's rows; None when the run has no twin.
+    """
+    source = get_source(cfg["data"]["source"])
+    if (not isinstance(protocol, GroupedProtocolResult) or protocol.per_offset is None
+            or cfg["augmentation"] not in source.centre_twin_augmentations(cfg["data"])
+            or cfg["augment"]["train_offsets"] != "all"):
+        return None
+    twin_cfg = {**cfg, "augment": {**cfg["augment"], "train_offsets": "center"}}
+    twin = make_model(twin_cfg, run)
+    train_model(twin_cfg, run, twin, banks, progress=progress)
+    groups = source.test_groups(cfg["data"], int(cfg["subject"]), run.prepared.test)
+    rows = clean_offset_table(twin_cfg, run, twin, banks, groups)
+    protocol.per_offset = pd.concat([protocol.per_offset, rows], ignore_index=True)
+    return rows
 
 
 @dataclass
@@ -449,6 +520,8 @@ class GroupedProtocolResult(ProtocolResult):
 
     primary: int | None = None
     confusion_by_group: dict[int, dict[float, np.ndarray]] = field(default_factory=dict)
+    #: Clean (0 %) accuracy per (test_session, row, col) offset alone; ``centre`` marks the centred patch.
+    per_offset: pd.DataFrame | None = None
 
     @classmethod
     def combine(cls, results: dict[int, ProtocolResult], primary: int | None) -> GroupedProtocolResult:
@@ -513,6 +586,9 @@ def log_run(
         }
     )
     logger.log_dataframe(per_mask, "results/per_mask.csv")
+    if grouped and protocol.per_offset is not None:
+        logger.log_dataframe(protocol.per_offset.assign(model=cfg["model"], augmentation=cfg["augmentation"]),
+                             "results/per_offset.csv")
     logger.log_dataframe(history, "results/history.csv")
     for rate, cm in protocol.confusion.items():
         logger.log_dataframe(pd.DataFrame(cm), f"results/confusion_{rate_metric_name(rate)}.csv")

@@ -32,7 +32,7 @@ derivation (the database; see :func:`robustemg.faults.inject_fault`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -388,10 +388,20 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
     t0 = time.perf_counter()
     f = cfg["faults"]
     data, pre = cfg["data"], cfg["preprocess"]
-    segments = get_source(data["source"]).load_segments(run.path, data, cfg.get("subject"),
-                                                          train_session=cfg.get("session"))
-    raw_test = segments.select_repetitions(pre["test_repetitions"])
-    raw_train = segments.select_repetitions(pre["train_repetitions"])
+    source = get_source(data["source"])
+    segments = source.load_segments(run.path, data, cfg.get("subject"), train_session=cfg.get("session"))
+    # The source's splits, as the run was prepared (flexemg: the training session's trials).
+    train_reps, test_reps = source.splits(data, int(cfg["subject"]), pre)
+    raw_test = segments.select_repetitions(test_reps)
+    raw_train = segments.select_repetitions(train_reps)
+    prepared = run.prepared
+    groups = source.test_groups(data, int(cfg["subject"]), prepared.test)
+    if groups is not None:
+        # A source with test sessions: the fault table is the run's own session (its acc_<rate>),
+        # raw and prepared test segments selected alike (both in file order).
+        index = groups[source.primary_group(data, int(cfg["subject"]), train_session=cfg.get("session"))]
+        prepared = replace(prepared, test=prepared.test.select(index))
+        raw_test = raw_test.select(index)
     derivation = recording_derivation(cfg)
     contacts = raw_test_contacts(cfg, run.path, raw_test) if derivation is not None else None
     thresholds = QualityThresholds.from_dict(f["detector"], name="faults.detector")
@@ -400,7 +410,7 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
     shifts = cfg["augment"].get("shifts")
     offsets = [tuple(o) for o in shifts] if f["offsets"] == "all" and shifts is not None else f["offsets"]
     result = evaluate_faults(
-        model, raw_test, run.prepared, banks, window_samples=run.window_samples,
+        model, raw_test, prepared, banks, window_samples=run.window_samples,
         step_samples=run.step_samples, monitor=monitor, faults=f["types"], rates=f["rates"],
         n_masks=f["n_masks"], offsets=offsets, handlings=f["handlings"],
         ranges=FaultRanges.from_dict(f["ranges"], name="faults.ranges"),

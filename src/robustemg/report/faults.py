@@ -25,7 +25,8 @@ def load_fault_results(results: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
     per_mask, detection : DataFrame
         ``faults/per_mask.csv`` and ``faults/detection.csv`` of every run that
         has them (runs without a fault protocol are left out), with columns
-        ``model, augmentation, subject`` from the run's key.
+        ``model, augmentation, subject`` (and ``train_session`` in a grid with
+        ``grid.session``) from the run's key.
     """
     from mlflow.exceptions import MlflowException
 
@@ -36,6 +37,7 @@ def load_fault_results(results: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
         return pd.DataFrame(), pd.DataFrame()
     client = make_client(results.tracking_uri)
     with tempfile.TemporaryDirectory() as tmp:
+        has_session = "train_session" in results.runs.columns  # a grid with grid.session
         for i, row in enumerate(results.runs.itertuples(index=False)):
             for artifact in FAULT_ARTIFACTS:
                 dst = Path(tmp) / f"{i}-{artifact.replace('/', '-')}"
@@ -48,6 +50,8 @@ def load_fault_results(results: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
                 frame.insert(0, "model", row.model)
                 frame.insert(1, "augmentation", str(row.augmentation))
                 frame.insert(2, "subject", int(row.subject))
+                if has_session:
+                    frame.insert(3, "train_session", int(row.train_session))
                 frames[artifact].append(frame)
     per_mask, detection = (pd.concat(f, ignore_index=True) if f else pd.DataFrame() for f in frames.values())
     return per_mask, detection
@@ -67,7 +71,8 @@ def fault_table(per_mask: pd.DataFrame, model: str, augmentation: str, rates=Non
 
 def detector_table(detection: pd.DataFrame) -> pd.DataFrame:
     """Precision and recall of the monitor by (model, augmentation, fault, rate) from the summed counts."""
-    keys = ["model", "augmentation", "fault", "rate"]
+    keys = ["model", "augmentation", *(["train_session"] if "train_session" in detection.columns else []),
+            "fault", "rate"]
     sums = detection.groupby(keys, sort=False)[["tp", "fp", "fn", "tn"]].sum()
     sums["precision"] = sums["tp"] / (sums["tp"] + sums["fp"]).where(lambda v: v > 0)
     sums["recall"] = sums["tp"] / (sums["tp"] + sums["fn"]).where(lambda v: v > 0)

@@ -180,6 +180,11 @@ class Source:
         """The test group whose scores are the run's ``acc_<rate>`` (None: no groups)."""
         return None
 
+    def centre_twin_augmentations(self, data: Data) -> tuple[str, ...]:
+        """Augmentations whose runs also train a twin at the centre patch (see
+        :func:`robustemg.experiment.score_centre_trained_twin`); default none."""
+        return ()
+
     # -- pre-flight --------------------------------------------------------------------
 
     def preflight_files(self, data: Data, subject: int) -> list[Path]:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ..augment import AUGMENTATIONS
 from ..data import flexemg as fx
 from ..data.geometry import ArrayGeometry
 from ..data.loader import SegmentTable
@@ -52,7 +53,8 @@ FLEXEMG_GEOMETRY = ArrayGeometry(
 #: Sessions with training trials.
 TRAIN_SESSIONS = tuple(s for s, splits in fx.SESSIONS.items() if "train" in splits)
 #: ``data.flexemg`` keys and their defaults.
-OPTIONS: dict[str, Any] = {"trim_s": 0.5, "include_rest": True, "test_sessions": [1, 2, 3]}
+OPTIONS: dict[str, Any] = {"trim_s": 0.5, "include_rest": True, "test_sessions": [1, 2, 3],
+                           "centre_trained_twin": []}
 
 
 def check_run_subject(subject: Any, train_session: Any) -> tuple[int, int]:
@@ -190,7 +192,7 @@ class FlexEMGSource(Source):
 
     def check_options(self, options: Any) -> str | None:
         if not isinstance(options, dict):
-            return "a mapping of trim_s, include_rest, test_sessions"
+            return "a mapping of trim_s, include_rest, test_sessions, centre_trained_twin"
         unknown = sorted(set(options) - set(OPTIONS))
         if unknown:
             return f"keys from {sorted(OPTIONS)}, not {unknown}"
@@ -204,7 +206,14 @@ class FlexEMGSource(Source):
         if (not isinstance(sessions, list) or not sessions or len(set(sessions)) != len(sessions)
                 or not all(isinstance(s, int) and not isinstance(s, bool) and s in fx.SESSIONS for s in sessions)):
             return f"test_sessions: a non-empty list of distinct sessions from {list(fx.SESSIONS)}, got {sessions!r}"
+        twin = opts["centre_trained_twin"]
+        if not isinstance(twin, list) or not all(isinstance(a, str) and a in AUGMENTATIONS for a in twin):
+            return f"centre_trained_twin: a list of augmentation names (quoted) from {list(AUGMENTATIONS)}, got {twin!r}"
         return None
+
+    def centre_twin_augmentations(self, data: Data) -> tuple[str, ...]:
+        """``data.flexemg.centre_trained_twin``: runs of these augmentations also train at the centre patch only."""
+        return tuple(_options(data)["centre_trained_twin"])
 
     def check_settings(self, data: Data) -> str | None:
         trim = float(_options(data)["trim_s"])
