@@ -200,14 +200,13 @@ def cross_session_table(per_offset: pd.DataFrame) -> pd.DataFrame:
     modes = ["centre", "mean", "best"]
     table = table.reindex(columns=pd.MultiIndex.from_product(
         [sorted(frame["test_session"].unique()), modes], names=["test session", "test"]))
-    table = table.reset_index()
-    models = list(dict.fromkeys(frame["model"]))
+    models = {m: i for i, m in enumerate(dict.fromkeys(frame["model"]))}
     order = {a: i for i, a in enumerate(augmentation_order(frame["augmentation"]))}
-    table["_m"] = table["model"].map({m: i for i, m in enumerate(models)})
-    table["_a"] = table["augmentation"].map(order)
-    table["_s"] = table["train_offsets"].map({"center": 0, "all": 1})
-    table = table.sort_values(["_m", "_a", "_s", "train_session"]).drop(columns=["_m", "_a", "_s"], level=0)
-    table["augmentation"] = [augmentation_label(a) for a in table["augmentation"]]
-    table["train_offsets"] = table["train_offsets"].map({"center": "no", "all": "yes"})
-    table = table.rename(columns={"train_offsets": "train shift", "train_session": "train session"}, level=0)
-    return table.set_index(["model", "augmentation", "train shift", "train session"])
+    shift = {"center": 0, "all": 1}
+    rows = sorted(table.index, key=lambda k: (models[k[0]], order[k[1]], shift.get(k[2], 2), k[3]))
+    table = table.reindex(rows)
+    table.index = pd.MultiIndex.from_tuples(
+        [(m, augmentation_label(a), {"center": "no", "all": "yes"}.get(o, o), int(t)) for m, a, o, t in rows],
+        names=["model", "augmentation", "train shift", "train session"],
+    )
+    return table
