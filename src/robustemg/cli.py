@@ -397,6 +397,8 @@ def add_run(subparsers: Any) -> None:
     p.add_argument("--model", required=True, help="cnn3d, capsnet3d or lda")
     p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
     p.add_argument("--subject", required=True, type=_subject_number, help="subject number (1-based: s1.mat)")
+    p.add_argument("--session", type=_subject_number, help="training session, for a grid with grid.session "
+                   "(default: its only one)")
     p.add_argument("--params", help="grid file whose settings to use (default params/demo.yaml)")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--synthetic", action="store_true", help="use synthetic data (--source synthetic)")
@@ -440,7 +442,7 @@ def _run_config(args: argparse.Namespace) -> dict:
     overrides.update(parse_assignments(args.overrides, option="--set"))
     return load_run_config(
         _params_file(args.params), model=args.model, augmentation=args.augmentation,
-        subject=args.subject, overrides=overrides,
+        subject=args.subject, session=getattr(args, "session", None), overrides=overrides,
     )
 
 
@@ -847,6 +849,48 @@ def cmd_faults(args: argparse.Namespace) -> int:
     print(f"{cfg['model']} augmentation {cfg['augmentation']} subject {cfg['subject']} (run {args.run_id})")
     print(format_fault_table(result))
     return EXIT_OK
+
+
+# --------------------------------------------------------------------------- data
+
+
+@subcommand
+def add_data(subparsers: Any) -> None:
+    """``data fetch flexemg [--dest DIR] [--subject N] [--base-url URL]``."""
+    p = subparsers.add_parser(
+        "data",
+        help="fetch a public dataset (FlexEMG) and check it against the committed checksums",
+        description="Data sets the grids read.",
+    )
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    fetch = actions.add_parser(
+        "fetch",
+        help="download a dataset at its pinned commit, check every file; nothing to do when all are in place",
+        description="Download what is missing or damaged of a dataset and check every file against the "
+        "package's manifest of SHA-256 checksums (robustemg.data.fetch). Exit 1 if a file could not be "
+        "put in place intact.",
+    )
+    fetch.add_argument("dataset", choices=["flexemg"], help="the dataset (GPL-3.0, never part of the repository)")
+    fetch.add_argument("--dest", help="destination folder (default: $ROBUSTEMG_FLEXEMG, else data/flexemg)")
+    fetch.add_argument("--subject", type=int, action="append", dest="subjects",
+                       help="only this subject (repeatable; default all three)")
+    fetch.add_argument("--base-url", help="download from <URL><path> instead of GitHub at the pinned commit "
+                       "(also $ROBUSTEMG_FLEXEMG_URL)")
+    fetch.add_argument("--manifest", help="checksums file to check against (default: the package's)")
+    fetch.set_defaults(func=cmd_data_fetch)
+
+
+def cmd_data_fetch(args: argparse.Namespace) -> int:
+    """Fetch and check; the report on stdout, failures by name."""
+    from .data.fetch import fetch_flexemg
+
+    try:
+        report = fetch_flexemg(args.dest, subjects=args.subjects, base_url=args.base_url,
+                               manifest=args.manifest, progress=sys.stderr.isatty())
+    except (ValueError, OSError) as err:
+        raise UsageError(str(err)) from None
+    print("\n".join(report.lines()))
+    return EXIT_OK if report.ok else EXIT_FAILED
 
 
 # --------------------------------------------------------------------------- main

@@ -190,21 +190,25 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "labels": data["labels"],
     }
     prepare = {
-        "train_repetitions": tuple(pre["train_repetitions"]),
-        "test_repetitions": tuple(pre["test_repetitions"]),
+        # The source's splits: the database's are preprocess.*_repetitions; a dataset
+        # recorded in sessions (flexemg) names its training and test trials itself.
+        **dict(zip(("train_repetitions", "test_repetitions"),
+                   source.splits(data, int(cfg["subject"]), pre), strict=True)),
         "low_hz": pre["low_hz"],
         "high_hz": pre["high_hz"],
         "order": pre["order"],
+        "notch_hz": pre["notch_hz"],
+        "notch_q": pre["notch_q"],
         # Zero crossings and slope-sign changes need the signed signal; zeroing an
         # electrode is the same dropout either way.
         "rectified": cfg.get("model") != LDA,
     }
-    prepared = load_prepared_subject(path, **load, **prepare, opener=source.opener(data, cfg["subject"]))
+    prepared = load_prepared_subject(path, **load, **prepare, opener=source.opener(data, cfg["subject"], train_session=cfg.get("session")))
     seconds = {"load_prepare": time.perf_counter() - t0}
     segments = None
     if keep_segments:
         t1 = time.perf_counter()
-        segments = source.load_segments(path, data, cfg["subject"])
+        segments = source.load_segments(path, data, cfg["subject"], train_session=cfg.get("session"))
         seconds["load"] = time.perf_counter() - t1
     fs = prepared.train.fs
     declared = run_geometry(cfg)
@@ -417,10 +421,131 @@ def evaluate_model(
         "offsets": run_offsets(cfg, cfg["evaluate"]["offsets"]),
         "progress": progress,
     }
-    if isinstance(model, LDADecoder):
-        # Clean features once, then one matrix product per mask and shift.
-        return evaluate_dropout_lda(model, run.prepared.test, banks, **protocol)
-    return evaluate_dropout(model, run.prepared.test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
+    source = get_source(cfg["data"]["source"])
+    groups = source.test_groups(cfg["data"], int(cfg["subject"]), run.prepared.test)
+
+    def score(test: Segments) -> ProtocolResult:
+        if isinstance(model, LDADecoder):
+            # Clean features once, then one matrix product per mask and shift.
+            return evaluate_dropout_lda(model, test, banks, **protocol)
+        return evaluate_dropout(model, test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
+
+    if groups is None:
+        return score(run.prepared.test)
+    result = GroupedProtocolResult.combine(
+        {name: score(run.prepared.test.select(index)) for name, index in groups.items()},
+        primary=source.primary_group(cfg["data"], int(cfg["subject"]), train_session=cfg.get("session")),
+    )
+    result.per_offset = clean_offset_table(cfg, run, model, banks, groups)
+    return result
+
+
+def clean_offset_table(
+    cfg: dict[str, Any], run: RunData, model: torch.nn.Module, banks: augment.MaskBanks,
+    groups: dict[int, np.ndarray],
+) -> pd.DataFrame:
+    """Clean (0 %) accuracy at each shift offset alone, per test group (session).
+
+    The cross-session table's "tested at the centre patch", "mean over the shifts"
+    (the protocol's way) and "best shift" (an array moved by a row) come from it.
+    One clean pass per offset and session, next to the protocol's masks x offsets.
+
+    Returns
+    -------
+    DataFrame
+        Columns ``test_session, row, col, centre, accuracy, train_offsets``
+        (``train_offsets``: the run's ``augment.train_offsets``, "all" or "center").
+    """
+    grid = run.prepared.test.emg.shape[-2:]
+    offsets = augment.resolve_offsets(run_offsets(cfg, "all"), grid, run.patch)
+    centre = tuple(augment.resolve_offsets("center", grid, run.patch)[0])
+    protocol = {"window_samples": run.window_samples, "step_samples": run.step_samples,
+                "rates": [0.0], "progress": False}
+    rows = []
+    for name, index in groups.items():
+        test = run.prepared.test.select(index)
+        for r, c in offsets:
+            if isinstance(model, LDADecoder):
+                one = evaluate_dropout_lda(model, test, banks, offsets=[(r, c)], **protocol)
+            else:
+                one = evaluate_dropout(model, test, banks, offsets=[(r, c)],
+                                       batch_size=cfg["evaluate"]["batch_size"], **protocol)
+            rows.append({"test_session": int(name), "row": int(r), "col": int(c),
+                         "centre": (int(r), int(c)) == centre,
+                         "accuracy": float(one.per_mask["accuracy"].iloc[0]),
+                         "train_offsets": cfg["augment"]["train_offsets"]})
+    return pd.DataFrame(rows)
+
+
+def score_centre_trained_twin(
+    cfg: dict[str, Any], run: RunData, banks: augment.MaskBanks, protocol: ProtocolResult,
+    *, progress: bool = False,
+) -> pd.DataFrame | None:
+    """Train the run's model again at the centre patch only and add its clean per-offset scores.
+
+    For the augmentations the source names (:meth:`robustemg.sources.Source.centre_twin_augmentations`,
+    flexemg's ``data.flexemg.centre_trained_twin``) on a source with test sessions, when the run itself trains with shifts (``augment.train_offsets:
+    all``): the same model, augmentation, data and seed with ``train_offsets:
+    center``, scored by :func:`clean_offset_table`; its rows are appended to
+    ``protocol.per_offset`` (``train_offsets`` = "center"): the cross-session table's
+    "trained without shift". The twin is not logged as a model.
+
+    Returns
+    -------
+    DataFrame or None
+        The twin's rows; None when the run has no twin.
+    """
+    source = get_source(cfg["data"]["source"])
+    if (not isinstance(protocol, GroupedProtocolResult) or protocol.per_offset is None
+            or cfg["augmentation"] not in source.centre_twin_augmentations(cfg["data"])
+            or cfg["augment"]["train_offsets"] != "all"):
+        return None
+    twin_cfg = {**cfg, "augment": {**cfg["augment"], "train_offsets": "center"}}
+    twin = make_model(twin_cfg, run)
+    train_model(twin_cfg, run, twin, banks, progress=progress)
+    groups = source.test_groups(cfg["data"], int(cfg["subject"]), run.prepared.test)
+    rows = clean_offset_table(twin_cfg, run, twin, banks, groups)
+    protocol.per_offset = pd.concat([protocol.per_offset, rows], ignore_index=True)
+    return rows
+
+
+@dataclass
+class GroupedProtocolResult(ProtocolResult):
+    """The dropout protocol scored on several test groups (a source's test sessions).
+
+    ``per_mask`` holds every group's rows with a ``test_session`` column; ``confusion``
+    and :attr:`accuracy_by_rate` (the run's ``acc_<rate>``) are the primary group's
+    (the training session's own test trials); :attr:`accuracy_by_group` gives each.
+    """
+
+    primary: int | None = None
+    confusion_by_group: dict[int, dict[float, np.ndarray]] = field(default_factory=dict)
+    #: Clean (0 %) accuracy per (test_session, row, col) offset alone; ``centre`` marks the centred patch.
+    per_offset: pd.DataFrame | None = None
+
+    @classmethod
+    def combine(cls, results: dict[int, ProtocolResult], primary: int | None) -> GroupedProtocolResult:
+        """One result from each group's; ``primary`` must be one of them (else the first)."""
+        if primary not in results:
+            primary = next(iter(results))
+        per_mask = pd.concat(
+            [r.per_mask.assign(test_session=g) for g, r in results.items()], ignore_index=True
+        )
+        return cls(per_mask=per_mask, confusion=results[primary].confusion, primary=primary,
+                   confusion_by_group={g: r.confusion for g, r in results.items()})
+
+    @property
+    def accuracy_by_rate(self) -> dict[float, float]:
+        return self.accuracy_by_group[self.primary]
+
+    @property
+    def accuracy_by_group(self) -> dict[int, dict[float, float]]:
+        """``{group: {rate: mean over masks}}``."""
+        means = self.per_mask.groupby(["test_session", "rate"])["accuracy"].mean()
+        out: dict[int, dict[float, float]] = {}
+        for (g, rate), acc in means.items():
+            out.setdefault(int(g), {})[float(rate)] = float(acc)
+        return out
 
 
 def rate_metric_name(rate: float) -> str:
@@ -446,8 +571,13 @@ def log_run(
     (``model/lda.npz`` for the LDA).
     """
     per_mask = protocol.per_mask.assign(model=cfg["model"], augmentation=cfg["augmentation"])
-    per_mask = per_mask[["model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows"]]
+    grouped = isinstance(protocol, GroupedProtocolResult)
+    per_mask = per_mask[["model", "augmentation", "subject", *(["test_session"] if grouped else []),
+                         "rate", "mask", "accuracy", "n_windows"]]
     logger.log_metrics({rate_metric_name(r): a for r, a in protocol.accuracy_by_rate.items()})
+    if grouped:  # e.g. acc_10_test3: each test session's mean at each rate
+        logger.log_metrics({f"{rate_metric_name(r)}_test{g}": a
+                            for g, by_rate in protocol.accuracy_by_group.items() for r, a in by_rate.items()})
     logger.log_metrics(
         {
             "n_parameters": float(sum(p.numel() for p in model.parameters())),
@@ -456,6 +586,9 @@ def log_run(
         }
     )
     logger.log_dataframe(per_mask, "results/per_mask.csv")
+    if grouped and protocol.per_offset is not None:
+        logger.log_dataframe(protocol.per_offset.assign(model=cfg["model"], augmentation=cfg["augmentation"]),
+                             "results/per_offset.csv")
     logger.log_dataframe(history, "results/history.csv")
     for rate, cm in protocol.confusion.items():
         logger.log_dataframe(pd.DataFrame(cm), f"results/confusion_{rate_metric_name(rate)}.csv")
