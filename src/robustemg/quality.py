@@ -46,7 +46,55 @@ channel whose training recording was itself bad (a real contact problem
 from the start) is still judged against its grid.
 
 Hysteresis: a channel is flagged once at least ``k`` of its last ``n``
-windows fired a criterion, and cleared after ``m`` clean windows in a row.
+windows fired a criterion, and cleared after ``m`` clean windows in a row
+(``low_freq_hold_s`` of clean windows where the flag's episode saw ``low_freq``
+or ``drift``: motion artefacts come in bursts 0.25-1 s apart, and a contact
+that moved is suspect between them).
+
+The array (real contacts are often bad for a whole session, in the training
+recordings too, where the per-channel references cannot see them):
+
+* At fit time each channel is compared with its grid, segment by segment,
+  by robust statistics over the grid's channels (the median): raw RMS (mean
+  removed), band-passed RMS, the share of power below ``lf_hz``, the mains
+  share of the band power, the disagreement with the live-neighbour
+  interpolation, flatness. A channel that fails one criterion in at least
+  ``fit_share`` of the training segments is *bad at fit*
+  (:attr:`QualityMonitor.bad_at_fit_`, with its criterion and evidence):
+  ``flat`` (raw RMS <= ``array_flat`` x the median), ``powerline`` (mains
+  share >= ``array_mains`` x the median and >= ``powerline_share``),
+  ``drift`` (raw RMS >= ``drift_rms`` x the median with >= ``drift_low_share``
+  of it below ``lf_hz``), ``neighbour`` (disagreement >= ``fit_neighbour`` x
+  the median). Such a channel is left out of the references (its own are the
+  grid's median) and of every interpolation (fit and score), and is flagged
+  from the first scored window on.
+* At score time the same array criteria run on causal running statistics of
+  the last ``span_s`` (the grid median over the channels not bad at fit), so
+  a channel that drifts, hums or goes flat relative to its neighbours is
+  flagged whatever its history (criteria ``drift``, ``powerline``, ``flat``).
+* Flagged is not always masked. :attr:`QualityReport.bad` is the mask for
+  decoding; :attr:`QualityReport.flagged` adds the channels that are flagged
+  only. The rule for a drifting channel: the decoder sees its band-passed
+  signal, and the drift (below ``lf_hz``) is what the band-pass removes, so
+  it is masked in a window only where its band-passed signal is itself bad:
+  running band-passed RMS >= ``drift_band`` x the grid median (the drift
+  leaks into the band or the contact adds artefacts there), or one of the
+  band-passed window criteria fires (flat, clipping, powerline, rms_high,
+  rms_low). ``low_freq`` (the drift itself) and ``neighbour`` (the leak of a
+  drift of tens of mV through the monitor's order-2 band edge at 10 Hz makes
+  its disagreement high where the decoder's order-4 band-pass sees EMG) do not
+  mask a drifting channel. Other array criteria (``flat``, ``powerline``) and
+  the bad-at-fit ``flat``/``powerline``/``neighbour`` channels are masked.
+
+Another session: the per-channel references are the training session's;
+after the array is put on again a contact's impedance, hence its level, hum
+and drift, changes. The array criteria are relative to the scored window's
+own grid, so they hold across sessions; the per-channel criteria are kept
+(their thresholds are multiples of the training spread).
+
+The mains frequency is found from the training data (``mains_hz`` None: the
+grid's median spectrum at 50 and 60 Hz, each against its neighbouring
+bins) unless set; :attr:`QualityMonitor.mains_hz_` holds it.
 """
 
 from __future__ import annotations
@@ -56,13 +104,15 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 import scipy.signal
 
-__all__ = ["CRITERIA", "QualityThresholds", "QualityReport", "QualityMonitor", "live_neighbour_mean"]
+__all__ = ["CRITERIA", "QualityThresholds", "QualityReport", "QualityMonitor", "find_mains", "live_neighbour_mean"]
 
 #: Criterion names; ``QualityReport.criterion`` holds 1 + the index (0 = none).
-CRITERIA = ("flat", "clipping", "powerline", "rms_high", "rms_low", "low_freq", "neighbour", "bridge")
+CRITERIA = ("flat", "clipping", "powerline", "rms_high", "rms_low", "low_freq", "neighbour", "bridge", "drift")
 _QUANTILES = (0.01, 0.5, 0.99)
 #: Activity-level bins of the neighbour criterion's reference.
 _LEVEL_BINS = 6
+#: Low edge (Hz) of the array criteria's band-pass (order 4, to ``high_hz``).
+_CLEAN_LOW_HZ = 20.0
 
 
 @dataclass(frozen=True)
@@ -87,6 +137,18 @@ class QualityThresholds:
     k, n, m : int
         Hysteresis: flag after ``k`` of the last ``n`` windows fired, clear
         after ``m`` clean windows.
+    low_freq_hold_s : float
+        A flag whose episode saw ``low_freq`` or ``drift`` clears after this
+        long clean (seconds).
+    span_s : float
+        Span of the running statistics of the array criteria at score time.
+    drift_rms, drift_low_share, drift_band, array_flat, array_mains,
+    fit_neighbour, fit_share
+        The array criteria (see the module docstring); ``fit_share`` is the
+        share of training segments a criterion must fail in for the channel
+        to be bad at fit.
+
+    ``mains_hz`` None (the default) finds 50 or 60 Hz from the training data.
     """
 
     window_s: float = 0.05
@@ -100,7 +162,7 @@ class QualityThresholds:
     lf_ratio: float = 3.0
     neighbour_ratio: float = 1.5
     bridge_ratio: float = 0.05
-    mains_hz: float = 50.0
+    mains_hz: float | None = None
     mains_width_hz: float = 5.0
     low_hz: float = 10.0
     high_hz: float = 500.0
@@ -108,10 +170,21 @@ class QualityThresholds:
     k: int = 2
     n: int = 3
     m: int = 4
+    low_freq_hold_s: float = 1.0
+    span_s: float = 1.0
+    drift_rms: float = 10.0
+    drift_low_share: float = 0.9
+    drift_band: float = 3.0
+    array_flat: float = 0.3
+    array_mains: float = 4.0
+    fit_neighbour: float = 6.0
+    fit_share: float = 0.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "mains_hz" and v is None:
+                continue  # found from the training data
             if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:
                 raise ValueError(f"{f.name}={v!r}: expected a positive number")
         for name in ("k", "n", "m"):
@@ -119,6 +192,9 @@ class QualityThresholds:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected a positive integer")
         if self.k > self.n:
             raise ValueError(f"k={self.k}, n={self.n}: expected k <= n (flag after k of the last n windows)")
+        for name in ("drift_low_share", "fit_share"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: expected a share in (0, 1]")
         if self.low_hz >= self.high_hz:
             raise ValueError(f"low_hz={self.low_hz}, high_hz={self.high_hz}: expected low_hz < high_hz")
 
@@ -148,15 +224,24 @@ class QualityReport:
         Before hysteresis: some criterion fired in the window.
     criterion : ndarray of int8, same shape
         1 + index into :data:`CRITERIA` of the criterion behind the flag (the
-        last one that fired while the flag holds), 0 where not flagged.
+        last one that fired while the flag holds), 0 where not flagged
+        (``flagged``; where flagged but not ``bad``, ``drift``).
     window_samples : int
         Samples per window; window ``w`` ends at sample ``(w + 1) * window_samples``.
+    flagged : ndarray of bool, same shape
+        ``bad`` and the channels flagged but kept for decoding (drifting,
+        with a band-passed signal like the grid's; see the module docstring).
     """
 
     bad: np.ndarray
     fired: np.ndarray
     criterion: np.ndarray
     window_samples: int
+    flagged: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.flagged is None:
+            self.flagged = self.bad
 
     def sample_mask(self, n_samples: int, *, start: int = 0) -> np.ndarray:
         """The flags as a per-sample mask, causally: a window's decision holds from its end on.
@@ -272,8 +357,19 @@ class QualityMonitor:
             raise ValueError(f"low_hz={th.low_hz} at fs={fs:g}: expected below {high:g} Hz")
         self._band = scipy.signal.butter(2, [th.low_hz, high], btype="band", fs=self.fs, output="sos")
         self._low = scipy.signal.butter(2, min(th.lf_hz, 0.45 * self.fs), btype="low", fs=self.fs, output="sos")
+        # The array criteria's band: as steep as the decoder's band-pass (order 4), from 20 Hz,
+        # so a drift of tens of mV does not leak into it through the band edge.
+        self._clean = scipy.signal.butter(4, [min(_CLEAN_LOW_HZ, 0.5 * high), high], btype="band", fs=self.fs,
+                                          output="sos")
         self.reference: dict[str, np.ndarray] | None = None
         self.shape: tuple[int, int, int] | None = None
+        #: Mains frequency used (Hz): ``thresholds.mains_hz`` or found at fit.
+        self.mains_hz_: float = 50.0 if th.mains_hz is None else float(th.mains_hz)
+        #: Channels bad from the start: one dict per channel (see :meth:`fit`).
+        self.bad_at_fit_: list[dict] = []
+        self._fit_bad: np.ndarray | None = None
+        self._fit_masked: np.ndarray | None = None
+        self._fit_code: np.ndarray | None = None
 
     # -- features
     def _causal(self, sos: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -320,7 +416,7 @@ class QualityMonitor:
         in_band = (freqs >= th.low_hz) & (freqs <= th.high_hz)
         hum = np.zeros_like(freqs, dtype=bool)
         for h in (1, 3, 5):
-            hum |= np.abs(freqs - h * th.mains_hz) <= max(th.mains_width_hz, self.fs / raw.shape[3])
+            hum |= np.abs(freqs - h * self.mains_hz_) <= max(th.mains_width_hz, self.fs / raw.shape[3])
         total = np.tensordot(spec, in_band.astype(float), axes=([3], [0]))
         hum_power = np.tensordot(spec, (hum & in_band).astype(float), axes=([3], [0]))
         # Hum RMS in mV (Parseval with the Hann window's power), judged against the
@@ -329,6 +425,15 @@ class QualityMonitor:
         feats["powerline"] = np.sqrt(hum_power / norm)
         feats["powerline_share"] = hum_power / (total + 1e-30)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
+        # What the array criteria's running statistics are made of (per window).
+        feats["_raw_mean"] = raw.mean(axis=3)
+        feats["_low_mean"] = low.mean(axis=3)
+        feats["_low_var"] = low_c.var(axis=3)
+        feats["_hum_power"] = hum_power
+        feats["_band_power"] = total
+        clean = self._windows(self._causal(self._clean, x))
+        feats["_clean_power"] = np.mean(clean**2, axis=3)
+        feats["_clean"] = clean.astype(np.float32)
         return feats
 
     def _neighbour_scores(
@@ -352,9 +457,91 @@ class QualityMonitor:
             nearest = np.where(ok, np.minimum(nearest, rms(band - nb) / own), nearest)
         return disagree, nearest, level
 
+    # -- the array's statistics
+    def _span_stats(self, f: dict[str, np.ndarray], span: int | None) -> dict[str, np.ndarray]:
+        """Running statistics over the trailing ``span`` windows (None: the whole segment).
+
+        Pops the window features' private parts; each output has shape
+        (S, N, G, R, C) (``span`` None: (S, G, R, C)). ``raw_rms`` is the RMS
+        of the raw signal with the span's mean removed, ``low_share`` the
+        share of that power below ``lf_hz``, ``band_rms`` the RMS band-passed
+        from 20 Hz (order 4),
+        ``mains_share`` the hum's share of the band power.
+        """
+        raw_mean, low_mean, low_var = f.pop("_raw_mean"), f.pop("_low_mean"), f.pop("_low_var")
+        hum, total, clean = f.pop("_hum_power"), f.pop("_band_power"), f.pop("_clean_power")
+        f.pop("_clean", None)
+        n_win = raw_mean.shape[1]
+        L = n_win if span is None else max(1, min(int(span), n_win))
+
+        def trail(a: np.ndarray) -> np.ndarray:
+            # Mean over windows (w - L, w], fewer at the start: causal.
+            cs = np.cumsum(a, axis=1)
+            out = cs.copy()
+            out[:, L:] -= cs[:, :-L]
+            return out / np.minimum(np.arange(1, n_win + 1), L).reshape(1, -1, *([1] * (a.ndim - 2)))
+
+        # Variance over the span = mean within-window variance + variance of the window means.
+        raw_var = trail(f["raw_std"] ** 2) + trail(raw_mean**2) - trail(raw_mean) ** 2
+        low_var_span = trail(low_var) + trail(low_mean**2) - trail(low_mean) ** 2
+        raw_var = np.maximum(raw_var, 0.0)
+        out = {
+            "raw_rms": np.sqrt(raw_var),
+            "low_share": np.clip(low_var_span, 0.0, None) / (raw_var + 1e-30),
+            "band_rms": np.sqrt(trail(clean)),
+            "mains_share": trail(hum) / (trail(total) + 1e-30),
+        }
+        if span is None:
+            out = {k: v[:, -1] for k, v in out.items()}
+        return out
+
+    @staticmethod
+    def _grid_median(a: np.ndarray, exclude: np.ndarray | None) -> np.ndarray:
+        """Median over each grid's channels (the last two axes), ``exclude`` (G, R, C) left out."""
+        if exclude is not None and exclude.any():
+            a = np.where(exclude, np.nan, a)
+            return np.nanmedian(a, axis=(-2, -1), keepdims=True)
+        return np.median(a, axis=(-2, -1), keepdims=True)
+
+    def _fit_criteria(self, stats: dict[str, np.ndarray], band: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Array criteria of whole training segments: codes (S, G, R, C) and the ratios behind them."""
+        th = self.thresholds
+        med = {k: self._grid_median(v, None) for k, v in stats.items()}
+        ratio = {
+            "raw_rms": stats["raw_rms"] / (med["raw_rms"] + 1e-30),
+            "band_rms": stats["band_rms"] / (med["band_rms"] + 1e-30),
+            "low_share": stats["low_share"],
+            "mains": stats["mains_share"] / (med["mains_share"] + 1e-30),
+        }
+        flat = (ratio["raw_rms"] <= th.array_flat) & (ratio["band_rms"] <= th.array_flat)
+        hum = (ratio["mains"] >= th.array_mains) & (stats["mains_share"] >= th.powerline_share)
+        drift = (ratio["raw_rms"] >= th.drift_rms) & (stats["low_share"] >= th.drift_low_share)
+        suspect = flat | hum | drift
+        # Disagreement over the whole segment, the suspects left out of the interpolation.
+        interp, count = live_neighbour_mean(band, ~suspect[:, None, :, None])
+        err = np.sqrt(np.mean((band - interp) ** 2, axis=(1, 3)))
+        level = np.sqrt(np.mean(interp**2, axis=(1, 3)))
+        disagree = np.where(count[:, 0, :, 0] > 0, err / (level + 1e-12), np.nan)
+        ratio["neighbour"] = disagree / (self._grid_median(disagree, suspect[:1].all(axis=0)) + 1e-12)
+        neighbour = ~suspect & (ratio["neighbour"] >= th.fit_neighbour)
+        code = np.zeros(flat.shape, dtype=np.int8)
+        for name, hit in (("neighbour", neighbour), ("drift", drift), ("powerline", hum), ("flat", flat)):
+            code = np.where(hit, np.int8(CRITERIA.index(name) + 1), code)
+        return code, ratio
+
     # -- fitting and scoring
     def fit(self, emg: np.ndarray, *, chunk_segments: int = 16) -> QualityMonitor:
-        """Fit the per-channel references on training recordings (raw, mV).
+        """Fit the per-channel references on training recordings (raw, mV), the array's first.
+
+        Channels bad from the start (see the module docstring) are found
+        first, segment by segment against their grid, and reported in
+        :attr:`bad_at_fit_`: one dict per channel with ``grid``, ``row``,
+        ``col`` (0-based), ``criterion``, ``segments`` (training segments it
+        failed in, of ``n_segments``), ``masked`` (``"always"``, or for
+        ``drift`` ``"by window"``: where its band-passed signal is bad), the
+        medians over the training segments of its ``raw_rms``, ``band_rms``,
+        ``mains`` and ``neighbour`` ratios to the grid's median and of its
+        ``low_share``, and ``evidence`` (those in words).
 
         Parameters
         ----------
@@ -369,11 +556,53 @@ class QualityMonitor:
         x = np.asarray(emg)
         if x.ndim != 5:
             raise ValueError(f"emg: expected shape (n_segments, n_grids, n_samples, R, C), got {x.shape}")
+        th = self.thresholds
+        if th.mains_hz is None:
+            self.mains_hz_ = find_mains(x, self.fs)
+        # 1. The array: each training segment's channels against their grid.
+        codes, ratios = [], {}
+        for s0 in range(0, x.shape[0], chunk_segments):
+            f = self.features(x[s0 : s0 + chunk_segments])
+            f.pop("_band")
+            clean = f["_clean"]
+            code, ratio = self._fit_criteria(self._span_stats(f, None), clean)
+            codes.append(code)
+            for k, v in ratio.items():
+                ratios.setdefault(k, []).append(v)
+        code = np.concatenate(codes)  # (S, G, R, C)
+        ratios = {k: np.concatenate(v) for k, v in ratios.items()}
+        n_seg = code.shape[0]
+        fit_code = np.zeros(code.shape[1:], dtype=np.int8)
+        for name in ("neighbour", "drift", "powerline", "flat"):  # the last set wins: flat first
+            i = CRITERIA.index(name) + 1
+            fit_code = np.where((code == i).mean(axis=0) >= th.fit_share, np.int8(i), fit_code)
+        bad_fit = fit_code > 0
+        self._fit_code, self._fit_bad = fit_code, bad_fit
+        self._fit_masked = bad_fit & (fit_code != CRITERIA.index("drift") + 1)
+        self.bad_at_fit_ = []
+        for g, r, c in zip(*np.nonzero(bad_fit), strict=True):
+            name = CRITERIA[fit_code[g, r, c] - 1]
+            ev = {k: float(np.nanmedian(v[:, g, r, c])) for k, v in ratios.items()}
+            self.bad_at_fit_.append({
+                "grid": int(g), "row": int(r), "col": int(c), "criterion": name,
+                "segments": int((code[:, g, r, c] == fit_code[g, r, c]).sum()), "n_segments": n_seg,
+                "masked": "by window" if name == "drift" else "always",
+                **ev,
+                "evidence": (
+                    f"{name} in {int((code[:, g, r, c] == fit_code[g, r, c]).sum())} of {n_seg} training "
+                    f"segments: raw RMS {ev['raw_rms']:.2g}x the grid's median, band-passed RMS "
+                    f"{ev['band_rms']:.2g}x, {100 * ev['low_share']:.0f}% of the power below "
+                    f"{th.lf_hz:g} Hz, mains share {ev['mains']:.2g}x, neighbour disagreement "
+                    f"{ev['neighbour']:.2g}x (medians over the segments)"
+                ),
+            })
+        # 2. The per-channel references, the bad channels out of every interpolation.
         parts: dict[str, list[np.ndarray]] = {}
         for s0 in range(0, x.shape[0], chunk_segments):
             f = self.features(x[s0 : s0 + chunk_segments])
             band = f.pop("_band")
-            live = np.ones(f["raw_std"].shape, dtype=bool)
+            self._span_stats(f, 1)  # drop the private parts
+            live = np.broadcast_to(~bad_fit, f["raw_std"].shape)
             f["neighbour"], f["closest"], f["level"] = self._neighbour_scores(band, live)
             for k, v in f.items():
                 parts.setdefault(k, []).append(v.reshape(-1, *v.shape[2:]))  # (S*N, G, R, C)
@@ -388,19 +617,22 @@ class QualityMonitor:
         by_level = np.stack([
             np.nanquantile(np.where(which == b, disagree, np.nan), 0.99, axis=0) for b in range(_LEVEL_BINS)
         ])  # (B, G, R, C)
-        self._level_edges = edges
-        self._neighbour_by_level = np.fmax.accumulate(by_level[::-1], axis=0)[::-1]  # never rising with level
+        self._level_edges = _grid_fill(edges, bad_fit)
+        self._neighbour_by_level = _grid_fill(np.fmax.accumulate(by_level[::-1], axis=0)[::-1], bad_fit)
         for k, v in parts.items():
             all_w = np.concatenate(v)
             q = np.nanquantile(all_w, _QUANTILES, axis=0)  # (3, G, R, C)
-            grid_median = np.nanmedian(q.reshape(3, q.shape[1], -1), axis=-1)[:, :, None, None]
+            # The grid's median without the channels bad at fit; theirs is the grid's.
+            q = _grid_fill(q, bad_fit)
+            grid_median = np.nanmedian(np.where(bad_fit, np.nan, q).reshape(3, q.shape[1], -1), axis=-1)
+            grid_median = grid_median[:, :, None, None]
             ref[k] = np.clip(q, grid_median / spread, grid_median * spread)
         self.reference = ref
         self.shape = tuple(x.shape[i] for i in (1, 3, 4))
         return self
 
     def score(self, emg: np.ndarray) -> QualityReport:
-        """Score consecutive windows of recordings with the fitted references.
+        """Score consecutive windows of recordings with the fitted references and the array.
 
         Parameters
         ----------
@@ -422,33 +654,113 @@ class QualityMonitor:
         th, ref = self.thresholds, self.reference
         f = self.features(x)
         band = f.pop("_band")
+        span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
+        excl = self._fit_bad
+        med = {k: self._grid_median(v, excl) for k, v in span.items()}
+        raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
+        drifting = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
+        drifting |= excl & (self._fit_code == CRITERIA.index("drift") + 1)
+        flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= th.array_flat * med["band_rms"])
+        hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
+            span["mains_share"] >= th.powerline_share)
+        band_high = span["band_rms"] >= th.drift_band * med["band_rms"]
         q01 = {k: v[0] for k, v in ref.items()}
         q99 = {k: v[2] for k, v in ref.items()}
         tests = [
-            f["raw_std"] < th.flat_ratio * q01["raw_std"],
+            (f["raw_std"] < th.flat_ratio * q01["raw_std"]) | flat_a,
             f["clip_run"] >= th.clip_run_s,
-            (f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share),
+            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share))
+            | hum_a,
             f["band_rms"] > th.rms_high * q99["band_rms"],
             f["band_rms"] < th.rms_low * q01["band_rms"],
-            f["low_freq"] > th.lf_ratio * q99["low_freq"],
+            # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
+            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
         ]
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
-        disagree, closest, level = self._neighbour_scores(band, first == 0)
+        drift_code = np.int8(CRITERIA.index("drift") + 1)
+        # A drifting channel is masked where its band-passed signal is bad against the grid's.
+        first = np.where(drifting & (first == 0) & band_high, drift_code, first)
+        # Drifting channels and the channels bad at fit are no one's interpolation.
+        live = (first == 0) & ~drifting & ~excl
+        disagree, closest, level = self._neighbour_scores(band, live)
         which = (level[None] > self._level_edges[:, None, None]).sum(axis=0)  # (S, N, G, R, C)
         limit = np.choose(which, self._neighbour_by_level)  # the reference at each window's level
-        neighbour = (first == 0) & (disagree > th.neighbour_ratio * limit)
+        neighbour = live & (disagree > th.neighbour_ratio * limit)
         # Second pass without the first pass's suspects: a healthy channel beside a bad
         # one disagrees only through that neighbour, and is cleared here.
-        disagree, _, _ = self._neighbour_scores(band, (first == 0) & ~neighbour, closest=False)
-        neighbour = (first == 0) & (disagree > th.neighbour_ratio * limit)
-        bridge = (first == 0) & ~neighbour & (closest < th.bridge_ratio)
+        disagree, _, _ = self._neighbour_scores(band, live & ~neighbour, closest=False)
+        neighbour = live & (disagree > th.neighbour_ratio * limit)
+        bridge = live & ~neighbour & (closest < th.bridge_ratio)
         first = np.where(neighbour, np.int8(7), first)
         first = np.where(bridge, np.int8(8), first)
+        # Channels masked from the start: every window fires, with their criterion where none other.
+        first = np.where(self._fit_masked & (first == 0), self._fit_code, first)
         fired = first > 0
-        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m)
-        return QualityReport(bad=bad, fired=fired, criterion=criterion, window_samples=self.window_samples)
+        hold = max(th.m, int(np.ceil(th.low_freq_hold_s * self.fs / self.window_samples)))
+        held = (CRITERIA.index("low_freq") + 1, int(drift_code))
+        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, hold_m=hold, hold_codes=held)
+        drift_flag, _ = _hysteresis(drifting, np.where(drifting, drift_code, 0).astype(np.int8), th.k, th.n,
+                                    th.m, hold_m=hold, hold_codes=held)
+        # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
+        bad |= self._fit_masked
+        criterion = np.where(bad & (criterion == 0), self._fit_code, criterion)
+        flagged = bad | drift_flag | excl
+        criterion = np.where(flagged & ~bad, np.where(excl, self._fit_code, drift_code), criterion)
+        return QualityReport(bad=bad, fired=fired | drifting | excl, criterion=criterion.astype(np.int8),
+                             window_samples=self.window_samples, flagged=flagged)
+
+
+def _grid_fill(a: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """``a`` (..., G, R, C) with the ``bad`` channels' values set to their grid's median of the others."""
+    if not bad.any():
+        return a
+    fill = np.nanmedian(np.where(bad, np.nan, a).reshape(*a.shape[:-2], -1), axis=-1)[..., None, None]
+    return np.where(bad, fill, a)
+
+
+def find_mains(emg: np.ndarray, fs: float, *, default: float = 50.0, prominence: float = 5.0) -> float:
+    """The mains frequency of recordings, 50 or 60 Hz, from the channels that hum.
+
+    Welch's periodogram (1 s segments, or the segment's length) of each
+    channel and segment, mean removed; at 50 and 60 Hz (and their 3rd
+    harmonics) the peak bin over the median of the bins 3-8 Hz away (EMG's
+    broad spectrum gives about 1.5); the 99th percentile of that ratio over
+    the channels and segments (hum is often on a few contacts only). The
+    frequency whose peak stands out more wins if it stands ``prominence``
+    times above its neighbours; else (nothing hums) ``default``.
+
+    Parameters
+    ----------
+    emg : ndarray, shape (n_segments, n_grids, n_samples, R, C)
+        Raw signal (up to 16 segments are used).
+    fs : float
+
+    Returns
+    -------
+    float
+        50.0 or 60.0, or ``default``.
+    """
+    x = np.asarray(emg[:16], dtype=np.float64)
+    nper = min(x.shape[2], int(fs))
+    freqs, psd = scipy.signal.welch(x, fs=fs, nperseg=nper, axis=2, detrend="constant")
+    spec = np.moveaxis(psd, 2, -1).reshape(-1, freqs.size)  # (segments * channels, F)
+    score = {}
+    for f0 in (50.0, 60.0):
+        parts = [0.0]
+        for h in (1, 3):
+            fc = h * f0
+            if fc + 8 >= fs / 2:
+                continue
+            peak = spec[:, np.abs(freqs - fc) <= max(1.0, fs / nper)].max(axis=1)
+            side = (np.abs(freqs - fc) >= 3) & (np.abs(freqs - fc) <= 8)
+            if not side.any():
+                continue
+            parts.append(float(np.quantile(peak / (np.median(spec[:, side], axis=1) + 1e-30), 0.99)))
+        score[f0] = max(parts)
+    best = max(score, key=score.get)
+    return best if score[best] >= prominence else float(default)
 
 
 def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
@@ -462,18 +774,29 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     return best
 
 
-def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """Flag after k of the last n windows fired; clear after m clean windows (axis 1 is time)."""
+def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *, hold_m: int | None = None,
+                hold_codes: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Flag after k of the last n windows fired; clear after m clean windows (axis 1 is time).
+
+    A flag whose episode (or the n windows that raised it) saw a criterion of
+    ``hold_codes`` clears after ``hold_m`` clean windows instead.
+    """
     n_win = fired.shape[1]
     bad = np.zeros_like(fired)
     crit = np.zeros_like(first)
     state = np.zeros(fired.shape[:1] + fired.shape[2:], dtype=bool)
     reason = np.zeros(state.shape, dtype=np.int8)
     clean_run = np.zeros(state.shape, dtype=np.int64)
+    long_hold = np.zeros(state.shape, dtype=bool)
+    holds = fired & np.isin(first, hold_codes) if hold_codes and hold_m is not None else None
     for w in range(n_win):
         recent = fired[:, max(0, w - n + 1) : w + 1].sum(axis=1)
         clean_run = np.where(fired[:, w], 0, clean_run + 1)
-        state = np.where(state, clean_run < m, recent >= k)
+        if holds is None:
+            state = np.where(state, clean_run < m, recent >= k)
+        else:
+            long_hold = np.where(state, long_hold | holds[:, w], holds[:, max(0, w - n + 1) : w + 1].any(axis=1))
+            state = np.where(state, clean_run < np.where(long_hold, hold_m, m), recent >= k)
         reason = np.where(fired[:, w], first[:, w], reason)
         bad[:, w] = state
         crit[:, w] = np.where(state, reason, 0)
