@@ -4,6 +4,7 @@ import warnings
 
 import numpy as np
 import pytest
+import scipy.signal
 
 from robustemg.augment import make_mask_banks
 from robustemg.data import load_subject
@@ -112,3 +113,129 @@ def test_real_recordings_clean_channels_are_rarely_flagged():
     per_channel = bad.mean(axis=(0, 1))[0]
     # Most electrodes are healthy; the few with real contact problems may be flagged.
     assert (per_channel < 0.02).mean() > 0.85
+
+
+def _array_with_bad_contacts(n_seg=6, fs=1000.0, seconds=3.0, seed=0):
+    """A 1 x 8 x 8 array of correlated band-limited 'EMG' (neighbours share a common source),
+    with contact (2, 3) drifting (a 0.3-2 Hz wander 30x the EMG), (5, 5) flat (amplifier
+    noise only) and (6, 1) humming (60 Hz 20x the EMG), in every segment."""
+    rng = np.random.default_rng(seed)
+    t = int(seconds * fs)
+    sos = scipy.signal.butter(4, [30, 300], btype="band", fs=fs, output="sos")
+    common = scipy.signal.sosfilt(sos, rng.standard_normal((n_seg, t, 1, 1)), axis=1)
+    own = scipy.signal.sosfilt(sos, rng.standard_normal((n_seg, t, 8, 8)), axis=1)
+    x = 0.05 * (common + 0.4 * own)  # (S, T, 8, 8) mV
+    low = scipy.signal.butter(2, [0.3, 2.0], btype="band", fs=fs, output="sos")
+    wander = scipy.signal.sosfilt(low, rng.standard_normal((n_seg, t + 2000)), axis=1)[:, 2000:]
+    wander *= 30 * x.std() / wander.std()
+    x[:, :, 2, 3] += wander
+    x[:, :, 5, 5] = 0.001 * rng.standard_normal((n_seg, t))
+    x[:, :, 6, 1] += 20 * x.std() * np.sqrt(2) * np.sin(2 * np.pi * 60 * np.arange(t) / fs)
+    return np.moveaxis(x, 1, 2)[:, None].transpose(0, 1, 3, 2, 4)  # (S, 1, T, 8, 8)
+
+
+@pytest.fixture(scope="module")
+def bad_contact_monitor():
+    x = _array_with_bad_contacts()
+    return QualityMonitor(1000.0).fit(x[:3]), x[3:]
+
+
+def test_contacts_bad_from_the_start_are_found_at_fit_with_their_criterion(bad_contact_monitor):
+    monitor, _ = bad_contact_monitor
+    found = {(b["row"], b["col"]): b for b in monitor.bad_at_fit_}
+    assert set(found) == {(2, 3), (5, 5), (6, 1)}
+    assert found[(2, 3)]["criterion"] == "drift" and found[(2, 3)]["raw_rms"] >= 10
+    assert found[(2, 3)]["low_share"] >= 0.9 and found[(2, 3)]["masked"] == "by window"
+    assert found[(5, 5)]["criterion"] == "flat" and found[(5, 5)]["raw_rms"] <= 0.3
+    assert found[(6, 1)]["criterion"] == "powerline" and found[(6, 1)]["mains"] >= 4
+    assert all(b["segments"] == 3 and "training segments" in b["evidence"] for b in found.values())
+    assert monitor.mains_hz_ == 60.0  # found from the data: the humming contact
+
+
+def test_contacts_bad_from_the_start_are_flagged_in_every_window(bad_contact_monitor):
+    from robustemg.quality import CRITERIA
+
+    monitor, test = bad_contact_monitor
+    rep = monitor.score(test)
+    for (r, c), name in (((2, 3), "drift"), ((5, 5), "flat"), ((6, 1), "powerline")):
+        assert rep.flagged[:, :, 0, r, c].all(), name
+        assert (np.asarray(CRITERIA)[rep.criterion[:, :, 0, r, c] - 1] == name).mean() > 0.9
+    # Flat and humming contacts are masked for decoding from the first window on.
+    assert rep.bad[:, :, 0, 5, 5].all() and rep.bad[:, :, 0, 6, 1].all()
+    # The healthy contacts are left alone.
+    healthy = np.ones((8, 8), dtype=bool)
+    healthy[[2, 5, 6], [3, 5, 1]] = False
+    assert rep.flagged[:, :, 0][:, :, healthy].mean() < 0.01
+
+
+def test_contacts_bad_from_the_start_are_out_of_their_neighbours_interpolation(bad_contact_monitor):
+    monitor, test = bad_contact_monitor
+    f = monitor.features(test)
+    band = f["_band"]
+    live = np.ones(f["raw_std"].shape, dtype=bool)
+    live[..., 2, 3] = live[..., 5, 5] = live[..., 6, 1] = False
+    with_bad = monitor._neighbour_scores(band, np.ones_like(live), closest=False)[0]
+    without = monitor._neighbour_scores(band, live, closest=False)[0]
+    # What the monitor sees at the drifting contact's neighbour (1, 3): only without the drift.
+    assert np.median(with_bad[..., 0, 1, 3]) > 1.2 * np.median(without[..., 0, 1, 3])
+    rep = monitor.score(test)
+    for r, c in ((1, 3), (3, 3), (2, 2), (2, 4), (4, 5), (5, 4), (6, 5), (5, 1), (6, 2), (7, 1)):
+        assert rep.flagged[:, :, 0, r, c].mean() < 0.02, (r, c)
+
+
+def test_a_drifting_contact_is_masked_where_its_band_passed_signal_is_bad():
+    """The rule: drifting (flagged) always; masked where the band-passed RMS (from 20 Hz,
+    order 4) over the running span is >= drift_band x the grid median."""
+    x = _array_with_bad_contacts(seed=1)
+    clean = x.copy()
+    clean[:, :, :, 5, 5] = x[:, :, :, 4, 4]
+    clean[:, :, :, 6, 1] = x[:, :, :, 7, 1]
+    monitor = QualityMonitor(1000.0).fit(clean[:3])
+    rep = monitor.score(clean[3:])
+    assert rep.flagged[:, :, 0, 2, 3].all() and not rep.bad[:, 20:, 0, 2, 3].any()  # its EMG is fine
+    loud = clean[3:].copy()
+    loud[:, :, :, 2, 3] *= 4  # now its band-passed signal too is 4x the grid's
+    rep = monitor.score(loud)
+    assert rep.flagged[:, :, 0, 2, 3].all() and rep.bad[:, 20:, 0, 2, 3].mean() > 0.9
+
+
+def test_mains_is_found_or_set():
+    from robustemg.quality import find_mains
+
+    rng = np.random.default_rng(0)
+    t = np.arange(2000) / 1000.0
+    x = rng.standard_normal((2, 1, 2000, 4, 4)) * 0.01
+    assert find_mains(x, 1000.0) == 50.0  # nothing hums: the default
+    x[:, :, :, 1, 1] += 0.2 * np.sin(2 * np.pi * 60 * t)
+    assert find_mains(x, 1000.0) == 60.0
+    assert QualityMonitor(1000.0, QualityThresholds(mains_hz=50.0)).fit(x).mains_hz_ == 50.0
+    assert QualityMonitor(1000.0).fit(x).mains_hz_ == 60.0
+
+
+@pytest.mark.slow  # reads the real recordings
+def test_real_session_2_channels_16_and_56_drift_from_the_start():
+    from robustemg.data.realism import flexemg_folder, read_flexemg
+    from robustemg.paths import repo_root
+
+    folder = flexemg_folder(repo_root())
+    if not folder.is_dir():
+        pytest.skip(f"{folder} is absent (the real FlexEMG recordings beside the clone)")
+    real = read_flexemg(folder, "001-Session2Test")
+    emg = real.raw[..., real.arraymap][:, None]  # (10, 1, T, 16, 4)
+    where = {int(real.arraymap[r, c]) + 1: (r, c) for r in range(16) for c in range(4)}
+    for trials in (slice(0, 5), slice(5, 10)):
+        monitor = QualityMonitor(1000.0, QualityThresholds(high_hz=450.0)).fit(emg[trials])
+        found = {(b["row"], b["col"]): b for b in monitor.bad_at_fit_}
+        for ch in (16, 56):
+            b = found[where[ch]]
+            assert b["criterion"] == "drift" and b["segments"] == 5  # in every trial
+            assert b["raw_rms"] >= 10 and b["low_share"] >= 0.95, b["evidence"]
+    # The masking rule on these two: masked where the running band-passed RMS is
+    # >= drift_band x the grid's; channel 16's band-passed signal reaches it more often
+    # (3.5x the median in trials 1, 6, 9) than 56's (at most 2.6x).
+    monitor = QualityMonitor(1000.0, QualityThresholds(high_hz=450.0)).fit(emg[:5])
+    rep = monitor.score(emg[5:])
+    for ch in (16, 56):
+        assert rep.flagged[:, :, 0][(slice(None), slice(None), *where[ch])].mean() > 0.5
+    masked = {ch: rep.bad[:, :, 0][(slice(None), slice(None), *where[ch])].mean() for ch in (16, 56)}
+    assert masked[16] > masked[56]

@@ -171,7 +171,7 @@ class QualityThresholds:
     n: int = 3
     m: int = 4
     low_freq_hold_s: float = 1.0
-    span_s: float = 1.0
+    span_s: float = 5.0
     drift_rms: float = 10.0
     drift_low_share: float = 0.9
     drift_band: float = 3.0
@@ -513,7 +513,7 @@ class QualityMonitor:
             "low_share": stats["low_share"],
             "mains": stats["mains_share"] / (med["mains_share"] + 1e-30),
         }
-        flat = (ratio["raw_rms"] <= th.array_flat) & (ratio["band_rms"] <= th.array_flat)
+        flat = (ratio["raw_rms"] <= th.array_flat) & (ratio["band_rms"] <= 2 * th.array_flat)
         hum = (ratio["mains"] >= th.array_mains) & (stats["mains_share"] >= th.powerline_share)
         drift = (ratio["raw_rms"] >= th.drift_rms) & (stats["low_share"] >= th.drift_low_share)
         suspect = flat | hum | drift
@@ -528,6 +528,55 @@ class QualityMonitor:
         for name, hit in (("neighbour", neighbour), ("drift", drift), ("powerline", hum), ("flat", flat)):
             code = np.where(hit, np.int8(CRITERIA.index(name) + 1), code)
         return code, ratio
+
+    def _mains_share(self, x: np.ndarray) -> np.ndarray:
+        """Share of the band power within 2 Hz of the mains and its 3rd and 5th harmonics over
+        whole segments (Welch, 1 Hz bins: a 50 ms window cannot tell hum from EMG), (S, G, R, C)."""
+        th = self.thresholds
+        nper = min(x.shape[2], int(self.fs))
+        freqs, psd = scipy.signal.welch(np.asarray(x, dtype=np.float64), fs=self.fs, nperseg=nper, axis=2)
+        in_band = (freqs >= th.low_hz) & (freqs <= th.high_hz)
+        hum = np.zeros(freqs.shape, dtype=bool)
+        for h in (1, 3, 5):
+            hum |= np.abs(freqs - h * self.mains_hz_) <= max(2.0, self.fs / nper)
+        return psd[:, :, hum & in_band].sum(axis=2) / (psd[:, :, in_band].sum(axis=2) + 1e-30)
+
+    def _held_from_fit(self, drift_a, raw_ratio, span, med) -> np.ndarray:
+        """Where a channel bad at fit is still held bad: from the first window until a full
+        span of the scored recording shows it healthy against its grid (another session).
+
+        A bad-at-fit channel is confirmed in a window while its running statistics are at
+        least half-way (geometrically: the square root of the threshold) to its fit
+        criterion (``neighbour``: the running band-passed RMS still off the grid's
+        by ``drift_band`` either way, the only running sign of it here); it is released at
+        the first window, ``span`` windows in, where fewer than half of the last span's
+        windows confirmed it, and stays released for the rest of the segment.
+        """
+        th = self.thresholds
+        shape = drift_a.shape
+        if self._fit_bad is None or not self._fit_bad.any():
+            return np.zeros(shape, dtype=bool)
+        code = self._fit_code
+        band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
+        confirm = np.zeros(shape, dtype=bool)
+        # Confirmed while still half-way (geometrically) to its criterion: released only when
+        # clearly like its grid, not when a drift briefly eases.
+        confirm |= (code == CRITERIA.index("drift") + 1) & (raw_ratio >= np.sqrt(th.drift_rms))
+        confirm |= (code == CRITERIA.index("flat") + 1) & (raw_ratio <= np.sqrt(th.array_flat))
+        confirm |= (code == CRITERIA.index("powerline") + 1) & (
+            span["mains_share"] >= np.sqrt(th.array_mains) * med["mains_share"])
+        confirm |= (code == CRITERIA.index("neighbour") + 1) & (
+            (band_ratio >= th.drift_band) | (band_ratio <= 1 / th.drift_band))
+        L = max(1, int(round(th.span_s * self.fs / self.window_samples)))
+        n_win = shape[1]
+        cs = np.cumsum(confirm, axis=1)
+        share = cs.astype(np.float64)
+        share[:, L:] -= cs[:, :-L]
+        share /= np.minimum(np.arange(1, n_win + 1), L).reshape(1, -1, 1, 1, 1)
+        release = share < 0.5
+        release[:, : L - 1] = False  # a full span first
+        released = np.cumsum(release, axis=1) > 0
+        return self._fit_bad & ~released
 
     # -- fitting and scoring
     def fit(self, emg: np.ndarray, *, chunk_segments: int = 16) -> QualityMonitor:
@@ -565,7 +614,9 @@ class QualityMonitor:
             f = self.features(x[s0 : s0 + chunk_segments])
             f.pop("_band")
             clean = f["_clean"]
-            code, ratio = self._fit_criteria(self._span_stats(f, None), clean)
+            stats = self._span_stats(f, None)
+            stats["mains_share"] = self._mains_share(x[s0 : s0 + chunk_segments])
+            code, ratio = self._fit_criteria(stats, clean)
             codes.append(code)
             for k, v in ratio.items():
                 ratios.setdefault(k, []).append(v)
@@ -658,9 +709,11 @@ class QualityMonitor:
         excl = self._fit_bad
         med = {k: self._grid_median(v, excl) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
-        drifting = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
-        drifting |= excl & (self._fit_code == CRITERIA.index("drift") + 1)
-        flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= th.array_flat * med["band_rms"])
+        drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
+        held = self._held_from_fit(drift_a, raw_ratio, span, med)  # (S, N, G, R, C)
+        excl = held
+        drifting = drift_a | (held & (self._fit_code == CRITERIA.index("drift") + 1))
+        flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= 2 * th.array_flat * med["band_rms"])
         hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
             span["mains_share"] >= th.powerline_share)
         band_high = span["band_rms"] >= th.drift_band * med["band_rms"]
@@ -682,7 +735,7 @@ class QualityMonitor:
         drift_code = np.int8(CRITERIA.index("drift") + 1)
         # A drifting channel is masked where its band-passed signal is bad against the grid's.
         first = np.where(drifting & (first == 0) & band_high, drift_code, first)
-        # Drifting channels and the channels bad at fit are no one's interpolation.
+        # Drifting channels and the channels held bad from the fit are no one's interpolation.
         live = (first == 0) & ~drifting & ~excl
         disagree, closest, level = self._neighbour_scores(band, live)
         which = (level[None] > self._level_edges[:, None, None]).sum(axis=0)  # (S, N, G, R, C)
@@ -696,7 +749,8 @@ class QualityMonitor:
         first = np.where(neighbour, np.int8(7), first)
         first = np.where(bridge, np.int8(8), first)
         # Channels masked from the start: every window fires, with their criterion where none other.
-        first = np.where(self._fit_masked & (first == 0), self._fit_code, first)
+        fit_masked = held & self._fit_masked
+        first = np.where(fit_masked & (first == 0), self._fit_code, first)
         fired = first > 0
         hold = max(th.m, int(np.ceil(th.low_freq_hold_s * self.fs / self.window_samples)))
         held = (CRITERIA.index("low_freq") + 1, int(drift_code))
@@ -704,7 +758,7 @@ class QualityMonitor:
         drift_flag, _ = _hysteresis(drifting, np.where(drifting, drift_code, 0).astype(np.int8), th.k, th.n,
                                     th.m, hold_m=hold, hold_codes=held)
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
-        bad |= self._fit_masked
+        bad |= fit_masked
         criterion = np.where(bad & (criterion == 0), self._fit_code, criterion)
         flagged = bad | drift_flag | excl
         criterion = np.where(flagged & ~bad, np.where(excl, self._fit_code, drift_code), criterion)
