@@ -170,7 +170,7 @@ class QualityThresholds:
     k: int = 2
     n: int = 3
     m: int = 4
-    low_freq_hold_s: float = 1.0
+    low_freq_hold_s: float = 0.2
     span_s: float = 5.0
     drift_rms: float = 10.0
     drift_low_share: float = 0.9
