@@ -433,7 +433,8 @@ def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, lo
         tag = {"model": cfg["model"], "augmentation": cfg["augmentation"]}
         logger.log_dataframe(result.per_mask.assign(**tag), "faults/per_mask.csv")
         logger.log_dataframe(result.detection.assign(**tag), "faults/detection.csv")
-        logger.log_dict({"faults": f, "thresholds": thresholds.as_dict()}, "faults/settings.json")
+        logger.log_dict({"faults": f, "thresholds": thresholds.as_dict(), "mains_hz": monitor.mains_hz_,
+                         "bad_at_fit": monitor.bad_at_fit_}, "faults/settings.json")
         logger.log_metrics({**result.metrics(), "seconds_faults": seconds})
     return result
 
