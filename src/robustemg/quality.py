@@ -541,9 +541,11 @@ class QualityMonitor:
             hum |= np.abs(freqs - h * self.mains_hz_) <= max(2.0, self.fs / nper)
         return psd[:, :, hum & in_band].sum(axis=2) / (psd[:, :, in_band].sum(axis=2) + 1e-30)
 
-    def _held_from_fit(self, drift_a, raw_ratio, span, med) -> np.ndarray:
-        """Where a channel bad at fit is still held bad: from the first window until a full
-        span of the scored recording shows it healthy against its grid (another session).
+    def _held_from_fit(self, raw_ratio, span, med) -> np.ndarray:
+        """Where a channel bad at fit is still held bad: from the first window until the
+        scored segment so far (at least a span of it; statistics since the segment's start,
+        so a drift that eases for a few seconds does not release it) shows it healthy
+        against its grid (another session).
 
         A bad-at-fit channel is confirmed in a window while its running statistics are at
         least half-way (geometrically: the square root of the threshold) to its fit
@@ -553,7 +555,7 @@ class QualityMonitor:
         windows confirmed it, and stays released for the rest of the segment.
         """
         th = self.thresholds
-        shape = drift_a.shape
+        shape = raw_ratio.shape
         if self._fit_bad is None or not self._fit_bad.any():
             return np.zeros(shape, dtype=bool)
         code = self._fit_code
@@ -705,12 +707,18 @@ class QualityMonitor:
         th, ref = self.thresholds, self.reference
         f = self.features(x)
         band = f.pop("_band")
+        private = {k: v for k, v in f.items() if k.startswith("_")}
+        # Since the segment's start (expanding): what releases a channel held bad from the fit.
+        since_start = self._span_stats({**private, "raw_std": f["raw_std"], "band_rms": f["band_rms"]},
+                                       f["raw_std"].shape[1])
         span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
         excl = self._fit_bad
         med = {k: self._grid_median(v, excl) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
-        held = self._held_from_fit(drift_a, raw_ratio, span, med)  # (S, N, G, R, C)
+        med_start = {k: self._grid_median(v, excl) for k, v in since_start.items()}
+        held = self._held_from_fit(since_start["raw_rms"] / (med_start["raw_rms"] + 1e-30), since_start,
+                                   med_start)  # (S, N, G, R, C)
         excl = held
         drifting = drift_a | (held & (self._fit_code == CRITERIA.index("drift") + 1))
         flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= 2 * th.array_flat * med["band_rms"])
