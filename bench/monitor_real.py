@@ -13,7 +13,12 @@ sessions 2 and 3. Printed:
    5th harmonics >= 20% of the power above 20 Hz and >= 5 x the trial's median
    channel's share), and the monitor's recall of each: a trial-channel counts as
    found when flagged in >= 50% of its windows (the window-level recall beside);
-2. false alarms: the share of the other channel-windows flagged (and masked);
+   also the drifting ones that the rule does not call broken (raw RMS >= 5 x the
+   median, >= 90% of the power below 10 Hz, band-passed below 3 x): real
+   contacts that drift, which the monitor is meant to flag (not to mask);
+2. false alarms: the share of the other channel-windows flagged (and masked),
+   with the drifting trial-channels left out and counted in (both printed), and
+   the criteria behind the flags;
 3. the channel-by-channel table: per folder, the channels the rule finds,
    those the monitor flags (in >= 50% of a trial's windows), the fit-time
    reports (``bad_at_fit_``) and what each disagreement is.
@@ -61,6 +66,7 @@ def trial_rule(emg: np.ndarray, mains_hz: float = 60.0) -> dict[str, np.ndarray]
     out["broken"] = (out["raw"] >= 10) & (out["band"] >= 3) & (low >= 0.95)
     out["flat"] = out["raw"] <= 0.2
     out["mains"] = (hum >= 0.2) & (out["hum"] >= 5)
+    out["drifting"] = (out["raw"] >= 5) & (low >= 0.9) & ~out["broken"]
     return out
 
 
@@ -99,8 +105,10 @@ def main(argv=None) -> int:
     rules = {name: trial_rule(data[name][0]) for name in FOLDERS}
 
     def tally(selected):
-        counts = {k: [0, 0, 0, 0] for k in ("broken", "flat", "mains")}  # found, n, windows hit, windows
+        counts = {k: [0, 0, 0, 0] for k in ("broken", "flat", "mains", "drifting")}  # found, n, hit, windows
         other = np.zeros(4)  # flagged windows, masked windows, windows, channels-with->=50%
+        with_drift = np.zeros(3)  # the same with the drifting trial-channels counted as others
+        why = np.zeros(len(CRITERIA) + 1)
         for _label, name, idx, _monitor, rep in selected:
             rule = rules[name]
             flagged = rep.flagged[:, 4:, 0]  # after the hysteresis' warm-up, (trials, N, 16, 4)
@@ -115,12 +123,15 @@ def main(argv=None) -> int:
                 counts[k][3] += int(cls.sum()) * flagged.shape[1]
             ok = np.broadcast_to(~special[:, None], flagged.shape)
             other += [flagged[ok].sum(), rep.bad[:, 4:, 0][ok].sum(), ok.sum(), 0]
-        return counts, other
+            why += np.bincount(rep.criterion[:, 4:, 0][ok & flagged], minlength=len(CRITERIA) + 1)
+            ok_d = np.broadcast_to(~(special & ~rule["drifting"][idx])[:, None], flagged.shape)
+            with_drift += [flagged[ok_d].sum(), rep.bad[:, 4:, 0][ok_d].sum(), ok_d.sum()]
+        return counts, other, with_drift, why
 
     print(f"monitor defaults ({th.high_hz:g} Hz high edge), {len(cases)} fit -> score cases")
     for title, sel in (("within each folder (5 -> 5, both ways)", cases[:10]),
                        ("session 1 -> sessions 2 and 3", cases[10:]), ("all", cases)):
-        counts, other = tally(sel)
+        counts, other, with_drift, why = tally(sel)
         print(f"\n{title}:")
         for k, (hit, n, wh, wn) in counts.items():
             rec = f"{hit / n:.3f}" if n else "-"
@@ -128,6 +139,10 @@ def main(argv=None) -> int:
             print(f"  {k:7s} trial-channels {n:3d}  recall {rec} (>= 50% of windows)  window recall {wrec}")
         print(f"  other channel-windows: flagged {other[0] / other[2]:.4f}, masked {other[1] / other[2]:.4f} "
               f"of {int(other[2])}")
+        print(f"  other channel-windows, drifting ones counted in: flagged {with_drift[0] / with_drift[2]:.4f}, "
+              f"masked {with_drift[1] / with_drift[2]:.4f} of {int(with_drift[2])}")
+        print("  criteria behind the other flags (share of other channel-windows): " + ", ".join(
+            f"{name} {why[i + 1] / other[2]:.4f}" for i, name in enumerate(CRITERIA) if why[i + 1]))
 
     print("\nchannel by channel (channel numbers 1-64 of the files; trials 1-10 of the scored folder):")
     for label, name, idx, monitor, rep in cases:
@@ -140,14 +155,15 @@ def main(argv=None) -> int:
             print(f"    at fit: ch {ch(b['row'], b['col'])}: {b['evidence']}")
         rows = {}
         for j, t in enumerate(idx):
-            for r, c in zip(*np.nonzero(flagged_tc[j] | rule["broken"][t] | rule["flat"][t] | rule["mains"][t]),
+            for r, c in zip(*np.nonzero(flagged_tc[j] | rule["broken"][t] | rule["flat"][t] | rule["mains"][t]
+                                               | rule["drifting"][t]),
                             strict=True):
                 rows.setdefault((r, c), []).append((j, t))
         for (r, c), trials in sorted(rows.items(), key=lambda kv: ch(*kv[0])):
             parts = []
             for j, t in trials:
                 kind = ("B" if rule["broken"][t, r, c] else "") + ("F" if rule["flat"][t, r, c] else "") + (
-                    "M" if rule["mains"][t, r, c] else "")
+                    "M" if rule["mains"][t, r, c] else "") + ("D" if rule["drifting"][t, r, c] else "")
                 crit = rep.criterion[j, 4:, 0, r, c]
                 crit = crit[crit > 0]
                 why = CRITERIA[np.bincount(crit).argmax() - 1] if crit.size else "-"
@@ -155,7 +171,7 @@ def main(argv=None) -> int:
                              f"(raw {rule['raw'][t, r, c]:.1f} band {rule['band'][t, r, c]:.1f} "
                              f"low {rule['low'][t, r, c]:.2f})")
             print(f"    ch {ch(r, c):2d} ({r + 1},{c + 1}): " + "; ".join(parts))
-    print("\n  (t<trial>:<rule class B broken, F flat, M mains, . none>/<share of windows flagged>/<masked>/"
+    print("\n  (t<trial>:<rule class B broken, F flat, M mains, D drifting, . none>/<share of windows flagged>/<masked>/"
           "<criterion behind most flags>(the rule's ratios to the trial's median channel))")
     print(f"\n{time.perf_counter() - t0:.0f} s")
     return 0

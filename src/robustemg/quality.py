@@ -147,6 +147,12 @@ class QualityThresholds:
         The array criteria (see the module docstring); ``fit_share`` is the
         share of training segments a criterion must fail in for the channel
         to be bad at fit.
+    release_s, active_ratio
+        A channel held bad (bad at fit, or drifting) is released only after
+        ``release_s`` of windows in a row that show it healthy against its
+        grid while the grid is active (its running band-passed RMS at least
+        ``active_ratio`` times its quietest so far in the segment): at rest
+        a contact that drifts or goes flat with movement looks like its grid.
 
     ``mains_hz`` None (the default) finds 50 or 60 Hz from the training data.
     """
@@ -179,6 +185,8 @@ class QualityThresholds:
     array_mains: float = 4.0
     fit_neighbour: float = 6.0
     fit_share: float = 0.5
+    release_s: float = 2.0
+    active_ratio: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -541,44 +549,43 @@ class QualityMonitor:
             hum |= np.abs(freqs - h * self.mains_hz_) <= max(2.0, self.fs / nper)
         return psd[:, :, hum & in_band].sum(axis=2) / (psd[:, :, in_band].sum(axis=2) + 1e-30)
 
-    def _held_from_fit(self, raw_ratio, span, med) -> np.ndarray:
-        """Where a channel bad at fit is still held bad: from the first window until the
-        scored segment so far (at least a span of it; statistics since the segment's start,
-        so a drift that eases for a few seconds does not release it) shows it healthy
-        against its grid (another session).
+    def _health_evidence(self, raw_ratio, span, med) -> np.ndarray:
+        """Windows (S, N, G, R, C) that show each channel clearly healthy against its grid for the
+        criterion it is held by (its fit-time criterion; ``drift`` where it has none).
 
-        A bad-at-fit channel is confirmed in a window while its running statistics are at
-        least half-way (geometrically: the square root of the threshold) to its fit
-        criterion (``neighbour``: the running band-passed RMS still off the grid's
-        by ``drift_band`` either way, the only running sign of it here); it is released at
-        the first window, ``span`` windows in, where fewer than half of the last span's
-        windows confirmed it, and stays released for the rest of the segment.
+        Evidence needs the statistics at most half-way (geometrically: the square root of
+        the threshold) to the criterion, and, but for ``powerline``, a grid that is active:
+        its running band-passed RMS at least ``active_ratio`` times its quietest so far in the
+        segment (causal). At rest a contact that drifts or goes flat with movement reads like
+        its grid (subject 1: channels 23/24 of session 1 and 16/56 of session 2 read 0.2-2.6x
+        the grid's median raw RMS in each trial's first 5 s of rest, 10-60x in movement).
         """
         th = self.thresholds
-        shape = raw_ratio.shape
-        if self._fit_bad is None or not self._fit_bad.any():
-            return np.zeros(shape, dtype=bool)
-        code = self._fit_code
+        code = self._fit_code if self._fit_code is not None else np.zeros(raw_ratio.shape[2:], dtype=np.int8)
+        level = med["band_rms"]  # (S, N, G, 1, 1)
+        active = level >= th.active_ratio * np.minimum.accumulate(level, axis=1)
         band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
-        confirm = np.zeros(shape, dtype=bool)
-        # Confirmed while still half-way (geometrically) to its criterion: released only when
-        # clearly like its grid, not when a drift briefly eases.
-        confirm |= (code == CRITERIA.index("drift") + 1) & (raw_ratio >= np.sqrt(th.drift_rms))
-        confirm |= (code == CRITERIA.index("flat") + 1) & (raw_ratio <= np.sqrt(th.array_flat))
-        confirm |= (code == CRITERIA.index("powerline") + 1) & (
-            span["mains_share"] >= np.sqrt(th.array_mains) * med["mains_share"])
-        confirm |= (code == CRITERIA.index("neighbour") + 1) & (
-            (band_ratio >= th.drift_band) | (band_ratio <= 1 / th.drift_band))
-        L = max(1, int(round(th.span_s * self.fs / self.window_samples)))
-        n_win = shape[1]
-        cs = np.cumsum(confirm, axis=1)
-        share = cs.astype(np.float64)
-        share[:, L:] -= cs[:, :-L]
-        share /= np.minimum(np.arange(1, n_win + 1), L).reshape(1, -1, 1, 1, 1)
-        release = share < 0.5
-        release[:, : L - 1] = False  # a full span first
-        released = np.cumsum(release, axis=1) > 0
-        return self._fit_bad & ~released
+        drift = active & (raw_ratio < np.sqrt(th.drift_rms))
+        flat = active & (raw_ratio > np.sqrt(th.array_flat))
+        hum = span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"]
+        nb = active & (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band))
+        out = drift
+        for name, ok in (("flat", flat), ("powerline", hum), ("neighbour", nb)):
+            out = np.where(code == CRITERIA.index(name) + 1, ok, out)
+        return out
+
+    def _latch(self, trigger: np.ndarray, healthy: np.ndarray, start_on: np.ndarray) -> np.ndarray:
+        """Held from a trigger (or the first window, ``start_on`` (G, R, C)) until ``release_s`` of
+        windows in a row show health; arrays (S, N, G, R, C), time on axis 1."""
+        n_release = max(1, int(round(self.thresholds.release_s * self.fs / self.window_samples)))
+        out = np.zeros(trigger.shape, dtype=bool)
+        state = np.broadcast_to(start_on, trigger.shape[:1] + trigger.shape[2:]).copy()
+        run = np.zeros(state.shape, dtype=np.int64)
+        for w in range(trigger.shape[1]):
+            run = np.where(healthy[:, w], run + 1, 0)
+            state = (state & (run < n_release)) | trigger[:, w]
+            out[:, w] = state
+        return out
 
     # -- fitting and scoring
     def fit(self, emg: np.ndarray, *, chunk_segments: int = 16) -> QualityMonitor:
@@ -707,20 +714,20 @@ class QualityMonitor:
         th, ref = self.thresholds, self.reference
         f = self.features(x)
         band = f.pop("_band")
-        private = {k: v for k, v in f.items() if k.startswith("_")}
-        # Since the segment's start (expanding): what releases a channel held bad from the fit.
-        since_start = self._span_stats({**private, "raw_std": f["raw_std"], "band_rms": f["band_rms"]},
-                                       f["raw_std"].shape[1])
         span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
         excl = self._fit_bad
         med = {k: self._grid_median(v, excl) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
-        med_start = {k: self._grid_median(v, excl) for k, v in since_start.items()}
-        held = self._held_from_fit(since_start["raw_rms"] / (med_start["raw_rms"] + 1e-30), since_start,
-                                   med_start)  # (S, N, G, R, C)
+        healthy = self._health_evidence(raw_ratio, span, med)
+        drift_code = np.int8(CRITERIA.index("drift") + 1)
+        fit_drift = self._fit_bad & (self._fit_code == drift_code)
+        # Bad at fit: held from the first window until clear evidence of health (release_s of
+        # windows in a row, the grid active). A drift found at score is held the same way: the
+        # contact drifts with movement and reads like its grid between movements.
+        drifting = self._latch(drift_a, healthy, fit_drift)
+        held = self._latch(np.zeros_like(drift_a), healthy, self._fit_bad & ~fit_drift) | (drifting & fit_drift)
         excl = held
-        drifting = drift_a | (held & (self._fit_code == CRITERIA.index("drift") + 1))
         flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= 2 * th.array_flat * med["band_rms"])
         hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
             span["mains_share"] >= th.powerline_share)
@@ -740,7 +747,6 @@ class QualityMonitor:
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
-        drift_code = np.int8(CRITERIA.index("drift") + 1)
         # A drifting channel is masked where its band-passed signal is bad against the grid's.
         first = np.where(drifting & (first == 0) & band_high, drift_code, first)
         # Drifting channels and the channels held bad from the fit are no one's interpolation.
@@ -761,10 +767,9 @@ class QualityMonitor:
         first = np.where(fit_masked & (first == 0), self._fit_code, first)
         fired = first > 0
         hold = max(th.m, int(np.ceil(th.low_freq_hold_s * self.fs / self.window_samples)))
-        held = (CRITERIA.index("low_freq") + 1, int(drift_code))
-        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, hold_m=hold, hold_codes=held)
-        drift_flag, _ = _hysteresis(drifting, np.where(drifting, drift_code, 0).astype(np.int8), th.k, th.n,
-                                    th.m, hold_m=hold, hold_codes=held)
+        hold_codes = (CRITERIA.index("low_freq") + 1, int(drift_code))
+        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, hold_m=hold, hold_codes=hold_codes)
+        drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
         bad |= fit_masked
         criterion = np.where(bad & (criterion == 0), self._fit_code, criterion)
