@@ -107,7 +107,8 @@ import scipy.signal
 __all__ = ["CRITERIA", "QualityThresholds", "QualityReport", "QualityMonitor", "find_mains", "live_neighbour_mean"]
 
 #: Criterion names; ``QualityReport.criterion`` holds 1 + the index (0 = none).
-CRITERIA = ("flat", "clipping", "powerline", "rms_high", "rms_low", "low_freq", "neighbour", "bridge", "drift")
+CRITERIA = ("flat", "clipping", "powerline", "rms_high", "rms_low", "low_freq", "neighbour", "bridge", "drift",
+            "motion")
 _QUANTILES = (0.01, 0.5, 0.99)
 #: Activity-level bins of the neighbour criterion's reference.
 _LEVEL_BINS = 6
@@ -147,12 +148,22 @@ class QualityThresholds:
         The array criteria (see the module docstring); ``fit_share`` is the
         share of training segments a criterion must fail in for the channel
         to be bad at fit.
-    release_s, active_ratio
-        A channel held bad (bad at fit, or drifting) is released only after
-        ``release_s`` of windows in a row that show it healthy against its
-        grid while the grid is active (its running band-passed RMS at least
-        ``active_ratio`` times its quietest so far in the segment): at rest
-        a contact that drifts or goes flat with movement looks like its grid.
+    release_s, drift_release_s, active_ratio
+        A channel bad at fit is released only after ``release_s`` of windows
+        that show it healthy against its grid while the grid is active (its
+        running band-passed RMS at least ``active_ratio`` times its quietest so
+        far in the segment), with no window against it in between (windows at
+        rest count neither way: at rest a contact that drifts or goes flat with
+        movement looks like its grid); a drift found at score after
+        ``drift_release_s`` of them. Subject 1's drifting contacts drift with
+        one or two of the four gestures and read like their grid for up to 15 s
+        between, hence the long ``release_s``.
+    motion_jump, motion_ratio, motion_hold_s
+        The ``motion`` criterion: the window's change of the low-passed
+        (below ``lf_hz``) signal against the grid's median change in the same
+        window above ``motion_jump`` and above ``motion_ratio`` times the
+        channel's training 99th percentile of that ratio; a flag whose episode
+        saw it clears after ``motion_hold_s`` clean (bursts come 0.25-1 s apart).
 
     ``mains_hz`` None (the default) finds 50 or 60 Hz from the training data.
     """
@@ -185,8 +196,12 @@ class QualityThresholds:
     array_mains: float = 4.0
     fit_neighbour: float = 6.0
     fit_share: float = 0.5
-    release_s: float = 2.0
+    release_s: float = 20.0
+    drift_release_s: float = 5.0
     active_ratio: float = 2.0
+    motion_jump: float = 30.0
+    motion_ratio: float = 10.0
+    motion_hold_s: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -432,6 +447,13 @@ class QualityMonitor:
         norm = (np.hanning(raw.shape[3]) ** 2).sum() * raw.shape[3] / 2
         feats["powerline"] = np.sqrt(hum_power / norm)
         feats["powerline_share"] = hum_power / (total + 1e-30)
+        # A jump of the low-passed signal (within the window and from the last window's mean), against
+        # the grid's median jump in the same window: a motion burst moves one contact by mV while the
+        # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
+        low_mean = low.mean(axis=3)
+        step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1])
+        jump = np.sqrt(low_c.var(axis=3) + step**2)
+        feats["jump"] = jump / (np.median(jump, axis=(-2, -1), keepdims=True) + 1e-12)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
         # What the array criteria's running statistics are made of (per window).
         feats["_raw_mean"] = raw.mean(axis=3)
@@ -549,42 +571,59 @@ class QualityMonitor:
             hum |= np.abs(freqs - h * self.mains_hz_) <= max(2.0, self.fs / nper)
         return psd[:, :, hum & in_band].sum(axis=2) / (psd[:, :, in_band].sum(axis=2) + 1e-30)
 
-    def _health_evidence(self, raw_ratio, span, med) -> np.ndarray:
-        """Windows (S, N, G, R, C) that show each channel clearly healthy against its grid for the
-        criterion it is held by (its fit-time criterion; ``drift`` where it has none).
+    def _health_evidence(self, raw_ratio, span, med) -> tuple[np.ndarray, np.ndarray]:
+        """Windows (S, N, G, R, C) that show each channel clearly healthy against its grid, and
+        windows that show it not, for the criterion it is held by (its fit-time criterion;
+        ``drift`` where it has none).
 
-        Evidence needs the statistics at most half-way (geometrically: the square root of
-        the threshold) to the criterion, and, but for ``powerline``, a grid that is active:
-        its running band-passed RMS at least ``active_ratio`` times its quietest so far in the
-        segment (causal). At rest a contact that drifts or goes flat with movement reads like
-        its grid (subject 1: channels 23/24 of session 1 and 16/56 of session 2 read 0.2-2.6x
-        the grid's median raw RMS in each trial's first 5 s of rest, 10-60x in movement).
+        Evidence of health needs the statistics at most half-way (geometrically: the square
+        root of the threshold) to the criterion; evidence either way needs, but for
+        ``powerline``, a grid that is active: its running band-passed RMS at least
+        ``active_ratio`` times its quietest so far in the segment (causal). At rest a contact
+        that drifts or goes flat with movement reads like its grid (subject 1: channels 23/24
+        of session 1 and 16/56 of session 2 read 0.2-2.6x the grid's median raw RMS in each
+        trial's first 5 s of rest, 10-60x in movement).
         """
         th = self.thresholds
         code = self._fit_code if self._fit_code is not None else np.zeros(raw_ratio.shape[2:], dtype=np.int8)
         level = med["band_rms"]  # (S, N, G, 1, 1)
         active = level >= th.active_ratio * np.minimum.accumulate(level, axis=1)
+        active = np.broadcast_to(active, raw_ratio.shape)
         band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
-        drift = active & (raw_ratio < np.sqrt(th.drift_rms))
-        flat = active & (raw_ratio > np.sqrt(th.array_flat))
-        hum = span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"]
-        nb = active & (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band))
-        out = drift
-        for name, ok in (("flat", flat), ("powerline", hum), ("neighbour", nb)):
-            out = np.where(code == CRITERIA.index(name) + 1, ok, out)
-        return out
+        ok = raw_ratio < np.sqrt(th.drift_rms)
+        gate = active
+        for name, fine, gated in (
+            ("flat", raw_ratio > np.sqrt(th.array_flat), active),
+            ("powerline", span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"],
+             np.ones(raw_ratio.shape, dtype=bool)),
+            ("neighbour", (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band)), active),
+        ):
+            here = code == CRITERIA.index(name) + 1
+            ok = np.where(here, fine, ok)
+            gate = np.where(here, gated, gate)
+        return gate & ok, gate & ~ok
 
-    def _latch(self, trigger: np.ndarray, healthy: np.ndarray, start_on: np.ndarray) -> np.ndarray:
+    def _latch(self, trigger: np.ndarray, healthy: np.ndarray, against: np.ndarray, start_on: np.ndarray,
+               release_s: float, sequential: bool) -> np.ndarray:
         """Held from a trigger (or the first window, ``start_on`` (G, R, C)) until ``release_s`` of
-        windows in a row show health; arrays (S, N, G, R, C), time on axis 1."""
-        n_release = max(1, int(round(self.thresholds.release_s * self.fs / self.window_samples)))
+        ``healthy`` windows with no window ``against`` in between; arrays (S, N, G, R, C), time on
+        axis 1. ``sequential``: the segments are consecutive (the state and the evidence carry on
+        from one segment's end to the next one's start; ``start_on`` holds at the first one)."""
+        n_release = max(1, int(round(release_s * self.fs / self.window_samples)))
+        n_seg, n_win = trigger.shape[:2]
         out = np.zeros(trigger.shape, dtype=bool)
-        state = np.broadcast_to(start_on, trigger.shape[:1] + trigger.shape[2:]).copy()
+        groups = [np.arange(n_seg)] if not sequential else [np.array([s]) for s in range(n_seg)]
+        state = np.broadcast_to(start_on, (len(groups[0]), *trigger.shape[2:])).copy()
         run = np.zeros(state.shape, dtype=np.int64)
-        for w in range(trigger.shape[1]):
-            run = np.where(healthy[:, w], run + 1, 0)
-            state = (state & (run < n_release)) | trigger[:, w]
-            out[:, w] = state
+        for idx in groups:
+            if not sequential:
+                state = np.broadcast_to(start_on, (len(idx), *trigger.shape[2:])).copy()
+                run = np.zeros(state.shape, dtype=np.int64)
+            for w in range(n_win):
+                run = np.where(against[idx, w], 0, run + healthy[idx, w])
+                state = (state & (run < n_release)) | trigger[idx, w]
+                run = np.where(state, run, 0)
+                out[idx, w] = state
         return out
 
     # -- fitting and scoring
@@ -691,13 +730,20 @@ class QualityMonitor:
         self.shape = tuple(x.shape[i] for i in (1, 3, 4))
         return self
 
-    def score(self, emg: np.ndarray) -> QualityReport:
+    def score(self, emg: np.ndarray, *, sequential: bool = True) -> QualityReport:
         """Score consecutive windows of recordings with the fitted references and the array.
 
         Parameters
         ----------
         emg : ndarray, shape (n_segments, n_grids, n_samples, R, C)
             Raw signal in mV, the layout the monitor was fitted on.
+        sequential : bool
+            The segments are consecutive recordings of one wearing, in time
+            order: a channel held bad (bad at fit, or drifting) and the
+            evidence that releases it carry on from one segment to the next,
+            so a channel bad at fit is held from the first segment's first
+            window until ``release_s`` of active windows have shown it healthy,
+            whichever segments they fall in. False: each segment on its own.
 
         Returns
         -------
@@ -719,14 +765,16 @@ class QualityMonitor:
         med = {k: self._grid_median(v, excl) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
-        healthy = self._health_evidence(raw_ratio, span, med)
+        healthy, against = self._health_evidence(raw_ratio, span, med)
         drift_code = np.int8(CRITERIA.index("drift") + 1)
         fit_drift = self._fit_bad & (self._fit_code == drift_code)
         # Bad at fit: held from the first window until clear evidence of health (release_s of
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
-        drifting = self._latch(drift_a, healthy, fit_drift)
-        held = self._latch(np.zeros_like(drift_a), healthy, self._fit_bad & ~fit_drift) | (drifting & fit_drift)
+        none = np.zeros_like(drift_a)
+        held = self._latch(none, healthy, against, self._fit_bad, th.release_s, sequential)
+        drifting = self._latch(drift_a, healthy, against, none[0, 0], th.drift_release_s, sequential)
+        drifting |= held & fit_drift
         excl = held
         flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= 2 * th.array_flat * med["band_rms"])
         hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
@@ -744,6 +792,7 @@ class QualityMonitor:
             # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
             (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
         ]
+        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~drifting
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
@@ -765,10 +814,12 @@ class QualityMonitor:
         # Channels masked from the start: every window fires, with their criterion where none other.
         fit_masked = held & self._fit_masked
         first = np.where(fit_masked & (first == 0), self._fit_code, first)
+        first = np.where(motion & (first == 0), np.int8(CRITERIA.index("motion") + 1), first)
         fired = first > 0
-        hold = max(th.m, int(np.ceil(th.low_freq_hold_s * self.fs / self.window_samples)))
-        hold_codes = (CRITERIA.index("low_freq") + 1, int(drift_code))
-        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, hold_m=hold, hold_codes=hold_codes)
+        windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
+        holds = {CRITERIA.index("low_freq") + 1: windows(th.low_freq_hold_s), int(drift_code): windows(th.low_freq_hold_s),
+                 CRITERIA.index("motion") + 1: windows(th.motion_hold_s)}
+        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, holds=holds)
         drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
         bad |= fit_masked
@@ -841,12 +892,13 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     return best
 
 
-def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *, hold_m: int | None = None,
-                hold_codes: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
+                holds: dict[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Flag after k of the last n windows fired; clear after m clean windows (axis 1 is time).
 
-    A flag whose episode (or the n windows that raised it) saw a criterion of
-    ``hold_codes`` clears after ``hold_m`` clean windows instead.
+    A flag whose episode (or the n windows that raised it) saw a criterion
+    code of ``holds`` clears after that code's number of clean windows instead
+    (the longest of those seen).
     """
     n_win = fired.shape[1]
     bad = np.zeros_like(fired)
@@ -854,16 +906,16 @@ def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
     state = np.zeros(fired.shape[:1] + fired.shape[2:], dtype=bool)
     reason = np.zeros(state.shape, dtype=np.int8)
     clean_run = np.zeros(state.shape, dtype=np.int64)
-    long_hold = np.zeros(state.shape, dtype=bool)
-    holds = fired & np.isin(first, hold_codes) if hold_codes and hold_m is not None else None
+    lookup = np.full(len(CRITERIA) + 1, m, dtype=np.int64)
+    for code, windows in (holds or {}).items():
+        lookup[code] = max(m, int(windows))
+    need_w = np.where(fired, lookup[first.astype(np.int64)], m)  # clean windows each fired window asks for
+    need = np.full(state.shape, m, dtype=np.int64)
     for w in range(n_win):
         recent = fired[:, max(0, w - n + 1) : w + 1].sum(axis=1)
         clean_run = np.where(fired[:, w], 0, clean_run + 1)
-        if holds is None:
-            state = np.where(state, clean_run < m, recent >= k)
-        else:
-            long_hold = np.where(state, long_hold | holds[:, w], holds[:, max(0, w - n + 1) : w + 1].any(axis=1))
-            state = np.where(state, clean_run < np.where(long_hold, hold_m, m), recent >= k)
+        need = np.where(state, np.maximum(need, need_w[:, w]), need_w[:, max(0, w - n + 1) : w + 1].max(axis=1))
+        state = np.where(state, clean_run < need, recent >= k)
         reason = np.where(fired[:, w], first[:, w], reason)
         bad[:, w] = state
         crit[:, w] = np.where(state, reason, 0)
