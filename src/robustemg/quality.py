@@ -526,12 +526,17 @@ class QualityMonitor:
         return out
 
     @staticmethod
-    def _grid_median(a: np.ndarray, exclude: np.ndarray | None) -> np.ndarray:
-        """Median over each grid's channels (the last two axes), ``exclude`` (G, R, C) left out."""
+    def _grid_median(a: np.ndarray, exclude: np.ndarray | None, trim: float | None = None) -> np.ndarray:
+        """Median over each grid's channels (the last two axes), ``exclude`` (G, R, C) left out;
+        ``trim``: then again over the channels within [median / trim, median * trim] of it, so
+        that a quarter of the grid gone loud (hum, motion) does not make the rest look flat."""
         if exclude is not None and exclude.any():
             a = np.where(exclude, np.nan, a)
-            return np.nanmedian(a, axis=(-2, -1), keepdims=True)
-        return np.median(a, axis=(-2, -1), keepdims=True)
+        med = np.nanmedian(a, axis=(-2, -1), keepdims=True)
+        if trim is not None:
+            near = (a >= med / trim) & (a <= med * trim)
+            med = np.nanmedian(np.where(near, a, np.nan), axis=(-2, -1), keepdims=True)
+        return med
 
     def _fit_criteria(self, stats: dict[str, np.ndarray], band: np.ndarray) -> tuple[np.ndarray, dict]:
         """Array criteria of whole training segments: codes (S, G, R, C) and the ratios behind them."""
@@ -762,7 +767,7 @@ class QualityMonitor:
         band = f.pop("_band")
         span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
         excl = self._fit_bad
-        med = {k: self._grid_median(v, excl) for k, v in span.items()}
+        med = {k: self._grid_median(v, excl, trim=3.0) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
         healthy, against = self._health_evidence(raw_ratio, span, med)
@@ -774,7 +779,8 @@ class QualityMonitor:
         none = np.zeros_like(drift_a)
         held = self._latch(none, healthy, against, self._fit_bad, th.release_s, sequential)
         drifting = self._latch(drift_a, healthy, against, none[0, 0], th.drift_release_s, sequential)
-        drifting |= held & fit_drift
+        known = held & fit_drift  # drifting since the fit: masked by its band-passed signal only
+        drifting |= known
         excl = held
         flat_a = (raw_ratio <= th.array_flat) & (span["band_rms"] <= 2 * th.array_flat * med["band_rms"])
         hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
@@ -790,9 +796,9 @@ class QualityMonitor:
             f["band_rms"] > th.rms_high * q99["band_rms"],
             f["band_rms"] < th.rms_low * q01["band_rms"],
             # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
-            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
+            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~known,
         ]
-        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~drifting
+        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~known
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
