@@ -199,8 +199,12 @@ def test_grid_files_name_lda_and_refuse_online(tmp_path):
         assert "lda" in text.split("grid:")[1].split("\n")[1]
     with pytest.raises(ConfigError, match="model 'ldx'"):
         load_run_config(repo_root() / "params" / "demo.yaml", model="ldx", augmentation="0", subject=1)
-    smoke = load_run_config(repo_root() / "params" / "smoke.yaml", model="lda", augmentation="online",
+    with pytest.raises(ConfigError, match="model 'lda' with augmentation 'online'.*cannot run"):
+        load_run_config(repo_root() / "params" / "smoke.yaml", model="lda", augmentation="online", subject=1)
+    # The training step keeps its own guard for configs built by hand.
+    smoke = load_run_config(repo_root() / "params" / "smoke.yaml", model="lda", augmentation="0",
                             subject=1, overrides={"data.folder": str(tmp_path)})
+    smoke["augmentation"] = "online"
     run = experiment.load_run_data(smoke)
     banks = experiment.make_banks(smoke, run.n_grids)
     with pytest.raises(ValueError, match="online"):

@@ -25,6 +25,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import numbers
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -34,8 +35,9 @@ from typing import Any
 import yaml
 
 from .augment import AUGMENTATIONS, MASK_GRIDS
+from .core.validation import ValidationError, check_int
 from .faults import FAULT_TYPES
-from .grid_checks import GridFileError, check_grid, load_grid_yaml
+from .grid_checks import GridFileError, check_grid, check_run_config, load_grid_yaml
 from .mitigation import HANDLINGS
 from .names import MODEL_NAMES, NETWORK_NAMES
 from .paths import repo_root
@@ -544,11 +546,23 @@ def _read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: parameter file not found")
     try:
-        raw = load_grid_yaml(path.read_text()) or {}
+        data = path.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the parameter file ({err.strerror or err})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        utf16 = data[:2] in (b"\xff\xfe", b"\xfe\xff")
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte {err.start}: {'UTF-16 text' if utf16 else 'a binary file?'}); "
+            "save the grid file as UTF-8 YAML"
+        ) from None
+    try:
+        raw = load_grid_yaml(text) or {}
     except GridFileError as err:
-        raise ConfigError(f"{path}: {err}") from err
+        raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(err).split())})") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping of sections at the top level, got {type(raw).__name__}")
     return raw
@@ -638,7 +652,10 @@ def load_grid(
     ConfigError
         For a missing file, bad YAML, unknown keys, wrong types or values.
     """
-    path = Path(path).resolve()
+    try:
+        path = Path(path).resolve()
+    except (OSError, RuntimeError) as err:  # RuntimeError: a symlink loop (Python < 3.13)
+        raise ConfigError(f"{path}: cannot resolve the parameter file's path ({err})") from None
     raw = _read_yaml(path)
     unknown = set(raw) - set(_TOP_LEVEL)
     if unknown:
@@ -696,7 +713,7 @@ def load_grid(
     )
     try:
         check_grid(raw, grid)
-    except GridFileError as err:
+    except ValidationError as err:
         raise ConfigError(f"{path}: {err}") from err
     return grid
 
@@ -713,9 +730,29 @@ def load_run_config(
 
     This is what the run notebook calls with its papermill parameters; the
     run need not be one of the grid's cells (any model/augmentation/subject
-    is accepted and validated).
+    is accepted and validated like a grid's: ``subject`` must be a whole number >= 1
+    (papermill's ``-p subject 1.7`` is refused, not run as subject 1), and the
+    overridden config passes the grid's checks (ranges, pairs).
+
+    Raises
+    ------
+    ConfigError
+        Naming the parameter (``subject``, ``model``, ...) or the key.
     """
     grid = load_grid(params_file)
-    key = RunKey(model, _augmentation_name(augmentation), int(subject))
+    try:
+        if isinstance(subject, str) and subject.strip().isdigit():  # papermill -r gives strings
+            subject = int(subject)
+        elif isinstance(subject, numbers.Integral) and not isinstance(subject, bool):  # numpy ints
+            subject = int(subject)
+        check_int("subject", subject, 1)
+    except ValidationError as err:
+        raise ConfigError(f"{grid.path}: {err} (the subject number: s<N>.mat, or the synthetic seed)") from None
+    key = RunKey(model, _augmentation_name(augmentation), subject)
     cfg = grid.run_config(key)
-    return apply_overrides(cfg, overrides, source=str(grid.path))
+    cfg = apply_overrides(cfg, overrides, source=str(grid.path))
+    try:
+        check_run_config(cfg)
+    except ValidationError as err:
+        raise ConfigError(f"{grid.path}: {err}") from None
+    return cfg

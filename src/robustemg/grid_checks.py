@@ -17,13 +17,15 @@ from __future__ import annotations
 import inspect
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import yaml
 
+from .core.validation import ValidationError, check_int, check_option, check_range, check_unique
+
 __all__ = ["GridFileError", "load_grid_yaml", "check_axes_unique", "check_name", "check_tracking_uri",
-           "check_run_config", "check_grid"]
+           "check_run_config", "check_grid", "check_pair", "check_yaml_shape"]
 
 #: Upper bounds of counts beyond which a value is a typo, not a setting.
 COUNT_LIMITS = {
@@ -33,11 +35,41 @@ COUNT_LIMITS = {
     ("augment", "n_test_masks"): 1_000,
 }
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._ -]*$")
+#: Longest experiment name: it names folders (outputs/<name>/<key>-<id>/), and file systems
+#: refuse a name over 255 bytes (Errno 36).
+MAX_NAME_CHARS = 100
+#: Seeds: every generator the project seeds (numpy, torch) takes 0..2**32 - 1.
+MAX_SEED = 2**32 - 1
+#: Allowed values of numeric keys: (section, key) -> a check of core.validation (key, value).
+RANGES: dict[tuple[str, str], Callable[[str, Any], Any]] = {
+    ("train", "seed"): lambda k, v: check_int(k, v, 0, MAX_SEED),
+    ("augment", "mask_seed"): lambda k, v: check_int(k, v, 0, MAX_SEED),
+    ("faults", "seed"): lambda k, v: check_int(k, v, 0, MAX_SEED),
+    # A Butterworth band-pass of order N has 2N poles; past 20 the filter rings for seconds.
+    ("preprocess", "order"): lambda k, v: check_int(k, v, 1, 20),
+    # Below 0.1 Hz the high-pass settles over minutes, longer than any segment's context.
+    ("preprocess", "low_hz"): lambda k, v: check_range(k, v, 0.1, unit=" Hz"),
+    # Context is read on each side of every segment and held in memory for all of them.
+    ("data", "context_s"): lambda k, v: check_range(k, v, 0.0, 10.0, unit=" s"),
+    # More threads than any machine has cores aborts libgomp (and never helps).
+    ("train", "num_threads"): lambda k, v: check_int(k, v, 1, 256),
+    ("train", "lr"): lambda k, v: check_range(k, v, 0.0, 1.0, low_inclusive=False),
+}
+#: Repetition lists: each repetition once (a repeat would count its data twice).
+_REPETITION_KEYS = (("preprocess", "train_repetitions"), ("preprocess", "test_repetitions"),
+                    ("train", "validation_repetitions"))
+#: Shared hyper-parameters of the networks (models.base): (low, high]; drop_prob is [0, 1).
+_NETWORK_OPTION_RANGES = {"width": (0.0, 16.0), "time_scale": (0.0, 16.0)}
+#: (model, augmentation) pairs that cannot run, and why.
+IMPOSSIBLE_PAIRS = {
+    ("lda", "online"): "the lda model fits a fixed augmented space (a rate or 'combined'); online "
+    "masks have none",
+}
 # Arguments the experiment passes itself, never from model_options / data.synthetic.
 _SUPPLIED = {"self", "n_grids", "n_times", "n_outputs", "seed"}
 
 
-class GridFileError(ValueError):
+class GridFileError(ValidationError):
     """Raised through :class:`robustemg.config.ConfigError` by the callers (kept cycle-free)."""
 
 
@@ -59,9 +91,76 @@ def _construct_unique(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bo
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique)
 
 
+#: Bounds of a grid file's YAML structure: nodes with every alias expanded, and nesting depth.
+#: A real grid file has a few hundred nodes and 5 levels; past these it is a mistake or an
+#: attack (a "billion laughs" alias bomb, a list nested thousands deep).
+MAX_YAML_NODES = 100_000
+MAX_YAML_DEPTH = 64
+
+
+def check_yaml_shape(text: str) -> None:
+    """Refuse YAML whose aliases expand beyond :data:`MAX_YAML_NODES` nodes or that nests too deep.
+
+    Walks the parser's events without building anything (the parser keeps its own
+    stack, so a deep file costs no recursion): each collection's size is counted with
+    every alias standing for the full size of its anchor, which is what loading would
+    build. Nine levels of nine aliases (387 million nodes, gigabytes) are refused
+    after reading a few hundred bytes.
+
+    Raises
+    ------
+    GridFileError
+        Naming the line and the bound.
+    """
+    sizes: dict[str, int] = {}
+    stack: list[list] = []  # [anchor, nodes so far] per open collection
+    total = 0  # nodes of the whole document as loading would build them
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        line = event.start_mark.line + 1 if event.start_mark is not None else 0
+        if isinstance(event, yaml.CollectionStartEvent):
+            stack.append([event.anchor, 1])
+            total += 1
+            if len(stack) > MAX_YAML_DEPTH:
+                raise GridFileError(f"line {line}: nested more than {MAX_YAML_DEPTH} levels deep; a grid "
+                                    "file is a few levels of sections and lists")
+            continue
+        if isinstance(event, yaml.CollectionEndEvent):
+            anchor, size = stack.pop()
+            if anchor is not None:
+                sizes[anchor] = size
+            if stack:
+                stack[-1][1] += size
+            continue
+        if isinstance(event, yaml.ScalarEvent):
+            size = 1
+            if event.anchor is not None:
+                sizes[event.anchor] = 1
+        elif isinstance(event, yaml.AliasEvent):
+            size = sizes.get(event.anchor, 1)  # an unknown anchor is the composer's error
+        else:
+            continue
+        if stack:
+            stack[-1][1] += size
+        total += size
+        if total > MAX_YAML_NODES:
+            raise GridFileError(
+                f"line {line}: the file expands to more than {MAX_YAML_NODES:,} values with its aliases "
+                "(*name) expanded; a grid file needs a few hundred (write the settings out, or nest "
+                "fewer aliases)"
+            )
+
+
 def load_grid_yaml(text: str) -> Any:
-    """``yaml.safe_load`` that raises :class:`GridFileError` on a duplicate key."""
-    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    """``yaml.safe_load`` that raises :class:`GridFileError` on a duplicate key or a bad shape.
+
+    The shape (:func:`check_yaml_shape`: alias expansion and depth) is checked before
+    anything is built.
+    """
+    check_yaml_shape(text)
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:  # the composer recurses per level; the depth bound keeps clear of it
+        raise GridFileError(f"nested too deep to read (more than {MAX_YAML_DEPTH} levels)") from None
 
 
 def check_axes_unique(raw_grid: Mapping[str, Any]) -> None:
@@ -80,6 +179,9 @@ def check_name(name: Any) -> None:
         return
     if not isinstance(name, str):
         raise GridFileError(f"'name' = {name!r}: expected a string (the experiment name)")
+    if len(name) > MAX_NAME_CHARS:
+        raise GridFileError(f"'name' is {len(name)} characters: expected at most {MAX_NAME_CHARS} (it "
+                            "names the experiment and the outputs/<name>/ folder)")
     if name.strip() in (".", "..") or not _NAME.match(name) or name != name.strip():
         raise GridFileError(
             f"'name' = {name!r}: expected a plain name (letters, digits, '.', '_', '-', spaces; not "
@@ -223,6 +325,7 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
                 f"('data.synthetic.movement_s' = {movement:g})"
             )
     _check_device(cfg.get("train", {}).get("device"))
+    _check_ranges(cfg)
     model = cfg.get("model")
     options = cfg.get("model_options", {})
     if isinstance(model, str) and isinstance(options.get(model), Mapping):
@@ -231,6 +334,69 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
         if model in MODELS:
             _check_options(options[model], _keyword_names(MODELS[model].__init__), f"model_options.{model}",
                            MODELS[model].__name__)
+            _check_model_option_values(model, options[model])
+    check_pair(model, cfg.get("augmentation"))
+
+
+def check_pair(model: Any, augmentation: Any, keys: str = "") -> None:
+    """Refuse a (model, augmentation) pair of :data:`IMPOSSIBLE_PAIRS` (``keys``: the runs it makes)."""
+    why = IMPOSSIBLE_PAIRS.get((model, augmentation))
+    if why is not None:
+        raise GridFileError(
+            f"model {model!r} with augmentation {augmentation!r}{keys} cannot run: {why}; drop one of "
+            "them from the grid, or leave the pair out with --only (e.g. --only model=cnn3d,capsnet3d)"
+        )
+
+
+def _check_ranges(cfg: Mapping[str, Any]) -> None:
+    """The :data:`RANGES` of numeric keys, unique repetitions, integer simulator settings."""
+    for (section, key), check in RANGES.items():
+        value = cfg.get(section, {}).get(key)
+        if value is not None:  # None: absent, or a nullable key left at its default
+            check(f"{section}.{key}", value)
+    for section, key in _REPETITION_KEYS:
+        check_unique(f"{section}.{key}", cfg.get(section, {}).get(key))
+    data = cfg.get("data", {})
+    if data.get("source") == "synthetic" and isinstance(data.get("synthetic"), Mapping):
+        from .data.synthetic import simulate_recording
+
+        defaults = {name: p.default for name, p in inspect.signature(simulate_recording).parameters.items()}
+        for name, value in data["synthetic"].items():
+            # The simulator counts with these (gestures, repetitions, motor units): 4.5 is no count.
+            if isinstance(defaults.get(name), int) and not isinstance(defaults[name], bool):
+                check_int(f"data.synthetic.{name}", value)
+
+
+def _check_model_option_values(model: str, options: Mapping[str, Any]) -> None:
+    """Values of ``model_options.<model>`` with the checks the model's constructor applies itself."""
+    from .models import base
+
+    for name, value in options.items():
+        dotted = f"model_options.{model}.{name}"
+        if name in _NETWORK_OPTION_RANGES:
+            low, high = _NETWORK_OPTION_RANGES[name]
+            check_range(dotted, value, low, high, low_inclusive=False)
+        elif name == "drop_prob":
+            check_range(dotted, value, 0.0, 1.0, high_inclusive=False)
+        elif name == "batch_norm":
+            check_option(dotted, value, (True, False))
+        elif name == "activation":
+            try:
+                base.check_activation(value)
+            except ValueError as err:
+                raise GridFileError(f"'{dotted}': {err}") from None
+    if model == "lda":
+        from .models.features import check_threshold
+        from .models.lda import check_shrinkage
+
+        for name, check in (("zc_threshold", lambda v: check_threshold("zc_threshold", v)),
+                            ("ssc_threshold", lambda v: check_threshold("ssc_threshold", v)),
+                            ("shrinkage", check_shrinkage)):
+            if name in options:
+                try:
+                    check(options[name])
+                except (TypeError, ValueError) as err:
+                    raise GridFileError(f"'model_options.lda.{name}' = {options[name]!r}: {err}") from None
 
 
 def check_grid(raw: Mapping[str, Any], grid: Any) -> None:
@@ -239,6 +405,11 @@ def check_grid(raw: Mapping[str, Any], grid: Any) -> None:
     check_tracking_uri(raw.get("tracking_uri"))
     if isinstance(raw.get("grid"), Mapping):
         check_axes_unique(raw["grid"])
+    for model, augmentation in IMPOSSIBLE_PAIRS:
+        keys = [key.name for key in grid.runs if (key.model, key.augmentation) == (model, augmentation)]
+        if keys:
+            check_pair(model, augmentation, f" ({len(keys)} runs: {', '.join(keys[:3])}"
+                       f"{', ...' if len(keys) > 3 else ''})")
     first_per_model = {key.model: key for key in reversed(grid.runs)}
     for key in first_per_model.values():
         check_run_config(grid.run_config(key))

@@ -1,0 +1,1 @@
+"""The project's base layer: helpers every other subpackage may use (it imports none of them)."""

@@ -1,0 +1,173 @@
+"""Issue 31, "nothing lost, again": each probe's reproduction, refused or survived in one line.
+
+Hostile grid files (an alias bomb, binary or UTF-16 text, a 20,000-deep list, a symlink
+loop), bad values that used to fail once per run, non-integer subjects from papermill,
+a store that fills up or is corrupt, a leaked database password, two drivers on one
+tracking server, and the kernel folders and notebook outcomes of item 10.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from robustemg.config import ConfigError, load_grid, load_run_config
+from robustemg.paths import repo_root
+
+SMOKE = repo_root() / "params" / "smoke.yaml"
+
+
+def smoke_with(tmp_path: Path, file_name: str = "g.yaml", **sections) -> Path:
+    """The smoke grid with ``sections`` merged in (a section's keys replace the smoke ones)."""
+    raw = yaml.safe_load(SMOKE.read_text())
+    for section, values in sections.items():
+        if isinstance(values, dict) and isinstance(raw.get(section), dict):
+            raw[section] = {**raw[section], **values}
+        else:
+            raw[section] = values
+    path = tmp_path / file_name
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def one_line_refusal(path: Path, *pattern: str) -> str:
+    """load_grid refuses ``path`` with a one-line ConfigError naming the file and each pattern."""
+    with pytest.raises(ConfigError) as info:
+        load_grid(path)
+    message = str(info.value)
+    assert "\n" not in message and str(path.name) in message, message
+    for p in pattern:
+        assert re.search(p, message), (p, message)
+    return message
+
+
+# --------------------------------------------------------------------------- 3. alias bomb
+
+
+def bomb(levels: int, fan: int = 9) -> str:
+    """``levels`` of ``fan`` aliases each: fan**levels strings once loaded (9**9 = 387 M)."""
+    lines = ["  l0: &l0 [" + ", ".join(['"lol"'] * fan) + "]"]
+    lines += [f"  l{i}: &l{i} [" + ", ".join([f"*l{i - 1}"] * fan) + "]" for i in range(1, levels)]
+    return "name: bomb\ndescription:\n" + "\n".join(lines) + "\ngrid: {model: [cnn3d], augmentation: ['0'], subject: [1]}\n"
+
+
+def test_yaml_alias_bomb_is_refused_before_it_is_built(tmp_path):
+    import time
+    import tracemalloc
+
+    path = tmp_path / "bomb.yaml"
+    path.write_text(bomb(9))
+    tracemalloc.start()
+    start = time.perf_counter()
+    one_line_refusal(path, r"more than 100,000 values", r"aliases")
+    elapsed = time.perf_counter() - start
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    # Before: 55 s and > 4 GB, then MemoryError. The bound is checked on the parser's events.
+    assert elapsed < 5 and peak < 50 * 2**20, (elapsed, peak)
+    # Aliases within the bound are ordinary YAML and still work.
+    small = tmp_path / "small.yaml"
+    small.write_text(SMOKE.read_text().replace("  cnn3d: {width: 0.125}", "  cnn3d: &w {width: 0.125}")
+                     .replace("  capsnet3d: {width: 0.0625}", "  capsnet3d: *w"))
+    assert load_grid(small).settings["model_options"]["capsnet3d"] == {"width": 0.125}
+
+
+# --------------------------------------------------------------------------- 7. unreadable files
+
+
+def test_binary_utf16_deep_and_looping_grid_files_fail_in_one_line(tmp_path):
+    utf16 = tmp_path / "utf16.yaml"
+    utf16.write_bytes(SMOKE.read_text().encode("utf-16"))
+    one_line_refusal(utf16, "not UTF-8 text", "UTF-16", "save the grid file as UTF-8")
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(bytes(range(256)) * 4)
+    one_line_refusal(binary, "not UTF-8 text")
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("name: deep\ndescription: " + "[" * 20_000 + "]" * 20_000 + "\n")
+    one_line_refusal(deep, "nested more than 64 levels")
+    (tmp_path / "loop-a.yaml").symlink_to(tmp_path / "loop-b.yaml")
+    (tmp_path / "loop-b.yaml").symlink_to(tmp_path / "loop-a.yaml")
+    with pytest.raises(ConfigError, match="loop-a.yaml") as info:
+        load_grid(tmp_path / "loop-a.yaml")
+    assert "\n" not in str(info.value)
+    # The CLI prints each as one error line (exit 2), no traceback.
+    import subprocess
+    import sys
+
+    for path in (utf16, binary, deep, tmp_path / "loop-a.yaml"):
+        done = subprocess.run([sys.executable, "-m", "robustemg", "grid", str(path), "--dry-run"],
+                              capture_output=True, text=True, timeout=120,
+                              env={**__import__("os").environ, "PYTHONPATH": str(repo_root() / "src")})
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.count("\n") == 1 and done.stderr.startswith("robustemg grid: error:"), done.stderr
+
+
+# --------------------------------------------------------------------------- 4. subjects from papermill
+
+
+@pytest.mark.parametrize("subject", [1.7, -1, 0, "1.5", True, None])
+def test_non_integer_or_negative_subjects_are_refused_naming_subject(subject):
+    with pytest.raises(ConfigError, match=r"'subject' = .*expected an integer >= 1") as info:
+        load_run_config(SMOKE, model="cnn3d", augmentation="0", subject=subject)
+    assert "\n" not in str(info.value)
+
+
+def test_integer_subjects_in_any_spelling_are_accepted():
+    import numpy as np
+
+    for subject in (2, "2", np.int64(2)):
+        assert load_run_config(SMOKE, model="cnn3d", augmentation="0", subject=subject)["subject"] == 2
+
+
+def test_notebook_parameters_are_validated_like_the_cli(tmp_path):
+    """The run notebook's opening (what papermill's -p reaches) refuses what the CLI refuses."""
+    from robustemg.orchestration.notebook_run import open_notebook_run
+
+    with pytest.raises(ConfigError, match="'subject' = 1.7"):
+        open_notebook_run(str(SMOKE), model="cnn3d", augmentation="0", subject=1.7, watch=False)
+    with pytest.raises(ConfigError, match="'train.seed' = -1"):
+        open_notebook_run(str(SMOKE), model="cnn3d", augmentation="0", subject=1,
+                          overrides={"train.seed": -1}, watch=False)
+
+
+# --------------------------------------------------------------------------- 8. values failing every run
+
+
+BAD_VALUES = [
+    ({"train": {"seed": -1}}, r"'train\.seed' = -1: expected an integer in 0\.\.4,294,967,295"),
+    ({"train": {"seed": 2**70}}, r"'train\.seed' = 1180591620717411303424: expected an integer in 0\.\."),
+    ({"augment": {"mask_seed": -5}}, r"'augment\.mask_seed' = -5: expected an integer in 0\.\."),
+    ({"model_options": {"cnn3d": {"width": -1}}}, r"'model_options\.cnn3d\.width' = -1: expected a number in \(0, 16\]"),
+    ({"model_options": {"cnn3d": {"width": 0}}}, r"'model_options\.cnn3d\.width' = 0: expected a number in \(0, 16\]"),
+    ({"model_options": {"cnn3d": {"width": "wide"}}}, r"'model_options\.cnn3d\.width' = 'wide': expected a number"),
+    ({"data": {"synthetic": {"n_gestures": 4.5}}}, r"'data\.synthetic\.n_gestures' = 4\.5: expected an integer"),
+    ({"preprocess": {"order": 1000}}, r"'preprocess\.order' = 1000: expected an integer in 1\.\.20"),
+    ({"preprocess": {"low_hz": 1e-6}}, r"'preprocess\.low_hz' = 1e-06: expected a number in \[0\.1, inf\) Hz"),
+    ({"data": {"context_s": 1e6}}, r"'data\.context_s' = 1000000\.0: expected a number in \[0, 10\] s"),
+    ({"train": {"num_threads": 100_000}}, r"'train\.num_threads' = 100000: expected an integer in 1\.\.256"),
+    ({"preprocess": {"train_repetitions": [1, 1, 3]}}, r"'preprocess\.train_repetitions' = \[1, 1, 3\]: lists 1 more than once"),
+    ({"train": {"lr": 1e300}}, r"'train\.lr' = 1e\+300: expected a number in \(0, 1\]"),
+    ({"grid": {"model": ["cnn3d", "lda"], "augmentation": ["0", "online"], "subject": [1]}},
+     r"model 'lda' with augmentation 'online' \(1 runs: lda-augonline-s1\) cannot run"),
+    ({"name": "x" * 300}, r"'name' is 300 characters: expected at most 100"),
+]
+
+
+@pytest.mark.parametrize(("sections", "pattern"), BAD_VALUES, ids=[p[:40] for _, p in BAD_VALUES])
+def test_bad_values_are_refused_before_the_first_run_naming_key_and_range(tmp_path, sections, pattern):
+    one_line_refusal(smoke_with(tmp_path, **sections), pattern)
+
+
+def test_bad_values_in_per_model_and_overrides_are_refused_too(tmp_path):
+    path = smoke_with(tmp_path, per_model={"capsnet3d": {"train": {"seed": -3}}})
+    one_line_refusal(path, r"'train\.seed' = -3")
+    with pytest.raises(ConfigError, match=r"'preprocess\.order' = 50"):
+        load_run_config(SMOKE, model="cnn3d", augmentation="0", subject=1, overrides={"preprocess.order": 50})
+    # The values at the ends of each range are accepted.
+    edges = smoke_with(tmp_path, "edges.yaml",  train={"seed": 2**32 - 1, "lr": 1.0, "num_threads": 1},
+                       augment={"mask_seed": 0}, preprocess={"order": 20, "low_hz": 0.1},
+                       data={"context_s": 0.0})
+    assert load_grid(edges).settings["train"]["seed"] == 2**32 - 1
