@@ -171,3 +171,49 @@ def test_bad_values_in_per_model_and_overrides_are_refused_too(tmp_path):
                        augment={"mask_seed": 0}, preprocess={"order": 20, "low_hz": 0.1},
                        data={"context_s": 0.0})
     assert load_grid(edges).settings["train"]["seed"] == 2**32 - 1
+
+
+# --------------------------------------------------------------------------- 2. a full store
+
+
+def test_full_store_during_a_sequential_grid_stops_in_one_line_with_the_outcome_table(
+    tmp_path, monkeypatch, capsys, smoke_grid_file, write_stub_notebook, sqlite_store
+):
+    """The claim file of the second key cannot be written (ENOSPC): one line, the table, exit 2."""
+    import errno
+    import os
+    import time
+
+    from robustemg.cli import main
+    from robustemg.orchestration import claims as claims_mod
+    from robustemg.orchestration import runs as runs_mod
+    from robustemg.tracking import make_client, search_all_runs
+
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", "x = 1\n")
+    grid_file = smoke_grid_file(tmp_path, name="t-enospc", notebook=notebook)
+    monkeypatch.setattr(runs_mod, "execute_notebook", lambda *args, **kwargs: None)  # a run that logs nothing
+    real_write, writes = os.write, []
+
+    def write(fd, data):
+        if "/claims/" in os.readlink(f"/proc/self/fd/{fd}"):
+            writes.append(fd)
+            if len(writes) >= 2:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(claims_mod.os, "write", write)
+    start = time.monotonic()
+    status = main(["grid", str(grid_file), "--tracking-uri", store, "--output-dir", str(tmp_path / "out"),
+                   "--no-progress"])
+    elapsed = time.monotonic() - start
+    out, err = capsys.readouterr()
+    assert status == 2 and elapsed < 60, (status, elapsed, err)
+    errors = [line for line in err.splitlines() if line.startswith("robustemg grid: error:")]
+    assert len(errors) == 1 and "No space left on device" in errors[0] and "claim cnn3d-augcombined-s1" in errors[0]
+    assert "Traceback" not in err
+    assert re.search(r"cnn3d-aug0-s1\s+FINISHED", out), out  # the outcome table of the runs done
+    client = make_client(store)
+    experiment = client.get_experiment_by_name("t-enospc")
+    statuses = {r.data.tags["kind"]: r.info.status for r in search_all_runs(client, [experiment.experiment_id], "")}
+    assert statuses == {"grid": "FAILED", "run": "FINISHED"}  # nothing left RUNNING

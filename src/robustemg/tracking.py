@@ -204,9 +204,18 @@ def _root_cause(err: BaseException) -> str:
     return text if len(text) <= _CAUSE_CHARS else text[: _CAUSE_CHARS - 3] + "..."
 
 
-def store_advice(tracking_uri: str) -> str:
-    """What to do about a failing store, in words."""
+#: What SQLite says about a file that is not a (whole) database.
+_CORRUPT = ("file is not a database", "database disk image is malformed", "not a database")
+
+
+def store_advice(tracking_uri: str, cause: str = "") -> str:
+    """What to do about a failing store, in words (``cause``: the error, to tell corruption apart)."""
     db = sqlite_db_path(tracking_uri)
+    if db is not None and any(c in cause for c in _CORRUPT):
+        return (f"{db} is not a valid SQLite database (corrupt, truncated or overwritten); free space "
+                f"will not help: move it aside (mv {db} {db}.corrupt) and rerun to start a new store, "
+                f"or restore it from a backup; the runs' artifacts (results/per_mask.csv, models, notebooks) "
+                f"are kept beside it in {artifact_root(tracking_uri)}")
     if db is not None:
         return (f"check that {db.parent} is writable and has free space (or give another --tracking-uri), "
                 "then rerun the same command: finished runs are kept")
@@ -229,8 +238,9 @@ def store_operation(tracking_uri: str, what: str) -> Iterator[None]:
     except StoreError:
         raise
     except Exception as err:
+        cause = _root_cause(err)
         raise StoreError(
-            f"the MLflow store {tracking_uri} could not {what}: {_root_cause(err)}; {store_advice(tracking_uri)}"
+            f"the MLflow store {tracking_uri} could not {what}: {cause}; {store_advice(tracking_uri, cause)}"
         ) from err
 
 

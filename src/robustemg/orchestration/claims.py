@@ -19,7 +19,7 @@ import socket
 from pathlib import Path
 
 from ..config import RunKey
-from ..tracking import safe_name, sqlite_db_path
+from ..tracking import safe_name, sqlite_db_path, store_operation
 
 try:
     import fcntl
@@ -40,6 +40,7 @@ class KeyClaims:
     """
 
     def __init__(self, tracking_uri: str, experiment_id: str):
+        self.tracking_uri = tracking_uri
         db = sqlite_db_path(tracking_uri)
         self.folder = None if db is None or fcntl is None else db.parent / "claims" / safe_name(experiment_id)
         self._held: dict[str, int] = {}
@@ -64,18 +65,25 @@ class KeyClaims:
         name = f"{key.name}-{param_hash}"
         if name in self._held:
             return True
-        self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self._path(key, param_hash), os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            return False
-        except BaseException:
-            os.close(fd)
-            raise
-        os.ftruncate(fd, 0)
-        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+        # The claim files live beside the store: a full, read-only or vanished store folder
+        # fails here first, and is reported as the store failing (one line), not a traceback.
+        with store_operation(self.tracking_uri, f"claim {key.name} (a lock file in {self.folder})"):
+            self.folder.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self._path(key, param_hash), os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                return False
+            except BaseException:
+                os.close(fd)
+                raise
+            try:
+                os.ftruncate(fd, 0)
+                os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+            except BaseException:
+                os.close(fd)  # releases the lock: a claim that could not be written is not held
+                raise
         self._held[name] = fd
         return True
 

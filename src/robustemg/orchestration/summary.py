@@ -167,12 +167,13 @@ def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridRes
     runs: list[Run] = []
     client = None
     if db is None or db.exists():  # never create an empty store just to read it
-        client = make_client(uri)
-        experiment = client.get_experiment_by_name(grid.name)
-        if experiment is not None:
-            runs = search_all_runs(
-                client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
-            )
+        with store_operation(uri, "read the grid's finished runs"):
+            client = make_client(uri)
+            experiment = client.get_experiment_by_name(grid.name)
+            if experiment is not None:
+                runs = search_all_runs(
+                    client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
+                )
     # Newest first, so the first match per (key, hash) is the latest run.
     latest: dict[tuple[str, str, str, str], Run] = {}
     for run in runs:
@@ -221,14 +222,15 @@ def finished_run_ids(grid: Grid, tracking_uri: str) -> list[str]:
     db = sqlite_db_path(tracking_uri)
     if db is not None and not db.exists():
         return []
-    client = make_client(tracking_uri)
-    experiment = client.get_experiment_by_name(grid.name)
-    if experiment is None:
-        return []
+    with store_operation(tracking_uri, "read the grid's finished runs"):
+        client = make_client(tracking_uri)
+        experiment = client.get_experiment_by_name(grid.name)
+        if experiment is None:
+            return []
+        runs = search_all_runs(
+            client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
+        )
     wanted = {(k.model, k.augmentation, str(k.subject), config_hash(grid.run_config(k))) for k in grid.runs}
-    runs = search_all_runs(
-        client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
-    )
     return [
         r.info.run_id for r in runs
         if tuple(r.data.tags.get(t) for t in ("model", "augmentation", "subject", "param_hash")) in wanted
