@@ -81,6 +81,7 @@ from ..config import Grid
 from ..paths import repo_root
 from ..tracking import (
     TERMINAL_STATUSES,
+    StoreError,
     artifact_root,
     make_client,
     safe_name,
@@ -143,6 +144,11 @@ _LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 # makes one more request) for every run it ends: a line pair per run and
 # attempt, from the driver and every worker, would bury the outcome table.
 _QUIET_MLFLOW = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true"}
+#: HTTP retries of the driver and its workers against the server the driver started on a
+#: SQLite store. MLflow's defaults (7 retries, backoff factor 2) wait minutes per call on a
+#: server whose store is full or read-only, and a loopback server does not come back by
+#: waiting: 2 quick retries, then the store error is reported (seconds, not 8 minutes).
+_LOCAL_SERVER_RETRIES = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1"}
 
 
 @dataclass(frozen=True)
@@ -703,7 +709,9 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
     starting = pool.submit(tracking_for_tasks, uri, server_host=server_host, server_log=server_log)
     server = None
     try:
-        with _environment(_QUIET_MLFLOW), open_cluster(scheduler, workers) as (dask_client, cluster):
+        local_server = _LOCAL_SERVER_RETRIES if sqlite_db_path(uri) is not None else {}
+        with _environment({**_QUIET_MLFLOW, **local_server}), \
+                open_cluster(scheduler, workers) as (dask_client, cluster):
             task_uri, server = starting.result()
             with store_operation(task_uri, "create the parent run"):
                 client = make_client(task_uri)
@@ -762,9 +770,11 @@ class _Submission:
 
 
 def _run_tasks(report: GridReport, job: _Submission) -> None:
-    """Create the SCHEDULED children, submit, collect outcomes, reconcile (fills ``report``)."""
-    from distributed import TimeoutError as DaskTimeoutError
-    from distributed import as_completed
+    """Create the SCHEDULED children, submit, collect outcomes, reconcile (fills ``report``).
+
+    A store that fails under the driver (full, read-only) sets ``report.store_error`` and
+    ends the runs not yet done as far as the store lets (the next grid's sweep ends the rest).
+    """
     from tqdm.auto import tqdm
 
     outcomes: dict[Any, RunOutcome] = {
@@ -779,13 +789,35 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
     streak = FailureStreak(job.stop_after)
     root = str(Path(job.output_root).resolve()) if job.output_root is not None else None
     try:
+        _submit_and_collect(report, job, tasks, futures, outcomes, streak, root, bar)
+    except StoreError as err:
+        # The store failed under the driver (full, read-only): stop in one line, keep the table.
+        report.store_error = str(err)
+        try:
+            _end_unfinished(report, job, tasks, futures, outcomes, f"stopped: {err}"[:500])
+        except Exception:  # the store fails for these too: the next grid's sweep ends them
+            for key, task in tasks.items():
+                outcomes.setdefault(key, RunOutcome(key, "KILLED", task.task_id, error=str(err)))
+    finally:
+        bar.close()
+    report.outcomes = [outcomes[p.key] for p in report.plan if p.key in outcomes]
+
+
+def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futures: dict, outcomes: dict,
+                        streak: FailureStreak, root: str | None, bar: Any) -> None:
+    """Create the SCHEDULED children, submit the tasks, collect their outcomes (store calls wrapped)."""
+    from distributed import TimeoutError as DaskTimeoutError
+    from distributed import as_completed
+
+    try:
         for planned in job.to_run:
-            first = create_child_run(
-                job.client, report.experiment_id, job.grid, planned.key,
-                parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
-            )
-            job.client.set_tag(first, TASK_TAG, first)
-            job.client.update_run(first, status="SCHEDULED")
+            with store_operation(job.task_uri, f"create the child run of {planned.key.name}"):
+                first = create_child_run(
+                    job.client, report.experiment_id, job.grid, planned.key,
+                    parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
+                )
+                job.client.set_tag(first, TASK_TAG, first)
+                job.client.update_run(first, status="SCHEDULED")
             tasks[planned.key] = DistributedTask(
                 run=make_run_task(
                     job.grid, planned.key, first, job.task_uri, output_root=job.output_root,
@@ -809,21 +841,22 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
         for future in as_completed(list(futures.values()), timeout=job.timeout_s):
             key = key_of[future.key]
             task = tasks[key]
-            if future.status == "finished":
-                outcome = future.result()
-            else:  # KilledWorker after allowed-failures, or an exception after the retries
-                error = _future_error(future)
-                _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
-                                   error.strip().splitlines()[-1][:500])
-                done = [r for r in attempts_of(job.client, report.experiment_id, task.task_id)
-                        if r.info.status == "FINISHED"]
-                if done:  # an attempt finished, then its worker died before reporting
-                    outcome = RunOutcome(key, "FINISHED", done[-1].info.run_id, error=None)
-                else:
-                    outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
-            _drop_duplicates(job.client, report.experiment_id, task.task_id,
-                             outcome.run_id if outcome.status == "FINISHED" else None)
-            outcomes[key] = outcome
+            with store_operation(job.task_uri, f"record the outcome of {key.name}"):
+                if future.status == "finished":
+                    outcome = future.result()
+                else:  # KilledWorker after allowed-failures, or an exception after the retries
+                    error = _future_error(future)
+                    _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
+                                       error.strip().splitlines()[-1][:500])
+                    done = [r for r in attempts_of(job.client, report.experiment_id, task.task_id)
+                            if r.info.status == "FINISHED"]
+                    if done:  # an attempt finished, then its worker died before reporting
+                        outcome = RunOutcome(key, "FINISHED", done[-1].info.run_id, error=None)
+                    else:
+                        outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
+                outcomes[key] = outcome
+                _drop_duplicates(job.client, report.experiment_id, task.task_id,
+                                 outcome.run_id if outcome.status == "FINISHED" else None)
             bar.update(1)
             if job.progress:
                 bar.write(f"{key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
@@ -837,9 +870,6 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
         why = (f"interrupted ({stop!r})" if isinstance(stop, KeyboardInterrupt)
                else f"grid timeout after {job.timeout_s} s")
         _end_unfinished(report, job, tasks, futures, outcomes, why)
-    finally:
-        bar.close()
-    report.outcomes = [outcomes[p.key] for p in report.plan if p.key in outcomes]
 
 
 
