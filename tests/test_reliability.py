@@ -217,3 +217,57 @@ def test_full_store_during_a_sequential_grid_stops_in_one_line_with_the_outcome_
     experiment = client.get_experiment_by_name("t-enospc")
     statuses = {r.data.tags["kind"]: r.info.status for r in search_all_runs(client, [experiment.experiment_id], "")}
     assert statuses == {"grid": "FAILED", "run": "FINISHED"}  # nothing left RUNNING
+
+
+# --------------------------------------------------------------------------- 5. a database password
+
+
+def test_mask_credentials_hides_uri_passwords_in_any_text():
+    from robustemg.tracking import mask_credentials, uri_password
+
+    uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
+    assert mask_credentials(f"backend {uri}; log") == "backend postgresql://alice:***@127.0.0.1:1/db; log"
+    assert mask_credentials("mysql://bob:p%40ss@h/db?password=x&sslmode=on") == "mysql://bob:***@h/db?password=***&sslmode=on"
+    assert mask_credentials("sqlite:////tmp/a/mlflow.db http://127.0.0.1:5000") == "sqlite:////tmp/a/mlflow.db http://127.0.0.1:5000"
+    assert uri_password(uri) == "S3cretPW" and uri_password("sqlite:///x.db") is None
+    assert mask_credentials("connect failed for S3cretPW", ["S3cretPW"]) == "connect failed for ***"
+
+
+@pytest.mark.slow  # starts `mlflow server` (which fails on the unreachable database)
+def test_server_password_is_masked_and_kept_off_the_child_command_lines(tmp_path):
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robustemg", "server", "--backend-store-uri", uri, "--port", "0",
+         "--startup-timeout-s", "120", "--artifacts-destination", str(tmp_path / "artifacts")],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**os.environ, "PYTHONPATH": str(repo_root() / "src")},
+    )
+    seen: dict[int, list[str]] = {}
+    try:
+        deadline = time.monotonic() + 240
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                for child in psutil.Process(proc.pid).children(recursive=True):
+                    try:
+                        seen[child.pid] = child.cmdline()
+                    except psutil.Error:
+                        pass
+            except psutil.NoSuchProcess:
+                break
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+    commands = [" ".join(c) for c in seen.values()]
+    assert any("mlflow" in c and "server" in c for c in commands), commands  # the guard and mlflow were seen
+    assert not [c for c in commands if "S3cretPW" in c], commands
+    assert proc.returncode == 1
+    assert "S3cretPW" not in out + err and "postgresql://alice:***@127.0.0.1:1/db" in err, err

@@ -84,9 +84,9 @@ def _load_grid(path: str, only: dict[str, list[str]] | None = None):
 
 
 def _store_lines(tracking_uri: str) -> list[str]:
-    from .tracking import artifact_root, ui_command
+    from .tracking import artifact_root, mask_credentials, ui_command
 
-    lines = [f"  MLflow store: {tracking_uri}"]
+    lines = [f"  MLflow store: {mask_credentials(tracking_uri)}"]
     root = artifact_root(tracking_uri)
     if root is not None:
         lines.append(f"  artifacts:    {root}")
@@ -449,8 +449,9 @@ def add_server(subparsers: Any) -> None:
         "log to it with --tracking-uri http://HOST:PORT.",
     )
     p.add_argument("--backend-store-uri", metavar="URI",
-                   help="run store (default sqlite:///<repo>/mlruns/mlflow.db; postgresql://user:pw@host/db "
-                   "for clusters)")
+                   help="run store (default $MLFLOW_BACKEND_STORE_URI, else sqlite:///<repo>/mlruns/mlflow.db; "
+                   "postgresql://user:pw@host/db for clusters: set it in $MLFLOW_BACKEND_STORE_URI to keep the "
+                   "password off the command line)")
     p.add_argument("--host", default="127.0.0.1",
                    help="interface to bind (default 127.0.0.1; 0.0.0.0 for workers on other machines)")
     p.add_argument("--port", type=int, default=5000, help="port (default 5000; 0 picks a free one)")
@@ -472,9 +473,12 @@ def cmd_server(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: expected 0..65535")
+    import os
+
+    backend = args.backend_store_uri or os.environ.get("MLFLOW_BACKEND_STORE_URI") or None
     try:
         server = start_server(
-            args.backend_store_uri,
+            backend,
             host=args.host,
             port=args.port or None,
             artifacts_destination=args.artifacts_destination,
@@ -482,13 +486,15 @@ def cmd_server(args: argparse.Namespace) -> int:
             startup_timeout_s=args.startup_timeout_s,
         )
     except (ServerError, ValueError) as err:
-        _error("server", str(err))
+        from .tracking import mask_credentials, uri_password
+
+        _error("server", mask_credentials(str(err), [uri_password(backend or "") or ""]))
         return EXIT_FAILED
     try:
         print(f"MLflow server on {server.url} (up in {server.startup_s:.1f} s)")
         if args.host in ("0.0.0.0", ""):
             print(f"  from other machines: http://{socket.getfqdn()}:{server.port}")
-        print(f"  backend store: {server.backend_store_uri}")
+        print(f"  backend store: {server.masked_backend_store_uri}")
         print(f"  artifacts:     {server.artifacts_destination}")
         print(f"  log:           {server.log_path}")
         print(f"  grids:         python -m robustemg grid FILE --workers N --tracking-uri {server.url}")

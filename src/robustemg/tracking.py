@@ -48,6 +48,8 @@ __all__ = [
     "ui_command",
     "make_client",
     "sqlite_db_path",
+    "mask_credentials",
+    "uri_password",
     "safe_name",
     "search_all_runs",
     "get_or_create_experiment",
@@ -125,6 +127,30 @@ def resolve_tracking_uri(explicit: str | None = None, grid: Grid | None = None) 
         if candidate:
             return absolute_sqlite(str(candidate))
     return default_tracking_uri()
+
+
+# scheme://user:PASSWORD@host... and ...?password=PASSWORD&... in any text.
+_URI_PASSWORD = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*://[^\s:/@]*:)([^\s@/]+)(@)")
+_QUERY_PASSWORD = re.compile(r"((?:password|passwd|pwd)=)([^&\s]+)", re.IGNORECASE)
+
+
+def mask_credentials(text: str, secrets: Iterable[str] = ()) -> str:
+    """``text`` with the passwords of any URIs in it (and each of ``secrets``) replaced by ``***``.
+
+    ``postgresql://alice:S3cretPW@host/db`` becomes ``postgresql://alice:***@host/db``;
+    ``secrets`` masks a password wherever else it appears (a log that quotes it).
+    """
+    text = _QUERY_PASSWORD.sub(r"\1***", _URI_PASSWORD.sub(r"\1***\3", str(text)))
+    for secret in secrets:
+        if secret:
+            text = text.replace(secret, "***")
+    return text
+
+
+def uri_password(uri: str) -> str | None:
+    """The password in ``uri``'s user info (``scheme://user:PASSWORD@host``), or None."""
+    match = _URI_PASSWORD.search(uri or "")
+    return None if match is None else match.group(2)
 
 
 def sqlite_db_path(uri: str) -> Path | None:
@@ -239,9 +265,10 @@ def store_operation(tracking_uri: str, what: str) -> Iterator[None]:
         raise
     except Exception as err:
         cause = _root_cause(err)
-        raise StoreError(
-            f"the MLflow store {tracking_uri} could not {what}: {cause}; {store_advice(tracking_uri, cause)}"
-        ) from err
+        raise StoreError(mask_credentials(
+            f"the MLflow store {tracking_uri} could not {what}: {cause}; {store_advice(tracking_uri, cause)}",
+            [uri_password(tracking_uri) or ""],
+        )) from err
 
 
 def safe_name(name: str) -> str:

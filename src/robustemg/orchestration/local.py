@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from ..config import Grid
-from ..tracking import StoreError, make_client, store_operation
+from ..tracking import StoreError, make_client, mask_credentials, store_operation
 from .claims import KeyClaims
 from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
@@ -119,7 +119,7 @@ def run_grid(
     if progress:
         tqdm.write(
             f"grid '{grid.name}': {len(plan)} runs, {len(plan) - n_to_run} already finished, "
-            f"{n_to_run} to run; store {uri}",
+            f"{n_to_run} to run; store {mask_credentials(uri)}",
             file=sys.stderr,
         )
     outcomes: dict = {}

@@ -37,7 +37,14 @@ from pathlib import Path
 from typing import IO
 
 from ..paths import repo_root
-from ..tracking import absolute_sqlite, artifact_root, default_tracking_uri, sqlite_db_path
+from ..tracking import (
+    absolute_sqlite,
+    artifact_root,
+    default_tracking_uri,
+    mask_credentials,
+    sqlite_db_path,
+    uri_password,
+)
 from .guard import guard_command
 
 __all__ = [
@@ -47,6 +54,7 @@ __all__ = [
     "port_in_use",
     "default_artifacts_destination",
     "server_command",
+    "server_environment",
     "is_healthy",
     "wait_until_healthy",
     "MlflowServer",
@@ -158,9 +166,10 @@ def server_command(
     destination = str(destination)
     if "://" not in destination:  # a local folder: absolute, since the server's cwd differs
         destination = str(Path(destination).resolve())
+    # The backend URI (it may hold a database password) goes through the environment,
+    # never argv, which any user can read with ps: see server_environment.
     return [
         sys.executable, "-m", "mlflow", "server",
-        "--backend-store-uri", backend_store_uri,
         "--serve-artifacts",
         "--artifacts-destination", destination,
         "--host", host,
@@ -168,6 +177,15 @@ def server_command(
         "--workers", str(n_workers),
         *extra_args,
     ]
+
+
+def server_environment(backend_store_uri: str) -> dict[str, str]:
+    """The environment that gives ``mlflow server`` its backend store (``MLFLOW_BACKEND_STORE_URI``).
+
+    ``mlflow server`` reads ``--backend-store-uri`` from this variable; the environment of a
+    process is readable by its owner only (``/proc/PID/environ`` is mode 0400), its argv by all.
+    """
+    return {"MLFLOW_BACKEND_STORE_URI": backend_store_uri}
 
 
 def is_healthy(url: str, timeout_s: float = 2.0) -> bool:
@@ -305,9 +323,14 @@ class MlflowServer:
     def __exit__(self, exc_type, exc, tb) -> None:
         self.stop()
 
+    @property
+    def masked_backend_store_uri(self) -> str:
+        """The backend store URI with its password (if any) shown as ``***``, for messages."""
+        return mask_credentials(self.backend_store_uri)
+
     def __repr__(self) -> str:
         state = "running" if self.running else f"exited ({self.process.returncode})"
-        return f"MlflowServer({self.url}, backend={self.backend_store_uri!r}, {state})"
+        return f"MlflowServer({self.url}, backend={self.masked_backend_store_uri!r}, {state})"
 
 
 def _signal_group(pid: int, sig: signal.Signals) -> None:
@@ -395,7 +418,8 @@ def start_server(
             tail = server.log_tail()
             where = "" if server.remove_log else f" {server.log_path}"
             server.stop()
-            last_error = ServerError(f"{err}; backend {uri}; log{where}:\n{tail}")
+            secrets = [uri_password(uri) or ""]
+            last_error = ServerError(mask_credentials(f"{err}; backend {uri}; log{where}:\n{tail}", secrets))
             if port is None and any(m in tail.lower() for m in _PORT_TAKEN):
                 continue  # someone took the free port first: try another
             raise last_error from None
@@ -424,7 +448,7 @@ def _launch(
     else:
         path = Path(log_path)
         path.parent.mkdir(parents=True, exist_ok=True)
-    full_env = {**_SERVER_ENV_DEFAULTS, **os.environ, **dict(env or {})}
+    full_env = {**_SERVER_ENV_DEFAULTS, **os.environ, **dict(env or {}), **server_environment(uri)}
     log_file = path.open("ab")
     # The guard leads the group and ends it if this process dies without stopping it.
     remove = [str(path)] if temporary else []
