@@ -271,3 +271,53 @@ def test_server_password_is_masked_and_kept_off_the_child_command_lines(tmp_path
     assert not [c for c in commands if "S3cretPW" in c], commands
     assert proc.returncode == 1
     assert "S3cretPW" not in out + err and "postgresql://alice:***@127.0.0.1:1/db" in err, err
+
+
+# --------------------------------------------------------------------------- 9. two drivers on a server
+
+
+@pytest.fixture(scope="module")
+def tracking_server(tmp_path_factory, sqlite_store):
+    """An ``mlflow server`` on 127.0.0.1 (a free port) over a temporary SQLite store."""
+    from robustemg.orchestration.server import start_server
+
+    folder = tmp_path_factory.mktemp("server")
+    server = start_server(sqlite_store(folder / "mlflow.db"), artifacts_destination=folder / "artifacts",
+                          log_path=folder / "server.log", startup_timeout_s=180)
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.mark.slow  # starts `mlflow server`
+def test_claims_through_a_tracking_server_let_one_driver_hold_a_key(tracking_server):
+    import threading
+
+    from robustemg.config import RunKey
+    from robustemg.orchestration.claims import KeyClaims
+    from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
+
+    uri = tracking_server.url
+    experiment = get_or_create_experiment("t-claims", uri)
+    key = RunKey("cnn3d", "0", 1)
+    first, second = KeyClaims(uri, experiment), KeyClaims(uri, experiment)
+    assert first.enabled and second.enabled and first.folder is None  # claim runs, not lock files
+    assert first.claim(key, "h1")
+    assert not second.claim(key, "h1")  # the later claimant backs off
+    assert "claim run" in second.holder(key, "h1")
+    assert second.claim(RunKey("cnn3d", "0", 2), "h1")  # other keys are free
+    got = []
+    waiter = threading.Thread(target=lambda: got.append(second.claim(key, "h1", wait=True)))
+    second.POLL_S = 0.2
+    waiter.start()
+    waiter.join(2.0)
+    assert waiter.is_alive() and not got  # waits in line while the first driver holds the key
+    first.release(key, "h1")
+    waiter.join(30)
+    assert got == [True]
+    second.close()
+    client = make_client(uri)
+    # Released claims are ended and deleted: nothing open, nothing in the runs table.
+    assert search_all_runs(client, [experiment], "tags.kind = 'claim' and attributes.status = 'RUNNING'") == []
+    assert client.search_runs([experiment]) == []

@@ -1,25 +1,35 @@
-"""Run-key claims: a lock file per key beside a SQLite store, held while a driver runs the key.
+"""Run-key claims: held while a driver runs a key, so two drivers on one store run it once.
 
 Two drivers started on one store would otherwise both run every key. Before a
-driver runs a key it takes an exclusive ``flock`` on
-``<store folder>/claims/<experiment id>/<key>-<param hash>.lock`` and keeps it
-until the key's run has ended. The kernel releases the lock when the process
-ends, however it ends (SIGKILL included), so a claim never outlives its
-driver. A second driver that finds a key claimed skips it for now and waits
-for it after its other keys; it then finds the run the first driver finished
-and reuses it. Stores other than SQLite (a tracking server, a database URL)
-get no claims: their drivers may run on other machines, which a local lock
-file cannot see.
+driver runs a key it claims it, and keeps the claim until the key's run has
+ended. A second driver that finds a key claimed skips it for now and waits for
+it after its other keys; it then finds the run the first driver finished and
+reuses it. There are two kinds of claim, by store:
+
+- SQLite file: an exclusive ``flock`` on
+  ``<store folder>/claims/<experiment id>/<key>-<param hash>.lock``. The kernel
+  releases the lock when the process ends, however it ends (SIGKILL included),
+  so a claim never outlives its driver.
+- A tracking server or a database URL (drivers may be on other machines, which
+  a local lock file cannot see): a *claim run* in the grid's experiment, tagged
+  ``kind=claim`` and ``claim_key=<key>-<param hash>`` with the driver's identity.
+  The oldest RUNNING claim run of a key (by start time, then run id: every driver
+  computes the same order) holds it; a later claimant ends its own claim run and
+  backs off, or with ``wait`` stays in line. Releasing ends the claim run and
+  deletes it (it never shows in the runs table). A claim of a driver on this host
+  that died is ignored (and the grid's stale sweep ends it); one of a driver on
+  another host counts until it ends (``runs --close-stale`` on that host, or the UI).
 """
 
 from __future__ import annotations
 
 import os
 import socket
+import time
 from pathlib import Path
 
 from ..config import RunKey
-from ..tracking import safe_name, sqlite_db_path, store_operation
+from ..tracking import make_client, safe_name, search_all_runs, sqlite_db_path, store_operation
 
 try:
     import fcntl
@@ -35,20 +45,29 @@ class KeyClaims:
     Parameters
     ----------
     tracking_uri : str
-        A ``sqlite:///`` URI gets claims; any other URI makes every claim succeed.
+        A ``sqlite:///`` URI gets lock files; any other store claim runs.
     experiment_id : str
     """
 
+    #: Seconds between looks at the claim runs while waiting for a key (tracking-server claims).
+    POLL_S = 2.0
+
     def __init__(self, tracking_uri: str, experiment_id: str):
         self.tracking_uri = tracking_uri
+        self.experiment_id = experiment_id
         db = sqlite_db_path(tracking_uri)
         self.folder = None if db is None or fcntl is None else db.parent / "claims" / safe_name(experiment_id)
+        # Claim runs on a tracking server or database URL; none for a SQLite file (locks there)
+        # nor on a non-POSIX machine's SQLite store.
+        self.runs = db is None
         self._held: dict[str, int] = {}
+        self._claim_runs: dict[str, str] = {}  # claim name -> this driver's claim run id
+        self._client = None
 
     @property
     def enabled(self) -> bool:
-        """Whether claims are real locks (a SQLite store on POSIX)."""
-        return self.folder is not None
+        """Whether claims work (lock files on a SQLite store on POSIX, claim runs elsewhere)."""
+        return self.folder is not None or self.runs
 
     def _path(self, key: RunKey, param_hash: str) -> Path:
         assert self.folder is not None
@@ -60,6 +79,8 @@ class KeyClaims:
         With ``wait`` the call blocks until the holder releases it (a signal
         handler that raises, such as Ctrl-C, still interrupts the wait).
         """
+        if self.runs:
+            return self._claim_run(key, param_hash, wait=wait)
         if self.folder is None:
             return True
         name = f"{key.name}-{param_hash}"
@@ -87,8 +108,63 @@ class KeyClaims:
         self._held[name] = fd
         return True
 
+    # ------------------------------------------------------------------ claim runs
+
+    def _mlflow(self):
+        if self._client is None:
+            self._client = make_client(self.tracking_uri)
+        return self._client
+
+    def _line(self, name: str) -> list:
+        """The live RUNNING claim runs of ``name``, oldest first (the first one holds the key)."""
+        from .stale import driver_state
+
+        query = f"tags.kind = 'claim' and tags.claim_key = '{name}' and attributes.status = 'RUNNING'"
+        runs = [r for r in search_all_runs(self._mlflow(), [self.experiment_id], query)
+                if driver_state(r.data.tags) != "gone"]
+        return sorted(runs, key=lambda r: (r.info.start_time or 0, r.info.run_id))
+
+    def _claim_run(self, key: RunKey, param_hash: str, *, wait: bool) -> bool:
+        from .stale import driver_tags
+
+        name = f"{key.name}-{param_hash}"
+        with store_operation(self.tracking_uri, f"claim {key.name} (a claim run)"):
+            mine = self._claim_runs.get(name)
+            if mine is None:
+                tags = {"kind": "claim", "claim_key": name, "run_key": key.name, "param_hash": param_hash,
+                        **driver_tags()}
+                mine = self._mlflow().create_run(self.experiment_id, tags=tags,
+                                                 run_name=f"claim {key.name}").info.run_id
+                self._claim_runs[name] = mine
+            while True:
+                line = self._line(name)
+                if not line or line[0].info.run_id == mine:
+                    return True
+                if not wait:
+                    self._end_claim_run(name)  # back off: a later attempt queues afresh
+                    return False
+                time.sleep(self.POLL_S)
+
+    def _end_claim_run(self, name: str) -> None:
+        run_id = self._claim_runs.pop(name, None)
+        if run_id is None:
+            return
+        try:
+            self._mlflow().set_terminated(run_id, status="FINISHED")
+            self._mlflow().delete_run(run_id)
+        except Exception:  # the store fails: the claim ends with the stale sweep of the next grid
+            pass
+
     def holder(self, key: RunKey, param_hash: str) -> str:
         """Who holds the claim, as its holder wrote it (``pid N on HOST``), or ``another driver``."""
+        if self.runs:
+            try:
+                line = self._line(f"{key.name}-{param_hash}")
+            except Exception:
+                line = []
+            tags = line[0].data.tags if line else {}
+            return (f"pid {tags['driver_pid']} on {tags.get('driver_host', '?')} (claim run "
+                    f"{line[0].info.run_id[:8]})" if tags.get("driver_pid") else "another driver")
         if self.folder is None:
             return "nobody"
         try:
@@ -102,12 +178,15 @@ class KeyClaims:
         fd = self._held.pop(f"{key.name}-{param_hash}", None)
         if fd is not None:
             os.close(fd)
+        self._end_claim_run(f"{key.name}-{param_hash}")
 
     def close(self) -> None:
         """Release every claim this object holds."""
         for fd in self._held.values():
             os.close(fd)
         self._held.clear()
+        for name in list(self._claim_runs):
+            self._end_claim_run(name)
 
     def __enter__(self) -> KeyClaims:
         return self
