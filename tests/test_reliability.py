@@ -192,7 +192,16 @@ def test_full_store_during_a_sequential_grid_stops_in_one_line_with_the_outcome_
     store = sqlite_store(tmp_path / "store" / "mlflow.db")
     notebook = write_stub_notebook(tmp_path / "nb.ipynb", "x = 1\n")
     grid_file = smoke_grid_file(tmp_path, name="t-enospc", notebook=notebook)
-    monkeypatch.setattr(runs_mod, "execute_notebook", lambda *args, **kwargs: None)  # a run that logs nothing
+    def logs_its_result(notebook, output, parameters, **kwargs):
+        import pandas as pd
+
+        from robustemg.tracking import RunLogger
+
+        logger = RunLogger.open(tracking_uri=parameters["tracking_uri"], run_id=parameters["run_id"])
+        logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [4]}),
+                             "results/per_mask.csv")
+
+    monkeypatch.setattr(runs_mod, "execute_notebook", logs_its_result)
     real_write, writes = os.write, []
 
     def write(fd, data):
@@ -321,3 +330,23 @@ def test_claims_through_a_tracking_server_let_one_driver_hold_a_key(tracking_ser
     # Released claims are ended and deleted: nothing open, nothing in the runs table.
     assert search_all_runs(client, [experiment], "tags.kind = 'claim' and attributes.status = 'RUNNING'") == []
     assert client.search_runs([experiment]) == []
+
+
+# --------------------------------------------------------------------------- 10. no results logged
+
+
+def test_a_notebook_that_logs_no_results_ends_failed(tmp_path, monkeypatch, smoke_grid_file, write_stub_notebook,
+                                                     sqlite_store):
+    from robustemg.orchestration import runs as runs_mod
+    from robustemg.orchestration.local import run_grid
+    from robustemg.tracking import make_client
+
+    store = sqlite_store(tmp_path / "store" / "mlflow.db")
+    grid = load_grid(smoke_grid_file(tmp_path, name="t-no-results",
+                                     notebook=write_stub_notebook(tmp_path / "nb.ipynb", "x = 1\n")))
+    monkeypatch.setattr(runs_mod, "execute_notebook", lambda *args, **kwargs: None)  # runs, logs nothing
+    report = run_grid(grid, tracking_uri=store, output_root=tmp_path / "out", progress=False, stop_after=0)
+    assert [o.status for o in report.outcomes] == ["FAILED"] * len(grid.runs)
+    assert "no results logged" in report.outcomes[0].error
+    run = make_client(store).get_run(report.outcomes[0].run_id)
+    assert run.info.status == "FAILED" and run.data.tags["error"].startswith("NoResultsLogged: no results logged")

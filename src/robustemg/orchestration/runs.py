@@ -58,6 +58,7 @@ __all__ = [
     "RunTask",
     "RunOutcome",
     "close_run",
+    "NoResultsLogged",
     "execute_run",
     "PlannedRun",
     "has_result",
@@ -224,11 +225,16 @@ def close_run(
     return status, error
 
 
+class NoResultsLogged(RuntimeError):
+    """A run notebook ended without error but logged no :data:`RESULT_ARTIFACT`."""
+
+
 def execute_run(task: RunTask) -> RunOutcome:
     """Execute the run notebook for one key and end its child run.
 
     The child run (``task.run_id``) must exist and be RUNNING. On success it
-    ends FINISHED; on any failure (an error in a cell, kernel death, a
+    ends FINISHED if it logged its :data:`RESULT_ARTIFACT`, else FAILED ("no results
+    logged": the summary and the resume rule would find nothing); on any failure (an error in a cell, kernel death, a
     timeout) it ends FAILED with the executed notebook (error cell at the
     top) and ``error.txt`` attached, and the outcome is returned, not raised.
     On KeyboardInterrupt the run ends KILLED and the interrupt propagates.
@@ -265,7 +271,13 @@ def execute_run(task: RunTask) -> RunOutcome:
     except Exception as err:
         status, error = close_run(client, task.run_id, notebook, "FAILED", err)
     else:
-        status, error = close_run(client, task.run_id, notebook, "FINISHED", None)
+        if has_result(client, task.run_id):
+            status, error = close_run(client, task.run_id, notebook, "FINISHED", None)
+        else:  # a notebook that ran to its end but logged nothing the summary could read
+            status, error = close_run(client, task.run_id, notebook, "FAILED", NoResultsLogged(
+                f"no results logged: the notebook {Path(task.notebook).name} ran to its end but run "
+                f"{task.run_id} has no {RESULT_ARTIFACT} (a run notebook logs it with "
+                "RunLogger.log_dataframe(per_mask, 'results/per_mask.csv'))"))
     return RunOutcome(
         key=task.key,
         status=status,
