@@ -350,3 +350,22 @@ def test_a_notebook_that_logs_no_results_ends_failed(tmp_path, monkeypatch, smok
     assert "no results logged" in report.outcomes[0].error
     run = make_client(store).get_run(report.outcomes[0].run_id)
     assert run.info.status == "FAILED" and run.data.tags["error"].startswith("NoResultsLogged: no results logged")
+
+
+# --------------------------------------------------------------------------- 6. a corrupt store
+
+
+@pytest.mark.parametrize("command", ["summary", "runs", "grid"])
+def test_a_corrupt_store_is_named_not_a_database_with_how_to_recover(tmp_path, capsys, command):
+    from robustemg.cli import main
+
+    db = tmp_path / "store" / "mlflow.db"
+    db.parent.mkdir()
+    db.write_bytes(b"garbage, not SQLite" * 1000)
+    status = main([command, str(SMOKE), "--tracking-uri", f"sqlite:///{db}"])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert status == 2 and len(lines) == 1, err
+    assert f"{db} is not a valid SQLite database" in lines[0] and "free space will not help" in lines[0]
+    assert f"mv {db} {db}.corrupt" in lines[0] and str(db.parent / "artifacts") in lines[0]
+    assert "writable and has free space" not in lines[0]
