@@ -160,6 +160,12 @@ def kernel_dirs(pid: int) -> list[Path]:
     return list(Path(tempfile.gettempdir()).glob(f"{KERNEL_DIR_PREFIX}{pid}-*"))
 
 
+def outcome_rows(out: str) -> dict[str, tuple[str, str]]:
+    """The outcome table a grid printed: key -> (status, run id)."""
+    rows = re.findall(r"^\s*(\S+-aug\S+-s\d+)\s+([A-Z]+\*?)\s+[\d.]+\s+([0-9a-f]{32})\s*$", out, re.MULTILINE)
+    return {key: (status, run_id) for key, status, run_id in rows}
+
+
 def runs_of(uri: str, grid_name: str, kind: str = "run") -> list:
     client = make_client(uri)
     experiment = client.get_experiment_by_name(grid_name)
@@ -275,6 +281,50 @@ def test_grid_driver_sigterm_ends_runs_killed_sigkill_leaves_them_to_the_sweep(s
         kill_groups(started, family)
 
 
+def test_workers_grid_on_sigterm_or_sighup_says_one_line_and_leaves_no_kernel_folders(stub_grid, tmp_path):
+    """Every key sleeps; once both workers' kernels run, the driver gets the signal (issue 31.10)."""
+    grid_file, uri = stub_grid
+    grid = load_grid(grid_file)
+    (tmp_path / "sleep.txt").write_text(" ".join(k.name for k in grid.runs))
+    started: list[subprocess.Popen] = []
+    family: list[psutil.Process] = []
+    try:
+        for signum in (signal.SIGTERM, signal.SIGHUP):
+            name = f"workers-{signal.Signals(signum).name}"
+            proc = spawn([*grid_args(grid_file, uri, tmp_path), "--workers", "2"], tmp_path, name)
+            started.append(proc)
+
+            def two_kernels(proc=proc):
+                pids = [p.pid for p in descendants(proc)]
+                running = [r for r in runs_of(uri, grid.name) if r.info.status == "RUNNING"
+                           and r.data.tags.get("driver_pid") == str(proc.pid)]
+                folders = [d for pid in pids for d in kernel_dirs(pid)]
+                return len(running) == 2 and len(folders) == 2 and pids
+
+            wait_for(two_kernels, 400, "both workers' kernels to run")
+            time.sleep(2)  # the kernels are in their cells
+            family[:] = descendants(proc)  # workers, their kernels, the tracking server
+            os.kill(proc.pid, signum)
+            assert proc.wait(timeout=180) == 128 + signum
+            wait_for(lambda: all_gone(family), 60, "the workers, kernels and server to exit with the driver")
+            time.sleep(2)  # anything a dying process still prints lands before we read
+            err = (tmp_path / f"{name}.err").read_text()
+            lines = [line for line in err.splitlines() if line.strip()]
+            assert lines and lines[-1].startswith("robustemg grid: error: terminated by"), err
+            assert signal.Signals(signum).name in lines[-1]
+            assert not re.search(r"Traceback|DeadKernelError|ZMQError|distributed\.", err), err
+            assert len([line for line in lines if "error:" in line]) == 1, err
+            leftovers = [d for p in family for d in kernel_dirs(p.pid)]
+            assert not leftovers, f"kernel folders (signing keys) left after {signum!r}: {leftovers}"
+            mine = [r for r in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]
+                    if r.data.tags.get("driver_pid") == str(proc.pid)]
+            assert len(mine) == 1 + len(grid.runs) and {r.info.status for r in mine} == {"KILLED"}
+            assert set(outcome_rows((tmp_path / f"{name}.out").read_text()).values()) == {
+                ("KILLED", r.info.run_id) for r in mine if r.data.tags["kind"] == "run"}
+    finally:
+        kill_groups(started, family)
+
+
 # --------------------------------------------------------------------------- 2. two drivers
 
 
@@ -337,13 +387,24 @@ def test_store_faults_end_in_one_error_line_and_resume_checks_results(stub_grid,
         assert "Traceback" not in err
         assert len([line for line in err.splitlines() if line.startswith("robustemg grid: error:")]) == 1, err
         assert f"{grid.runs[0].name} FINISHED" in re.sub(r"\s+", " ", out)  # the outcome table is printed
-        # The run the store failed under is left open; the sweep at the next start ends it.
+        # The table agrees with the store: the run the store failed under is marked, with what
+        # MLflow shows (RUNNING) and who closes it; so is the parent; the sweep at the next start ends both.
+        table = outcome_rows(out)
+        shown = {r.info.run_id: r.info.status for r in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]}
+        assert table[grid.runs[2].name][0] == "FAILED*", out
+        assert "MLflow still shows the run RUNNING; the next grid start closes it KILLED" in out, out
+        assert re.search(r"parent run \w+ \(FAILED; MLflow still shows it RUNNING", out), out
+        for key, (status, run_id) in table.items():
+            assert shown[run_id] == ("RUNNING" if status.endswith("*") else status), (key, status, shown[run_id])
+        left_open = table[grid.runs[2].name][1]
 
         # c. A rerun completes the grid; then the artifacts vanish and the resume rule notices.
         proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, "rerun")
         started.append(proc)
         assert proc.wait(timeout=400) == 0, (tmp_path / "rerun.err").read_text()
         assert "closed 2 stale runs" in (tmp_path / "rerun.err").read_text()
+        closed = make_client(uri).get_run(left_open)
+        assert closed.info.status == "KILLED" and closed.data.tags["stale"] == "true"
         assert load_grid_results(grid, tracking_uri=uri).complete
         for path in sorted((store / "artifacts").rglob("*"), reverse=True):
             path.unlink() if path.is_file() else path.rmdir()

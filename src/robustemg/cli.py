@@ -235,7 +235,9 @@ def cmd_grid(args: argparse.Namespace) -> int:
         print(f"\ngrid '{grid.name}': all {len(report.plan)} runs already finished with these "
               "parameters; nothing to run (no parent run added; --force reruns them)")
     else:
-        print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status})")
+        shown = (f"; MLflow still shows it {report.parent_store_status}: the store could not end it, the next "
+                 "grid start closes it KILLED" if report.parent_store_status else "")
+        print(f"\ngrid '{grid.name}': parent run {report.parent_run_id} ({report.status}{shown})")
     print(format_outcomes(report.outcomes))
     print("\n".join(_store_lines(report.tracking_uri)))
     if report.store_error:

@@ -70,7 +70,7 @@ import socket
 import sys
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -98,6 +98,7 @@ from .runs import (
     RunOutcome,
     RunTask,
     all_skipped,
+    check_store_statuses,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -126,6 +127,7 @@ __all__ = [
     "claim_attempt",
     "run_task",
     "open_cluster",
+    "close_local_cluster",
     "tracking_for_tasks",
     "run_grid_on_cluster",
 ]
@@ -477,6 +479,8 @@ def open_cluster(
                     )
                 )
             client = stack.enter_context(Client(cluster, timeout=f"{connect_timeout_s}s"))
+            # Runs before the Client and the LocalCluster exits (which are then no-ops).
+            stack.callback(close_local_cluster, client, cluster)
         else:
             client = stack.enter_context(Client(scheduler, timeout=f"{connect_timeout_s}s"))
         try:
@@ -487,6 +491,101 @@ def open_cluster(
                 "start some with `dask worker tcp://HOST:8786 --nthreads 1 --nworkers K`"
             ) from err
         yield client, cluster
+
+
+@contextmanager
+def _quiet_loggers(*prefixes: str) -> Iterator[None]:
+    """Only CRITICAL records from the loggers named ``prefix`` or ``prefix.*`` inside the block."""
+    import logging
+
+    names = [name for name in logging.root.manager.loggerDict
+             if any(name == p or name.startswith(p + ".") for p in prefixes)]
+    loggers = [logging.getLogger(name) for name in {*prefixes, *names}]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+
+
+def _silence_this_worker() -> None:
+    """Run on a local worker as its cluster closes: nothing it or its task prints reaches the terminal.
+
+    A worker stopped mid-run logs its cancelled task, a heartbeat to a scheduler that is
+    gone, and papermill's DeadKernelError / ZMQError tracebacks when its kernel goes; after
+    an interrupt the driver says what happened in one line. Its stdout and stderr (the
+    driver's, inherited) become /dev/null and logging is off for the rest of its life.
+    """
+    import logging
+
+    logging.disable(logging.CRITICAL)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in (1, 2):
+            os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
+
+
+def close_local_cluster(client: Client, cluster: LocalCluster, *, cancel: Iterable[Any] = (),
+                        silence_timeout_s: float = 5.0) -> None:
+    """Close a LocalCluster this driver started, quietly, leaving none of its kernels or kernel folders.
+
+    The workers are silenced first (:func:`_silence_this_worker`; a worker that does not
+    answer within ``silence_timeout_s`` is closed anyway), the futures ``cancel`` cancelled, the
+    client and the cluster closed with the driver's ``distributed`` loggers quiet (the nanny
+    kills a worker whose task still runs after 4 s, and says so). A worker killed mid-run
+    cannot remove its kernel's connection folder (it holds the kernel's signing key, see
+    :func:`robustemg.orchestration.notebook.execute_notebook`): the kernels of this
+    process's workers still alive are stopped, and the folders of processes that no longer
+    exist removed (:func:`robustemg.orchestration.stale.remove_stale_kernel_dirs`). Closing
+    twice does nothing the second time.
+    """
+    import psutil
+
+    from .notebook import KERNEL_DIR_PREFIX
+    from .stale import remove_stale_kernel_dirs
+
+    if getattr(cluster, "_robustemg_closed", False):
+        return
+    cluster._robustemg_closed = True
+    kernels = []
+    for process in psutil.Process().children(recursive=True):
+        try:
+            if any(KERNEL_DIR_PREFIX in part for part in process.cmdline()):
+                kernels.append(process)
+        except psutil.Error:
+            continue
+    with _quiet_loggers("distributed", "tornado", "asyncio"):
+        pool = ThreadPoolExecutor(max_workers=1)
+        try:
+            pool.submit(client.run, _silence_this_worker, on_error="ignore").result(timeout=silence_timeout_s)
+        except Exception:  # a worker that hangs or is gone: close it loudly rather than wait
+            pass
+        finally:
+            pool.shutdown(wait=False)
+        if cancel:
+            try:
+                client.cancel(list(cancel), force=True)
+            except Exception:  # closing the cluster below ends them anyway
+                pass
+        client.close()
+        cluster.close()
+    for kernel in kernels:
+        try:
+            kernel.terminate()
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(kernels, timeout=10)
+    for kernel in alive:
+        try:
+            kernel.kill()
+        except psutil.NoSuchProcess:
+            pass
+    remove_stale_kernel_dirs()
 
 
 def tracking_for_tasks(
@@ -669,6 +768,8 @@ def run_grid_on_cluster(
                             timeout_s=timeout_s, stop_after=stop_after))
     finally:
         claims.close()
+        if report.store_error:  # read on the store itself: the server is stopped by now
+            check_store_statuses(report)
     return report
 
 
@@ -876,10 +977,11 @@ def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futur
 def _end_unfinished(report: GridReport, job: _Submission, tasks: dict, futures: dict,
                     outcomes: dict, why: str) -> None:
     """Cancel the tasks without an outcome and end their runs KILLED with ``why`` (fills ``outcomes``)."""
-    pending = [f for k, f in futures.items() if k not in outcomes]
-    job.dask_client.cancel(pending, force=True)
     if job.cluster is not None:
-        job.cluster.close()  # its workers exit, and their kernels with them
+        # Its workers and their kernels exit, quietly, and leave no kernel folders.
+        close_local_cluster(job.dask_client, job.cluster, cancel=[f for k, f in futures.items() if k not in outcomes])
+    else:
+        job.dask_client.cancel([f for k, f in futures.items() if k not in outcomes], force=True)
     for key, task in tasks.items():
         if key in outcomes:
             continue

@@ -61,5 +61,8 @@ def kernel_extra_arguments(kernel_name: str) -> list[str]:
         argv = KernelSpecManager().get_kernel_spec(kernel_name).argv
     except NoSuchKernel:
         return []
-    return ["--IPKernelApp.log_level=ERROR"] if any("ipykernel" in a for a in argv) else []
+    # A spec that sets the level itself (issue 30 writes it into kernel.json) must not get it twice:
+    # ipykernel refuses a repeated option and the kernel dies before its first cell.
+    quiet = any("ipykernel" in a for a in argv) and not any(a.startswith("--IPKernelApp.log_level") for a in argv)
+    return ["--IPKernelApp.log_level=ERROR"] if quiet else []
 

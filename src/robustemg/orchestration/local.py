@@ -29,6 +29,7 @@ from .runs import (
     PlannedRun,
     RunOutcome,
     all_skipped,
+    check_store_statuses,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -203,4 +204,6 @@ def run_grid(
         report.outcomes = [outcomes[p.key] for p in plan if p.key in outcomes]
         problem = close_parent(client, report, best_effort=True)
         report.store_error = report.store_error or problem
+        if report.store_error:
+            check_store_statuses(report)
     return report

@@ -13,6 +13,7 @@ with the outcome table. A failing run never stops the grid.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -73,6 +74,8 @@ __all__ = [
     "make_run_task",
     "outcomes_frame",
     "format_outcomes",
+    "STORE_OPEN_NOTE",
+    "check_store_statuses",
     "close_parent",
     "all_skipped",
 ]
@@ -165,6 +168,10 @@ class RunOutcome:
         The error report of a FAILED or KILLED run.
     notebook_path : str or None
         The executed notebook on local disk.
+    store_status : str or None
+        What the MLflow store still shows for the run when it could not record ``status``
+        (a full or read-only store: RUNNING or SCHEDULED, until the next grid's sweep ends
+        it KILLED); None when the store agrees (see :func:`check_store_statuses`).
     """
 
     key: RunKey
@@ -173,6 +180,7 @@ class RunOutcome:
     duration_s: float = 0.0
     error: str | None = None
     notebook_path: str | None = None
+    store_status: str | None = None
 
     def __post_init__(self) -> None:
         if self.status not in OUTCOME_STATUSES:
@@ -479,6 +487,8 @@ class GridReport:
         Runs of dead drivers this invocation ended KILLED before planning.
     stopped : str or None
         Why the grid stopped early (its first runs all failed the same way).
+    parent_store_status : str or None
+        What the store still shows for the parent run when it could not end it (RUNNING).
     """
 
     grid_name: str
@@ -492,6 +502,7 @@ class GridReport:
     store_error: str | None = None
     stale_closed: list[str] = field(default_factory=list)
     stopped: str | None = None
+    parent_store_status: str | None = None
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -517,12 +528,58 @@ def outcomes_frame(outcomes: Iterable[RunOutcome]) -> pd.DataFrame:
     )
 
 
+#: Footnote of an outcome table whose runs the store could not end (the status is marked ``*``).
+STORE_OPEN_NOTE = (
+    "* the store could not record this end: MLflow still shows the run {statuses}; the next grid "
+    "start closes it KILLED (tag stale=true), or run `python -m robustemg runs --close-stale`"
+)
+
+
 def format_outcomes(outcomes: Iterable[RunOutcome]) -> str:
-    """The outcome table as text: key, status, minutes, run_id."""
+    """The outcome table as text: key, status, minutes, run_id.
+
+    A run the store still shows open (``store_status``) has its status marked ``*`` and a
+    footnote says what MLflow shows and who closes it.
+    """
+    outcomes = list(outcomes)
     frame = outcomes_frame(outcomes)
     if frame.empty:
         return "(no runs)"
-    return frame.to_string(index=False, formatters={"minutes": "{:.2f}".format})
+    open_in_store = sorted({o.store_status for o in outcomes if o.store_status})
+    if open_in_store:
+        frame["status"] = [o.status + ("*" if o.store_status else "") for o in outcomes]
+    text = frame.to_string(index=False, formatters={"minutes": "{:.2f}".format})
+    if open_in_store:
+        text += "\n" + STORE_OPEN_NOTE.format(statuses=" or ".join(open_in_store))
+    return text
+
+
+def check_store_statuses(report: GridReport) -> None:
+    """After a store failure: mark the outcomes (and the parent) the store still shows open.
+
+    A full or read-only store cannot record a run's end, so the outcome table would say
+    FAILED or KILLED where MLflow shows RUNNING. Each outcome's run (and the parent) is
+    read back from the store (reads still work on a full or read-only store); one the
+    store shows RUNNING or SCHEDULED gets ``store_status``. A store that cannot even be
+    read is left as it is: the next grid's sweep ends what it left open either way.
+    """
+    from .stale import OPEN_STATUSES
+
+    try:
+        client = make_client(report.tracking_uri)
+        shown = {}
+        for run_id in {o.run_id for o in report.outcomes if o.run_id and o.status != "SKIPPED"}:
+            shown[run_id] = client.get_run(run_id).info.status
+        parent = client.get_run(report.parent_run_id).info.status if report.parent_run_id else None
+    except Exception:  # the store cannot be read either: nothing to compare with
+        return
+    report.outcomes = [
+        dataclasses.replace(o, store_status=shown[o.run_id])
+        if o.run_id in shown and shown[o.run_id] in OPEN_STATUSES and o.status not in OPEN_STATUSES else o
+        for o in report.outcomes
+    ]
+    if parent in OPEN_STATUSES:
+        report.parent_store_status = parent
 
 
 def output_root_path(output_root: str | Path | None) -> Path:
