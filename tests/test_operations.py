@@ -49,6 +49,8 @@ if Path("sleep.txt").exists() and key in Path("sleep.txt").read_text().split():
     time.sleep(300)
 if Path("freeze.txt").exists() and key in Path("freeze.txt").read_text().split()[1:]:
     subprocess.run([sys.executable, "freeze.py", Path("freeze.txt").read_text().split()[0]], check=True)
+if Path("fill.txt").exists() and key in Path("fill.txt").read_text().split()[1:]:
+    subprocess.run([sys.executable, "fill.py", Path("fill.txt").read_text().split()[0]], check=True)
 logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)
 logger.log_metric("acc_0", 0.5)
 frame = pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [4]})
@@ -69,6 +71,23 @@ if os.geteuid() == 0:
 else:
     for p in paths:
         p.chmod(0o755 if thaw and p.is_dir() else 0o644 if thaw else 0o555 if p.is_dir() else 0o444)
+'''
+
+
+# Fills the file system of a folder (a small tmpfs) to the last byte, and notes when.
+FILL_SCRIPT = '''import errno
+import sys
+import time
+from pathlib import Path
+
+chunk = b"\\0" * (1 << 20)
+with open(Path(sys.argv[1]) / "filler", "ab", buffering=0) as f:
+    try:
+        while True:
+            f.write(chunk)
+    except OSError as err:
+        assert err.errno == errno.ENOSPC, err
+Path("filled.txt").write_text(str(time.time()))
 '''
 
 
@@ -179,6 +198,7 @@ def stub_grid(tmp_path, smoke_grid_file, write_stub_notebook, sqlite_store):
     """The smoke grid (4 keys) renamed, on the stub notebook, and its store URI."""
     notebook = write_stub_notebook(tmp_path / "train_evaluate.ipynb", RUN_BODY)
     (tmp_path / "freeze.py").write_text(FREEZE_SCRIPT)
+    (tmp_path / "fill.py").write_text(FILL_SCRIPT)
     grid_file = smoke_grid_file(tmp_path, name=f"t-ops-{tmp_path.name[-12:]}", notebook=notebook)
     return grid_file, sqlite_store(tmp_path / "store" / "mlflow.db")
 
@@ -351,6 +371,78 @@ def test_two_drivers_on_one_fresh_store_run_each_key_once(stub_grid, tmp_path):
 
 
 # --------------------------------------------------------------------------- 3. store faults
+
+
+@pytest.fixture
+def full_store(tmp_path, _empty_store_template):
+    """A store on a 32 MiB tmpfs mounted here (root only; skipped where mount is refused), its URI."""
+    import shutil
+
+    folder = tmp_path / "tmpfs"
+    folder.mkdir()
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(folder)],
+                           capture_output=True, text=True)
+    if mount.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs for a full store here: {mount.stderr.strip() or mount.returncode}")
+    try:
+        (folder / "store").mkdir()
+        shutil.copyfile(_empty_store_template, folder / "store" / "mlflow.db")
+        yield folder, f"sqlite:///{folder / 'store' / 'mlflow.db'}"
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+@pytest.mark.parametrize("workers", [None, 2], ids=["sequential", "workers-2"])
+def test_a_store_filling_up_mid_grid_stops_in_one_line_and_leaves_nothing_open(
+    stub_grid, tmp_path, full_store, workers
+):
+    """The second key's notebook fills the store's tmpfs to the last byte (ENOSPC), a real full disk."""
+    grid_file, _ = stub_grid
+    folder, uri = full_store
+    grid = load_grid(grid_file)
+    (tmp_path / "fill.txt").write_text(f"{folder} {grid.runs[1].name}")
+    cluster = [] if workers is None else ["--workers", str(workers)]
+    started: list[subprocess.Popen] = []
+    try:
+        proc = spawn([*grid_args(grid_file, uri, tmp_path), *cluster], tmp_path, "full")
+        started.append(proc)
+        assert proc.wait(timeout=600) == 2
+        stopped_after_s = time.time() - float((tmp_path / "filled.txt").read_text())
+        err, out = (tmp_path / "full.err").read_text(), (tmp_path / "full.out").read_text()
+        assert "Traceback" not in err, err
+        errors = [line for line in err.splitlines() if line.startswith("robustemg grid: error:")]
+        assert len(errors) == 1 and ("No space left" in errors[0] or "disk is full" in errors[0]), err
+        assert "free space" in errors[0]
+        print(f"{'sequential' if workers is None else f'--workers {workers}'}: the grid stopped "
+              f"{stopped_after_s:.1f} s after the store filled up")
+        assert stopped_after_s < 120, f"{stopped_after_s:.0f} s from the full disk to the error line"
+        table = outcome_rows(out)
+        assert table, out  # the outcome table is printed
+        # What the table says agrees with the store; what the store could not end is marked.
+        shown = {r.info.run_id: r.info.status for r in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]}
+        for key, (status, run_id) in table.items():
+            if status.endswith("*"):  # the footnote says MLflow still shows it open
+                assert shown[run_id] in ("RUNNING", "SCHEDULED"), (key, status, shown[run_id])
+            else:
+                assert shown[run_id] == status, (key, status, shown[run_id])
+        open_runs = [i for i, status in shown.items() if status in ("RUNNING", "SCHEDULED")]
+        marked = {run_id for status, run_id in table.values() if status.endswith("*")}
+        parent_open = re.search(r"parent run (\w+) \(FAILED; MLflow still shows it RUNNING", out)
+        assert set(open_runs) == marked | ({parent_open.group(1)} if parent_open else set()), (open_runs, out)
+
+        # Space freed, the next start closes what the full store left open and completes the grid.
+        (folder / "filler").unlink()
+        (tmp_path / "fill.txt").unlink()
+        proc = spawn([*grid_args(grid_file, uri, tmp_path), *cluster], tmp_path, "after")
+        started.append(proc)
+        assert proc.wait(timeout=600) == 0, (tmp_path / "after.err").read_text()
+        if open_runs:
+            assert f"closed {len(open_runs)} stale runs" in (tmp_path / "after.err").read_text()
+        everything = [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]
+        assert not [r for r in everything if r.info.status in ("RUNNING", "SCHEDULED")]
+        assert load_grid_results(grid, tracking_uri=uri).complete
+    finally:
+        kill_groups(started)
 
 
 def test_store_faults_end_in_one_error_line_and_resume_checks_results(stub_grid, tmp_path):

@@ -332,6 +332,165 @@ def test_claims_through_a_tracking_server_let_one_driver_hold_a_key(tracking_ser
     assert client.search_runs([experiment]) == []
 
 
+# --------------------------------------------------------------------------- 5. the password: notebooks and the UI
+
+# Records what the kernel was given (the parameter, and whether the environment holds the
+# password), stays a few seconds so its command line can be read, and logs its result.
+SEEN_BODY = """import json
+import os
+import time
+
+import pandas as pd
+
+from robustemg.tracking import RunLogger
+
+with open("seen.json", "w") as f:
+    json.dump({"parameter": tracking_uri, "environment": os.environ.get("MLFLOW_TRACKING_URI")}, f)
+time.sleep(4)
+logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)
+logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [4]}),
+                     "results/per_mask.csv")
+"""
+
+
+def _watch_command_lines(proc, seen: dict[int, list[str]], timeout_s: float) -> None:
+    """Record the command line of every descendant of ``proc`` until it exits."""
+    import time
+
+    import psutil
+
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            for child in psutil.Process(proc.pid).children(recursive=True):
+                try:
+                    seen[child.pid] = child.cmdline()
+                except psutil.Error:
+                    pass
+        except psutil.NoSuchProcess:
+            break
+        time.sleep(0.05)
+
+
+@pytest.mark.slow  # a grid run in a kernel against `mlflow server`
+def test_a_tracking_uri_password_stays_out_of_the_notebook_and_off_command_lines(
+    tmp_path, tracking_server, smoke_grid_file, write_stub_notebook
+):
+    """``grid --tracking-uri http://alice:PW@host:port`` (requests sends it as basic auth)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from robustemg.tracking import make_client, search_all_runs
+
+    secret = "S3cretPW"
+    uri = tracking_server.url.replace("http://", f"http://alice:{secret}@")
+    notebook = write_stub_notebook(tmp_path / "nb.ipynb", SEEN_BODY)
+    grid_file = smoke_grid_file(tmp_path, name="t-secret-uri", notebook=notebook)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robustemg", "grid", str(grid_file), "--only", "model=cnn3d", "--only",
+         "augmentation=0", "--tracking-uri", uri, "--output-dir", str(tmp_path / "out"), "--no-progress"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**os.environ, "PYTHONPATH": str(repo_root() / "src")},
+    )
+    seen: dict[int, list[str]] = {}
+    try:
+        _watch_command_lines(proc, seen, 400)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+    assert proc.returncode == 0, err
+    commands = [" ".join(c) for c in seen.values()]
+    assert any("ipykernel" in c for c in commands), commands  # the kernel was seen
+    assert not [c for c in commands if secret in c], commands
+    assert secret not in out + err and f"alice:***@127.0.0.1:{tracking_server.port}" in err + out
+
+    # The kernel got the URI through its environment; the notebook's parameter is None.
+    assert json.loads((tmp_path / "seen.json").read_text()) == {"parameter": None, "environment": uri}
+    executed = list((tmp_path / "out").rglob("nb.ipynb"))
+    assert len(executed) == 1 and secret not in executed[0].read_text()
+    assert "tracking_uri = None" in executed[0].read_text()
+    client = make_client(tracking_server.url)
+    experiment = client.get_experiment_by_name("t-secret-uri")
+    (run,) = search_all_runs(client, [experiment.experiment_id], "tags.kind = 'run'")
+    assert run.info.status == "FINISHED", run.data.tags.get("error")  # the environment's URI worked
+    for name in ("notebook/nb.ipynb", "notebook/nb.html"):
+        logged = client.download_artifacts(run.info.run_id, name, str(tmp_path / "dl"))
+        assert secret not in Path(logged).read_text(encoding="utf-8"), name
+    assert "MLFLOW_TRACKING_URI" not in os.environ or secret not in os.environ["MLFLOW_TRACKING_URI"]
+
+
+def test_the_kernel_uri_is_shared_by_one_store_and_restored(monkeypatch):
+    """Notebooks of one URI share ``$MLFLOW_TRACKING_URI``; the previous value comes back after the last."""
+    import os
+    import threading
+
+    from robustemg.orchestration.notebook import _credential_free, kernel_tracking_uri
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///before.db")
+    secret = "postgresql://alice:S3cretPW@h/db"
+    assert _credential_free({"tracking_uri": secret, "run_id": "r"}) == ({"tracking_uri": None, "run_id": "r"}, secret)
+    assert _credential_free({"tracking_uri": "http://h:5000"}) == ({"tracking_uri": "http://h:5000"}, None)
+    with kernel_tracking_uri(secret):
+        with kernel_tracking_uri(secret):
+            assert os.environ["MLFLOW_TRACKING_URI"] == secret
+        assert os.environ["MLFLOW_TRACKING_URI"] == secret  # the other notebook still runs
+        other = "postgresql://bob:Other@h/db"
+        entered = threading.Event()
+
+        def second_store():
+            with kernel_tracking_uri(other):
+                entered.set()
+                assert os.environ["MLFLOW_TRACKING_URI"] == other
+
+        waiter = threading.Thread(target=second_store)
+        waiter.start()
+        assert not entered.wait(0.3)  # another store's notebook waits: no kernel gets the wrong URI
+    waiter.join(10)
+    assert entered.is_set() and not waiter.is_alive()
+    assert os.environ["MLFLOW_TRACKING_URI"] == "sqlite:///before.db"
+    with kernel_tracking_uri(None):
+        assert os.environ["MLFLOW_TRACKING_URI"] == "sqlite:///before.db"
+
+
+@pytest.mark.slow  # starts `mlflow ui` (which fails on the unreachable database)
+def test_ui_keeps_the_store_password_off_mlflow_uis_command_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from robustemg.orchestration.server import free_port
+
+    uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robustemg", "ui", "--tracking-uri", uri, "--port", str(free_port())],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**os.environ, "PYTHONPATH": str(repo_root() / "src")},
+    )
+    seen: dict[int, list[str]] = {}
+    try:
+        _watch_command_lines(proc, seen, 240)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+    commands = [" ".join(c) for c in seen.values()]
+    assert any("mlflow" in c and " ui " in f"{c} " for c in commands), commands  # mlflow ui was seen
+    assert not [c for c in commands if "S3cretPW" in c], commands
+    assert proc.returncode == 1 and "S3cretPW" not in out + err, err
+
+
+def test_ui_command_carries_no_store_uri_and_its_environment_does():
+    from robustemg.ui import ui_command, ui_environment
+
+    uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
+    command = ui_command(uri, None, "127.0.0.1", 5000, 1)
+    assert "--backend-store-uri" not in command and not [a for a in command if "S3cretPW" in a]
+    assert ui_environment(uri) == {"MLFLOW_BACKEND_STORE_URI": uri}
+
+
 # --------------------------------------------------------------------------- 10. no results logged
 
 

@@ -46,6 +46,7 @@ __all__ = [
     "resolve_tracking_uri",
     "artifact_root",
     "ui_command",
+    "has_credentials",
     "make_client",
     "sqlite_db_path",
     "mask_credentials",
@@ -147,6 +148,11 @@ def mask_credentials(text: str, secrets: Iterable[str] = ()) -> str:
     return text
 
 
+def has_credentials(uri: str | None) -> bool:
+    """Whether ``uri`` holds a password (user info or a ``password=`` query), i.e. is secret."""
+    return bool(uri) and mask_credentials(uri) != uri
+
+
 def uri_password(uri: str) -> str | None:
     """The password in ``uri``'s user info (``scheme://user:PASSWORD@host``), or None."""
     match = _URI_PASSWORD.search(uri or "")
@@ -176,7 +182,7 @@ def ui_command(tracking_uri: str) -> str:
         return "make ui   (MLflow UI on http://127.0.0.1:5000)"
     root = artifact_root(tracking_uri)
     if root is None:
-        return f"open the MLflow server at {tracking_uri}"
+        return f"open the MLflow server at {mask_credentials(tracking_uri)}"
     return f"python -m robustemg ui --tracking-uri {tracking_uri}   (MLflow UI on http://127.0.0.1:5000)"
 
 

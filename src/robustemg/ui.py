@@ -16,7 +16,7 @@ import sys
 import time
 import urllib.request
 
-__all__ = ["ui_workers", "ui_command", "wait_until_up", "experiment_links", "main"]
+__all__ = ["ui_workers", "ui_command", "ui_environment", "wait_until_up", "experiment_links", "main"]
 
 
 def ui_workers(n_cores: int | None = None) -> int:
@@ -26,12 +26,23 @@ def ui_workers(n_cores: int | None = None) -> int:
 
 
 def ui_command(tracking_uri: str, artifact_root: str | None, host: str, port: int, workers: int) -> list[str]:
-    """The ``mlflow ui`` command line."""
+    """The ``mlflow ui`` command line; its store comes from :func:`ui_environment`.
+
+    The store URI (a database URL may hold a password) is never on the command line,
+    which every user can read with ``ps``; ``tracking_uri`` is checked, not passed.
+    """
+    if not tracking_uri:
+        raise ValueError(f"tracking_uri = {tracking_uri!r}: expected the store to show")
     command = [sys.executable, "-m", "mlflow", "ui", "--host", host, "--port", str(port),
-               "--workers", str(workers), "--backend-store-uri", tracking_uri]
+               "--workers", str(workers)]
     if artifact_root is not None:
         command += ["--default-artifact-root", artifact_root]
     return command
+
+
+def ui_environment(tracking_uri: str) -> dict[str, str]:
+    """What gives ``mlflow ui`` its store: ``MLFLOW_BACKEND_STORE_URI`` (readable by the owner only)."""
+    return {"MLFLOW_BACKEND_STORE_URI": tracking_uri}
 
 
 def wait_until_up(url: str, process: subprocess.Popen, timeout_s: float = 180.0) -> float:
@@ -74,7 +85,7 @@ def main(tracking_uri: str | None = None, host: str = "127.0.0.1", port: int = 5
     uri = resolve_tracking_uri(tracking_uri)
     root = artifact_root(uri)
     n = workers or ui_workers()
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **ui_environment(uri)}
     from .orchestration.signals import terminate_as_interrupt
 
     # Its own process group: `mlflow ui` starts uvicorn workers, which must stop with it.
@@ -86,9 +97,11 @@ def main(tracking_uri: str | None = None, host: str = "127.0.0.1", port: int = 5
 
 
 def _serve(process: subprocess.Popen, uri: str, url: str, n: int) -> int:
+    from .tracking import mask_credentials, uri_password
+
     try:
         seconds = wait_until_up(url, process)
-        print(f"MLflow UI up on {url} after {seconds:.0f} s ({n} worker(s), store {uri})")
+        print(f"MLflow UI up on {url} after {seconds:.0f} s ({n} worker(s), store {mask_credentials(uri)})")
         links = experiment_links(uri, url)
         if links:
             print("runs tables (the grid's runs, acc_* under Columns; a grid's runs under its parent row):")
@@ -98,7 +111,7 @@ def _serve(process: subprocess.Popen, uri: str, url: str, n: int) -> int:
     except KeyboardInterrupt:
         return 0
     except RuntimeError as err:
-        print(f"robustemg ui: error: {err}", file=sys.stderr)
+        print(f"robustemg ui: error: {mask_credentials(str(err), [uri_password(uri) or ''])}", file=sys.stderr)
         return 1
     finally:
         _stop_group(process)

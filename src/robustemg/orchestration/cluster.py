@@ -84,6 +84,7 @@ from ..tracking import (
     StoreError,
     artifact_root,
     make_client,
+    mask_credentials,
     safe_name,
     search_all_runs,
     sqlite_db_path,
@@ -823,7 +824,7 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
                     "executor": "dask",
                     "scheduler": str(dask_client.scheduler.address),
                     "n_workers": str(len(dask_client.scheduler_info().get("workers", {}))),
-                    "tracking_server": task_uri,
+                    "tracking_server": mask_credentials(task_uri),  # tags are read by every UI user
                 }.items():
                     client.set_tag(report.parent_run_id, name, value)
             try:
@@ -985,13 +986,15 @@ def _end_unfinished(report: GridReport, job: _Submission, tasks: dict, futures: 
     for key, task in tasks.items():
         if key in outcomes:
             continue
-        # On a cluster this driver does not own, a run already started may
-        # still finish and end itself; SCHEDULED ones never start.
-        if job.cluster is not None:
-            _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
-        else:
-            for run in attempts_of(job.client, report.experiment_id, task.task_id):
-                if run.info.status == "SCHEDULED":
-                    job.client.set_tag(run.info.run_id, "error", why)
-                    job.client.set_terminated(run.info.run_id, status="KILLED")
+        # A store that fails here (full, read-only) is a StoreError like any other: one line.
+        with store_operation(job.task_uri, f"end the run of {key.name}"):
+            # On a cluster this driver does not own, a run already started may
+            # still finish and end itself; SCHEDULED ones never start.
+            if job.cluster is not None:
+                _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
+            else:
+                for run in attempts_of(job.client, report.experiment_id, task.task_id):
+                    if run.info.status == "SCHEDULED":
+                        job.client.set_tag(run.info.run_id, "error", why)
+                        job.client.set_terminated(run.info.run_id, status="KILLED")
         outcomes[key] = RunOutcome(key, "KILLED", task.task_id, error=why)

@@ -13,9 +13,11 @@ import os
 import re
 import shutil
 import tempfile
+import threading
 import time
 import traceback
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +29,7 @@ __all__ = [
     "notebook_parameters",
     "check_notebook",
     "execute_notebook",
+    "kernel_tracking_uri",
     "error_text",
     "error_summary",
     "mark_notebook_failed",
@@ -159,7 +162,8 @@ def execute_notebook(
     input_path, output_path : path
         The notebook and where the executed copy goes (written cell by cell).
     parameters : mapping
-        Injected after the ``parameters`` cell.
+        Injected after the ``parameters`` cell; a ``tracking_uri`` holding a password is
+        injected as None and reaches the kernel as ``$MLFLOW_TRACKING_URI`` instead.
     cwd : path
         Working directory of the kernel.
     kernel_name : str
@@ -191,16 +195,75 @@ def execute_notebook(
     output_path = Path(output_path)
     extra_arguments = kernel_extra_arguments(kernel_name)
     _absolute_pythonpath()
+    parameters, secret_uri = _credential_free(parameters)
     folder = tempfile.mkdtemp(prefix=f"{KERNEL_DIR_PREFIX}{os.getpid()}-")
     config = Config({"KernelManager": {"connection_file": os.path.join(folder, "kernel.json")}})
     try:
-        return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
-                        start_timeout_s, max_tries, log_output, extra_arguments, config)
+        with kernel_tracking_uri(secret_uri):
+            return _execute(pm, input_path, output_path, parameters, cwd, kernel_name, cell_timeout_s,
+                            start_timeout_s, max_tries, log_output, extra_arguments, config)
     finally:
         # A kernel start cut short by an interrupt leaves a kernel running that writes its
         # connection file when it comes up: stop it before removing the folder.
         _stop_kernels_using(folder)
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def _credential_free(parameters: Mapping[str, Any]) -> tuple[dict[str, Any], str | None]:
+    """``parameters`` with a ``tracking_uri`` that holds a password replaced by None, and that URI.
+
+    Papermill writes the parameters into the executed notebook (kept in outputs/, logged as an
+    artifact and as HTML): a database password there is readable by anyone who can read the
+    run. The notebooks' ``tracking_uri = None`` means ``$MLFLOW_TRACKING_URI``, which the
+    kernel gets instead (:func:`kernel_tracking_uri`).
+    """
+    from ..tracking import has_credentials
+
+    parameters = dict(parameters)
+    uri = parameters.get("tracking_uri")
+    if isinstance(uri, str) and has_credentials(uri):
+        parameters["tracking_uri"] = None
+        return parameters, uri
+    return parameters, None
+
+
+# Kernels inherit this process's environment when they start: MLFLOW_TRACKING_URI is set while
+# any notebook that needs it runs (a worker with several threads runs several at once).
+_KERNEL_URI = threading.Condition()
+_KERNEL_URI_STATE: dict[str, Any] = {"uri": None, "users": 0, "previous": None}
+
+
+@contextmanager
+def kernel_tracking_uri(uri: str | None) -> Iterator[None]:
+    """``MLFLOW_TRACKING_URI=uri`` in this process's environment inside the block (None: unchanged).
+
+    The environment of a process is readable by its owner only (``/proc/PID/environ``), unlike
+    its argv or a notebook's parameters cell. Notebooks of one URI share the setting; one with
+    another URI waits until they are done, so no kernel starts with another store's URI.
+    The previous value comes back when the last one ends.
+    """
+    if uri is None:
+        yield
+        return
+    state = _KERNEL_URI_STATE
+    with _KERNEL_URI:
+        _KERNEL_URI.wait_for(lambda: state["users"] == 0 or state["uri"] == uri)
+        if state["users"] == 0:
+            state["uri"], state["previous"] = uri, os.environ.get("MLFLOW_TRACKING_URI")
+            os.environ["MLFLOW_TRACKING_URI"] = uri
+        state["users"] += 1
+    try:
+        yield
+    finally:
+        with _KERNEL_URI:
+            state["users"] -= 1
+            if state["users"] == 0:
+                if state["previous"] is None:
+                    os.environ.pop("MLFLOW_TRACKING_URI", None)
+                else:
+                    os.environ["MLFLOW_TRACKING_URI"] = state["previous"]
+                state["uri"] = state["previous"] = None
+                _KERNEL_URI.notify_all()
 
 
 def _stop_kernels_using(folder: str, timeout_s: float = 10.0) -> None:

@@ -105,12 +105,14 @@ def _in_kernel() -> bool:
 
 def _start_watcher(run_id: str, tracking_uri: str, notebook: Path | None) -> None:
     command = [sys.executable, "-m", "robustemg.orchestration.notebook_watch",
-               "--kernel-pid", str(os.getpid()), "--run-id", run_id, "--tracking-uri", tracking_uri]
+               "--kernel-pid", str(os.getpid()), "--run-id", run_id]
     if notebook is not None:
         command += ["--notebook", str(notebook)]
+    # The URI (a database password, maybe) through the environment: argv is readable with ps.
+    env = {**os.environ, "MLFLOW_TRACKING_URI": tracking_uri}
     # Its own session: it must outlive this kernel, whose exit it waits for.
     subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                     stderr=subprocess.DEVNULL, start_new_session=True, env=os.environ.copy())
+                     stderr=subprocess.DEVNULL, start_new_session=True, env=env)
 
 
 def open_notebook_run(

@@ -2,7 +2,8 @@
 
 Started by :func:`robustemg.orchestration.notebook_run.open_notebook_run` as
 ``python -m robustemg.orchestration.notebook_watch --kernel-pid P --run-id R
---tracking-uri U [--notebook OUT.ipynb]``. Papermill writes the finished
+[--notebook OUT.ipynb]`` with the store in ``$MLFLOW_TRACKING_URI`` (a database
+password stays off the command line). Papermill writes the finished
 notebook only after the kernel has shut down, so only a process outside the
 kernel can attach it. Once the kernel is gone the watcher waits for
 papermill's final write (``metadata.papermill.end_time``), logs the notebook
@@ -13,6 +14,7 @@ it RUNNING: FAILED (with the error) when a cell raised, else KILLED.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 import time
@@ -97,9 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m robustemg.orchestration.notebook_watch")
     p.add_argument("--kernel-pid", type=int, required=True)
     p.add_argument("--run-id", required=True)
-    p.add_argument("--tracking-uri", required=True)
+    p.add_argument("--tracking-uri", help="default: $MLFLOW_TRACKING_URI (how the kernel passes it: off argv)")
     p.add_argument("--notebook")
     args = p.parse_args(argv)
+    args.tracking_uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
+    if not args.tracking_uri:
+        p.error("no --tracking-uri and no $MLFLOW_TRACKING_URI: expected the run's store")
     wait_for_exit(args.kernel_pid)
     finish_run(args.run_id, args.tracking_uri, Path(args.notebook) if args.notebook else None)
     return 0
