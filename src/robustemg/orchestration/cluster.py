@@ -137,6 +137,8 @@ __all__ = [
 TASK_TAG = "task_id"
 #: Resubmissions of a task that raised (worker deaths are counted by the scheduler).
 DEFAULT_RETRIES = 2
+#: How a task's outcome says that the store failed under it (the driver then stops the grid).
+STORE_ERROR_PREFIX = "StoreError: "
 #: Thread-count variables the kernel inherits (torch's OpenMP pool and BLAS).
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 # Tags that describe one attempt, not the key: not copied to a retry's run.
@@ -392,14 +394,23 @@ def run_task(task: DistributedTask) -> RunOutcome:
 
     for name, value in _QUIET_MLFLOW.items():
         os.environ.setdefault(name, value)
-    client = make_client(task.run.tracking_uri)
-    attempt = claim_attempt(client, task, worker=where)
-    if attempt.result is not None:
-        error = None
-        if attempt.result != "FINISHED":
-            error = client.get_run(attempt.run_id).data.tags.get("error", attempt.result)
-        return RunOutcome(task.run.key, attempt.result, attempt.run_id, time.monotonic() - start, error)
-    client.set_tag(attempt.run_id, "torch_threads", str(threads))
+    try:
+        with store_operation(task.run.tracking_uri, f"start the run of {task.run.key.name} on {where}"):
+            client = make_client(task.run.tracking_uri)
+            attempt = claim_attempt(client, task, worker=where)
+            if attempt.result is not None:
+                error = None
+                if attempt.result != "FINISHED":
+                    error = client.get_run(attempt.run_id).data.tags.get("error", attempt.result)
+                return RunOutcome(task.run.key, attempt.result, attempt.run_id, time.monotonic() - start, error)
+            client.set_tag(attempt.run_id, "torch_threads", str(threads))
+    except StoreError as err:
+        if isinstance(err.__cause__, ValueError):  # no first child: a driver bug, not the store
+            raise err.__cause__ from None
+        # A store that cannot take the claim (full, read-only) is not helped by Dask retrying the
+        # task (nor by a "Compute Failed" traceback per try): the driver stops on it in one line.
+        return RunOutcome(task.run.key, "FAILED", task.task_id, time.monotonic() - start,
+                          error=STORE_ERROR_PREFIX + str(err))
     # The kernel is a child of this process and inherits its environment; every
     # task of this worker computes the same count, so concurrent tasks agree.
     for name in THREAD_ENV_VARS:
@@ -946,6 +957,8 @@ def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futur
             with store_operation(job.task_uri, f"record the outcome of {key.name}"):
                 if future.status == "finished":
                     outcome = future.result()
+                    if outcome.status == "FAILED" and (outcome.error or "").startswith(STORE_ERROR_PREFIX):
+                        raise StoreError(outcome.error[len(STORE_ERROR_PREFIX):])  # its run is ended below
                 else:  # KilledWorker after allowed-failures, or an exception after the retries
                     error = _future_error(future)
                     _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
