@@ -49,6 +49,8 @@ if Path("sleep.txt").exists() and key in Path("sleep.txt").read_text().split():
     time.sleep(300)
 if Path("freeze.txt").exists() and key in Path("freeze.txt").read_text().split()[1:]:
     subprocess.run([sys.executable, "freeze.py", Path("freeze.txt").read_text().split()[0]], check=True)
+if Path("fill.txt").exists() and key in Path("fill.txt").read_text().split()[1:]:
+    subprocess.run([sys.executable, "fill.py", Path("fill.txt").read_text().split()[0]], check=True)
 logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)
 logger.log_metric("acc_0", 0.5)
 frame = pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [4]})
@@ -69,6 +71,23 @@ if os.geteuid() == 0:
 else:
     for p in paths:
         p.chmod(0o755 if thaw and p.is_dir() else 0o644 if thaw else 0o555 if p.is_dir() else 0o444)
+'''
+
+
+# Fills the file system of a folder (a small tmpfs) to the last byte, and notes when.
+FILL_SCRIPT = '''import errno
+import sys
+import time
+from pathlib import Path
+
+chunk = b"\\0" * (1 << 20)
+with open(Path(sys.argv[1]) / "filler", "ab", buffering=0) as f:
+    try:
+        while True:
+            f.write(chunk)
+    except OSError as err:
+        assert err.errno == errno.ENOSPC, err
+Path("filled.txt").write_text(str(time.time()))
 '''
 
 
@@ -160,6 +179,12 @@ def kernel_dirs(pid: int) -> list[Path]:
     return list(Path(tempfile.gettempdir()).glob(f"{KERNEL_DIR_PREFIX}{pid}-*"))
 
 
+def outcome_rows(out: str) -> dict[str, tuple[str, str]]:
+    """The outcome table a grid printed: key -> (status, run id)."""
+    rows = re.findall(r"^\s*(\S+-aug\S+-s\d+)\s+([A-Z]+\*?)\s+[\d.]+\s+([0-9a-f]{32})\s*$", out, re.MULTILINE)
+    return {key: (status, run_id) for key, status, run_id in rows}
+
+
 def runs_of(uri: str, grid_name: str, kind: str = "run") -> list:
     client = make_client(uri)
     experiment = client.get_experiment_by_name(grid_name)
@@ -173,6 +198,7 @@ def stub_grid(tmp_path, smoke_grid_file, write_stub_notebook, sqlite_store):
     """The smoke grid (4 keys) renamed, on the stub notebook, and its store URI."""
     notebook = write_stub_notebook(tmp_path / "train_evaluate.ipynb", RUN_BODY)
     (tmp_path / "freeze.py").write_text(FREEZE_SCRIPT)
+    (tmp_path / "fill.py").write_text(FILL_SCRIPT)
     grid_file = smoke_grid_file(tmp_path, name=f"t-ops-{tmp_path.name[-12:]}", notebook=notebook)
     return grid_file, sqlite_store(tmp_path / "store" / "mlflow.db")
 
@@ -275,6 +301,50 @@ def test_grid_driver_sigterm_ends_runs_killed_sigkill_leaves_them_to_the_sweep(s
         kill_groups(started, family)
 
 
+def test_workers_grid_on_sigterm_or_sighup_says_one_line_and_leaves_no_kernel_folders(stub_grid, tmp_path):
+    """Every key sleeps; once both workers' kernels run, the driver gets the signal (issue 31.10)."""
+    grid_file, uri = stub_grid
+    grid = load_grid(grid_file)
+    (tmp_path / "sleep.txt").write_text(" ".join(k.name for k in grid.runs))
+    started: list[subprocess.Popen] = []
+    family: list[psutil.Process] = []
+    try:
+        for signum in (signal.SIGTERM, signal.SIGHUP):
+            name = f"workers-{signal.Signals(signum).name}"
+            proc = spawn([*grid_args(grid_file, uri, tmp_path), "--workers", "2"], tmp_path, name)
+            started.append(proc)
+
+            def two_kernels(proc=proc):
+                pids = [p.pid for p in descendants(proc)]
+                running = [r for r in runs_of(uri, grid.name) if r.info.status == "RUNNING"
+                           and r.data.tags.get("driver_pid") == str(proc.pid)]
+                folders = [d for pid in pids for d in kernel_dirs(pid)]
+                return len(running) == 2 and len(folders) == 2 and pids
+
+            wait_for(two_kernels, 400, "both workers' kernels to run")
+            time.sleep(2)  # the kernels are in their cells
+            family[:] = descendants(proc)  # workers, their kernels, the tracking server
+            os.kill(proc.pid, signum)
+            assert proc.wait(timeout=180) == 128 + signum
+            wait_for(lambda: all_gone(family), 60, "the workers, kernels and server to exit with the driver")
+            time.sleep(2)  # anything a dying process still prints lands before we read
+            err = (tmp_path / f"{name}.err").read_text()
+            lines = [line for line in err.splitlines() if line.strip()]
+            assert lines and lines[-1].startswith("robustemg grid: error: terminated by"), err
+            assert signal.Signals(signum).name in lines[-1]
+            assert not re.search(r"Traceback|DeadKernelError|ZMQError|distributed\.", err), err
+            assert len([line for line in lines if "error:" in line]) == 1, err
+            leftovers = [d for p in family for d in kernel_dirs(p.pid)]
+            assert not leftovers, f"kernel folders (signing keys) left after {signum!r}: {leftovers}"
+            mine = [r for r in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]
+                    if r.data.tags.get("driver_pid") == str(proc.pid)]
+            assert len(mine) == 1 + len(grid.runs) and {r.info.status for r in mine} == {"KILLED"}
+            assert set(outcome_rows((tmp_path / f"{name}.out").read_text()).values()) == {
+                ("KILLED", r.info.run_id) for r in mine if r.data.tags["kind"] == "run"}
+    finally:
+        kill_groups(started, family)
+
+
 # --------------------------------------------------------------------------- 2. two drivers
 
 
@@ -301,6 +371,78 @@ def test_two_drivers_on_one_fresh_store_run_each_key_once(stub_grid, tmp_path):
 
 
 # --------------------------------------------------------------------------- 3. store faults
+
+
+@pytest.fixture
+def full_store(tmp_path, _empty_store_template):
+    """A store on a 32 MiB tmpfs mounted here (root only; skipped where mount is refused), its URI."""
+    import shutil
+
+    folder = tmp_path / "tmpfs"
+    folder.mkdir()
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(folder)],
+                           capture_output=True, text=True)
+    if mount.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs for a full store here: {mount.stderr.strip() or mount.returncode}")
+    try:
+        (folder / "store").mkdir()
+        shutil.copyfile(_empty_store_template, folder / "store" / "mlflow.db")
+        yield folder, f"sqlite:///{folder / 'store' / 'mlflow.db'}"
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+@pytest.mark.parametrize("workers", [None, 2], ids=["sequential", "workers-2"])
+def test_a_store_filling_up_mid_grid_stops_in_one_line_and_leaves_nothing_open(
+    stub_grid, tmp_path, full_store, workers
+):
+    """The second key's notebook fills the store's tmpfs to the last byte (ENOSPC), a real full disk."""
+    grid_file, _ = stub_grid
+    folder, uri = full_store
+    grid = load_grid(grid_file)
+    (tmp_path / "fill.txt").write_text(f"{folder} {grid.runs[1].name}")
+    cluster = [] if workers is None else ["--workers", str(workers)]
+    started: list[subprocess.Popen] = []
+    try:
+        proc = spawn([*grid_args(grid_file, uri, tmp_path), *cluster], tmp_path, "full")
+        started.append(proc)
+        assert proc.wait(timeout=600) == 2
+        stopped_after_s = time.time() - float((tmp_path / "filled.txt").read_text())
+        err, out = (tmp_path / "full.err").read_text(), (tmp_path / "full.out").read_text()
+        assert "Traceback" not in err, err
+        errors = [line for line in err.splitlines() if line.startswith("robustemg grid: error:")]
+        assert len(errors) == 1 and ("No space left" in errors[0] or "disk is full" in errors[0]), err
+        assert "free space" in errors[0]
+        print(f"{'sequential' if workers is None else f'--workers {workers}'}: the grid stopped "
+              f"{stopped_after_s:.1f} s after the store filled up")
+        assert stopped_after_s < 120, f"{stopped_after_s:.0f} s from the full disk to the error line"
+        table = outcome_rows(out)
+        assert table, out  # the outcome table is printed
+        # What the table says agrees with the store; what the store could not end is marked.
+        shown = {r.info.run_id: r.info.status for r in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]}
+        for key, (status, run_id) in table.items():
+            if status.endswith("*"):  # the footnote says MLflow still shows it open
+                assert shown[run_id] in ("RUNNING", "SCHEDULED"), (key, status, shown[run_id])
+            else:
+                assert shown[run_id] == status, (key, status, shown[run_id])
+        open_runs = [i for i, status in shown.items() if status in ("RUNNING", "SCHEDULED")]
+        marked = {run_id for status, run_id in table.values() if status.endswith("*")}
+        parent_open = re.search(r"parent run (\w+) \(FAILED; MLflow still shows it RUNNING", out)
+        assert set(open_runs) == marked | ({parent_open.group(1)} if parent_open else set()), (open_runs, out)
+
+        # Space freed, the next start closes what the full store left open and completes the grid.
+        (folder / "filler").unlink()
+        (tmp_path / "fill.txt").unlink()
+        proc = spawn([*grid_args(grid_file, uri, tmp_path), *cluster], tmp_path, "after")
+        started.append(proc)
+        assert proc.wait(timeout=600) == 0, (tmp_path / "after.err").read_text()
+        if open_runs:
+            assert f"closed {len(open_runs)} stale runs" in (tmp_path / "after.err").read_text()
+        everything = [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]
+        assert not [r for r in everything if r.info.status in ("RUNNING", "SCHEDULED")]
+        assert load_grid_results(grid, tracking_uri=uri).complete
+    finally:
+        kill_groups(started)
 
 
 def test_store_faults_end_in_one_error_line_and_resume_checks_results(stub_grid, tmp_path):
@@ -337,13 +479,24 @@ def test_store_faults_end_in_one_error_line_and_resume_checks_results(stub_grid,
         assert "Traceback" not in err
         assert len([line for line in err.splitlines() if line.startswith("robustemg grid: error:")]) == 1, err
         assert f"{grid.runs[0].name} FINISHED" in re.sub(r"\s+", " ", out)  # the outcome table is printed
-        # The run the store failed under is left open; the sweep at the next start ends it.
+        # The table agrees with the store: the run the store failed under is marked, with what
+        # MLflow shows (RUNNING) and who closes it; so is the parent; the sweep at the next start ends both.
+        table = outcome_rows(out)
+        shown = {r.info.run_id: r.info.status for r in [*runs_of(uri, grid.name), *runs_of(uri, grid.name, "grid")]}
+        assert table[grid.runs[2].name][0] == "FAILED*", out
+        assert "MLflow still shows the run RUNNING; the next grid start closes it KILLED" in out, out
+        assert re.search(r"parent run \w+ \(FAILED; MLflow still shows it RUNNING", out), out
+        for key, (status, run_id) in table.items():
+            assert shown[run_id] == ("RUNNING" if status.endswith("*") else status), (key, status, shown[run_id])
+        left_open = table[grid.runs[2].name][1]
 
         # c. A rerun completes the grid; then the artifacts vanish and the resume rule notices.
         proc = spawn(grid_args(grid_file, uri, tmp_path), tmp_path, "rerun")
         started.append(proc)
         assert proc.wait(timeout=400) == 0, (tmp_path / "rerun.err").read_text()
         assert "closed 2 stale runs" in (tmp_path / "rerun.err").read_text()
+        closed = make_client(uri).get_run(left_open)
+        assert closed.info.status == "KILLED" and closed.data.tags["stale"] == "true"
         assert load_grid_results(grid, tracking_uri=uri).complete
         for path in sorted((store / "artifacts").rglob("*"), reverse=True):
             path.unlink() if path.is_file() else path.rmdir()

@@ -55,8 +55,11 @@ __all__ = [
     "resolve_tracking_uri",
     "artifact_root",
     "ui_command",
+    "has_credentials",
     "make_client",
     "sqlite_db_path",
+    "mask_credentials",
+    "uri_password",
     "safe_name",
     "search_all_runs",
     "get_or_create_experiment",
@@ -136,6 +139,35 @@ def resolve_tracking_uri(explicit: str | None = None, grid: Grid | None = None) 
     return default_tracking_uri()
 
 
+# scheme://user:PASSWORD@host... and ...?password=PASSWORD&... in any text.
+_URI_PASSWORD = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*://[^\s:/@]*:)([^\s@/]+)(@)")
+_QUERY_PASSWORD = re.compile(r"((?:password|passwd|pwd)=)([^&\s]+)", re.IGNORECASE)
+
+
+def mask_credentials(text: str, secrets: Iterable[str] = ()) -> str:
+    """``text`` with the passwords of any URIs in it (and each of ``secrets``) replaced by ``***``.
+
+    ``postgresql://alice:S3cretPW@host/db`` becomes ``postgresql://alice:***@host/db``;
+    ``secrets`` masks a password wherever else it appears (a log that quotes it).
+    """
+    text = _QUERY_PASSWORD.sub(r"\1***", _URI_PASSWORD.sub(r"\1***\3", str(text)))
+    for secret in secrets:
+        if secret:
+            text = text.replace(secret, "***")
+    return text
+
+
+def has_credentials(uri: str | None) -> bool:
+    """Whether ``uri`` holds a password (user info or a ``password=`` query), i.e. is secret."""
+    return bool(uri) and mask_credentials(uri) != uri
+
+
+def uri_password(uri: str) -> str | None:
+    """The password in ``uri``'s user info (``scheme://user:PASSWORD@host``), or None."""
+    match = _URI_PASSWORD.search(uri or "")
+    return None if match is None else match.group(2)
+
+
 def sqlite_db_path(uri: str) -> Path | None:
     """The database file of a ``sqlite:///`` URI, or None for other (or in-memory) stores."""
     prefix = "sqlite:///"
@@ -159,7 +191,7 @@ def ui_command(tracking_uri: str) -> str:
         return "make ui   (MLflow UI on http://127.0.0.1:5000)"
     root = artifact_root(tracking_uri)
     if root is None:
-        return f"open the MLflow server at {tracking_uri}"
+        return f"open the MLflow server at {mask_credentials(tracking_uri)}"
     return f"python -m robustemg ui --tracking-uri {tracking_uri}   (MLflow UI on http://127.0.0.1:5000)"
 
 
@@ -213,9 +245,18 @@ def _root_cause(err: BaseException) -> str:
     return text if len(text) <= _CAUSE_CHARS else text[: _CAUSE_CHARS - 3] + "..."
 
 
-def store_advice(tracking_uri: str) -> str:
-    """What to do about a failing store, in words."""
+#: What SQLite says about a file that is not a (whole) database.
+_CORRUPT = ("file is not a database", "database disk image is malformed", "not a database")
+
+
+def store_advice(tracking_uri: str, cause: str = "") -> str:
+    """What to do about a failing store, in words (``cause``: the error, to tell corruption apart)."""
     db = sqlite_db_path(tracking_uri)
+    if db is not None and any(c in cause for c in _CORRUPT):
+        return (f"{db} is not a valid SQLite database (corrupt, truncated or overwritten); free space "
+                f"will not help: move it aside (mv {db} {db}.corrupt) and rerun to start a new store, "
+                f"or restore it from a backup; the runs' artifacts (results/per_mask.csv, models, notebooks) "
+                f"are kept beside it in {artifact_root(tracking_uri)}")
     if db is not None:
         return (f"check that {db.parent} is writable and has free space (or give another --tracking-uri), "
                 "then rerun the same command: finished runs are kept")
@@ -238,9 +279,11 @@ def store_operation(tracking_uri: str, what: str) -> Iterator[None]:
     except StoreError:
         raise
     except Exception as err:
-        raise StoreError(
-            f"the MLflow store {tracking_uri} could not {what}: {_root_cause(err)}; {store_advice(tracking_uri)}"
-        ) from err
+        cause = _root_cause(err)
+        raise StoreError(mask_credentials(
+            f"the MLflow store {tracking_uri} could not {what}: {cause}; {store_advice(tracking_uri, cause)}",
+            [uri_password(tracking_uri) or ""],
+        )) from err
 
 
 @contextmanager

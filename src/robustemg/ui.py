@@ -19,7 +19,7 @@ import threading
 import time
 import urllib.request
 
-__all__ = ["ui_workers", "ui_command", "wait_until_up", "experiment_links", "port_in_use", "existing_ui",
+__all__ = ["ui_workers", "ui_command", "ui_environment", "wait_until_up", "experiment_links", "port_in_use", "existing_ui",
            "is_noise", "main"]
 
 # Lines `mlflow ui` prints that say nothing to a user of this project: the registry store
@@ -42,13 +42,27 @@ def ui_workers(n_cores: int | None = None) -> int:
 
 
 def ui_command(tracking_uri: str, artifact_root: str | None, host: str, port: int, workers: int) -> list[str]:
-    """The ``mlflow ui`` command line."""
+    """The ``mlflow ui`` command line; its store comes from :func:`ui_environment`.
+
+    The store URI (a database URL may hold a password) is never on the command line,
+    which every user can read with ``ps``; ``tracking_uri`` is checked, not passed.
+    """
+    if not tracking_uri:
+        raise ValueError(f"tracking_uri = {tracking_uri!r}: expected the store to show")
     command = [sys.executable, "-m", "mlflow", "ui", "--host", host, "--port", str(port),
-               "--workers", str(workers), "--backend-store-uri", tracking_uri,
-               "--registry-store-uri", tracking_uri]
+               "--workers", str(workers)]
     if artifact_root is not None:
         command += ["--default-artifact-root", artifact_root]
     return command
+
+
+def ui_environment(tracking_uri: str) -> dict[str, str]:
+    """What gives ``mlflow ui`` its store: ``MLFLOW_BACKEND_STORE_URI`` and ``MLFLOW_REGISTRY_STORE_URI``.
+
+    The environment is readable by the owner only, unlike argv.
+    """
+    # The registry store is the same file; named, so mlflow does not print that it is missing.
+    return {"MLFLOW_BACKEND_STORE_URI": tracking_uri, "MLFLOW_REGISTRY_STORE_URI": tracking_uri}
 
 
 def wait_until_up(url: str, process: subprocess.Popen, timeout_s: float = 180.0) -> float:
@@ -170,7 +184,8 @@ def main(tracking_uri: str | None = None, host: str = "127.0.0.1", port: int = 5
     root = artifact_root(uri)
     n = workers or ui_workers()
     warnings = ",".join(filter(None, [os.environ.get("PYTHONWARNINGS"), _QUIET_WARNINGS]))
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "PYTHONWARNINGS": warnings}
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "PYTHONWARNINGS": warnings,
+           **ui_environment(uri)}
     from .orchestration.signals import terminate_as_interrupt
 
     # Its own process group: `mlflow ui` starts uvicorn workers, which must stop with it.
@@ -189,16 +204,18 @@ def _print_links(uri: str, url: str) -> None:
 
 
 def _serve(process: subprocess.Popen, uri: str, url: str, n: int) -> int:
+    from .tracking import mask_credentials, uri_password
+
     try:
         seconds = wait_until_up(url, process)
-        print(f"MLflow UI up on {url} after {seconds:.0f} s ({n} worker(s), store {uri})")
+        print(f"MLflow UI up on {url} after {seconds:.0f} s ({n} worker(s), store {mask_credentials(uri)})")
         _print_links(uri, url)
         print("Ctrl-C stops it", flush=True)
         return process.wait()
     except KeyboardInterrupt:
         return 0
     except RuntimeError as err:
-        print(f"robustemg ui: error: {err}", file=sys.stderr)
+        print(f"robustemg ui: error: {mask_credentials(str(err), [uri_password(uri) or ''])}", file=sys.stderr)
         return 1
     finally:
         _stop_group(process)

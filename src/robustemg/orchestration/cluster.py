@@ -70,7 +70,7 @@ import socket
 import sys
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -81,8 +81,10 @@ from ..config import Grid
 from ..paths import repo_root
 from ..tracking import (
     TERMINAL_STATUSES,
+    StoreError,
     artifact_root,
     make_client,
+    mask_credentials,
     safe_name,
     search_all_runs,
     sqlite_db_path,
@@ -97,6 +99,7 @@ from .runs import (
     RunOutcome,
     RunTask,
     all_skipped,
+    check_store_statuses,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -125,6 +128,7 @@ __all__ = [
     "claim_attempt",
     "run_task",
     "open_cluster",
+    "close_local_cluster",
     "tracking_for_tasks",
     "run_grid_on_cluster",
 ]
@@ -133,6 +137,8 @@ __all__ = [
 TASK_TAG = "task_id"
 #: Resubmissions of a task that raised (worker deaths are counted by the scheduler).
 DEFAULT_RETRIES = 2
+#: How a task's outcome says that the store failed under it (the driver then stops the grid).
+STORE_ERROR_PREFIX = "StoreError: "
 #: Thread-count variables the kernel inherits (torch's OpenMP pool and BLAS).
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 # Tags that describe one attempt, not the key: not copied to a retry's run.
@@ -143,6 +149,11 @@ _LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 # makes one more request) for every run it ends: a line pair per run and
 # attempt, from the driver and every worker, would bury the outcome table.
 _QUIET_MLFLOW = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true"}
+#: HTTP retries of the driver and its workers against the server the driver started on a
+#: SQLite store. MLflow's defaults (7 retries, backoff factor 2) wait minutes per call on a
+#: server whose store is full or read-only, and a loopback server does not come back by
+#: waiting: 2 quick retries, then the store error is reported (seconds, not 8 minutes).
+_LOCAL_SERVER_RETRIES = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1"}
 
 
 @dataclass(frozen=True)
@@ -383,14 +394,23 @@ def run_task(task: DistributedTask) -> RunOutcome:
 
     for name, value in _QUIET_MLFLOW.items():
         os.environ.setdefault(name, value)
-    client = make_client(task.run.tracking_uri)
-    attempt = claim_attempt(client, task, worker=where)
-    if attempt.result is not None:
-        error = None
-        if attempt.result != "FINISHED":
-            error = client.get_run(attempt.run_id).data.tags.get("error", attempt.result)
-        return RunOutcome(task.run.key, attempt.result, attempt.run_id, time.monotonic() - start, error)
-    client.set_tag(attempt.run_id, "torch_threads", str(threads))
+    try:
+        with store_operation(task.run.tracking_uri, f"start the run of {task.run.key.name} on {where}"):
+            client = make_client(task.run.tracking_uri)
+            attempt = claim_attempt(client, task, worker=where)
+            if attempt.result is not None:
+                error = None
+                if attempt.result != "FINISHED":
+                    error = client.get_run(attempt.run_id).data.tags.get("error", attempt.result)
+                return RunOutcome(task.run.key, attempt.result, attempt.run_id, time.monotonic() - start, error)
+            client.set_tag(attempt.run_id, "torch_threads", str(threads))
+    except StoreError as err:
+        if isinstance(err.__cause__, ValueError):  # no first child: a driver bug, not the store
+            raise err.__cause__ from None
+        # A store that cannot take the claim (full, read-only) is not helped by Dask retrying the
+        # task (nor by a "Compute Failed" traceback per try): the driver stops on it in one line.
+        return RunOutcome(task.run.key, "FAILED", task.task_id, time.monotonic() - start,
+                          error=STORE_ERROR_PREFIX + str(err))
     # The kernel is a child of this process and inherits its environment; every
     # task of this worker computes the same count, so concurrent tasks agree.
     for name in THREAD_ENV_VARS:
@@ -471,6 +491,8 @@ def open_cluster(
                     )
                 )
             client = stack.enter_context(Client(cluster, timeout=f"{connect_timeout_s}s"))
+            # Runs before the Client and the LocalCluster exits (which are then no-ops).
+            stack.callback(close_local_cluster, client, cluster)
         else:
             client = stack.enter_context(Client(scheduler, timeout=f"{connect_timeout_s}s"))
         try:
@@ -481,6 +503,101 @@ def open_cluster(
                 "start some with `dask worker tcp://HOST:8786 --nthreads 1 --nworkers K`"
             ) from err
         yield client, cluster
+
+
+@contextmanager
+def _quiet_loggers(*prefixes: str) -> Iterator[None]:
+    """Only CRITICAL records from the loggers named ``prefix`` or ``prefix.*`` inside the block."""
+    import logging
+
+    names = [name for name in logging.root.manager.loggerDict
+             if any(name == p or name.startswith(p + ".") for p in prefixes)]
+    loggers = [logging.getLogger(name) for name in {*prefixes, *names}]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+
+
+def _silence_this_worker() -> None:
+    """Run on a local worker as its cluster closes: nothing it or its task prints reaches the terminal.
+
+    A worker stopped mid-run logs its cancelled task, a heartbeat to a scheduler that is
+    gone, and papermill's DeadKernelError / ZMQError tracebacks when its kernel goes; after
+    an interrupt the driver says what happened in one line. Its stdout and stderr (the
+    driver's, inherited) become /dev/null and logging is off for the rest of its life.
+    """
+    import logging
+
+    logging.disable(logging.CRITICAL)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in (1, 2):
+            os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
+
+
+def close_local_cluster(client: Client, cluster: LocalCluster, *, cancel: Iterable[Any] = (),
+                        silence_timeout_s: float = 5.0) -> None:
+    """Close a LocalCluster this driver started, quietly, leaving none of its kernels or kernel folders.
+
+    The workers are silenced first (:func:`_silence_this_worker`; a worker that does not
+    answer within ``silence_timeout_s`` is closed anyway), the futures ``cancel`` cancelled, the
+    client and the cluster closed with the driver's ``distributed`` loggers quiet (the nanny
+    kills a worker whose task still runs after 4 s, and says so). A worker killed mid-run
+    cannot remove its kernel's connection folder (it holds the kernel's signing key, see
+    :func:`robustemg.orchestration.notebook.execute_notebook`): the kernels of this
+    process's workers still alive are stopped, and the folders of processes that no longer
+    exist removed (:func:`robustemg.orchestration.stale.remove_stale_kernel_dirs`). Closing
+    twice does nothing the second time.
+    """
+    import psutil
+
+    from .notebook import KERNEL_DIR_PREFIX
+    from .stale import remove_stale_kernel_dirs
+
+    if getattr(cluster, "_robustemg_closed", False):
+        return
+    cluster._robustemg_closed = True
+    kernels = []
+    for process in psutil.Process().children(recursive=True):
+        try:
+            if any(KERNEL_DIR_PREFIX in part for part in process.cmdline()):
+                kernels.append(process)
+        except psutil.Error:
+            continue
+    with _quiet_loggers("distributed", "tornado", "asyncio"):
+        pool = ThreadPoolExecutor(max_workers=1)
+        try:
+            pool.submit(client.run, _silence_this_worker, on_error="ignore").result(timeout=silence_timeout_s)
+        except Exception:  # a worker that hangs or is gone: close it loudly rather than wait
+            pass
+        finally:
+            pool.shutdown(wait=False)
+        if cancel:
+            try:
+                client.cancel(list(cancel), force=True)
+            except Exception:  # closing the cluster below ends them anyway
+                pass
+        client.close()
+        cluster.close()
+    for kernel in kernels:
+        try:
+            kernel.terminate()
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(kernels, timeout=10)
+    for kernel in alive:
+        try:
+            kernel.kill()
+        except psutil.NoSuchProcess:
+            pass
+    remove_stale_kernel_dirs()
 
 
 def tracking_for_tasks(
@@ -663,6 +780,8 @@ def run_grid_on_cluster(
                             timeout_s=timeout_s, stop_after=stop_after))
     finally:
         claims.close()
+        if report.store_error:  # read on the store itself: the server is stopped by now
+            check_store_statuses(report)
     return report
 
 
@@ -703,7 +822,9 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
     starting = pool.submit(tracking_for_tasks, uri, server_host=server_host, server_log=server_log)
     server = None
     try:
-        with _environment(_QUIET_MLFLOW), open_cluster(scheduler, workers) as (dask_client, cluster):
+        local_server = _LOCAL_SERVER_RETRIES if sqlite_db_path(uri) is not None else {}
+        with _environment({**_QUIET_MLFLOW, **local_server}), \
+                open_cluster(scheduler, workers) as (dask_client, cluster):
             task_uri, server = starting.result()
             with store_operation(task_uri, "create the parent run"):
                 client = make_client(task_uri)
@@ -714,7 +835,7 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
                     "executor": "dask",
                     "scheduler": str(dask_client.scheduler.address),
                     "n_workers": str(len(dask_client.scheduler_info().get("workers", {}))),
-                    "tracking_server": task_uri,
+                    "tracking_server": mask_credentials(task_uri),  # tags are read by every UI user
                 }.items():
                     client.set_tag(report.parent_run_id, name, value)
             try:
@@ -762,9 +883,11 @@ class _Submission:
 
 
 def _run_tasks(report: GridReport, job: _Submission) -> None:
-    """Create the SCHEDULED children, submit, collect outcomes, reconcile (fills ``report``)."""
-    from distributed import TimeoutError as DaskTimeoutError
-    from distributed import as_completed
+    """Create the SCHEDULED children, submit, collect outcomes, reconcile (fills ``report``).
+
+    A store that fails under the driver (full, read-only) sets ``report.store_error`` and
+    ends the runs not yet done as far as the store lets (the next grid's sweep ends the rest).
+    """
     from tqdm.auto import tqdm
 
     outcomes: dict[Any, RunOutcome] = {
@@ -779,13 +902,35 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
     streak = FailureStreak(job.stop_after)
     root = str(Path(job.output_root).resolve()) if job.output_root is not None else None
     try:
+        _submit_and_collect(report, job, tasks, futures, outcomes, streak, root, bar)
+    except StoreError as err:
+        # The store failed under the driver (full, read-only): stop in one line, keep the table.
+        report.store_error = str(err)
+        try:
+            _end_unfinished(report, job, tasks, futures, outcomes, f"stopped: {err}"[:500])
+        except Exception:  # the store fails for these too: the next grid's sweep ends them
+            for key, task in tasks.items():
+                outcomes.setdefault(key, RunOutcome(key, "KILLED", task.task_id, error=str(err)))
+    finally:
+        bar.close()
+    report.outcomes = [outcomes[p.key] for p in report.plan if p.key in outcomes]
+
+
+def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futures: dict, outcomes: dict,
+                        streak: FailureStreak, root: str | None, bar: Any) -> None:
+    """Create the SCHEDULED children, submit the tasks, collect their outcomes (store calls wrapped)."""
+    from distributed import TimeoutError as DaskTimeoutError
+    from distributed import as_completed
+
+    try:
         for planned in job.to_run:
-            first = create_child_run(
-                job.client, report.experiment_id, job.grid, planned.key,
-                parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
-            )
-            job.client.set_tag(first, TASK_TAG, first)
-            job.client.update_run(first, status="SCHEDULED")
+            with store_operation(job.task_uri, f"create the child run of {planned.key.name}"):
+                first = create_child_run(
+                    job.client, report.experiment_id, job.grid, planned.key,
+                    parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
+                )
+                job.client.set_tag(first, TASK_TAG, first)
+                job.client.update_run(first, status="SCHEDULED")
             tasks[planned.key] = DistributedTask(
                 run=make_run_task(
                     job.grid, planned.key, first, job.task_uri, output_root=job.output_root,
@@ -809,21 +954,24 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
         for future in as_completed(list(futures.values()), timeout=job.timeout_s):
             key = key_of[future.key]
             task = tasks[key]
-            if future.status == "finished":
-                outcome = future.result()
-            else:  # KilledWorker after allowed-failures, or an exception after the retries
-                error = _future_error(future)
-                _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
-                                   error.strip().splitlines()[-1][:500])
-                done = [r for r in attempts_of(job.client, report.experiment_id, task.task_id)
-                        if r.info.status == "FINISHED"]
-                if done:  # an attempt finished, then its worker died before reporting
-                    outcome = RunOutcome(key, "FINISHED", done[-1].info.run_id, error=None)
-                else:
-                    outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
-            _drop_duplicates(job.client, report.experiment_id, task.task_id,
-                             outcome.run_id if outcome.status == "FINISHED" else None)
-            outcomes[key] = outcome
+            with store_operation(job.task_uri, f"record the outcome of {key.name}"):
+                if future.status == "finished":
+                    outcome = future.result()
+                    if outcome.status == "FAILED" and (outcome.error or "").startswith(STORE_ERROR_PREFIX):
+                        raise StoreError(outcome.error[len(STORE_ERROR_PREFIX):])  # its run is ended below
+                else:  # KilledWorker after allowed-failures, or an exception after the retries
+                    error = _future_error(future)
+                    _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
+                                       error.strip().splitlines()[-1][:500])
+                    done = [r for r in attempts_of(job.client, report.experiment_id, task.task_id)
+                            if r.info.status == "FINISHED"]
+                    if done:  # an attempt finished, then its worker died before reporting
+                        outcome = RunOutcome(key, "FINISHED", done[-1].info.run_id, error=None)
+                    else:
+                        outcome = RunOutcome(key, "FAILED", task.task_id, error=error)
+                outcomes[key] = outcome
+                _drop_duplicates(job.client, report.experiment_id, task.task_id,
+                                 outcome.run_id if outcome.status == "FINISHED" else None)
             bar.update(1)
             if job.progress:
                 bar.write(f"{key.name}: {outcome.status} ({outcome.minutes:.2f} min)")
@@ -837,29 +985,29 @@ def _run_tasks(report: GridReport, job: _Submission) -> None:
         why = (f"interrupted ({stop!r})" if isinstance(stop, KeyboardInterrupt)
                else f"grid timeout after {job.timeout_s} s")
         _end_unfinished(report, job, tasks, futures, outcomes, why)
-    finally:
-        bar.close()
-    report.outcomes = [outcomes[p.key] for p in report.plan if p.key in outcomes]
 
 
 
 def _end_unfinished(report: GridReport, job: _Submission, tasks: dict, futures: dict,
                     outcomes: dict, why: str) -> None:
     """Cancel the tasks without an outcome and end their runs KILLED with ``why`` (fills ``outcomes``)."""
-    pending = [f for k, f in futures.items() if k not in outcomes]
-    job.dask_client.cancel(pending, force=True)
     if job.cluster is not None:
-        job.cluster.close()  # its workers exit, and their kernels with them
+        # Its workers and their kernels exit, quietly, and leave no kernel folders.
+        close_local_cluster(job.dask_client, job.cluster, cancel=[f for k, f in futures.items() if k not in outcomes])
+    else:
+        job.dask_client.cancel([f for k, f in futures.items() if k not in outcomes], force=True)
     for key, task in tasks.items():
         if key in outcomes:
             continue
-        # On a cluster this driver does not own, a run already started may
-        # still finish and end itself; SCHEDULED ones never start.
-        if job.cluster is not None:
-            _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
-        else:
-            for run in attempts_of(job.client, report.experiment_id, task.task_id):
-                if run.info.status == "SCHEDULED":
-                    job.client.set_tag(run.info.run_id, "error", why)
-                    job.client.set_terminated(run.info.run_id, status="KILLED")
+        # A store that fails here (full, read-only) is a StoreError like any other: one line.
+        with store_operation(job.task_uri, f"end the run of {key.name}"):
+            # On a cluster this driver does not own, a run already started may
+            # still finish and end itself; SCHEDULED ones never start.
+            if job.cluster is not None:
+                _end_open_attempts(job.client, report.experiment_id, task.task_id, "KILLED", why)
+            else:
+                for run in attempts_of(job.client, report.experiment_id, task.task_id):
+                    if run.info.status == "SCHEDULED":
+                        job.client.set_tag(run.info.run_id, "error", why)
+                        job.client.set_terminated(run.info.run_id, status="KILLED")
         outcomes[key] = RunOutcome(key, "KILLED", task.task_id, error=why)

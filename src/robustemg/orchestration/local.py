@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from ..config import Grid
-from ..tracking import StoreError, make_client, store_operation
+from ..tracking import StoreError, make_client, mask_credentials, store_operation
 from .claims import KeyClaims
 from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
@@ -30,6 +30,7 @@ from .runs import (
     PlannedRun,
     RunOutcome,
     all_skipped,
+    check_store_statuses,
     close_parent,
     create_child_run,
     create_parent_run,
@@ -120,7 +121,7 @@ def run_grid(
     if progress:
         tqdm.write(
             f"grid '{grid.name}': {len(plan)} runs, {len(plan) - n_to_run} already finished, "
-            f"{n_to_run} to run; store {uri}",
+            f"{n_to_run} to run; store {mask_credentials(uri)}",
             file=sys.stderr,
         )
     outcomes: dict = {}
@@ -211,4 +212,6 @@ def run_grid(
         report.outcomes = [outcomes[p.key] for p in plan if p.key in outcomes]
         problem = close_parent(client, report, best_effort=True)
         report.store_error = report.store_error or problem
+        if report.store_error:
+            check_store_statuses(report)
     return report
