@@ -139,9 +139,9 @@ def test_fit_equals_sklearn_on_the_materialised_augmented_features(shrinkage, of
     history = fit_lda(model, seg, masks=copies, offsets=offsets, window_samples=10, step_samples=2)
     data = WindowDataset(seg, 10, 2, masks=copies, offsets=offsets)
     x, y = data.get_batch(np.arange(len(data)))  # every item, masks applied to the signals
-    features = model.window_features(x).numpy() / model.feature_scale.detach().numpy()
+    features = model.window_features(x).numpy() / model.feature_scale_.detach().numpy()
     reference = LinearDiscriminantAnalysis(solver="lsqr", shrinkage=shrinkage).fit(features, y.numpy())
-    coef, intercept = model.coef.detach().numpy(), model.intercept.detach().numpy()
+    coef, intercept = model.coef_.detach().numpy(), model.intercept_.detach().numpy()
     np.testing.assert_allclose(coef[:3], reference.coef_, rtol=1e-7, atol=1e-9 * np.abs(reference.coef_).max())
     np.testing.assert_allclose(intercept[:3], reference.intercept_, rtol=1e-7)
     assert np.isneginf(intercept[3:]).all() and (coef[3:] == 0).all()

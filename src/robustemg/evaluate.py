@@ -17,8 +17,9 @@ import pandas as pd
 import torch
 from torch import nn
 
-from .augment import PATCH_SIZE, TEST_RATES, MaskBanks, resolve_offsets
+from .augment import TEST_RATES, MaskBanks, resolve_offsets
 from .data import Segments
+from .models.decoder import Decoder, masked_scorer
 from .windows import n_windows
 
 __all__ = ["ProtocolResult", "evaluate_dropout"]
@@ -46,7 +47,7 @@ class ProtocolResult:
         return {float(rate): float(acc) for rate, acc in means.items()}
 
 
-def _check_inputs(model: nn.Module, test: Segments, window_samples: int) -> None:
+def _check_inputs(model: Decoder | nn.Module, test: Segments, window_samples: int) -> None:
     if test.context_samples != 0:
         raise ValueError(
             f"test segments still carry {test.context_samples} context samples: "
@@ -70,7 +71,7 @@ def _model_device(model: nn.Module) -> torch.device:
 
 @torch.inference_mode()
 def evaluate_dropout(
-    model: nn.Module,
+    model: Decoder,
     test: Segments,
     banks: MaskBanks,
     *,
@@ -81,11 +82,13 @@ def evaluate_dropout(
     batch_size: int = 16,
     progress: bool = False,
 ) -> ProtocolResult:
-    """Score a trained model under the dropout protocol.
+    """Score a trained decoder under the dropout protocol.
 
-    The trunk runs once per (mask, offset, segment) through
-    ``model.forward_windows``; masks are applied on the fly on the model's
-    device, so nothing of size masks x segments is ever stored.
+    The decoder's ``masked_scorer`` (:class:`robustemg.models.decoder.Decoder`) does
+    the inner loop: a network runs its trunk once per (mask, offset, segment) through
+    ``forward_windows``, masks applied on the fly on its device, so nothing of size
+    masks x segments is ever stored; the LDA computes the clean features once and
+    multiplies per mask. This function plans the rates, counts and tabulates.
 
     At 0% every test mask is the empty mask, so the rate is evaluated once and
     its accuracy repeated for each of the bank's masks (identical values: the
@@ -93,9 +96,9 @@ def evaluate_dropout(
 
     Parameters
     ----------
-    model : nn.Module
-        Trained model with ``forward_windows``; put in eval mode here and
-        restored afterwards.
+    model : Decoder
+        Trained CNN3D, CapsNet3D or fitted LDA; put in eval mode here and its mode
+        restored on every exit (an exception included).
     test : Segments
         Prepared test segments, ``emg`` shape ``(n_segments, n_grids, n_samples, 8, 8)``.
     banks : MaskBanks
@@ -107,24 +110,19 @@ def evaluate_dropout(
     offsets : "all", "center" or list of (row, col)
         Shift patches scored for every mask.
     batch_size : int
-        Segments per forward pass (several masks share a pass when it is larger
-        than the number of segments).
+        Segments per forward pass of a network (several masks share a pass when it is
+        larger than the number of segments).
     progress : bool
-        tqdm bar over (rate, mask).
+        tqdm bar over (rate, mask), closed on every exit.
 
     Returns
     -------
     ProtocolResult
     """
     _check_inputs(model, test, window_samples)
-    device = _model_device(model)
-    was_training = model.training
-    model.eval()
     offsets = resolve_offsets(offsets)
     n_out = int(getattr(model, "n_outputs", int(test.gesture.max()) + 1))
     n_win = n_windows(test.n_samples, window_samples, step_samples)
-    emg = torch.from_numpy(np.ascontiguousarray(test.emg)).to(device)  # (S, G, T, 8, 8)
-    gesture = torch.from_numpy(test.gesture).to(device)  # (S,)
     n_seg = test.n_segments
 
     plan: list[tuple[float, int, np.ndarray]] = []  # (rate, n_masks in bank, distinct masks to run)
@@ -137,51 +135,51 @@ def evaluate_dropout(
 
     from tqdm.auto import tqdm
 
+    was_training = model.training
     total = sum(len(m) for _, _, m in plan)
     bar = tqdm(total=total, desc="dropout protocol", unit="mask", disable=not progress, mininterval=1.0)
-    rows = []
-    confusion: dict[float, np.ndarray] = {}
-    for rate, n_bank, masks in plan:
-        keep = torch.from_numpy(~masks).to(device=device, dtype=emg.dtype)  # (M, G, 6, 6)
-        cm = torch.zeros(n_out * n_out, dtype=torch.int64, device=device)
-        correct = torch.zeros(len(masks), dtype=torch.int64, device=device)
-        masks_per_pass = max(1, batch_size // n_seg)
-        for m0 in range(0, len(masks), masks_per_pass):
-            keep_chunk = keep[m0 : m0 + masks_per_pass]  # (m, G, 6, 6)
-            for r, c in offsets:
-                patch = emg[..., r : r + PATCH_SIZE, c : c + PATCH_SIZE]  # (S, G, T, 6, 6) view
-                for s0 in range(0, n_seg, max(1, batch_size)):
-                    seg = patch[s0 : s0 + batch_size]  # (s, G, T, 6, 6)
-                    # (m, s, G, T, 6, 6): every mask of the chunk on every segment of the chunk
-                    x = seg.unsqueeze(0) * keep_chunk[:, None, :, None]
-                    m, s = x.shape[:2]
-                    x = x.reshape(m * s, *seg.shape[1:])  # (m * s, G, T, 6, 6)
-                    pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
-                    pred = pred.reshape(m, s, n_win)  # (m, s, n_windows)
-                    truth = gesture[s0 : s0 + s].view(1, s, 1)
-                    correct[m0 : m0 + m] += (pred == truth).sum(dim=(1, 2))
-                    cm += torch.bincount(
-                        (truth.expand_as(pred) * n_out + pred).reshape(-1), minlength=n_out * n_out
-                    )
-            bar.update(len(keep_chunk))
-        n_scored = n_seg * n_win * len(offsets)
-        acc = (correct.double() / n_scored).cpu().numpy()
-        cm = cm.reshape(n_out, n_out).cpu().numpy()
-        if rate == 0.0:
-            # One evaluation stands for the n_bank identical empty masks.
-            acc = np.repeat(acc, n_bank)
-            cm = cm * n_bank
-        confusion[rate] = cm
-        rows.extend(
-            {
-                "subject": test.subject,
-                "rate": rate,
-                "mask": i,
-                "accuracy": float(a),
-                "n_windows": n_scored,
-            }
-            for i, a in enumerate(acc)
+    try:
+        model.eval()
+        scorer = masked_scorer(
+            model, test.emg, window_samples=window_samples, step_samples=step_samples,
+            batch_size=batch_size,
         )
-    bar.close()
-    model.train(was_training)
+        device = scorer.device
+        gesture = torch.from_numpy(test.gesture).to(device).view(1, n_seg, 1)  # (1, S, 1)
+        rows = []
+        confusion: dict[float, np.ndarray] = {}
+        for rate, n_bank, masks in plan:
+            cm = torch.zeros(n_out * n_out, dtype=torch.int64, device=device)
+            correct = torch.zeros(len(masks), dtype=torch.int64, device=device)
+            step = scorer.masks_per_call
+            for m0 in range(0, len(masks), step):
+                chunk = masks[m0 : m0 + step]  # (m, G, 6, 6)
+                for offset in offsets:
+                    pred = scorer(chunk, offset)  # (m, S, n_windows)
+                    correct[m0 : m0 + len(chunk)] += (pred == gesture).sum(dim=(1, 2))
+                    cm += torch.bincount(
+                        (gesture.expand_as(pred) * n_out + pred).reshape(-1), minlength=n_out * n_out
+                    )
+                bar.update(len(chunk))
+            n_scored = n_seg * n_win * len(offsets)
+            acc = (correct.double() / n_scored).cpu().numpy()
+            cm_np = cm.reshape(n_out, n_out).cpu().numpy()
+            if rate == 0.0:
+                # One evaluation stands for the n_bank identical empty masks.
+                acc = np.repeat(acc, n_bank)
+                cm_np = cm_np * n_bank
+            confusion[rate] = cm_np
+            rows.extend(
+                {
+                    "subject": test.subject,
+                    "rate": rate,
+                    "mask": i,
+                    "accuracy": float(a),
+                    "n_windows": n_scored,
+                }
+                for i, a in enumerate(acc)
+            )
+    finally:
+        bar.close()
+        model.train(was_training)
     return ProtocolResult(per_mask=pd.DataFrame(rows), confusion=confusion)

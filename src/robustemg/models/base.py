@@ -13,14 +13,16 @@ from __future__ import annotations
 import inspect
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import nn
 
 from ..augment import PATCH_SIZE
 from ..windows import n_windows
 from . import fastconv
+from .decoder import WindowScorer
 
 __all__ = [
     "PATCH_SIZE",
@@ -207,7 +209,13 @@ class WindowModel(nn.Module):
         Window length in samples.
     n_outputs : int
         Number of classes.
+
+    A :class:`~robustemg.models.decoder.Decoder` trained by gradient descent
+    (``closed_form = False``); subclasses set ``name``, their registry name.
     """
+
+    name: ClassVar[str] = ""
+    closed_form: ClassVar[bool] = False
 
     def __init__(self, *, n_grids: int, n_times: int, n_outputs: int):
         super().__init__()
@@ -467,6 +475,15 @@ class WindowModel(nn.Module):
                 ]
             )  # (batch * n_win, n_outputs)
         return scores.reshape(batch, count, self.n_outputs)  # (batch, n_win, n_outputs)
+
+    def masked_scorer(
+        self, emg: np.ndarray, *, window_samples: int, step_samples: int, batch_size: int
+    ) -> WindowScorer:
+        """The dropout protocol's inner loop: masked patches through :meth:`forward_windows`."""
+        self.check_window_geometry(window_samples, step_samples)
+        return WindowScorer(
+            self, emg, window_samples=window_samples, step_samples=step_samples, batch_size=batch_size
+        )
 
     def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Training loss of ``scores`` (..., n_outputs) against class indices ``target`` (...)."""

@@ -99,6 +99,8 @@ class CapsNet3D(WindowModel):
     PRIMARY_KERNEL_TIME = 3
     PRIMARY_STRIDE = 2
 
+    name = "capsnet3d"
+
     def __init__(
         self,
         *,

@@ -94,6 +94,8 @@ class CNN3D(WindowModel):
     #: Paper hidden dense sizes.
     DENSE = (128, 96)
 
+    name = "cnn3d"
+
     def __init__(
         self,
         *,

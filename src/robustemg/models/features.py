@@ -27,11 +27,25 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
+from ..augment import PATCH_SIZE, expand_masks
 from ..windows import n_windows
 
-__all__ = ["FEATURE_NAMES", "N_FEATURES", "check_threshold", "window_features", "sliding_features"]
+__all__ = [
+    "FEATURE_NAMES",
+    "N_FEATURES",
+    "check_threshold",
+    "window_features",
+    "sliding_features",
+    "grid_features",
+    "patch_features",
+    "keep_vectors",
+]
+
+#: Segments whose grid features are computed in one call (bounds the float64 temporaries).
+CHUNK_SEGMENTS = 8
 
 #: Feature order along the last axis of every feature array.
 FEATURE_NAMES = ("mav", "wl", "zc", "ssc", "rms")
@@ -152,3 +166,61 @@ def sliding_features(
     # Cancellation in the running sum can leave -1e-17 where the window is all zeros.
     rms = (_window_sums(square, w, step_samples, count) / w).clamp_min(0.0).sqrt()
     return torch.stack([mav, wl, zc, ssc, rms], dim=-1)  # (..., n_windows, 5)
+
+
+def grid_features(
+    emg: np.ndarray,
+    window_samples: int,
+    step_samples: int,
+    *,
+    zc_threshold: float,
+    ssc_threshold: float,
+    chunk_segments: int = CHUNK_SEGMENTS,
+) -> np.ndarray:
+    """Features of every window of every electrode of the whole grids.
+
+    Parameters
+    ----------
+    emg : ndarray, shape (n_segments, n_grids, n_samples, 8, 8)
+        Prepared (signed) segments.
+    window_samples, step_samples : int
+    zc_threshold, ssc_threshold : float
+    chunk_segments : int
+        Segments per feature call.
+
+    Returns
+    -------
+    ndarray of float64, shape (n_segments, n_windows, n_grids, 8, 8, 5)
+    """
+    n_segments, n_grids, n_samples, size = emg.shape[0], emg.shape[1], emg.shape[2], emg.shape[-1]
+    count = n_windows(n_samples, window_samples, step_samples)
+    out = np.empty((n_segments, count, n_grids, size, size, N_FEATURES))
+    for s0 in range(0, n_segments, chunk_segments):
+        chunk = torch.from_numpy(np.ascontiguousarray(emg[s0 : s0 + chunk_segments]))  # (s, G, T, 8, 8)
+        features = sliding_features(
+            chunk.permute(0, 1, 3, 4, 2),  # (s, G, 8, 8, T)
+            window_samples,
+            step_samples,
+            zc_threshold=zc_threshold,
+            ssc_threshold=ssc_threshold,
+        )  # (s, G, 8, 8, n_windows, 5)
+        out[s0 : s0 + chunk_segments] = features.permute(0, 4, 1, 2, 3, 5).numpy()
+    return out
+
+
+def patch_features(grid: np.ndarray, offset: tuple[int, int]) -> np.ndarray:
+    """The feature vectors of one shift patch, (n_segments * n_windows, n_grids * 6 * 6 * 5).
+
+    ``grid`` is :func:`grid_features`' array. Rows in (segment, window) order; columns
+    in the LDA's (grid, row, column, feature) order.
+    """
+    r, c = offset
+    patch = grid[:, :, :, r : r + PATCH_SIZE, c : c + PATCH_SIZE]  # (S, W, G, 6, 6, 5)
+    return patch.reshape(patch.shape[0] * patch.shape[1], -1)
+
+
+def keep_vectors(masks: np.ndarray, n_grids: int) -> np.ndarray:
+    """Per-feature keep vectors of masks: (n_copies, n_grids, 6, 6) bool -> (n_copies, n_features) float64."""
+    masks = expand_masks(np.asarray(masks, dtype=bool), n_grids)  # (J, G, 6, 6)
+    keep = np.repeat((~masks).reshape(masks.shape[0], -1), N_FEATURES, axis=1)  # (J, G*36*5)
+    return keep.astype(np.float64)
