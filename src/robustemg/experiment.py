@@ -7,23 +7,23 @@ step takes the resolved run config of :mod:`robustemg.config`.
 
 from __future__ import annotations
 
+import inspect
 import os
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
 import torch
 
-from . import augment, datasets, lda_training, models
+from . import augment, datasets, models
 from .data import N_GESTURES, Segments, load_subject
 from .data.synthetic import ensure_subject_file
 from .evaluate import ProtocolResult, evaluate_dropout
-from .lda_protocol import evaluate_dropout_lda
-from .models.lda import LDADecoder
+from .models.decoder import ClosedFormDecoder, Decoder
 from .names import LDA
 from .paths import repo_root
 from .preprocess import PreparedSubject, load_prepared_subject
@@ -172,9 +172,9 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "low_hz": pre["low_hz"],
         "high_hz": pre["high_hz"],
         "order": pre["order"],
-        # Zero crossings and slope-sign changes need the signed signal; zeroing an
-        # electrode is the same dropout either way.
-        "rectified": cfg.get("model") != LDA,
+        # The LDA's zero crossings and slope-sign changes need the signed signal;
+        # zeroing an electrode is the same dropout either way.
+        "rectified": models.DECODERS[cfg["model"]].rectified_input if cfg.get("model") else True,
     }
     prepared = load_prepared_subject(path, **load, **prepare)
     seconds = {"load_prepare": time.perf_counter() - t0}
@@ -218,7 +218,7 @@ def make_banks(cfg: dict[str, Any], n_grids: int) -> augment.MaskBanks:
     )
 
 
-def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
+def make_model(cfg: dict[str, Any], run: RunData) -> Any:
     """The run's model (``cfg["model"]``), sized for its data; ``time_scale`` follows fs unless given.
 
     Unlike :func:`robustemg.models.build_model` (a model by name and keyword
@@ -226,13 +226,12 @@ def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
     geometry (grids, window, classes) from the run's data.
     """
     options = dict(cfg["model_options"][cfg["model"]])
-    if cfg["model"] == LDA:
-        return LDADecoder(
-            n_grids=run.n_grids, n_times=run.window_samples, n_outputs=run.n_outputs, **options
-        )
-    if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
+    # The run's defaults for what a decoder takes (the LDA has no time scale and no seed).
+    accepts = inspect.signature(models.DECODERS[cfg["model"]]).parameters
+    if "time_scale" in accepts and cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
         options["time_scale"] = models.time_scale_for(run.fs)
-    options.setdefault("seed", cfg["train"]["seed"])
+    if "seed" in accepts:
+        options.setdefault("seed", cfg["train"]["seed"])
     return models.build_model(
         cfg["model"],
         n_grids=run.n_grids,
@@ -307,8 +306,8 @@ def train_model(
     """Train ``model`` in place; per-epoch metrics go to ``logger`` as they come."""
     if cfg["train"]["num_threads"]:
         torch.set_num_threads(cfg["train"]["num_threads"])
-    if isinstance(model, LDADecoder):
-        return _fit_lda(cfg, run, model, banks, logger=logger, progress=progress)
+    if model.closed_form:
+        return _fit_closed_form(cfg, run, model, banks, logger=logger, progress=progress)
     train_loader, val_loader = build_loaders(cfg, run, banks)
 
     def log_epoch(m: EpochMetrics) -> None:
@@ -336,32 +335,36 @@ def train_model(
     return trainer.fit(train_loader, val_loader)
 
 
-def _fit_lda(
+def _fit_closed_form(
     cfg: dict[str, Any],
     run: RunData,
-    model: LDADecoder,
+    model: Decoder,
     banks: augment.MaskBanks,
     *,
     logger: Any | None,
     progress: bool,
 ) -> pd.DataFrame:
-    """The LDA's closed-form fit on the networks' training space (same masks, offsets, repetitions)."""
+    """A closed-form decoder's ``fit`` on the networks' training space (same masks, offsets, repetitions)."""
     spec = augment.parse_augmentation(cfg["augmentation"])
     if spec.online:
         raise ValueError(
-            f"augmentation {cfg['augmentation']!r}: the lda model fits a fixed augmented space "
-            "(a rate or 'combined'); online masks have no fixed space"
+            f"augmentation {cfg['augmentation']!r}: the {cfg['model']} model fits a fixed augmented "
+            "space (a rate or 'combined'); online masks have no fixed space"
         )
     fit, _ = _split_validation(cfg, run.prepared.train)
-    history = lda_training.fit_lda(
-        model,
-        fit,
+    if fit.context_samples != 0:
+        raise ValueError(f"segments.context_samples={fit.context_samples}: fit on prepared segments")
+    model = cast(ClosedFormDecoder, model)  # closed_form: it has fit and history_
+    model.fit(
+        fit.emg,
+        fit.gesture,
         masks=augment.training_masks(spec, banks),
         offsets=cfg["augment"]["train_offsets"],
         window_samples=run.window_samples,
         step_samples=run.step_samples,
         progress=progress,
     )
+    history: pd.DataFrame = model.history_
     if logger is not None:
         row = history.iloc[0]
         logger.log_metrics(
@@ -387,9 +390,6 @@ def evaluate_model(
         "offsets": cfg["evaluate"]["offsets"],
         "progress": progress,
     }
-    if isinstance(model, LDADecoder):
-        # Clean features once, then one matrix product per mask and shift.
-        return evaluate_dropout_lda(model, run.prepared.test, banks, **protocol)
     return evaluate_dropout(model, run.prepared.test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
 
 
@@ -412,8 +412,9 @@ def log_run(
 
     Per-epoch metrics were logged during training; this adds ``acc_<rate>``,
     ``results/per_mask.csv`` (columns model, augmentation, subject, rate, mask,
-    accuracy, n_windows), confusion matrices, the history, and the state_dict
-    (``model/lda.npz`` for the LDA).
+    accuracy, n_windows), confusion matrices, the history, and the model as
+    ``model/model.pt`` (name, hyper-parameters and weights:
+    :func:`robustemg.models.load_model` rebuilds it).
     """
     per_mask = protocol.per_mask.assign(model=cfg["model"], augmentation=cfg["augmentation"])
     per_mask = per_mask[["model", "augmentation", "subject", "rate", "mask", "accuracy", "n_windows"]]
@@ -429,12 +430,7 @@ def log_run(
     logger.log_dataframe(history, "results/history.csv")
     for rate, cm in protocol.confusion.items():
         logger.log_dataframe(pd.DataFrame(cm), f"results/confusion_{rate_metric_name(rate)}.csv")
-    if isinstance(model, LDADecoder):
-        # Plain arrays (numpy.savez, no pickle): coef, intercept, feature_scale, hyper-parameters.
-        with tempfile.TemporaryDirectory() as tmp:
-            logger.log_artifact(model.save_npz(Path(tmp) / "lda.npz"), "model")
-    else:
-        logger.log_state_dict(model, "model/state_dict.pt")
+    logger.log_model(model)
     if figures:
         import matplotlib
 

@@ -222,8 +222,8 @@ def evaluate_faults(
     if n_masks is not None and (int(n_masks) != n_masks or n_masks < 1):
         raise ValueError(f"n_masks={n_masks!r}: expected a positive integer or None")
     device = _model_device(model)
-    was_training = model.training
-    model.eval()
+    # The decoder's input: rectified for the networks, signed for the LDA.
+    rectify = np.abs if getattr(model, "rectified_input", True) else np.asarray
     offsets = resolve_offsets(offsets)
     n_win = n_windows(test.n_samples, window_samples, step_samples)
     n_seg, n_grids = test.n_segments, test.n_grids
@@ -242,80 +242,84 @@ def evaluate_faults(
 
     bar = tqdm(total=len(faults) * sum(len(m) for *_, m in plan), desc="fault protocol", unit="mask",
                disable=not progress, mininterval=1.0)
-    rows, det_rows = [], []
-    w_det = monitor.window_samples if monitor is not None else 1
-    # Monitor windows wholly inside the labelled part (their flags are scored).
-    first_win = -(-ctx // w_det)
-    last_win = (ctx + test.n_samples) // w_det
-    masks_per_pass = max(1, batch_size // n_seg)
-    for fi, fault in enumerate(faults):
-        for ri, (rate, n_bank, masks) in enumerate(plan):
-            correct = {h: np.zeros(len(masks), dtype=np.int64) for h in handlings}
-            counts = np.zeros((len(masks), 4), dtype=np.int64)
-            for m0 in range(0, len(masks), masks_per_pass):
-                chunk = masks[m0 : m0 + masks_per_pass]
-                for oi, (r, c) in enumerate(offsets):
-                    inputs = {h: [] for h in handlings}
-                    for j, mask6 in enumerate(chunk):
-                        mask8 = np.zeros((n_grids, 8, 8), dtype=bool)
-                        mask8[:, r : r + PATCH, c : c + PATCH] = mask6
-                        faulted = inject_fault(
-                            raw_test.emg, fault, mask8, fs=fs, ranges=ranges, derivation=derivation,
-                            contacts=contacts, seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
-                        )
-                        affected = faulted.affected
-                        z = clean_z if fault == "zero" else _preprocess(faulted.emg, prepared, fs, ctx)
-                        if fault == "zero":
-                            z = np.where(affected[:, None], np.float32(0), z)
-                        detected = None
-                        if monitor is not None and any(h.startswith("detect") for h in handlings):
-                            report = monitor.score(faulted.emg)
-                            bad_w = report.bad[:, first_win:last_win]  # (S, n, G, 8, 8)
-                            truth = np.broadcast_to(affected, bad_w.shape)
-                            counts[m0 + j] += [
-                                (bad_w & truth).sum(), (bad_w & ~truth).sum(),
-                                (~bad_w & truth).sum(), (~bad_w & ~truth).sum(),
-                            ]
-                            detected = report.sample_mask(raw_test.n_samples, start=ctx)[:, :, : test.n_samples]
-                        keep6 = ~affected[:, r : r + PATCH, c : c + PATCH]
+    was_training = model.training
+    try:
+        model.eval()
+        rows, det_rows = [], []
+        w_det = monitor.window_samples if monitor is not None else 1
+        # Monitor windows wholly inside the labelled part (their flags are scored).
+        first_win = -(-ctx // w_det)
+        last_win = (ctx + test.n_samples) // w_det
+        masks_per_pass = max(1, batch_size // n_seg)
+        for fi, fault in enumerate(faults):
+            for ri, (rate, n_bank, masks) in enumerate(plan):
+                correct = {h: np.zeros(len(masks), dtype=np.int64) for h in handlings}
+                counts = np.zeros((len(masks), 4), dtype=np.int64)
+                for m0 in range(0, len(masks), masks_per_pass):
+                    chunk = masks[m0 : m0 + masks_per_pass]
+                    for oi, (r, c) in enumerate(offsets):
+                        inputs = {h: [] for h in handlings}
+                        for j, mask6 in enumerate(chunk):
+                            mask8 = np.zeros((n_grids, 8, 8), dtype=bool)
+                            mask8[:, r : r + PATCH, c : c + PATCH] = mask6
+                            faulted = inject_fault(
+                                raw_test.emg, fault, mask8, fs=fs, ranges=ranges, derivation=derivation,
+                                contacts=contacts, seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
+                            )
+                            affected = faulted.affected
+                            z = clean_z if fault == "zero" else _preprocess(faulted.emg, prepared, fs, ctx)
+                            if fault == "zero":
+                                z = np.where(affected[:, None], np.float32(0), z)
+                            detected = None
+                            if monitor is not None and any(h.startswith("detect") for h in handlings):
+                                report = monitor.score(faulted.emg)
+                                bad_w = report.bad[:, first_win:last_win]  # (S, n, G, 8, 8)
+                                truth = np.broadcast_to(affected, bad_w.shape)
+                                counts[m0 + j] += [
+                                    (bad_w & truth).sum(), (bad_w & ~truth).sum(),
+                                    (~bad_w & truth).sum(), (~bad_w & ~truth).sum(),
+                                ]
+                                detected = report.sample_mask(raw_test.n_samples, start=ctx)[:, :, : test.n_samples]
+                            keep6 = ~affected[:, r : r + PATCH, c : c + PATCH]
+                            for h in handlings:
+                                if h == "none":
+                                    x = rectify(z[..., r : r + PATCH, c : c + PATCH])
+                                elif h == "oracle-zero" and fault == "zero":
+                                    # The dropout protocol's own arithmetic: prepared test times the keep mask.
+                                    x = test.emg[..., r : r + PATCH, c : c + PATCH] * keep6[:, None].astype(np.float32)
+                                else:
+                                    source, how = h.split("-")
+                                    bad = affected if source == "oracle" else detected
+                                    x = rectify(mitigate(z, bad, how)[..., r : r + PATCH, c : c + PATCH])
+                                inputs[h].append(x)
                         for h in handlings:
-                            if h == "none":
-                                x = np.abs(z[..., r : r + PATCH, c : c + PATCH])
-                            elif h == "oracle-zero" and fault == "zero":
-                                # The dropout protocol's own arithmetic: prepared test times the keep mask.
-                                x = test.emg[..., r : r + PATCH, c : c + PATCH] * keep6[:, None].astype(np.float32)
-                            else:
-                                source, how = h.split("-")
-                                bad = affected if source == "oracle" else detected
-                                x = np.abs(mitigate(z, bad, how)[..., r : r + PATCH, c : c + PATCH])
-                            inputs[h].append(x)
-                    for h in handlings:
-                        stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, 6, 6)
-                        m = stack.shape[0]
-                        for s0 in range(0, n_seg, max(1, batch_size)):
-                            x = stack[:, s0 : s0 + batch_size]
-                            s = x.shape[1]
-                            x = x.reshape(m * s, *x.shape[2:])  # (m * s, G, T, 6, 6)
-                            pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
-                            pred = pred.reshape(m, s, n_win)
-                            truth = gesture[s0 : s0 + s].view(1, s, 1)
-                            correct[h][m0 : m0 + m] += (pred == truth).sum(dim=(1, 2)).cpu().numpy()
-                bar.update(len(chunk))
-            n_scored = n_seg * n_win * len(offsets)
-            repeat = n_bank if rate == 0.0 else 1
-            for h in handlings:
-                acc = np.repeat(correct[h] / n_scored, repeat)
-                rows.extend(
-                    {"subject": test.subject, "fault": fault, "rate": rate, "mask": i, "handling": h,
-                     "accuracy": float(a), "n_windows": n_scored}
-                    for i, a in enumerate(acc)
-                )
-            if monitor is not None and any(h.startswith("detect") for h in handlings):
-                for i, cnt in enumerate(np.repeat(counts, repeat, axis=0)):
-                    det_rows.append({"subject": test.subject, "fault": fault, "rate": rate, "mask": i,
-                                     "tp": int(cnt[0]), "fp": int(cnt[1]), "fn": int(cnt[2]), "tn": int(cnt[3])})
-    bar.close()
-    model.train(was_training)
+                            stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, 6, 6)
+                            m = stack.shape[0]
+                            for s0 in range(0, n_seg, max(1, batch_size)):
+                                x = stack[:, s0 : s0 + batch_size]
+                                s = x.shape[1]
+                                x = x.reshape(m * s, *x.shape[2:])  # (m * s, G, T, 6, 6)
+                                pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
+                                pred = pred.reshape(m, s, n_win)
+                                truth = gesture[s0 : s0 + s].view(1, s, 1)
+                                correct[h][m0 : m0 + m] += (pred == truth).sum(dim=(1, 2)).cpu().numpy()
+                    bar.update(len(chunk))
+                n_scored = n_seg * n_win * len(offsets)
+                repeat = n_bank if rate == 0.0 else 1
+                for h in handlings:
+                    acc = np.repeat(correct[h] / n_scored, repeat)
+                    rows.extend(
+                        {"subject": test.subject, "fault": fault, "rate": rate, "mask": i, "handling": h,
+                         "accuracy": float(a), "n_windows": n_scored}
+                        for i, a in enumerate(acc)
+                    )
+                if monitor is not None and any(h.startswith("detect") for h in handlings):
+                    for i, cnt in enumerate(np.repeat(counts, repeat, axis=0)):
+                        det_rows.append({"subject": test.subject, "fault": fault, "rate": rate, "mask": i,
+                                         "tp": int(cnt[0]), "fp": int(cnt[1]), "fn": int(cnt[2]), "tn": int(cnt[3])})
+    finally:
+        bar.close()
+        model.train(was_training)
     detection = pd.DataFrame(det_rows, columns=["subject", "fault", "rate", "mask", "tp", "fp", "fn", "tn"])
     return FaultResult(per_mask=pd.DataFrame(rows), detection=detection)
 

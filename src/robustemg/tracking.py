@@ -556,6 +556,26 @@ class RunLogger:
             torch.save(state, path)
             self._client.log_artifact(self._run_id, str(path), artifact_path=folder or None)
 
+    def log_model(self, model: Any, artifact_file: str | None = None) -> None:
+        """Log a decoder as one self-describing file (name, hyper-parameters, weights).
+
+        :func:`robustemg.models.load_model` rebuilds it from ``runs:/<run id>``
+        without the grid file; the file loads with ``torch.load(..., weights_only=True)``.
+
+        Parameters
+        ----------
+        model : robustemg.models.Decoder
+        artifact_file : str, optional
+            Default :data:`robustemg.models.MODEL_ARTIFACT` (``model/model.pt``).
+        """
+        from .models import MODEL_ARTIFACT, save_model
+
+        artifact_file = artifact_file or MODEL_ARTIFACT
+        folder, _, name = artifact_file.rpartition("/")
+        with tempfile.TemporaryDirectory() as tmp:
+            path = save_model(model, Path(tmp) / name)
+            self._client.log_artifact(self._run_id, str(path), artifact_path=folder or None)
+
     def log_artifact(self, local_path: str | os.PathLike, artifact_path: str | None = None) -> None:
         """Log a file or a whole folder under ``artifact_path``."""
         path = Path(local_path)

@@ -216,6 +216,7 @@ class WindowModel(nn.Module):
 
     name: ClassVar[str] = ""
     closed_form: ClassVar[bool] = False
+    rectified_input: ClassVar[bool] = True
 
     def __init__(self, *, n_grids: int, n_times: int, n_outputs: int):
         super().__init__()

@@ -23,6 +23,7 @@ from ..augment import PATCH_SIZE
 
 __all__ = [
     "Decoder",
+    "ClosedFormDecoder",
     "MaskedScorer",
     "WindowScorer",
     "masked_scorer",
@@ -78,6 +79,10 @@ class Decoder(Protocol):
         style: returns self, learned attributes end in ``_``, the training metrics in
         ``history_``); False for one trained by gradient descent on ``loss``
         (:class:`robustemg.train.Trainer`).
+    rectified_input : bool (class attribute)
+        True when the decoder takes the rectified prepared signal (the networks),
+        False for the signed one (the LDA: zero crossings need the sign); the data
+        stages, the fault protocol and the streaming decoder prepare its input so.
     n_grids, n_times, n_outputs : int
         Electrode grids, window length in samples, classes.
     hparams : dict
@@ -101,6 +106,7 @@ class Decoder(Protocol):
 
     name: ClassVar[str]
     closed_form: ClassVar[bool]
+    rectified_input: ClassVar[bool]
     n_grids: int
     n_times: int
     n_outputs: int
@@ -128,6 +134,32 @@ class Decoder(Protocol):
     def state_dict(self, *args: Any, **kwargs: Any) -> Any: ...
 
     def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any: ...
+
+
+@runtime_checkable
+class ClosedFormDecoder(Decoder, Protocol):
+    """A :class:`Decoder` with ``closed_form = True``: fitted by ``fit``, scikit-learn style.
+
+    Methods
+    -------
+    fit(X, y, *, masks, offsets, window_samples, step_samples, progress) -> self
+        ``X`` prepared segments (n_segments, n_grids, n_samples, 8, 8), ``y`` their
+        gestures (n_segments,); ``masks`` (n_copies, n_grids, 6, 6) bool or None and
+        ``offsets`` describe the augmented training space (every copy x segment x
+        offset x window).
+
+    Attributes
+    ----------
+    history_ : pandas.DataFrame
+        After ``fit``: one row in the networks' history layout.
+    """
+
+    history_: Any
+
+    def fit(
+        self, X: np.ndarray, y: np.ndarray, *, masks: np.ndarray | None, offsets: Any,
+        window_samples: int | None, step_samples: int, progress: bool = False,
+    ) -> Any: ...
 
 
 def _device_of(model: torch.nn.Module) -> torch.device:

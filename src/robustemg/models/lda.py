@@ -115,6 +115,7 @@ class LDADecoder(nn.Module):
 
     name = LDA
     closed_form = True
+    rectified_input = False  # zero crossings and slope-sign changes need the signed signal
 
     def __init__(
         self,

@@ -26,8 +26,10 @@ import copy
 import numpy as np
 import torch
 
+from torch import nn
+
 from ..augment import PATCH_SIZE, resolve_offsets
-from ..models import WindowModel
+from ..models.decoder import Decoder
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
 from .ring import Ring
@@ -88,11 +90,17 @@ class StreamingDecoder:
     the capsule routing, whose no-grad path reads all the capsule weights once per
     step: the step's memory floor at paper size).
 
+    A decoder without a convolutional trunk (``model.features``; the LDA) is scored on
+    the newest window as a whole: ``forward_windows`` of the last ``window_samples``
+    preprocessed samples (the LDA's features over that window), and its input is the
+    signed z-score when ``model.rectified_input`` is False.
+
     Parameters
     ----------
-    model : WindowModel
-        Trained CNN3D or CapsNet3D (any :class:`~robustemg.models.WindowModel` whose trunk
-        has the structure above). Its weights are copied: later changes are not seen.
+    model : Decoder
+        Trained CNN3D, CapsNet3D (any :class:`~robustemg.models.WindowModel` whose trunk
+        has the structure above) or fitted LDA. Its weights are copied: later changes
+        are not seen.
     fs : float
         Sampling rate of the stream in Hz.
     mean, std : array_like, shape (n_grids, 8, 8)
@@ -124,7 +132,7 @@ class StreamingDecoder:
 
     def __init__(
         self,
-        model: WindowModel,
+        model: Decoder,
         *,
         fs: float,
         mean: np.ndarray,
@@ -138,9 +146,9 @@ class StreamingDecoder:
         use_fft: bool | None = None,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
     ):
-        if not isinstance(model, WindowModel):
+        if not isinstance(model, nn.Module) or not hasattr(model, "check_window_geometry"):
             raise ValueError(
-                f"model must be a robustemg WindowModel (CNN3D, CapsNet3D), got {type(model).__name__}"
+                f"model must be a robustemg decoder (CNN3D, CapsNet3D, LDADecoder), got {type(model).__name__}"
             )
         model.check_window_geometry(window_samples, step_samples)
         self.n_grids = model.n_grids
@@ -159,9 +167,13 @@ class StreamingDecoder:
             high_hz=high_hz,
             order=order,
             max_abs_z=max_abs_z,
+            rectified=getattr(model, "rectified_input", True),
         )
-
-        self._model = copy.deepcopy(model).cpu().float().eval()
+        # A trunk the compiler can cache positions of; without one, the whole window.
+        self._cached_trunk = isinstance(getattr(model, "features", None), nn.Sequential)
+        self._model = copy.deepcopy(model).cpu().eval()
+        if self._cached_trunk:
+            self._model = self._model.float()
         for p in self._model.parameters():
             p.requires_grad_(False)
         bad = [
@@ -173,8 +185,15 @@ class StreamingDecoder:
             raise ValueError(
                 f"model has non-finite values in {', '.join(bad[:4])}; expected finite weights"
             )
+        # The first decoded window ends with the first chunk that completes it.
+        self._first_end = -(-window_samples // step_samples) * step_samples
+        self.n_received = 0
+        if not self._cached_trunk:
+            self._stages: list[Stage] = []
+            self._input = Ring(window_samples, (PATCH_SIZE, PATCH_SIZE, self.n_grids), torch.float32)
+            return
         self._stages = compile_trunk(
-            self._model,
+            self._model,  # type: ignore[arg-type]  # a WindowModel: it has the trunk `features`
             window_samples=window_samples,
             step_samples=step_samples,
             n_grids=self.n_grids,
@@ -190,9 +209,6 @@ class StreamingDecoder:
         with torch.inference_mode():
             # Warm the head once (capsule weight layout, allocator) outside the stream.
             self._model.head(torch.zeros(1, last.c_out, last.t_out, last.h_out, last.w_out))
-        # The first decoded window ends with the first chunk that completes it.
-        self._first_end = -(-window_samples // step_samples) * step_samples
-        self.n_received = 0
 
     # -- preprocessing ---------------------------------------------------------------------
 
@@ -269,22 +285,36 @@ class StreamingDecoder:
         self.n_received += self.step_samples
         end = start + self.step_samples
         skip = max(0, -start, end - self.window_samples - start)
-        if skip < self.step_samples:
-            if self._input is not self._stages[0].source:
+        if not self._cached_trunk:
+            if skip < self.step_samples:
                 self._input.write(start + skip, frames[skip:])
-            self._feed(0, start + skip, frames[skip:])
-        window = max(0, (self.n_received - self._first_end) // self.step_samples)
-        self._advance(window, available=self.n_received - first_start)
-        if self.n_received < self._first_end:
-            return None
-        scores = self._head(window)
+            if self.n_received < self._first_end:
+                return None
+            scores = self._whole_window()
+        else:
+            if skip < self.step_samples:
+                if self._input is not self._stages[0].source:
+                    self._input.write(start + skip, frames[skip:])
+                self._feed(0, start + skip, frames[skip:])
+            window = max(0, (self.n_received - self._first_end) // self.step_samples)
+            self._advance(window, available=self.n_received - first_start)
+            if self.n_received < self._first_end:
+                return None
+            scores = self._head(window)
         if not torch.isfinite(scores).all():
             # Unreachable with finite weights and the bounded inputs the preprocessing
             # guarantees; a control loop must never act on NaN scores.
             raise FloatingPointError(
                 f"the model's scores are not finite after {self.n_received} samples"
             )
-        return scores.numpy()
+        return scores.to(torch.float32).numpy()
+
+    def _whole_window(self) -> torch.Tensor:
+        """Scores of the newest window from its samples (a decoder without a cached trunk)."""
+        window = (self.n_received - self._first_end) // self.step_samples
+        frames = self._input.read(window * self.step_samples, self.window_samples)  # (T, 6, 6, G)
+        x = frames.permute(3, 0, 1, 2).unsqueeze(0)  # (1, G, window, 6, 6)
+        return self._model.forward_windows(x, self.window_samples, self.step_samples)[0, -1]
 
     def _advance(self, window: int, available: int) -> None:
         """Compute every layer's positions of window ``window`` whose inputs exist."""
@@ -426,7 +456,8 @@ class StreamingDecoder:
         self._pre.reset()
         self.n_received = 0
         self._input.clear()  # (may be the first layer's source, cleared again below)
-        self._features.clear()
+        if self._cached_trunk:
+            self._features.clear()
         for stage in self._stages:
             stage.done = 0
             stage.source.clear()

@@ -78,6 +78,9 @@ class CausalPreprocessor:
         Band-pass edges in Hz.
     order : int
         Butterworth order of each edge.
+    rectified : bool
+        Take the absolute value (the networks' input); False keeps the signed z-score
+        (the LDA's: zero crossings need the sign).
     max_abs_z : float
         Preprocessed values beyond this mark the channel's chunk as out of range.
 
@@ -101,6 +104,7 @@ class CausalPreprocessor:
         high_hz: float,
         order: int,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
+        rectified: bool = True,
     ):
         expected = (n_grids, GRID_SIZE, GRID_SIZE)
         mean, std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
@@ -118,6 +122,7 @@ class CausalPreprocessor:
         self.n_grids = n_grids
         self.offset = offset
         self.max_abs_z = float(max_abs_z)
+        self.rectified = bool(rectified)
         self.sos = bandpass_sos(fs, low_hz, high_hz, order)
         r, c = offset
         sl = (slice(None), slice(r, r + PATCH_SIZE), slice(c, c + PATCH_SIZE))
@@ -171,8 +176,10 @@ class CausalPreprocessor:
         # Channels are filtered independently: a bad one cannot spoil the others.
         filtered, zf = scipy.signal.sosfilt(self.sos, flat, axis=0, zi=zi)
         with np.errstate(over="ignore", invalid="ignore"):
-            z = np.abs((filtered - self.mean) / self.std)  # (n, G*36) float64
-            good = np.isfinite(flat).all(axis=0) & (z <= self.max_abs_z).all(axis=0)
+            signed = (filtered - self.mean) / self.std  # (n, G*36) float64
+            magnitude = np.abs(signed)
+            z = magnitude if self.rectified else signed
+            good = np.isfinite(flat).all(axis=0) & (magnitude <= self.max_abs_z).all(axis=0)
         if not good.all():
             bad = ~good
             z[:, bad] = 0.0
