@@ -11,6 +11,7 @@ from mlflow.tracking import MlflowClient
 from scipy.stats import mannwhitneyu
 
 from robustemg.config import load_grid
+from robustemg.models import load_model
 from robustemg.orchestration.kernel import KERNEL_NAME, ensure_kernel
 from robustemg.orchestration.local import run_grid
 from robustemg.orchestration.summary import run_summary
@@ -82,8 +83,8 @@ def test_smoke_grid_runs_every_notebook_and_logs_everything(smoke_grid):
         per_mask = pd.read_csv(local / "results" / "per_mask.csv")
         assert len(per_mask) == 5 * 3  # 5 rates x 3 test masks (smoke)
         assert set(per_mask.columns) >= {"model", "augmentation", "subject", "rate", "mask", "accuracy"}
-        state = torch.load(local / "model" / "state_dict.pt", weights_only=True)
-        assert any(k.startswith("final_layer") or "caps" in k for k in state)
+        model = load_model(local / "model" / "model.pt")  # rebuilt from the file alone
+        assert model.name == data.tags["model"] and not model.training
         assert (local / "notebook" / "train_evaluate.ipynb").exists()
         assert (local / "plots" / "training_curves.png").stat().st_size > 1000
         assert (local / "results" / "confusion_acc_0.csv").exists()

@@ -284,13 +284,13 @@ def test_stream_command(tmp_path, capsys):
     from robustemg import cli
     from robustemg.config import load_run_config
     from robustemg.experiment import load_run_data, make_model
+    from robustemg.models import save_model
     from robustemg.paths import repo_root
 
     params = str(repo_root() / "params" / "smoke.yaml")
     folder = {"data.folder": str(tmp_path / "data")}  # the generated subject stays in tmp_path
     cfg = load_run_config(params, model="capsnet3d", augmentation="0", subject=1, overrides=folder)
-    state = tmp_path / "state_dict.pt"
-    torch.save(make_model(cfg, load_run_data(cfg)).state_dict(), state)
+    state = save_model(make_model(cfg, load_run_data(cfg)), tmp_path / "model.pt")  # names itself
     argv = ["stream", "--model-state", str(state), "--params", params, "--speed", "0",
             "--set", f"data.folder={folder['data.folder']}"]
     assert cli.main([*argv, "--segments", "2"]) == 0

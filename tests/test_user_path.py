@@ -299,7 +299,7 @@ def test_stream_refuses_a_file_that_is_not_a_state_dict(tmp_path, capsys):
     bad.write_text("not a pickle")
     assert main(["stream", "--model-state", str(bad), "--params", str(SMOKE)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "not a state_dict" in err[0]
+    assert len(err) == 1 and "not a saved model or a state_dict" in err[0]
 
 
 def test_stream_refuses_mismatched_weights_in_one_line(tmp_path, capsys, smoke_grid_file):
@@ -308,7 +308,12 @@ def test_stream_refuses_mismatched_weights_in_one_line(tmp_path, capsys, smoke_g
     path = tmp_path / "w.pt"
     torch.save(CNN3D(n_times=205, n_outputs=4, width=0.5, time_scale=0.5).state_dict(), path)
     smoke = smoke_grid_file(tmp_path)  # the stream loads the subject: its data go under tmp_path
+    # A bare state_dict does not say which model it is: no guessing from its keys.
     assert main(["stream", "--model-state", str(path), "--params", str(smoke), "--speed", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a bare state_dict does not say which model it is: give --model" in err[0]
+    argv = ["stream", "--model-state", str(path), "--model", "cnn3d", "--params", str(smoke), "--speed", "0"]
+    assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "do not fit a CNN3D" in err[0] and "size mismatch" in err[0]
 
@@ -330,7 +335,7 @@ def test_stream_rebuilds_a_runs_config_from_its_tags_and_params(tmp_path, sqlite
     cfg = load_run_config(SMOKE, model="cnn3d", augmentation="0", subject=1, overrides={"train.epochs": 1})
     logger = open_standalone_run(cfg, SMOKE, tracking_uri=uri, launcher="run")
     logger.log_params(cfg)
-    assert parse_run_reference(f"runs:/{logger.run_id}") == (logger.run_id, "model/state_dict.pt")
+    assert parse_run_reference(f"runs:/{logger.run_id}") == (logger.run_id, "model/model.pt")
     rebuilt = run_config(logger.client.get_run(logger.run_id))
     assert rebuilt == cfg and rebuilt["train"]["epochs"] == 1
 

@@ -571,17 +571,19 @@ def add_stream(subparsers: Any) -> None:
         description="Load a trained model, replay the subject's raw test segments chunk by chunk "
         "through robustemg.realtime.StreamingDecoder (causal filter, cached trunk) and print the "
         "latency of each step and the decisions. Give a run (--run ID or runs:/ID): its model, "
-        "settings, subject and weights come from MLflow. Or give a state_dict file with "
-        "--model-state and the grid file it was trained with (--params).",
+        "settings, subject and weights come from MLflow. Or give a saved model file with "
+        "--model-state and the grid file of its data (--params). Every model the grid trains "
+        "streams, the LDA included (its features over the newest window).",
     )
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--run", "--run-id", dest="run", metavar="ID|runs:/ID",
-                       help="a training run: its id or a runs:/<id>[/path to the state_dict] URI")
-    which.add_argument("--model-state", metavar="PATH", help="state_dict file (.pt)")
+                       help="a training run: its id or a runs:/<id>[/path to the saved model] URI")
+    which.add_argument("--model-state", metavar="PATH",
+                       help="a saved model (robustemg.models.save_model), an LDA's .npz or a bare state_dict (.pt)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI of --run (same precedence as for grid)")
     p.add_argument("--params", help="with --model-state: grid file the model was trained with "
                    "(default params/demo.yaml)")
-    p.add_argument("--model", help="with --model-state: cnn3d or capsnet3d (default: read from the state_dict)")
+    p.add_argument("--model", help="with a bare state_dict: cnn3d, capsnet3d or lda (a saved model names itself)")
     p.add_argument("--subject", type=_subject_number,
                    help="subject whose test repetitions to replay (default: the run's, else 1)")
     p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
@@ -594,52 +596,83 @@ def add_stream(subparsers: Any) -> None:
     p.set_defaults(func=cmd_stream)
 
 
-def _stream_model(args: argparse.Namespace) -> tuple[dict, dict, str]:
-    """(config, state_dict, where the weights came from) for ``stream``."""
+def _stream_model(args: argparse.Namespace) -> tuple[dict, Any, str]:
+    """(config, model builder, where the model came from) for ``stream``.
+
+    The builder takes the run's data (:class:`robustemg.experiment.RunData`) and returns
+    the model with its weights: a saved model (a run's ``model/model.pt`` or a file of
+    :func:`robustemg.models.save_model`) rebuilds itself from its name and
+    hyper-parameters; a bare state_dict needs ``--model`` and the grid file.
+    """
     import torch
 
     from .config import load_run_config
+    from .models import load_model
+    from .models.saved import model_from_payload
 
     if args.run is not None:
-        from .orchestration.run_lookup import (
-            download_state_dict,
-            get_run,
-            parse_run_reference,
-            run_config,
-        )
+        from .orchestration.run_lookup import get_run, parse_run_reference, run_config
         from .tracking import make_client, resolve_tracking_uri
 
         if args.params or args.model or args.overrides:
             raise UsageError("--params, --model, --set: only with --model-state (a run brings its own settings)")
         run_id, artifact = parse_run_reference(args.run)
         uri = resolve_tracking_uri(args.tracking_uri)
-        client = make_client(uri)
-        cfg = run_config(get_run(client, run_id, uri))
+        cfg = run_config(get_run(make_client(uri), run_id, uri))
         if args.subject is not None:
             cfg["subject"] = args.subject
-        path = download_state_dict(client, run_id, artifact)
+        try:
+            model = load_model(f"runs:/{run_id}/{artifact}", tracking_uri=uri)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
         source = f"run {run_id} ({cfg['model']}-aug{cfg['augmentation']}, grid '{cfg['grid']}')"
+        return cfg, lambda run: model, source
+    path = Path(args.model_state)
+    if not path.is_file():
+        raise UsageError(f"--model-state {args.model_state}: file not found")
+    source = str(path)
+    saved = None
+    if path.suffix == ".npz":  # an LDA's numpy.savez file (LDADecoder.save_npz)
+        saved = load_model(path)
     else:
-        path = Path(args.model_state)
-        if not path.is_file():
-            raise UsageError(f"--model-state {args.model_state}: file not found")
-        source = str(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError for bad files
-        first = str(err).split(". ")[0].splitlines()[0] if str(err).strip() else ""
-        raise UsageError(f"{path}: not a state_dict saved with torch.save ({type(err).__name__}: "
-                         f"{_clip(first)})") from err
-    if not isinstance(state, dict) or not all(hasattr(v, "shape") for v in state.values()):
-        raise UsageError(f"{path}: expected a state_dict (a mapping of parameter names to tensors), "
-                         f"found {type(state).__name__}")
-    if args.run is None:
-        name = args.model or ("capsnet3d" if "final_layer.W" in state else "cnn3d")
-        cfg = load_run_config(
-            _params_file(args.params), model=name, augmentation="0", subject=args.subject or 1,
-            overrides=parse_assignments(args.overrides, option="--set"),
-        )
-    return cfg, state, source
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError for bad files
+            first = str(err).split(". ")[0].splitlines()[0] if str(err).strip() else ""
+            raise UsageError(f"{path}: not a saved model or a state_dict saved with torch.save "
+                             f"({type(err).__name__}: {_clip(first)})") from err
+        if isinstance(state, dict) and "format" in state:
+            try:
+                saved = model_from_payload(state, source)
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+        elif not isinstance(state, dict) or not all(hasattr(v, "shape") for v in state.values()):
+            raise UsageError(f"{path}: expected a saved model or a state_dict (a mapping of parameter "
+                             f"names to tensors), found {type(state).__name__}")
+    if saved is not None:
+        if args.model and args.model != saved.name:
+            raise UsageError(f"--model {args.model}: {path} holds a {saved.name} model")
+        name = saved.name
+    elif args.model:
+        name = args.model
+    else:
+        raise UsageError(f"{path}: a bare state_dict does not say which model it is: give --model "
+                         "(cnn3d, capsnet3d, lda), or save the model with robustemg.models.save_model")
+    cfg = load_run_config(
+        _params_file(args.params), model=name, augmentation="0", subject=args.subject or 1,
+        overrides=parse_assignments(args.overrides, option="--set"),
+    )
+    if saved is not None:
+        return cfg, lambda run: saved, source
+
+    def build(run: Any) -> Any:
+        from .experiment import make_model
+
+        model = make_model(cfg, run)
+        _load_weights(model, state, source)
+        return model
+
+    return cfg, build, source
 
 
 def _clip(text: str, limit: int = 160) -> str:
@@ -673,18 +706,17 @@ def _stream(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from .experiment import load_run_data, make_model
+    from .experiment import load_run_data
     from .realtime import StreamingDecoder, replay
 
-    cfg, state, source = _stream_model(args)
+    cfg, build_model, source = _stream_model(args)
     offset = args.offset if args.offset in ("center", "centre") else tuple(
         int(v) for v in args.offset.split(",")
     )
     torch.set_num_threads(args.threads)
     name = cfg["model"]
     run = load_run_data(cfg, keep_segments=True)  # the raw test segments are replayed
-    model = make_model(cfg, run)
-    _load_weights(model, state, source)
+    model = build_model(run)
     pre = cfg["preprocess"]
     decoder = StreamingDecoder(
         model, fs=run.segments.fs, mean=run.prepared.mean, std=run.prepared.std, offset=offset,
@@ -748,8 +780,9 @@ def add_faults(subparsers: Any) -> None:
     """``faults --run-id ID [--params FILE] [--tracking-uri URI]``."""
     p = subparsers.add_parser(
         "faults",
-        help="evaluate a finished run under real contact faults (from its logged state_dict)",
-        description="Load a finished run's model/state_dict.pt, run the fault protocol "
+        help="evaluate a finished run under real contact faults (from its logged model)",
+        description="Load a finished run's model/model.pt (any model the grid trains, the LDA "
+        "included), run the fault protocol "
         "(robustemg.fault_protocol: fault types x rates x masks x handlings, the grid file's "
         "faults: section) without retraining, log the results into that run (faults/*.csv, "
         "fault_* metrics) and print the tables.",

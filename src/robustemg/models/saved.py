@@ -141,4 +141,8 @@ def _download(run_id: str, artifact: str, folder: str, tracking_uri: str | None)
     try:
         return Path(client.download_artifacts(run_id, artifact, folder))
     except (MlflowException, OSError) as err:
-        raise ValueError(f"runs:/{run_id}: no artifact {artifact!r} ({type(err).__name__})") from err
+        hint = (
+            " (runs logged before models were saved whole keep model/state_dict.pt: stream it "
+            "with --model-state, --model and --params)" if artifact == MODEL_ARTIFACT else ""
+        )
+        raise ValueError(f"runs:/{run_id}: no artifact {artifact!r}{hint}") from err

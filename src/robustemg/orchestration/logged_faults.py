@@ -13,10 +13,11 @@ from __future__ import annotations
 from typing import Any
 
 from ..config import apply_overrides, load_run_config
-from ..experiment import load_run_data, make_banks, make_model
+from ..experiment import load_run_data, make_banks
 from ..fault_protocol import FaultResult, run_fault_protocol
+from ..models import MODEL_ARTIFACT, load_model
 from ..tracking import RunLogger, make_client, resolve_tracking_uri
-from .run_lookup import STATE_DICT_ARTIFACT, download_state_dict, get_run, run_config
+from .run_lookup import get_run, run_config
 
 __all__ = ["evaluate_logged_run"]
 
@@ -50,11 +51,10 @@ def evaluate_logged_run(
     Raises
     ------
     robustemg.config.ConfigError
-        The run does not exist, is not a training run, has no weights, or its
-        settings cannot be rebuilt.
+        The run does not exist, is not a training run, or its settings cannot be rebuilt.
+    ValueError
+        The run has no saved model (``model/model.pt``).
     """
-    import torch
-
     uri = resolve_tracking_uri(tracking_uri)
     client = make_client(uri)
     run = get_run(client, run_id, uri)
@@ -69,11 +69,10 @@ def evaluate_logged_run(
         {"faults.enabled": True, "faults.augmentations": [cfg["augmentation"]], "faults.models": [cfg["model"]]},
         source=str(params or run.data.tags.get("grid_file", "")),
     )
-    state = torch.load(download_state_dict(client, run_id, STATE_DICT_ARTIFACT), map_location="cpu",
-                       weights_only=True)
+    model = load_model(f"runs:/{run_id}/{MODEL_ARTIFACT}", tracking_uri=uri)  # ValueError: no model
+    if model.name != cfg["model"]:
+        raise ValueError(f"run {run_id}: its model file holds a {model.name}, its tags say {cfg['model']}")
     data = load_run_data(cfg)
-    model = make_model(cfg, data)
-    model.load_state_dict(state)
     logger = RunLogger(client, run_id, owns_run=False, tracking_uri=uri)
     result = run_fault_protocol(cfg, data, model, make_banks(cfg, data.n_grids), logger=logger, progress=progress)
     return cfg, result

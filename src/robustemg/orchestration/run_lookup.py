@@ -2,7 +2,8 @@
 
 A run records everything needed to rebuild its model: the tags ``grid_file``,
 ``model``, ``augmentation``, ``subject`` and ``param_hash``, its settings as
-flattened parameters, and ``model/state_dict.pt``. :func:`run_config`
+flattened parameters, and ``model/model.pt`` (:func:`robustemg.models.load_model`
+rebuilds the model from it alone). :func:`run_config`
 re-resolves the grid file with the logged settings applied and checks the
 result hashes to the run's ``param_hash``, so the model is rebuilt with the
 settings it was trained with (not whatever a grid file says today).
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..config import SCHEMA, ConfigError, config_hash, load_run_config
+from ..models.saved import MODEL_ARTIFACT
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
@@ -23,14 +25,14 @@ if TYPE_CHECKING:
 
 __all__ = ["STATE_DICT_ARTIFACT", "parse_run_reference", "get_run", "run_config", "download_state_dict"]
 
-#: Where a run's trained weights are logged.
+#: Where runs logged before models were saved whole (:data:`MODEL_ARTIFACT`) kept their weights.
 STATE_DICT_ARTIFACT = "model/state_dict.pt"
 _RUN_URI = re.compile(r"^runs:/(?P<id>[0-9a-fA-F]{8,})(?:/(?P<path>.*))?$")
 _RUN_ID = re.compile(r"^[0-9a-fA-F]{32}$")
 
 
 def parse_run_reference(text: str) -> tuple[str, str]:
-    """``ID`` or ``runs:/ID[/path]`` -> (run id, artifact path of the weights).
+    """``ID`` or ``runs:/ID[/path]`` -> (run id, artifact path of the saved model).
 
     Raises
     ------
@@ -40,9 +42,9 @@ def parse_run_reference(text: str) -> tuple[str, str]:
     text = text.strip()
     match = _RUN_URI.match(text)
     if match:
-        return match["id"], (match["path"] or STATE_DICT_ARTIFACT).rstrip("/")
+        return match["id"], (match["path"] or MODEL_ARTIFACT).rstrip("/")
     if _RUN_ID.match(text):
-        return text, STATE_DICT_ARTIFACT
+        return text, MODEL_ARTIFACT
     raise ConfigError(f"--run {text!r}: expected a 32-hex-digit MLflow run id or a runs:/<run id>[/path] URI")
 
 
