@@ -433,3 +433,41 @@ def test_ensure_kernel_registers_this_interpreter_when_missing(monkeypatch):
                          "--display-name", "t-absent"]]
     ensure_kernel("t-absent")  # known now: nothing installed again
     assert len(commands) == 1
+
+
+def test_planner_tells_a_missing_result_from_a_store_that_cannot_say(tmp_path, sqlite_store, smoke_grid_file,
+                                                                      monkeypatch):
+    """A finished run without its result is run again; one whose artifacts cannot be read is not."""
+    from mlflow import MlflowClient
+    from mlflow.exceptions import MlflowException
+    from mlflow.protos.databricks_pb2 import RESOURCE_DOES_NOT_EXIST
+
+    from robustemg.config import config_hash
+    from robustemg.orchestration.runs import result_status
+
+    grid = load_grid(smoke_grid_file(tmp_path))
+    store = sqlite_store(tmp_path / "mlflow.db")
+    client = MlflowClient(tracking_uri=store)
+    key = grid.runs[0]
+    tags = {"kind": "run", "model": key.model, "augmentation": key.augmentation, "subject": str(key.subject),
+            "param_hash": config_hash(grid.run_config(key))}
+    run_id = client.create_run(client.create_experiment(grid.name), tags=tags).info.run_id
+    client.set_terminated(run_id, "FINISHED")
+
+    assert result_status(client, run_id) == (False, "")
+    first = plan_grid(grid, store)[0]
+    assert (first.action, first.previous_run_id) == ("run", run_id) and "has no" in first.reason
+
+    def outage(self, run_id, path=None):
+        raise OSError("artifact store unreachable")
+
+    monkeypatch.setattr(MlflowClient, "list_artifacts", outage)
+    assert result_status(client, run_id) == (None, "OSError: artifact store unreachable")
+    first = plan_grid(grid, store)[0]
+    assert first.action == "skip" and "cannot be told (OSError: artifact store unreachable): not rerun" in first.reason
+
+    def gone(self, run_id, path=None):
+        raise MlflowException("no such folder", error_code=RESOURCE_DOES_NOT_EXIST)
+
+    monkeypatch.setattr(MlflowClient, "list_artifacts", gone)
+    assert result_status(client, run_id) == (False, "")

@@ -177,19 +177,20 @@ def make_client(tracking_uri: str) -> MlflowClient:
 
 @contextmanager
 def _file_lock(path: Path) -> Iterator[None]:
-    """An exclusive ``flock`` on ``path``; no lock where the file cannot be written (a read-only store)."""
-    try:
-        import fcntl
+    """An exclusive :class:`filelock.FileLock` on ``path``; no lock where the file cannot be
+    written (a read-only store)."""
+    from filelock import FileLock
 
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    except (ImportError, OSError):
+    lock = FileLock(path, mode=0o644, thread_local=False)
+    try:
+        lock.acquire()
+    except OSError:  # PermissionError, a read-only file system: open the store unlocked
         yield
         return
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:
-        os.close(fd)
+        lock.release(force=True)
 
 
 def _root_cause(err: BaseException) -> str:

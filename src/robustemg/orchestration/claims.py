@@ -1,7 +1,8 @@
 """Run-key claims: a lock file per key beside a SQLite store, held while a driver runs the key.
 
 Two drivers started on one store would otherwise both run every key. Before a
-driver runs a key it takes an exclusive ``flock`` on
+driver runs a key it takes an exclusive lock (:class:`filelock.FileLock`: ``flock``
+on POSIX, ``msvcrt.locking`` on Windows) on
 ``<store folder>/claims/<experiment id>/<key>-<param hash>.lock`` and keeps it
 until the key's run has ended. The kernel releases the lock when the process
 ends, however it ends (SIGKILL included), so a claim never outlives its
@@ -18,13 +19,10 @@ import os
 import socket
 from pathlib import Path
 
+from filelock import FileLock, Timeout
+
 from ..config import RunKey
 from ..tracking import safe_name, sqlite_db_path
-
-try:
-    import fcntl
-except ImportError:  # not POSIX: no claims
-    fcntl = None
 
 __all__ = ["KeyClaims"]
 
@@ -41,12 +39,12 @@ class KeyClaims:
 
     def __init__(self, tracking_uri: str, experiment_id: str):
         db = sqlite_db_path(tracking_uri)
-        self.folder = None if db is None or fcntl is None else db.parent / "claims" / safe_name(experiment_id)
-        self._held: dict[str, int] = {}
+        self.folder = None if db is None else db.parent / "claims" / safe_name(experiment_id)
+        self._held: dict[str, FileLock] = {}
 
     @property
     def enabled(self) -> bool:
-        """Whether claims are real locks (a SQLite store on POSIX)."""
+        """Whether claims are real locks (a SQLite store)."""
         return self.folder is not None
 
     def _path(self, key: RunKey, param_hash: str) -> Path:
@@ -65,18 +63,15 @@ class KeyClaims:
         if name in self._held:
             return True
         self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self._path(key, param_hash), os.O_RDWR | os.O_CREAT, 0o644)
+        # Not thread-local: a driver may release from another thread than it claimed in.
+        # The holder is written once locked, for holder() (filelock keeps what a holder wrote).
+        lock = FileLock(self._path(key, param_hash), mode=0o644, thread_local=False, on_acquired=_write_holder)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
+            # A blocking wait polls, so a signal handler that raises (Ctrl-C) interrupts it.
+            lock.acquire(blocking=wait)
+        except Timeout:
             return False
-        except BaseException:
-            os.close(fd)
-            raise
-        os.ftruncate(fd, 0)
-        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
-        self._held[name] = fd
+        self._held[name] = lock
         return True
 
     def holder(self, key: RunKey, param_hash: str) -> str:
@@ -90,15 +85,15 @@ class KeyClaims:
         return text or "another driver"
 
     def release(self, key: RunKey, param_hash: str) -> None:
-        """Give the claim of ``key`` back (closing the file releases the lock)."""
-        fd = self._held.pop(f"{key.name}-{param_hash}", None)
-        if fd is not None:
-            os.close(fd)
+        """Give the claim of ``key`` back."""
+        lock = self._held.pop(f"{key.name}-{param_hash}", None)
+        if lock is not None:
+            lock.release(force=True)
 
     def close(self) -> None:
         """Release every claim this object holds."""
-        for fd in self._held.values():
-            os.close(fd)
+        for lock in self._held.values():
+            lock.release(force=True)
         self._held.clear()
 
     def __enter__(self) -> KeyClaims:
@@ -106,3 +101,9 @@ class KeyClaims:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _write_holder(fd: int) -> None:
+    """Write ``pid N on HOST`` into the lock file just taken (what :meth:`KeyClaims.holder` reads)."""
+    os.ftruncate(fd, 0)
+    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())

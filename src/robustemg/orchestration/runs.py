@@ -61,6 +61,7 @@ __all__ = [
     "execute_run",
     "PlannedRun",
     "has_result",
+    "result_status",
     "finished_run",
     "plan_grid",
     "GridReport",
@@ -303,13 +304,36 @@ class PlannedRun:
     previous_run_id: str | None = None
 
 
-def has_result(client: MlflowClient, run_id: str) -> bool:
-    """Whether run ``run_id`` has its :data:`RESULT_ARTIFACT` (an artifacts folder may be deleted)."""
+def result_status(client: MlflowClient, run_id: str) -> tuple[bool | None, str]:
+    """Whether run ``run_id`` has its :data:`RESULT_ARTIFACT`, and why not when it cannot tell.
+
+    Returns
+    -------
+    (True, "") or (False, "")
+        The artifact is there, or it is not (an artifacts folder may be deleted; a
+        folder that does not exist is "not there" whether the artifact store lists it
+        as empty or raises ``FileNotFoundError`` / MLflow's ``RESOURCE_DOES_NOT_EXIST``).
+    (None, cause)
+        The artifact store could not be read (an outage, permissions): cannot tell.
+    """
+    from mlflow.exceptions import MlflowException
+
     folder = RESULT_ARTIFACT.rpartition("/")[0]
     try:
-        return any(f.path == RESULT_ARTIFACT for f in client.list_artifacts(run_id, folder))
-    except Exception:  # a missing artifact folder raises on some artifact stores
-        return False
+        return any(f.path == RESULT_ARTIFACT for f in client.list_artifacts(run_id, folder)), ""
+    except FileNotFoundError:
+        return False, ""
+    except MlflowException as err:
+        if getattr(err, "error_code", None) == "RESOURCE_DOES_NOT_EXIST":
+            return False, ""
+        return None, f"{type(err).__name__}: {err.message}"
+    except Exception as err:  # the artifact store's own errors (OSError, botocore, HTTP...)
+        return None, f"{type(err).__name__}: {err}"
+
+
+def has_result(client: MlflowClient, run_id: str) -> bool | None:
+    """:func:`result_status` without the cause: True, False, or None when it cannot tell."""
+    return result_status(client, run_id)[0]
 
 
 def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[PlannedRun]:
@@ -350,10 +374,16 @@ def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[Pla
         if previous is not None and previous.info.status == "FINISHED":
             if force:
                 plan.append(PlannedRun(key, param_hash, "run", "--force", previous_id))
-            elif not has_result(client, previous_id):
+            elif (status := result_status(client, previous_id))[0] is False:
                 reason = (f"finished run {previous_id[:8]} has no {RESULT_ARTIFACT} "
                           "(its artifacts are gone): run again")
                 plan.append(PlannedRun(key, param_hash, "run", reason, previous_id))
+            elif status[0] is None:
+                # A store outage must not make finished runs look unfinished (and rerun them).
+                reason = (f"finished in run {previous_id[:8]}, but whether it still has its "
+                          f"{RESULT_ARTIFACT} cannot be told ({status[1]}): not rerun; "
+                          "use --force to run it again")
+                plan.append(PlannedRun(key, param_hash, "skip", reason, previous_id))
             else:
                 reason = f"finished in run {previous_id[:8]} with the same parameters"
                 plan.append(PlannedRun(key, param_hash, "skip", reason, previous_id))
@@ -375,7 +405,9 @@ def finished_run(
     With ``since_ms``, only a run started at or after that time counts (another
     driver's ``--force`` rerun, not the run this one was asked to replace).
     Used after a claim is taken: another driver may have finished the key
-    between this driver's plan and its claim.
+    between this driver's plan and its claim. A run whose result cannot be told
+    (:func:`result_status` None: the artifact store is down) counts as finished, as
+    in :func:`plan_grid`: an outage does not rerun finished work.
     """
     key = planned.key
     query = (f"tags.kind = 'run' and attributes.status = 'FINISHED' and tags.model = '{key.model}' "
@@ -384,7 +416,7 @@ def finished_run(
     for run in search_all_runs(client, [experiment_id], query):  # newest first
         if since_ms is not None and (run.info.start_time or 0) < since_ms:
             return None
-        if has_result(client, run.info.run_id):
+        if has_result(client, run.info.run_id) is not False:
             return run
     return None
 

@@ -25,7 +25,6 @@ import copy
 
 import numpy as np
 import torch
-
 from torch import nn
 
 from ..augment import PATCH_SIZE, resolve_offsets
@@ -148,7 +147,8 @@ class StreamingDecoder:
     ):
         if not isinstance(model, nn.Module) or not hasattr(model, "check_window_geometry"):
             raise ValueError(
-                f"model must be a robustemg decoder (CNN3D, CapsNet3D, LDADecoder), got {type(model).__name__}"
+                "model must be a robustemg decoder (a WindowModel such as CNN3D or CapsNet3D, or an "
+                f"LDADecoder), got {type(model).__name__}"
             )
         model.check_window_geometry(window_samples, step_samples)
         self.n_grids = model.n_grids
