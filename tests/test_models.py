@@ -291,7 +291,7 @@ def test_hparams_rebuild_and_activation_names(name):
 def test_build_model_and_registry():
     assert MODELS == {"cnn3d": CNN3D, "capsnet3d": CapsNet3D}
     assert isinstance(build_model("capsnet3d", **CAPS_SMALL, seed=0), CapsNet3D)
-    with pytest.raises(ValueError, match=r"'resnet'.*\['capsnet3d', 'cnn3d'\]"):
+    with pytest.raises(ValueError, match=r"'resnet'.*\['capsnet3d', 'cnn3d', 'lda'\]"):  # every decoder builds by name
         build_model("resnet")
 
 

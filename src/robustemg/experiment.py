@@ -296,7 +296,7 @@ def build_loaders(
 def train_model(
     cfg: dict[str, Any],
     run: RunData,
-    model: torch.nn.Module,
+    model: Decoder,
     banks: augment.MaskBanks,
     *,
     logger: Any | None = None,
@@ -377,7 +377,7 @@ def _fit_closed_form(
 def evaluate_model(
     cfg: dict[str, Any],
     run: RunData,
-    model: torch.nn.Module,
+    model: Decoder,
     banks: augment.MaskBanks,
     *,
     progress: bool = True,

@@ -37,7 +37,6 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import torch
-from torch import nn
 
 from .augment import PATCH_SIZE as PATCH
 from .augment import MaskBanks, resolve_offsets
@@ -45,6 +44,7 @@ from .data import Segments
 from .evaluate import _check_inputs, _model_device
 from .faults import FAULT_TYPES, FaultRanges, check_fault_type, inject_fault
 from .mitigation import HANDLINGS, mitigate
+from .models.decoder import Decoder
 from .preprocess import PreparedSubject, apply_zscore, bandpass
 from .quality import QualityMonitor, QualityThresholds
 from .windows import n_windows
@@ -125,7 +125,7 @@ def _seed(seed: int, *parts: int) -> np.random.SeedSequence:
 
 @torch.inference_mode()
 def evaluate_faults(
-    model: nn.Module,
+    model: Decoder,
     raw_test: Segments,
     prepared: PreparedSubject,
     banks: MaskBanks,
@@ -149,8 +149,9 @@ def evaluate_faults(
 
     Parameters
     ----------
-    model : nn.Module
-        Trained model with ``forward_windows``.
+    model : Decoder
+        Trained CNN3D, CapsNet3D or fitted LDA (any module with ``forward_windows``); put
+        in eval mode here and its mode restored on every exit (an exception included).
     raw_test : Segments
         The raw test segments (mV) with their context, in the order of
         ``prepared.test``; ``emg`` shape ``(n_segments, n_grids, n_samples, 8, 8)``.
@@ -400,7 +401,7 @@ def raw_test_contacts(cfg: dict, path, raw_test: Segments) -> np.ndarray | None:
     return contacts
 
 
-def run_fault_protocol(cfg: dict, run, model: nn.Module, banks: MaskBanks, *, logger=None,
+def run_fault_protocol(cfg: dict, run, model: Decoder, banks: MaskBanks, *, logger=None,
                        progress: bool = True) -> FaultResult:
     """Load the run's raw segments, fit the monitor on training, evaluate, log.
 

@@ -13,16 +13,15 @@ from __future__ import annotations
 import inspect
 import math
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from ..augment import PATCH_SIZE
 from ..windows import n_windows
 from . import fastconv
-from .decoder import WindowScorer
+from .decoder import Decoder
 
 __all__ = [
     "PATCH_SIZE",
@@ -192,7 +191,7 @@ class Dropout(nn.Dropout):
         return x * keep.mul_(1.0 / (1.0 - self.p))
 
 
-class WindowModel(nn.Module):
+class WindowModel(Decoder):
     """Base class: a temporal-conv trunk ``self.features`` and a per-window ``head``.
 
     Subclasses check and store the shared hyper-parameters with :meth:`_set_scaling`,
@@ -213,10 +212,6 @@ class WindowModel(nn.Module):
     A :class:`~robustemg.models.decoder.Decoder` trained by gradient descent
     (``closed_form = False``); subclasses set ``name``, their registry name.
     """
-
-    name: ClassVar[str] = ""
-    closed_form: ClassVar[bool] = False
-    rectified_input: ClassVar[bool] = True
 
     def __init__(self, *, n_grids: int, n_times: int, n_outputs: int):
         super().__init__()
@@ -477,23 +472,9 @@ class WindowModel(nn.Module):
             )  # (batch * n_win, n_outputs)
         return scores.reshape(batch, count, self.n_outputs)  # (batch, n_win, n_outputs)
 
-    def masked_scorer(
-        self, emg: np.ndarray, *, window_samples: int, step_samples: int, batch_size: int
-    ) -> WindowScorer:
-        """The dropout protocol's inner loop: masked patches through :meth:`forward_windows`."""
-        self.check_window_geometry(window_samples, step_samples)
-        return WindowScorer(
-            self, emg, window_samples=window_samples, step_samples=step_samples, batch_size=batch_size
-        )
-
     def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Training loss of ``scores`` (..., n_outputs) against class indices ``target`` (...)."""
         raise NotImplementedError
-
-    @staticmethod
-    def predict(scores: torch.Tensor) -> torch.Tensor:
-        """Predicted class: argmax over the last axis, (..., n_outputs) -> (...) int64."""
-        return scores.argmax(dim=-1)
 
     def _check_loss_args(self, scores: torch.Tensor, target: torch.Tensor) -> None:
         if (

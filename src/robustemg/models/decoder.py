@@ -4,7 +4,9 @@ The dropout protocol (:func:`robustemg.evaluate.evaluate_dropout`), the trainer
 (:func:`robustemg.experiment.train_model`), the fault protocol
 (:func:`robustemg.fault_protocol.evaluate_faults`), the streaming decoder
 (:class:`robustemg.realtime.StreamingDecoder`) and :func:`robustemg.models.load_model`
-call these and nothing else, so none of them asks which model it holds.
+call these and nothing else, so none of them asks which model it holds: every model
+derives from :class:`Decoder` (a small ``nn.Module`` base class, so that the type
+checker sees one type), the LDA from :class:`ClosedFormDecoder`.
 
 A saved model is one ``torch.save`` file of plain types (:func:`model_payload`): the
 model's registry name, its hyper-parameters and its ``state_dict``, so that
@@ -18,6 +20,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+from torch import nn
 
 from ..augment import PATCH_SIZE
 
@@ -63,9 +66,8 @@ class MaskedScorer(Protocol):
     def __call__(self, masks: np.ndarray, offset: tuple[int, int]) -> torch.Tensor: ...
 
 
-@runtime_checkable
-class Decoder(Protocol):
-    """What the protocols, the trainer and the streaming decoder call on a model.
+class Decoder(nn.Module):
+    """Base class of every model: what the protocols, the trainer and the streaming decoder call.
 
     Every model is a ``torch.nn.Module`` (so ``train``, ``eval``, ``training``,
     ``parameters``, ``state_dict`` and ``load_state_dict`` have torch's meaning) with:
@@ -75,9 +77,8 @@ class Decoder(Protocol):
     name : str (class attribute)
         The registry name (:data:`robustemg.names.MODEL_NAMES`): ``build_model(name, **hparams)``.
     closed_form : bool (class attribute)
-        True for a decoder fitted in closed form by ``fit(X, y, ...)`` (scikit-learn
-        style: returns self, learned attributes end in ``_``, the training metrics in
-        ``history_``); False for one trained by gradient descent on ``loss``
+        True for a :class:`ClosedFormDecoder` (fitted by ``fit(X, y, ...)``,
+        scikit-learn style); False for one trained by gradient descent on ``loss``
         (:class:`robustemg.train.Trainer`).
     rectified_input : bool (class attribute)
         True when the decoder takes the rectified prepared signal (the networks),
@@ -96,70 +97,66 @@ class Decoder(Protocol):
         Every sliding window of whole segments: ``x_seq`` (batch, n_grids, n_samples, 6, 6)
         -> (batch, n_windows, n_outputs).
     predict(scores) -> classes
-        (..., n_outputs) -> (...) int64.
+        (..., n_outputs) -> (...) int64, the argmax.
     check_window_geometry(window_samples, step_samples)
         Raise ValueError unless windows of that length and hop fit the model.
     masked_scorer(emg, *, window_samples, step_samples, batch_size) -> MaskedScorer
         The dropout protocol's inner loop for prepared test segments ``emg``
-        (n_segments, n_grids, n_samples, 8, 8).
+        (n_segments, n_grids, n_samples, 8, 8); by default :class:`WindowScorer`.
     """
 
-    name: ClassVar[str]
-    closed_form: ClassVar[bool]
-    rectified_input: ClassVar[bool]
+    name: ClassVar[str] = ""
+    closed_form: ClassVar[bool] = False
+    rectified_input: ClassVar[bool] = True
     n_grids: int
     n_times: int
     n_outputs: int
     hparams: dict[str, Any]
-    training: bool
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor: ...
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
 
     def forward_windows(
         self, x_seq: torch.Tensor, window_samples: int, step_samples: int
-    ) -> torch.Tensor: ...
+    ) -> torch.Tensor:
+        raise NotImplementedError
 
-    def predict(self, scores: torch.Tensor) -> torch.Tensor: ...
+    @staticmethod
+    def predict(scores: torch.Tensor) -> torch.Tensor:
+        """Predicted class: argmax over the last axis, (..., n_outputs) -> (...) int64."""
+        return scores.argmax(dim=-1)
 
-    def check_window_geometry(self, window_samples: int, step_samples: int) -> None: ...
+    def check_window_geometry(self, window_samples: int, step_samples: int) -> None:
+        raise NotImplementedError
 
     def masked_scorer(
         self, emg: np.ndarray, *, window_samples: int, step_samples: int, batch_size: int
-    ) -> MaskedScorer: ...
-
-    def train(self, mode: bool = True) -> Any: ...
-
-    def eval(self) -> Any: ...
-
-    def state_dict(self, *args: Any, **kwargs: Any) -> Any: ...
-
-    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any: ...
+    ) -> MaskedScorer:
+        """The dropout protocol's inner loop: masked patches through :meth:`forward_windows`."""
+        self.check_window_geometry(window_samples, step_samples)
+        return WindowScorer(
+            self, emg, window_samples=window_samples, step_samples=step_samples, batch_size=batch_size
+        )
 
 
-@runtime_checkable
-class ClosedFormDecoder(Decoder, Protocol):
-    """A :class:`Decoder` with ``closed_form = True``: fitted by ``fit``, scikit-learn style.
+class ClosedFormDecoder(Decoder):
+    """A :class:`Decoder` fitted in closed form by :meth:`fit`, scikit-learn style.
 
-    Methods
-    -------
-    fit(X, y, *, masks, offsets, window_samples, step_samples, progress) -> self
-        ``X`` prepared segments (n_segments, n_grids, n_samples, 8, 8), ``y`` their
-        gestures (n_segments,); ``masks`` (n_copies, n_grids, 6, 6) bool or None and
-        ``offsets`` describe the augmented training space (every copy x segment x
-        offset x window).
-
-    Attributes
-    ----------
-    history_ : pandas.DataFrame
-        After ``fit``: one row in the networks' history layout.
+    ``fit`` returns the decoder, the learned parameters end in ``_``, and
+    ``history_`` holds the training metrics (one row in the networks' history layout).
     """
 
+    closed_form: ClassVar[bool] = True
     history_: Any
 
     def fit(
-        self, X: np.ndarray, y: np.ndarray, *, masks: np.ndarray | None, offsets: Any,
-        window_samples: int | None, step_samples: int, progress: bool = False,
-    ) -> Any: ...
+        self, X: np.ndarray, y: np.ndarray, *, masks: np.ndarray | None = None, offsets: Any = "center",
+        window_samples: int | None = None, step_samples: int, progress: bool = False,
+    ) -> ClosedFormDecoder:
+        """Fit on prepared segments ``X`` (n_segments, n_grids, n_samples, 8, 8) with gestures
+        ``y`` (n_segments,), augmented by ``masks`` (n_copies, n_grids, 6, 6) and shift
+        ``offsets`` (every copy x segment x offset x window); returns self."""
+        raise NotImplementedError
 
 
 def _device_of(model: torch.nn.Module) -> torch.device:

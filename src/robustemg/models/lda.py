@@ -37,7 +37,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
@@ -48,6 +48,7 @@ from torch import nn
 from ..augment import resolve_offsets
 from ..names import LDA
 from .base import PATCH_SIZE, check_int
+from .decoder import ClosedFormDecoder
 from .features import (
     N_FEATURES,
     check_threshold,
@@ -72,7 +73,7 @@ def check_shrinkage(value: Any) -> float | None:
     return float(value)
 
 
-class LDADecoder(nn.Module):
+class LDADecoder(ClosedFormDecoder):
     """LDA on MAV, WL, ZC, SSC and RMS of every electrode of the 6x6 patches.
 
     The feature vector of a window has ``n_grids * 6 * 6 * 5`` entries in (grid, row,
@@ -113,9 +114,8 @@ class LDADecoder(nn.Module):
     unit scale) because a ``state_dict`` needs their shapes.
     """
 
-    name = LDA
-    closed_form = True
-    rectified_input = False  # zero crossings and slope-sign changes need the signed signal
+    name: ClassVar[str] = LDA
+    rectified_input: ClassVar[bool] = False  # zero crossings and slope-sign changes need the signed signal
 
     def __init__(
         self,
@@ -215,11 +215,6 @@ class LDADecoder(nn.Module):
         instead of per-window sums, see :func:`robustemg.models.features.sliding_features`).
         """
         return self.decision(self.sequence_features(x_seq, window_samples, step_samples))
-
-    @staticmethod
-    def predict(scores: torch.Tensor) -> torch.Tensor:
-        """Predicted class: argmax over the last axis."""
-        return scores.argmax(dim=-1)
 
     @property
     def classes_(self) -> np.ndarray:

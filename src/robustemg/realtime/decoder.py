@@ -145,7 +145,7 @@ class StreamingDecoder:
         use_fft: bool | None = None,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
     ):
-        if not isinstance(model, nn.Module) or not hasattr(model, "check_window_geometry"):
+        if not isinstance(model, Decoder):
             raise ValueError(
                 "model must be a robustemg decoder (a WindowModel such as CNN3D or CapsNet3D, or an "
                 f"LDADecoder), got {type(model).__name__}"
@@ -167,7 +167,7 @@ class StreamingDecoder:
             high_hz=high_hz,
             order=order,
             max_abs_z=max_abs_z,
-            rectified=getattr(model, "rectified_input", True),
+            rectified=model.rectified_input,
         )
         # A trunk the compiler can cache positions of; without one, the whole window.
         self._cached_trunk = isinstance(getattr(model, "features", None), nn.Sequential)
