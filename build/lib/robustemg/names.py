@@ -1,0 +1,17 @@
+"""The model names grid files, the CLI and the model registry share (no imports, no torch).
+
+Grid files are checked without importing torch, so the names live here rather
+than beside the classes; :data:`robustemg.models.MODELS` maps the network names
+to their classes.
+"""
+
+from __future__ import annotations
+
+__all__ = ["LDA", "MODEL_NAMES", "NETWORK_NAMES"]
+
+#: The networks' names, the keys of :data:`robustemg.models.MODELS`.
+NETWORK_NAMES = ("cnn3d", "capsnet3d")
+#: The classic baseline (time-domain features + LDA, :class:`robustemg.models.lda.LDADecoder`).
+LDA = "lda"
+#: Model names accepted by the ``model`` grid axis: the networks and the baseline.
+MODEL_NAMES = (*NETWORK_NAMES, LDA)

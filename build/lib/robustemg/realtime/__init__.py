@@ -1,0 +1,14 @@
+"""Real-time decoding: a trained model fed raw chunks, the newest window's scores after each.
+
+:class:`StreamingDecoder` (:mod:`.decoder`) chains the causal preprocessing
+(:mod:`.preprocessor`) and a trunk compiled for streaming (:mod:`.compiler`, on the
+ring buffers of :mod:`.ring`) that computes only the positions each step adds;
+:func:`replay` (:mod:`.replay`) streams recorded segments through it at real time
+and reports the step latency and the decisions.
+"""
+
+from .compiler import ELEMENTWISE_MODULES
+from .decoder import StreamingDecoder
+from .replay import ReplayReport, replay
+
+__all__ = ["StreamingDecoder", "ELEMENTWISE_MODULES", "ReplayReport", "replay"]

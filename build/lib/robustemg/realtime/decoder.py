@@ -1,0 +1,463 @@
+"""The streaming decoder: raw chunks in, the newest window's scores out, computing only new positions.
+
+:class:`StreamingDecoder` is fed raw chunks of ``step_samples`` samples and returns the
+scores of the newest ``window_samples`` window after each chunk, the paper's 200 ms
+window every 10 ms. Two things make a step cheap:
+
+- the preprocessing is causal and stateful (:mod:`.preprocessor`), so each chunk is
+  filtered once;
+- every trunk layer (compiled by :mod:`.compiler`) keeps a ring buffer of the inputs
+  its next outputs read (the whole window for the FFT layers, only the dilated taps'
+  reach for the GEMM ones), and the head's input is a ring of the trunk's outputs
+  over the window. The window advances by ``step_samples``, i.e. by ``step / stride``
+  positions at each layer, so a step computes only those new positions and runs the
+  head on the newest window.
+
+Convolutions are computed directly on the ring buffers, laid out time-major and
+channels-last ``(time, h, w, channels)`` so that the taps of new outputs are
+contiguous: one im2col GEMM for short kernels and an overlap-save FFT for long ones
+(CNN3D's 100-sample kernels), the formulations of :mod:`robustemg.models.fastconv`.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..augment import PATCH_SIZE, resolve_offsets
+from ..models.decoder import Decoder
+from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
+from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
+from .ring import Ring
+
+__all__ = ["ELEMENTWISE_MODULES", "StreamingDecoder"]
+
+#: Kernels of at most this many taps are one GEMM per tap on the unfolded input rows
+#: (no copy); longer ones are one GEMM over an im2col copy of the taps.
+_PER_TAP_MAX = 4
+
+
+class StreamingDecoder:
+    """Decode a stream of raw HD-sEMG chunks with a trained model, one window per chunk.
+
+    Each :meth:`push` takes ``step_samples`` new raw samples of all electrodes, runs them
+    through the causal preprocessing, and, once ``window_samples`` samples have arrived,
+    returns the model's scores for the newest window (the last ``window_samples``
+    preprocessed samples); before that it returns None.
+
+    Preprocessing. The offline pipeline (:func:`robustemg.preprocess.load_prepared_subject`)
+    filters each segment with a *zero-phase* Butterworth band-pass (``sosfiltfilt``),
+    which needs the future of the signal. A stream cannot do that, so the decoder uses
+    the *causal* filter with the same design (``bandpass_sos``: order ``order`` at each
+    edge, ``low_hz``-``high_hz``) through ``scipy.signal.sosfilt`` with a filter state
+    per channel, carried from chunk to chunk; the state starts at the steady state for
+    the first sample, so a DC offset does not ring. Its magnitude response is the
+    square root of the offline one's (4th instead of 8th order roll-off) and its phase
+    is not zero: a model trained offline sees slightly different filtering when
+    streamed. Then the z-score with the given training statistics ``mean``/``std``
+    (those of the prepared subject), the absolute value, and the 6x6 patch at
+    ``offset``. Only the patch's channels are filtered
+    (:class:`~robustemg.realtime.preprocessor.CausalPreprocessor`).
+
+    Bad samples. An electrode with a NaN, infinite or out-of-range sample in a chunk
+    (a preprocessed value beyond ``max_abs_z`` training standard deviations) is
+    treated as dropped for that chunk: its samples never reach the filter state and
+    its preprocessed output is zero, as the dropout augmentation trained the model
+    for; :attr:`dropped` and :attr:`dropped_chunks` report it. The scores are always
+    finite.
+
+    Trunk. The decoder copies the model (eval mode, CPU, float32) and walks its trunk
+    ``model.features``: each block must be a ``Conv3d`` (valid padding) followed by
+    element-wise modules (:data:`ELEMENTWISE_MODULES`; batch norm in eval mode is a
+    per-channel affine map, folded into a neighbouring convolution; see
+    :func:`~robustemg.realtime.compiler.compile_trunk`). Every layer reads a ring
+    buffer of its inputs laid out ``(time, h, w, channels)``, spatially unfolded for
+    the GEMM layers and then holding only what the next outputs read (a fraction of
+    the whole window's unfolded input, small enough for cache); a step computes only the new
+    positions of each layer (``step_samples / stride`` of them, or fewer when a window
+    needs fewer, as for CNN3D's last two layers), reading the dilated taps they need
+    (a CapsNet layer with dilation ``d`` keeps ``2 d`` positions of history beyond
+    them) from the layer below. Temporal kernels of at least ``FFT_MIN_KERNEL`` taps
+    go through an overlap-save FFT (``use_fft``), shorter ones through one im2col
+    GEMM. The stride-2 primary capsules need ``step_samples`` even (a multiple of the
+    trunk stride), as ``forward_windows`` does. The layers' positions of the first
+    window are computed as their inputs arrive, spreading its cost over the first
+    chunks. Then the model's own ``head`` runs on the newest window (for CapsNet3D
+    the capsule routing, whose no-grad path reads all the capsule weights once per
+    step: the step's memory floor at paper size).
+
+    A decoder without a convolutional trunk (``model.features``; the LDA) is scored on
+    the newest window as a whole: ``forward_windows`` of the last ``window_samples``
+    preprocessed samples (the LDA's features over that window), and its input is the
+    signed z-score when ``model.rectified_input`` is False.
+
+    Parameters
+    ----------
+    model : Decoder
+        Trained CNN3D, CapsNet3D (any :class:`~robustemg.models.WindowModel` whose trunk
+        has the structure above) or fitted LDA. Its weights are copied: later changes
+        are not seen.
+    fs : float
+        Sampling rate of the stream in Hz.
+    mean, std : array_like, shape (n_grids, 8, 8)
+        Z-score statistics of the prepared training data (``PreparedSubject.mean``,
+        ``.std``).
+    offset : "center" or (row, col)
+        Which 6x6 patch of the 8x8 grids to decode (both grids the same).
+    low_hz, high_hz : float
+        Band-pass edges in Hz.
+    order : int
+        Butterworth order of each edge.
+    window_samples : int
+        Window length, the model's ``n_times``.
+    step_samples : int
+        Samples per chunk: the hop between decoded windows.
+    use_fft : bool or None
+        FFT for long temporal kernels; None (default) uses it for kernels of at least
+        ``FFT_MIN_KERNEL`` taps, False always uses the GEMM.
+    max_abs_z : float
+        A preprocessed value beyond this many training standard deviations marks its
+        electrode's chunk as out of range (dropped). The default only catches readings
+        no electrode produces; ``inf`` checks for NaN and infinity alone.
+
+    Attributes
+    ----------
+    n_received : int
+        Raw samples pushed so far.
+    """
+
+    def __init__(
+        self,
+        model: Decoder,
+        *,
+        fs: float,
+        mean: np.ndarray,
+        std: np.ndarray,
+        offset: str | tuple[int, int] = "center",
+        low_hz: float = 10.0,
+        high_hz: float = 500.0,
+        order: int = 4,
+        window_samples: int,
+        step_samples: int,
+        use_fft: bool | None = None,
+        max_abs_z: float = DEFAULT_MAX_ABS_Z,
+    ):
+        if not isinstance(model, Decoder):
+            raise ValueError(
+                "model must be a robustemg decoder (a WindowModel such as CNN3D or CapsNet3D, or an "
+                f"LDADecoder), got {type(model).__name__}"
+            )
+        model.check_window_geometry(window_samples, step_samples)
+        self.n_grids = model.n_grids
+        self.n_outputs = model.n_outputs
+        self.fs = float(fs)
+        self.window_samples = window_samples
+        self.step_samples = step_samples
+        self.offset = resolve_offsets("center" if offset in ("center", "centre") else [offset])[0]
+        self._pre = CausalPreprocessor(
+            n_grids=self.n_grids,
+            fs=fs,
+            mean=mean,
+            std=std,
+            offset=self.offset,
+            low_hz=low_hz,
+            high_hz=high_hz,
+            order=order,
+            max_abs_z=max_abs_z,
+            rectified=model.rectified_input,
+        )
+        # A trunk the compiler can cache positions of; without one, the whole window.
+        self._cached_trunk = isinstance(getattr(model, "features", None), nn.Sequential)
+        self._model = copy.deepcopy(model).cpu().eval()
+        if self._cached_trunk:
+            self._model = self._model.float()
+        for p in self._model.parameters():
+            p.requires_grad_(False)
+        bad = [
+            name
+            for name, value in [*self._model.named_parameters(), *self._model.named_buffers()]
+            if value.is_floating_point() and not torch.isfinite(value).all()
+        ]
+        if bad:
+            raise ValueError(
+                f"model has non-finite values in {', '.join(bad[:4])}; expected finite weights"
+            )
+        # The first decoded window ends with the first chunk that completes it.
+        self._first_end = -(-window_samples // step_samples) * step_samples
+        self.n_received = 0
+        if not self._cached_trunk:
+            self._stages: list[Stage] = []
+            self._input = Ring(window_samples, (PATCH_SIZE, PATCH_SIZE, self.n_grids), torch.float32)
+            return
+        self._stages = compile_trunk(
+            self._model,  # type: ignore[arg-type]  # a WindowModel: it has the trunk `features`
+            window_samples=window_samples,
+            step_samples=step_samples,
+            n_grids=self.n_grids,
+            use_fft=use_fft,
+        )
+        first = self._stages[0]
+        if first.source.data.shape[1:] == (PATCH_SIZE, PATCH_SIZE, self.n_grids):
+            self._input = first.source  # the first layer reads plain frames: share the ring
+        else:
+            self._input = Ring(window_samples, (PATCH_SIZE, PATCH_SIZE, self.n_grids), torch.float32)
+        last = self._stages[-1]
+        self._features = Ring(last.t_out, (last.h_out, last.w_out, last.c_out), torch.float32)
+        with torch.inference_mode():
+            # Warm the head once (capsule weight layout, allocator) outside the stream.
+            self._model.head(torch.zeros(1, last.c_out, last.t_out, last.h_out, last.w_out))
+
+    # -- preprocessing ---------------------------------------------------------------------
+
+    def preprocess(self, chunk: np.ndarray) -> np.ndarray:
+        """Causally filter, z-score, rectify and crop one raw chunk, advancing the filter state.
+
+        :meth:`push` calls this; call it directly only to inspect the preprocessing (it
+        moves the filter state on without feeding the trunk). Electrodes with bad
+        samples in the chunk are zeroed and reported in :attr:`dropped`.
+
+        Parameters
+        ----------
+        chunk : array_like, shape (n_grids, n_samples, 8, 8)
+            Raw signal of all electrodes, real numbers.
+
+        Returns
+        -------
+        ndarray of float32, shape (n_grids, n_samples, 6, 6)
+            The patch at ``offset``, preprocessed; always finite.
+
+        Raises
+        ------
+        TypeError
+            For complex, boolean, object or string samples.
+        ValueError
+            For a chunk of another shape.
+        """
+        return self._pre(chunk)
+
+    @property
+    def dropped(self) -> np.ndarray:
+        """The patch electrodes zeroed in the last chunk, bool ``(n_grids, 6, 6)``.
+
+        An electrode is dropped for a chunk with a NaN, infinite or out-of-range
+        sample (see ``max_abs_z``); its samples never reach the filter state.
+        """
+        return self._pre.dropped
+
+    @property
+    def dropped_chunks(self) -> np.ndarray:
+        """Chunks each patch electrode was dropped in since the last :meth:`reset`, int64 ``(n_grids, 6, 6)``."""
+        return self._pre.dropped_chunks
+
+    # -- streaming -------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def push(self, chunk: np.ndarray) -> np.ndarray | None:
+        """Feed ``step_samples`` raw samples; scores of the newest window once one is full.
+
+        Parameters
+        ----------
+        chunk : array_like, shape (n_grids, step_samples, 8, 8)
+
+        Returns
+        -------
+        ndarray of float32, shape (n_outputs,), or None
+            The model's scores (logits for CNN3D, capsule lengths for CapsNet3D) for the
+            last ``window_samples`` preprocessed samples; None while fewer than
+            ``window_samples`` samples have arrived.
+        """
+        chunk = check_chunk(chunk, self.n_grids)
+        if chunk.shape[1] != self.step_samples:
+            raise ValueError(
+                f"chunk has shape {chunk.shape}; expected (n_grids={self.n_grids}, "
+                f"step_samples={self.step_samples}, 8, 8)"
+            )
+        z = self.preprocess(chunk)  # (G, step, 6, 6)
+        frames = torch.from_numpy(z.transpose(1, 2, 3, 0))  # (step, 6, 6, G): time-major
+        # Input position 0 is the first window's first sample; earlier samples only
+        # moved the filter state on, as do samples older than the newest window when
+        # a chunk is longer than a window.
+        first_start = self._first_end - self.window_samples
+        start = self.n_received - first_start
+        self.n_received += self.step_samples
+        end = start + self.step_samples
+        skip = max(0, -start, end - self.window_samples - start)
+        if not self._cached_trunk:
+            if skip < self.step_samples:
+                self._input.write(start + skip, frames[skip:])
+            if self.n_received < self._first_end:
+                return None
+            scores = self._whole_window()
+        else:
+            if skip < self.step_samples:
+                if self._input is not self._stages[0].source:
+                    self._input.write(start + skip, frames[skip:])
+                self._feed(0, start + skip, frames[skip:])
+            window = max(0, (self.n_received - self._first_end) // self.step_samples)
+            self._advance(window, available=self.n_received - first_start)
+            if self.n_received < self._first_end:
+                return None
+            scores = self._head(window)
+        if not torch.isfinite(scores).all():
+            # Unreachable with finite weights and the bounded inputs the preprocessing
+            # guarantees; a control loop must never act on NaN scores.
+            raise FloatingPointError(
+                f"the model's scores are not finite after {self.n_received} samples"
+            )
+        return scores.to(torch.float32).numpy()
+
+    def _whole_window(self) -> torch.Tensor:
+        """Scores of the newest window from its samples (a decoder without a cached trunk)."""
+        window = (self.n_received - self._first_end) // self.step_samples
+        frames = self._input.read(window * self.step_samples, self.window_samples)  # (T, 6, 6, G)
+        x = frames.permute(3, 0, 1, 2).unsqueeze(0)  # (1, G, window, 6, 6)
+        return self._model.forward_windows(x, self.window_samples, self.step_samples)[0, -1]
+
+    def _advance(self, window: int, available: int) -> None:
+        """Compute every layer's positions of window ``window`` whose inputs exist."""
+        for stage in self._stages:
+            lo = window * stage.advance
+            hi = lo + stage.t_out
+            stage.done = max(stage.done, lo)  # positions of earlier windows are never needed
+            ready = (available - stage.span) // stage.stride + 1 if available >= stage.span else 0
+            end = min(hi, ready)
+            if end > stage.done:
+                self._compute(stage, stage.done, end)
+                stage.done = end
+            available = stage.done
+
+    def _compute(self, stage: Stage, q0: int, q1: int) -> None:
+        """Outputs ``q0 .. q1 - 1`` of ``stage`` from its input ring, fed to the next layer."""
+        index = self._stages.index(stage)
+        if stage.spectrum is None:
+            self._feed(index + 1, q0, self._gemm_outputs(stage, q0, q1))
+            return
+        hop = stage.n_fft - stage.kernel + 1  # valid outputs per FFT block
+        for a in range(q0, q1, hop):
+            self._feed(index + 1, a, self._fft_outputs(stage, a, min(q1, a + hop)))
+
+    def _feed(self, index: int, start: int, frames: torch.Tensor) -> None:
+        """Write output frames (n, h, w, c) of layer ``index - 1`` where layer ``index`` reads."""
+        if index == len(self._stages):
+            self._features.write(start, frames)
+            return
+        stage = self._stages[index]
+        if stage.taps is not None and stage.kh * stage.kw > 1:
+            frames = torch.cat(
+                [
+                    frames[:, dy : dy + stage.h_out, dx : dx + stage.w_out]
+                    for dy in range(stage.kh)
+                    for dx in range(stage.kw)
+                ],
+                dim=-1,
+            )  # (n, h_out, w_out, kh*kw*c_in) in (dy, dx, c_in) order
+        stage.source.write(start, frames)
+
+    @staticmethod
+    def _gemm_outputs(stage: Stage, q0: int, q1: int) -> torch.Tensor:
+        n, s, d = q1 - q0, stage.stride, stage.dilation
+        if stage.kernel > _PER_TAP_MAX:
+            # Long kernel: one GEMM over the im2col of the new outputs' taps.
+            block = stage.source.read(s * q0, s * (n - 1) + stage.span)  # (t, h_out, w_out, K)
+            s_t, s_h, s_w, _ = block.stride()
+            rows = block.as_strided(
+                (n, stage.h_out, stage.w_out, stage.kernel, block.shape[-1]),
+                (s * s_t, s_h, s_w, d * s_t, 1),
+                block.storage_offset(),
+            )  # (n, h_out, w_out, tap, kh*kw*c_in): a view
+            columns = rows.reshape(n * stage.h_out * stage.w_out, -1)  # (n*h*w, k*kh*kw*c_in)
+            out = torch.addmm(stage.bias, columns, stage.taps.view(-1, stage.c_out))
+            return StreamingDecoder._finish(stage, out)
+        out = None
+        for j in range(stage.kernel):
+            # Tap j of outputs q0..q1-1 reads unfolded input frames s*q + j*dilation:
+            # contiguous rows, so each tap is one GEMM without any copy.
+            frames = stage.source.read(s * q0 + j * d, s * (n - 1) + 1)[::s]
+            rows = frames.reshape(n * stage.h_out * stage.w_out, -1)  # (n*h_out*w_out, kh*kw*c_in)
+            if out is None:
+                out = torch.addmm(stage.bias, rows, stage.taps[j])  # (n*h_out*w_out, c_out)
+            else:
+                out.addmm_(rows, stage.taps[j])
+        return StreamingDecoder._finish(stage, out)
+
+    @staticmethod
+    def _fft_outputs(stage: Stage, q0: int, q1: int) -> torch.Tensor:
+        n, positions = q1 - q0, stage.h_out * stage.w_out
+        block = stage.source.read(q0, n + stage.kernel - 1)  # (n + k - 1, h, w, c_in)
+        spec = torch.fft.rfft(block, n=stage.n_fft, dim=0)  # (bins, h, w, c_in)
+        taps = torch.cat(
+            [
+                spec[:, dy : dy + stage.h_out, dx : dx + stage.w_out]
+                for dy in range(stage.kh)
+                for dx in range(stage.kw)
+            ],
+            dim=-1,
+        )  # (bins, h_out, w_out, K = kh*kw*c_in) in (dy, dx, c_in) order
+        taps = taps.reshape(taps.shape[0], positions, -1)  # (bins, P, K)
+        product = torch.matmul(taps, stage.spectrum)  # (bins, P, c_out), complex
+        # Only the first n outputs of the block are wanted (the rest wrap around): the
+        # inverse real FFT restricted to them is one small real GEMM over the (bin,
+        # re/im) planes, half the cost of irfft here.
+        planes = torch.view_as_real(product).permute(0, 3, 1, 2)  # (bins, re/im, P, c_out)
+        out = torch.mm(stage.inverse[:n], planes.reshape(-1, positions * stage.c_out))
+        return StreamingDecoder._finish(stage, out.view(-1, stage.c_out).add_(stage.bias))
+
+    @staticmethod
+    def _finish(stage: Stage, rows: torch.Tensor) -> torch.Tensor:
+        """The block's element-wise tail on (n*h_out*w_out, c_out) rows, as frames (n, h, w, c)."""
+        for op in stage.post:
+            rows = op(rows)
+        return rows.view(-1, stage.h_out, stage.w_out, stage.c_out)  # (n, h_out, w_out, c_out)
+
+    def _head(self, window: int) -> torch.Tensor:
+        last = self._stages[-1]
+        lo = window * last.advance
+        feats = self._features.read(lo, last.t_out)  # (T, h, w, C), oldest first
+        x = feats.permute(3, 0, 1, 2).unsqueeze(0)  # (1, C, T, h, w)
+        return self._model.head(x)[0]
+
+    # -- inspection ------------------------------------------------------------------------
+
+    def window(self) -> np.ndarray:
+        """The preprocessed samples of the newest window, the input of the last scores.
+
+        Returns
+        -------
+        ndarray of float32, shape (n_grids, window_samples, 6, 6)
+
+        Raises
+        ------
+        ValueError
+            Before the first window is full.
+        """
+        if self.n_received < self._first_end:
+            raise ValueError(
+                f"window: {self.n_received} samples received; the first window is full after "
+                f"{self._first_end}"
+            )
+        window = (self.n_received - self._first_end) // self.step_samples
+        frames = self._input.read(window * self.step_samples, self.window_samples)
+        return frames.permute(3, 0, 1, 2).numpy().copy()  # (G, window, 6, 6)
+
+    def reset(self) -> None:
+        """Forget the stream: start decoding a new recording as if the decoder were new.
+
+        Clears the filter state (the next chunk starts it at the steady state of its
+        first sample), the samples received (the next window is full after
+        ``window_samples`` more samples: :meth:`push` returns None until then), the
+        cached trunk activations and the dropped-electrode counts. The model and the
+        z-score statistics are kept. Call it between recordings: without it the
+        filter and the cached activations would join the end of one to the start of
+        the next.
+        """
+        self._pre.reset()
+        self.n_received = 0
+        self._input.clear()  # (may be the first layer's source, cleared again below)
+        if self._cached_trunk:
+            self._features.clear()
+        for stage in self._stages:
+            stage.done = 0
+            stage.source.clear()
