@@ -520,7 +520,7 @@ def run_experiment(
 def run_faults(
     cfg: dict[str, Any],
     run: RunData,
-    model: torch.nn.Module,
+    model: Decoder,
     *,
     logger: Any | None = None,
     progress: bool = True,

@@ -304,8 +304,8 @@ def evaluate_faults(
                                 part = part.reshape(m * s, *part.shape[2:])  # (m * s, G, T, 6, 6)
                                 pred = model.forward_windows(part, window_samples, step_samples).argmax(-1)
                                 pred = pred.reshape(m, s, n_win)
-                                truth = gesture[s0 : s0 + s].view(1, s, 1)
-                                correct[h][m0 : m0 + m] += (pred == truth).sum(dim=(1, 2)).cpu().numpy()
+                                target = gesture[s0 : s0 + s].view(1, s, 1)
+                                correct[h][m0 : m0 + m] += (pred == target).sum(dim=(1, 2)).cpu().numpy()
                     bar.update(len(chunk))
                 n_scored = n_seg * n_win * len(offsets)
                 repeat = n_bank if rate == 0.0 else 1

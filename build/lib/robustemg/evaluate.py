@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -146,7 +147,7 @@ def evaluate_dropout(
         )
         device = scorer.device
         gesture = torch.from_numpy(test.gesture).to(device).view(1, n_seg, 1)  # (1, S, 1)
-        rows = []
+        rows: list[dict[str, Any]] = []
         confusion: dict[float, np.ndarray] = {}
         for rate, n_bank, masks in plan:
             cm = torch.zeros(n_out * n_out, dtype=torch.int64, device=device)

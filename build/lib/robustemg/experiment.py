@@ -270,6 +270,7 @@ def build_loaders(
         online = None
     offsets = cfg["augment"]["train_offsets"]
     geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples}
+    train_ds: datasets.SegmentDataset | datasets.SpanDataset | datasets.WindowDataset
     if train_cfg["mode"] == "sequence":
         train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
     elif train_cfg["mode"] == "span":
@@ -288,7 +289,9 @@ def build_loaders(
     )
     val_loader = None
     if val is not None:
-        val_ds = datasets.SegmentDataset(val, masks=None, offsets="center", **geometry)
+        val_ds = datasets.SegmentDataset(
+            val, masks=None, offsets="center", window_samples=run.window_samples, step_samples=run.step_samples
+        )
         val_loader = datasets.BatchLoader(val_ds, cfg["evaluate"]["batch_size"], shuffle=False)
     return train_loader, val_loader
 

@@ -246,7 +246,8 @@ def evaluate_faults(
     was_training = model.training
     try:
         model.eval()
-        rows, det_rows = [], []
+        rows: list[dict] = []
+        det_rows: list[dict] = []
         w_det = monitor.window_samples if monitor is not None else 1
         # Monitor windows wholly inside the labelled part (their flags are scored).
         first_win = -(-ctx // w_det)
@@ -259,7 +260,7 @@ def evaluate_faults(
                 for m0 in range(0, len(masks), masks_per_pass):
                     chunk = masks[m0 : m0 + masks_per_pass]
                     for oi, (r, c) in enumerate(offsets):
-                        inputs = {h: [] for h in handlings}
+                        inputs: dict[str, list[np.ndarray]] = {h: [] for h in handlings}
                         for j, mask6 in enumerate(chunk):
                             mask8 = np.zeros((n_grids, 8, 8), dtype=bool)
                             mask8[:, r : r + PATCH, c : c + PATCH] = mask6
@@ -291,16 +292,17 @@ def evaluate_faults(
                                 else:
                                     source, how = h.split("-")
                                     bad = affected if source == "oracle" else detected
+                                    assert bad is not None  # detect-* handlings have a monitor (checked)
                                     x = rectify(mitigate(z, bad, how)[..., r : r + PATCH, c : c + PATCH])
                                 inputs[h].append(x)
                         for h in handlings:
                             stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, 6, 6)
                             m = stack.shape[0]
                             for s0 in range(0, n_seg, max(1, batch_size)):
-                                x = stack[:, s0 : s0 + batch_size]
-                                s = x.shape[1]
-                                x = x.reshape(m * s, *x.shape[2:])  # (m * s, G, T, 6, 6)
-                                pred = model.forward_windows(x, window_samples, step_samples).argmax(-1)
+                                part = stack[:, s0 : s0 + batch_size]
+                                s = part.shape[1]
+                                part = part.reshape(m * s, *part.shape[2:])  # (m * s, G, T, 6, 6)
+                                pred = model.forward_windows(part, window_samples, step_samples).argmax(-1)
                                 pred = pred.reshape(m, s, n_win)
                                 truth = gesture[s0 : s0 + s].view(1, s, 1)
                                 correct[h][m0 : m0 + m] += (pred == truth).sum(dim=(1, 2)).cpu().numpy()

@@ -197,7 +197,7 @@ def close_run(
 
     error = None if err is None else error_text(err)
     problems = []
-    if err is not None and not isinstance(err, PapermillExecutionError):
+    if err is not None and error is not None and not isinstance(err, PapermillExecutionError):
         try:
             mark_notebook_failed(notebook, error)
         except Exception as mark_err:  # a half-written notebook is still worth attaching
@@ -206,7 +206,7 @@ def close_run(
         if notebook.is_file():
             client.log_artifact(run_id, str(notebook), artifact_path="notebook")
             log_notebook_html(client, run_id, notebook)
-        if err is not None:
+        if err is not None and error is not None:
             client.log_text(run_id, error, "error.txt")
             client.set_tag(run_id, "error", error_summary(err))
     except Exception as log_err:
@@ -372,6 +372,8 @@ def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[Pla
         previous = same[0] if same else None
         previous_id = previous.info.run_id if previous else None
         if previous is not None and previous.info.status == "FINISHED":
+            previous_id = str(previous.info.run_id)
+            assert client is not None  # the runs were read through it
             if force:
                 plan.append(PlannedRun(key, param_hash, "run", "--force", previous_id))
             elif (status := result_status(client, previous_id))[0] is False:
@@ -388,7 +390,7 @@ def plan_grid(grid: Grid, tracking_uri: str, *, force: bool = False) -> list[Pla
                 reason = f"finished in run {previous_id[:8]} with the same parameters"
                 plan.append(PlannedRun(key, param_hash, "skip", reason, previous_id))
         elif previous is not None:
-            reason = f"last run {previous_id[:8]} with these parameters is {previous.info.status}"
+            reason = f"last run {previous.info.run_id[:8]} with these parameters is {previous.info.status}"
             plan.append(PlannedRun(key, param_hash, "run", reason, previous_id))
         elif history:
             plan.append(PlannedRun(key, param_hash, "run", "parameters changed since the last run"))

@@ -22,12 +22,14 @@ contiguous: one im2col GEMM for short kernels and an overlap-save FFT for long o
 from __future__ import annotations
 
 import copy
+from typing import cast
 
 import numpy as np
 import torch
 from torch import nn
 
 from ..augment import PATCH_SIZE, resolve_offsets
+from ..models.base import WindowModel
 from ..models.decoder import Decoder
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
@@ -192,8 +194,9 @@ class StreamingDecoder:
             self._stages: list[Stage] = []
             self._input = Ring(window_samples, (PATCH_SIZE, PATCH_SIZE, self.n_grids), torch.float32)
             return
+        network = cast(WindowModel, self._model)  # a trunk `features` and a `head`: a WindowModel
         self._stages = compile_trunk(
-            self._model,
+            network,
             window_samples=window_samples,
             step_samples=step_samples,
             n_grids=self.n_grids,
@@ -208,7 +211,7 @@ class StreamingDecoder:
         self._features = Ring(last.t_out, (last.h_out, last.w_out, last.c_out), torch.float32)
         with torch.inference_mode():
             # Warm the head once (capsule weight layout, allocator) outside the stream.
-            self._model.head(torch.zeros(1, last.c_out, last.t_out, last.h_out, last.w_out))
+            network.head(torch.zeros(1, last.c_out, last.t_out, last.h_out, last.w_out))
 
     # -- preprocessing ---------------------------------------------------------------------
 
@@ -417,7 +420,7 @@ class StreamingDecoder:
         lo = window * last.advance
         feats = self._features.read(lo, last.t_out)  # (T, h, w, C), oldest first
         x = feats.permute(3, 0, 1, 2).unsqueeze(0)  # (1, C, T, h, w)
-        return self._model.head(x)[0]
+        return cast(WindowModel, self._model).head(x)[0]
 
     # -- inspection ------------------------------------------------------------------------
 

@@ -308,10 +308,10 @@ class WindowModel(Decoder):
                 _init_default(module, generator)
             elif isinstance(module, nn.modules.batchnorm._BatchNorm):
                 module.reset_parameters()  # deterministic: weight 1, bias 0, fresh running stats
-            elif hasattr(module, "reset_parameters") and "generator" in _parameter_names(
-                module.reset_parameters
+            elif callable(reset := getattr(module, "reset_parameters", None)) and "generator" in (
+                _parameter_names(reset)
             ):
-                module.reset_parameters(generator=generator)
+                reset(generator=generator)
             else:
                 # An unknown layer would be left with the garbage of `to_empty`.
                 raise TypeError(

@@ -136,7 +136,7 @@ class CNN3D(WindowModel):
         for index, (channels, kernel_time) in enumerate(
             zip(self.filters, self.kernel_times, strict=True), start=1
         ):
-            layers = [nn.Conv3d(in_channels, channels, (kernel_time, *self.KERNEL_SPACE))]
+            layers: list[nn.Module] = [nn.Conv3d(in_channels, channels, (kernel_time, *self.KERNEL_SPACE))]
             if self.batch_norm:
                 layers.append(nn.BatchNorm3d(channels))
             blocks[f"block{index}"] = nn.Sequential(*layers, self.activation(), self._dropout())

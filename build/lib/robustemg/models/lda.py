@@ -290,7 +290,9 @@ class LDADecoder(ClosedFormDecoder):
         keep = keep_vectors(masks, n_grids)  # (J, p)
         n_copies = keep.shape[0]
         offsets = resolve_offsets(offsets, X.shape[-1], PATCH_SIZE)
-        grid = grid_features(X, window_samples, step_samples, **self.thresholds)  # (S, W, G, 8, 8, 5)
+        grid = grid_features(
+            X, window_samples, step_samples, zc_threshold=self.zc_threshold, ssc_threshold=self.ssc_threshold
+        )  # (S, W, G, 8, 8, 5)
         labels = np.repeat(y.astype(np.int64), grid.shape[1])  # (S * n_windows,)
         if labels.max() >= self.n_outputs or labels.min() < 0:
             raise ValueError(f"gesture {int(labels.max())} is outside the model's {self.n_outputs} outputs")
@@ -391,7 +393,8 @@ class LDADecoder(ClosedFormDecoder):
         """Write :meth:`fitted_arrays` with ``numpy.savez`` (no pickle: loads with ``allow_pickle=False``)."""
         path = Path(path)
         with path.open("wb") as fh:
-            np.savez(fh, **self.fitted_arrays())
+            # numpy's stub types **kwds so that a key could be allow_pickle; ours are array names.
+            np.savez(fh, **self.fitted_arrays())  # type: ignore[arg-type]
         return path
 
     @classmethod
@@ -444,7 +447,10 @@ class LDAScorer:
 
     def __init__(self, model: LDADecoder, emg: np.ndarray, *, window_samples: int, step_samples: int):
         self.model = model
-        self.grid = grid_features(emg, window_samples, step_samples, **model.thresholds)  # (S, W, G, 8, 8, 5)
+        self.grid = grid_features(
+            emg, window_samples, step_samples, zc_threshold=model.zc_threshold,
+            ssc_threshold=model.ssc_threshold,
+        )  # (S, W, G, 8, 8, 5)
         self.n_segments, self.n_windows = self.grid.shape[:2]
         self.scale = model.feature_scale_.detach().cpu().numpy()
         self.coef = model.coef_.detach().cpu()

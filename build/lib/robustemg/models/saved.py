@@ -70,7 +70,7 @@ def model_from_payload(payload: Any, source: str) -> Decoder:
         raise ValueError(f"{source}: 'hparams' and 'state_dict' must be dicts")
     model = build_model(name, **hparams)
     try:
-        model.load_state_dict(state)  # type: ignore[arg-type]  # checked to be a dict above
+        model.load_state_dict(state)
     except RuntimeError as err:
         lines = [line.strip() for line in str(err).splitlines() if line.strip()]
         raise ValueError(f"{source}: the weights do not fit {name}({hparams}): {lines[-1]}") from err

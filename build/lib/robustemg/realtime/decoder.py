@@ -193,7 +193,7 @@ class StreamingDecoder:
             self._input = Ring(window_samples, (PATCH_SIZE, PATCH_SIZE, self.n_grids), torch.float32)
             return
         self._stages = compile_trunk(
-            self._model,  # type: ignore[arg-type]  # a WindowModel: it has the trunk `features`
+            self._model,
             window_samples=window_samples,
             step_samples=step_samples,
             n_grids=self.n_grids,
