@@ -7,22 +7,22 @@ step takes the resolved run config of :mod:`robustemg.config`.
 
 from __future__ import annotations
 
+import inspect
 import os
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
 import torch
 
-from . import augment, datasets, lda_training, models
+from . import augment, datasets, models
 from .data import Segments
 from .evaluate import ProtocolResult, evaluate_dropout
-from .lda_protocol import evaluate_dropout_lda
-from .models.lda import LDADecoder
+from .models.decoder import ClosedFormDecoder, Decoder
 from .names import LDA
 from .preprocess import PreparedSubject, load_prepared_subject
 from .sources import get_source
@@ -199,9 +199,9 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         "order": pre["order"],
         "notch_hz": pre["notch_hz"],
         "notch_q": pre["notch_q"],
-        # Zero crossings and slope-sign changes need the signed signal; zeroing an
-        # electrode is the same dropout either way.
-        "rectified": cfg.get("model") != LDA,
+        # The LDA's zero crossings and slope-sign changes need the signed signal;
+        # zeroing an electrode is the same dropout either way.
+        "rectified": models.DECODERS[cfg["model"]].rectified_input if cfg.get("model") else True,
     }
     prepared = load_prepared_subject(path, **load, **prepare, opener=source.opener(data, cfg["subject"], train_session=cfg.get("session")))
     seconds = {"load_prepare": time.perf_counter() - t0}
@@ -249,7 +249,7 @@ def make_banks(cfg: dict[str, Any], n_grids: int) -> augment.MaskBanks:
     )
 
 
-def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
+def make_model(cfg: dict[str, Any], run: RunData) -> Any:
     """The run's model (``cfg["model"]``), sized for its data; ``time_scale`` follows fs unless given.
 
     Unlike :func:`robustemg.models.build_model` (a model by name and keyword
@@ -257,14 +257,12 @@ def make_model(cfg: dict[str, Any], run: RunData) -> models.WindowModel:
     geometry (grids, window, classes) from the run's data.
     """
     options = dict(cfg["model_options"][cfg["model"]])
-    if cfg["model"] == LDA:
-        return LDADecoder(
-            n_grids=run.n_grids, n_times=run.window_samples, n_outputs=run.n_outputs, patch=run.patch,
-            **options,
-        )
-    if cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
+    # The run's defaults for what a decoder takes (the LDA has no time scale and no seed).
+    accepts = inspect.signature(models.DECODERS[cfg["model"]]).parameters
+    if "time_scale" in accepts and cfg["model_options"]["scale_time_with_fs"] and "time_scale" not in options:
         options["time_scale"] = models.time_scale_for(run.fs)
-    options.setdefault("seed", cfg["train"]["seed"])
+    if "seed" in accepts:
+        options.setdefault("seed", cfg["train"]["seed"])
     return models.build_model(
         cfg["model"],
         n_grids=run.n_grids,
@@ -305,6 +303,7 @@ def build_loaders(
         online = None
     offsets = run_offsets(cfg, cfg["augment"]["train_offsets"])
     geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples, "patch_size": run.patch}
+    train_ds: datasets.SegmentDataset | datasets.SpanDataset | datasets.WindowDataset
     if train_cfg["mode"] == "sequence":
         train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
     elif train_cfg["mode"] == "span":
@@ -323,7 +322,10 @@ def build_loaders(
     )
     val_loader = None
     if val is not None:
-        val_ds = datasets.SegmentDataset(val, masks=None, offsets="center", **geometry)
+        val_ds = datasets.SegmentDataset(
+            val, masks=None, offsets="center", window_samples=run.window_samples,
+            step_samples=run.step_samples, patch_size=run.patch,
+        )
         val_loader = datasets.BatchLoader(val_ds, cfg["evaluate"]["batch_size"], shuffle=False)
     return train_loader, val_loader
 
@@ -331,7 +333,7 @@ def build_loaders(
 def train_model(
     cfg: dict[str, Any],
     run: RunData,
-    model: torch.nn.Module,
+    model: Decoder,
     banks: augment.MaskBanks,
     *,
     logger: Any | None = None,
@@ -341,8 +343,8 @@ def train_model(
     """Train ``model`` in place; per-epoch metrics go to ``logger`` as they come."""
     if cfg["train"]["num_threads"]:
         torch.set_num_threads(cfg["train"]["num_threads"])
-    if isinstance(model, LDADecoder):
-        return _fit_lda(cfg, run, model, banks, logger=logger, progress=progress)
+    if model.closed_form:
+        return _fit_closed_form(cfg, run, model, banks, logger=logger, progress=progress)
     train_loader, val_loader = build_loaders(cfg, run, banks)
 
     def log_epoch(m: EpochMetrics) -> None:
@@ -370,32 +372,36 @@ def train_model(
     return trainer.fit(train_loader, val_loader)
 
 
-def _fit_lda(
+def _fit_closed_form(
     cfg: dict[str, Any],
     run: RunData,
-    model: LDADecoder,
+    model: Decoder,
     banks: augment.MaskBanks,
     *,
     logger: Any | None,
     progress: bool,
 ) -> pd.DataFrame:
-    """The LDA's closed-form fit on the networks' training space (same masks, offsets, repetitions)."""
+    """A closed-form decoder's ``fit`` on the networks' training space (same masks, offsets, repetitions)."""
     spec = augment.parse_augmentation(cfg["augmentation"])
     if spec.online:
         raise ValueError(
-            f"augmentation {cfg['augmentation']!r}: the lda model fits a fixed augmented space "
-            "(a rate or 'combined'); online masks have no fixed space"
+            f"augmentation {cfg['augmentation']!r}: the {cfg['model']} model fits a fixed augmented "
+            "space (a rate or 'combined'); online masks have no fixed space"
         )
     fit, _ = _split_validation(cfg, run.prepared.train)
-    history = lda_training.fit_lda(
-        model,
-        fit,
+    if fit.context_samples != 0:
+        raise ValueError(f"segments.context_samples={fit.context_samples}: fit on prepared segments")
+    model = cast(ClosedFormDecoder, model)  # closed_form: it has fit and history_
+    model.fit(
+        fit.emg,
+        fit.gesture,
         masks=augment.training_masks(spec, banks),
         offsets=run_offsets(cfg, cfg["augment"]["train_offsets"]),
         window_samples=run.window_samples,
         step_samples=run.step_samples,
         progress=progress,
     )
+    history: pd.DataFrame = model.history_
     if logger is not None:
         row = history.iloc[0]
         logger.log_metrics(
@@ -408,7 +414,7 @@ def _fit_lda(
 def evaluate_model(
     cfg: dict[str, Any],
     run: RunData,
-    model: torch.nn.Module,
+    model: Decoder,
     banks: augment.MaskBanks,
     *,
     progress: bool = True,
@@ -425,9 +431,8 @@ def evaluate_model(
     groups = source.test_groups(cfg["data"], int(cfg["subject"]), run.prepared.test)
 
     def score(test: Segments) -> ProtocolResult:
-        if isinstance(model, LDADecoder):
-            # Clean features once, then one matrix product per mask and shift.
-            return evaluate_dropout_lda(model, test, banks, **protocol)
+        # Every decoder through its masked_scorer (the LDA: clean features once, then
+        # one matrix product per mask and shift; it ignores batch_size).
         return evaluate_dropout(model, test, banks, batch_size=cfg["evaluate"]["batch_size"], **protocol)
 
     if groups is None:
@@ -441,7 +446,7 @@ def evaluate_model(
 
 
 def clean_offset_table(
-    cfg: dict[str, Any], run: RunData, model: torch.nn.Module, banks: augment.MaskBanks,
+    cfg: dict[str, Any], run: RunData, model: Decoder, banks: augment.MaskBanks,
     groups: dict[int, np.ndarray],
 ) -> pd.DataFrame:
     """Clean (0 %) accuracy at each shift offset alone, per test group (session).
@@ -465,11 +470,8 @@ def clean_offset_table(
     for name, index in groups.items():
         test = run.prepared.test.select(index)
         for r, c in offsets:
-            if isinstance(model, LDADecoder):
-                one = evaluate_dropout_lda(model, test, banks, offsets=[(r, c)], **protocol)
-            else:
-                one = evaluate_dropout(model, test, banks, offsets=[(r, c)],
-                                       batch_size=cfg["evaluate"]["batch_size"], **protocol)
+            one = evaluate_dropout(model, test, banks, offsets=[(r, c)],
+                                   batch_size=cfg["evaluate"]["batch_size"], **protocol)
             rows.append({"test_session": int(name), "row": int(r), "col": int(c),
                          "centre": (int(r), int(c)) == centre,
                          "accuracy": float(one.per_mask["accuracy"].iloc[0]),
@@ -567,8 +569,9 @@ def log_run(
 
     Per-epoch metrics were logged during training; this adds ``acc_<rate>``,
     ``results/per_mask.csv`` (columns model, augmentation, subject, rate, mask,
-    accuracy, n_windows), confusion matrices, the history, and the state_dict
-    (``model/lda.npz`` for the LDA).
+    accuracy, n_windows), confusion matrices, the history, and the model as
+    ``model/model.pt`` (name, hyper-parameters and weights:
+    :func:`robustemg.models.load_model` rebuilds it).
     """
     per_mask = protocol.per_mask.assign(model=cfg["model"], augmentation=cfg["augmentation"])
     grouped = isinstance(protocol, GroupedProtocolResult)
@@ -592,12 +595,7 @@ def log_run(
     logger.log_dataframe(history, "results/history.csv")
     for rate, cm in protocol.confusion.items():
         logger.log_dataframe(pd.DataFrame(cm), f"results/confusion_{rate_metric_name(rate)}.csv")
-    if isinstance(model, LDADecoder):
-        # Plain arrays (numpy.savez, no pickle): coef, intercept, feature_scale, hyper-parameters.
-        with tempfile.TemporaryDirectory() as tmp:
-            logger.log_artifact(model.save_npz(Path(tmp) / "lda.npz"), "model")
-    else:
-        logger.log_state_dict(model, "model/state_dict.pt")
+    logger.log_model(model)
     if figures:
         import matplotlib
 
@@ -684,7 +682,7 @@ def run_experiment(
 def run_faults(
     cfg: dict[str, Any],
     run: RunData,
-    model: torch.nn.Module,
+    model: Decoder,
     *,
     logger: Any | None = None,
     progress: bool = True,

@@ -218,19 +218,20 @@ def make_client(tracking_uri: str) -> MlflowClient:
 
 @contextmanager
 def _file_lock(path: Path) -> Iterator[None]:
-    """An exclusive ``flock`` on ``path``; no lock where the file cannot be written (a read-only store)."""
-    try:
-        import fcntl
+    """An exclusive :class:`filelock.FileLock` on ``path``; no lock where the file cannot be
+    written (a read-only store)."""
+    from filelock import FileLock
 
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    except (ImportError, OSError):
+    lock = FileLock(path, mode=0o644, thread_local=False)
+    try:
+        lock.acquire()
+    except OSError:  # PermissionError, a read-only file system: open the store unlocked
         yield
         return
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:
-        os.close(fd)
+        lock.release(force=True)
 
 
 def _root_cause(err: BaseException) -> str:
@@ -711,6 +712,26 @@ class RunLogger:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             torch.save(state, path)
+            self._client.log_artifact(self._run_id, str(path), artifact_path=folder or None)
+
+    def log_model(self, model: Any, artifact_file: str | None = None) -> None:
+        """Log a decoder as one self-describing file (name, hyper-parameters, weights).
+
+        :func:`robustemg.models.load_model` rebuilds it from ``runs:/<run id>``
+        without the grid file; the file loads with ``torch.load(..., weights_only=True)``.
+
+        Parameters
+        ----------
+        model : robustemg.models.Decoder
+        artifact_file : str, optional
+            Default :data:`robustemg.models.MODEL_ARTIFACT` (``model/model.pt``).
+        """
+        from .models import MODEL_ARTIFACT, save_model
+
+        artifact_file = artifact_file or MODEL_ARTIFACT
+        folder, _, name = artifact_file.rpartition("/")
+        with tempfile.TemporaryDirectory() as tmp:
+            path = save_model(model, Path(tmp) / name)
             self._client.log_artifact(self._run_id, str(path), artifact_path=folder or None)
 
     def log_artifact(self, local_path: str | os.PathLike, artifact_path: str | None = None) -> None:

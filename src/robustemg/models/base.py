@@ -21,6 +21,7 @@ from torch import nn
 from ..augment import PATCH_SIZE, patch_shape
 from ..windows import n_windows
 from . import fastconv
+from .decoder import Decoder
 
 __all__ = [
     "PATCH_SIZE",
@@ -223,7 +224,7 @@ class Dropout(nn.Dropout):
         return x * keep.mul_(1.0 / (1.0 - self.p))
 
 
-class WindowModel(nn.Module):
+class WindowModel(Decoder):
     """Base class: a temporal-conv trunk ``self.features`` and a per-window ``head``.
 
     Subclasses check and store the shared hyper-parameters with :meth:`_set_scaling`,
@@ -243,6 +244,9 @@ class WindowModel(nn.Module):
     patch : int or (int, int)
         The electrode patch ``(rows, cols)`` of each grid the model sees (an
         int: square; the paper's 6).
+
+    A :class:`~robustemg.models.decoder.Decoder` trained by gradient descent
+    (``closed_form = False``); subclasses set ``name``, their registry name.
     """
 
     def __init__(self, *, n_grids: int, n_times: int, n_outputs: int, patch: Any = PATCH_SIZE):
@@ -342,10 +346,10 @@ class WindowModel(nn.Module):
                 _init_default(module, generator)
             elif isinstance(module, nn.modules.batchnorm._BatchNorm):
                 module.reset_parameters()  # deterministic: weight 1, bias 0, fresh running stats
-            elif hasattr(module, "reset_parameters") and "generator" in _parameter_names(
-                module.reset_parameters
+            elif callable(reset := getattr(module, "reset_parameters", None)) and "generator" in (
+                _parameter_names(reset)
             ):
-                module.reset_parameters(generator=generator)
+                reset(generator=generator)
             else:
                 # An unknown layer would be left with the garbage of `to_empty`.
                 raise TypeError(
@@ -509,11 +513,6 @@ class WindowModel(nn.Module):
     def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Training loss of ``scores`` (..., n_outputs) against class indices ``target`` (...)."""
         raise NotImplementedError
-
-    @staticmethod
-    def predict(scores: torch.Tensor) -> torch.Tensor:
-        """Predicted class: argmax over the last axis, (..., n_outputs) -> (...) int64."""
-        return scores.argmax(dim=-1)
 
     def _check_loss_args(self, scores: torch.Tensor, target: torch.Tensor) -> None:
         if (

@@ -100,6 +100,8 @@ class CNN3D(WindowModel):
     #: Paper hidden dense sizes.
     DENSE = (128, 96)
 
+    name = "cnn3d"
+
     def __init__(
         self,
         *,
@@ -142,7 +144,7 @@ class CNN3D(WindowModel):
         for index, (channels, kernel_time, space) in enumerate(
             zip(self.filters, self.kernel_times, spaces, strict=True), start=1
         ):
-            layers = [nn.Conv3d(in_channels, channels, (kernel_time, *space))]
+            layers: list[nn.Module] = [nn.Conv3d(in_channels, channels, (kernel_time, *space))]
             if self.batch_norm:
                 layers.append(nn.BatchNorm3d(channels))
             blocks[f"block{index}"] = nn.Sequential(*layers, self.activation(), self._dropout())

@@ -27,11 +27,25 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
+from ..augment import PATCH_SIZE, Size, expand_masks, patch_shape
 from ..windows import n_windows
 
-__all__ = ["FEATURE_NAMES", "N_FEATURES", "check_threshold", "window_features", "sliding_features"]
+__all__ = [
+    "FEATURE_NAMES",
+    "N_FEATURES",
+    "check_threshold",
+    "window_features",
+    "sliding_features",
+    "grid_features",
+    "patch_features",
+    "keep_vectors",
+]
+
+#: Segments whose grid features are computed in one call (bounds the float64 temporaries).
+CHUNK_SEGMENTS = 8
 
 #: Feature order along the last axis of every feature array.
 FEATURE_NAMES = ("mav", "wl", "zc", "ssc", "rms")
@@ -152,3 +166,64 @@ def sliding_features(
     # Cancellation in the running sum can leave -1e-17 where the window is all zeros.
     rms = (_window_sums(square, w, step_samples, count) / w).clamp_min(0.0).sqrt()
     return torch.stack([mav, wl, zc, ssc, rms], dim=-1)  # (..., n_windows, 5)
+
+
+def grid_features(
+    emg: np.ndarray,
+    window_samples: int,
+    step_samples: int,
+    *,
+    zc_threshold: float,
+    ssc_threshold: float,
+    chunk_segments: int = CHUNK_SEGMENTS,
+) -> np.ndarray:
+    """Features of every window of every electrode of the whole grids.
+
+    Parameters
+    ----------
+    emg : ndarray, shape (n_segments, n_grids, n_samples, rows, cols)
+        Prepared (signed) segments (the database: 8 x 8 grids).
+    window_samples, step_samples : int
+    zc_threshold, ssc_threshold : float
+    chunk_segments : int
+        Segments per feature call.
+
+    Returns
+    -------
+    ndarray of float64, shape (n_segments, n_windows, n_grids, rows, cols, 5)
+    """
+    n_segments, n_grids, n_samples = emg.shape[0], emg.shape[1], emg.shape[2]
+    rows, cols = emg.shape[-2:]
+    count = n_windows(n_samples, window_samples, step_samples)
+    out = np.empty((n_segments, count, n_grids, rows, cols, N_FEATURES))
+    for s0 in range(0, n_segments, chunk_segments):
+        chunk = torch.from_numpy(np.ascontiguousarray(emg[s0 : s0 + chunk_segments]))  # (s, G, T, rows, cols)
+        features = sliding_features(
+            chunk.permute(0, 1, 3, 4, 2),  # (s, G, rows, cols, T)
+            window_samples,
+            step_samples,
+            zc_threshold=zc_threshold,
+            ssc_threshold=ssc_threshold,
+        )  # (s, G, rows, cols, n_windows, 5)
+        out[s0 : s0 + chunk_segments] = features.permute(0, 4, 1, 2, 3, 5).numpy()
+    return out
+
+
+def patch_features(grid: np.ndarray, offset: tuple[int, int], patch: Size = PATCH_SIZE) -> np.ndarray:
+    """The feature vectors of one shift patch, (n_segments * n_windows, n_grids * p * q * 5).
+
+    ``grid`` is :func:`grid_features`' array and ``patch`` the ``(p, q)`` patch (an
+    int: square; the paper's 6). Rows in (segment, window) order; columns in the
+    LDA's (grid, row, column, feature) order.
+    """
+    r, c = offset
+    p, q = patch_shape(patch, "patch")
+    block = grid[:, :, :, r : r + p, c : c + q]  # (S, W, G, p, q, 5)
+    return block.reshape(block.shape[0] * block.shape[1], -1)
+
+
+def keep_vectors(masks: np.ndarray, n_grids: int) -> np.ndarray:
+    """Per-feature keep vectors of masks: (n_copies, n_grids, p, q) bool -> (n_copies, n_features) float64."""
+    masks = expand_masks(np.asarray(masks, dtype=bool), n_grids)  # (J, G, p, q)
+    keep = np.repeat((~masks).reshape(masks.shape[0], -1), N_FEATURES, axis=1)  # (J, G*p*q*5)
+    return keep.astype(np.float64)

@@ -6,7 +6,8 @@ ended. A second driver that finds a key claimed skips it for now and waits for
 it after its other keys; it then finds the run the first driver finished and
 reuses it. There are two kinds of claim, by store:
 
-- SQLite file: an exclusive ``flock`` on
+- SQLite file: an exclusive lock (:class:`filelock.FileLock`: ``flock`` on POSIX,
+  ``msvcrt.locking`` on Windows) on
   ``<store folder>/claims/<experiment id>/<key>-<param hash>.lock``. The kernel
   releases the lock when the process ends, however it ends (SIGKILL included),
   so a claim never outlives its driver.
@@ -28,13 +29,10 @@ import socket
 import time
 from pathlib import Path
 
+from filelock import FileLock, Timeout
+
 from ..config import RunKey
 from ..tracking import make_client, safe_name, search_all_runs, sqlite_db_path, store_operation
-
-try:
-    import fcntl
-except ImportError:  # not POSIX: no claims
-    fcntl = None
 
 __all__ = ["KeyClaims"]
 
@@ -56,17 +54,16 @@ class KeyClaims:
         self.tracking_uri = tracking_uri
         self.experiment_id = experiment_id
         db = sqlite_db_path(tracking_uri)
-        self.folder = None if db is None or fcntl is None else db.parent / "claims" / safe_name(experiment_id)
-        # Claim runs on a tracking server or database URL; none for a SQLite file (locks there)
-        # nor on a non-POSIX machine's SQLite store.
+        self.folder = None if db is None else db.parent / "claims" / safe_name(experiment_id)
+        # Claim runs on a tracking server or database URL; none for a SQLite file (locks there).
         self.runs = db is None
-        self._held: dict[str, int] = {}
+        self._held: dict[str, FileLock] = {}
         self._claim_runs: dict[str, str] = {}  # claim name -> this driver's claim run id
         self._client = None
 
     @property
     def enabled(self) -> bool:
-        """Whether claims work (lock files on a SQLite store on POSIX, claim runs elsewhere)."""
+        """Whether claims work (lock files on a SQLite store, claim runs elsewhere)."""
         return self.folder is not None or self.runs
 
     def _path(self, key: RunKey, param_hash: str) -> Path:
@@ -90,22 +87,17 @@ class KeyClaims:
         # fails here first, and is reported as the store failing (one line), not a traceback.
         with store_operation(self.tracking_uri, f"claim {key.name} (a lock file in {self.folder})"):
             self.folder.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self._path(key, param_hash), os.O_RDWR | os.O_CREAT, 0o644)
+            # Not thread-local: a driver may release from another thread than it claimed in.
+            # The holder is written once locked, for holder() (filelock keeps what a holder wrote).
+            lock = FileLock(
+                self._path(key, param_hash), mode=0o644, thread_local=False, on_acquired=_write_holder
+            )
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
+                # A blocking wait polls, so a signal handler that raises (Ctrl-C) interrupts it.
+                lock.acquire(blocking=wait)
+            except Timeout:
                 return False
-            except BaseException:
-                os.close(fd)
-                raise
-            try:
-                os.ftruncate(fd, 0)
-                os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
-            except BaseException:
-                os.close(fd)  # releases the lock: a claim that could not be written is not held
-                raise
-        self._held[name] = fd
+        self._held[name] = lock
         return True
 
     # ------------------------------------------------------------------ claim runs
@@ -174,16 +166,16 @@ class KeyClaims:
         return text or "another driver"
 
     def release(self, key: RunKey, param_hash: str) -> None:
-        """Give the claim of ``key`` back (closing the file releases the lock)."""
-        fd = self._held.pop(f"{key.name}-{param_hash}", None)
-        if fd is not None:
-            os.close(fd)
+        """Give the claim of ``key`` back."""
+        lock = self._held.pop(f"{key.name}-{param_hash}", None)
+        if lock is not None:
+            lock.release(force=True)
         self._end_claim_run(f"{key.name}-{param_hash}")
 
     def close(self) -> None:
         """Release every claim this object holds."""
-        for fd in self._held.values():
-            os.close(fd)
+        for lock in self._held.values():
+            lock.release(force=True)
         self._held.clear()
         for name in list(self._claim_runs):
             self._end_claim_run(name)
@@ -193,3 +185,9 @@ class KeyClaims:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _write_holder(fd: int) -> None:
+    """Write ``pid N on HOST`` into the lock file just taken (what :meth:`KeyClaims.holder` reads)."""
+    os.ftruncate(fd, 0)
+    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())

@@ -87,6 +87,9 @@ class CausalPreprocessor:
         Preprocessed values beyond this mark the channel's chunk as out of range.
     patch : int or (int, int)
         The patch ``(p, q)`` (an int: square; the paper's 6x6).
+    rectified : bool
+        Take the absolute value (the networks' input); False keeps the signed z-score
+        (the LDA's: zero crossings need the sign).
 
     Attributes
     ----------
@@ -109,6 +112,7 @@ class CausalPreprocessor:
         order: int,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
         patch: int | tuple[int, int] = PATCH_SIZE,
+        rectified: bool = True,
     ):
         mean, std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
         if mean.ndim != 3 or mean.shape[0] != n_grids:
@@ -137,6 +141,7 @@ class CausalPreprocessor:
             )
         self.offset = offset
         self.max_abs_z = float(max_abs_z)
+        self.rectified = bool(rectified)
         self.sos = bandpass_sos(fs, low_hz, high_hz, order)
         p, q = self.patch
         sl = (slice(None), slice(r, r + p), slice(c, c + q))
@@ -191,8 +196,10 @@ class CausalPreprocessor:
         # Channels are filtered independently: a bad one cannot spoil the others.
         filtered, zf = scipy.signal.sosfilt(self.sos, flat, axis=0, zi=zi)
         with np.errstate(over="ignore", invalid="ignore"):
-            z = np.abs((filtered - self.mean) / self.std)  # (n, G*p*q) float64
-            good = np.isfinite(flat).all(axis=0) & (z <= self.max_abs_z).all(axis=0)
+            signed = (filtered - self.mean) / self.std  # (n, G*p*q) float64
+            magnitude = np.abs(signed)
+            z = magnitude if self.rectified else signed
+            good = np.isfinite(flat).all(axis=0) & (magnitude <= self.max_abs_z).all(axis=0)
         if not good.all():
             bad = ~good
             z[:, bad] = 0.0
