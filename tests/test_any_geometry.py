@@ -284,6 +284,52 @@ def test_streaming_equals_offline_on_the_same_windows(name):
         dec.push(np.zeros((1, 10, 8, 8)))
 
 
+def test_lda_streams_the_signed_patch_at_the_offset():
+    # The streaming decoder's whole-window path (no cached trunk) on the 14x4 patch.
+    model = LDADecoder(n_grids=1, n_times=50, n_outputs=3, patch=PATCH)
+    rng = np.random.default_rng(3)
+    model.set_fitted(rng.standard_normal((3, model.n_features)), rng.standard_normal(3),
+                     0.5 + rng.random(model.n_features))
+    mean = (0.2 * rng.standard_normal((1, 16, 4))).astype(np.float32)
+    std = (0.5 + rng.random((1, 16, 4))).astype(np.float32)
+    signal = 2.0 * rng.standard_normal((1, 50 + 5 * 10, 16, 4))
+    dec = StreamingDecoder(model, fs=1000.0, mean=mean, std=std, high_hz=450.0, window_samples=50,
+                           step_samples=10, offset=(1, 0))
+    assert dec.offset == (1, 0) and dec.dropped.shape == (1, 14, 4)
+    scores = []
+    for start in range(0, signal.shape[1] - 9, 10):
+        out = dec.push(signal[:, start : start + 10])
+        if out is None:
+            continue
+        window = dec.window()
+        assert window.shape == (1, 50, 14, 4) and window.min() < 0  # signed: the LDA's zero crossings
+        with torch.no_grad():
+            expected = model(torch.from_numpy(window)[None])[0].numpy()
+        np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+        scores.append(out)
+    assert len(scores) == 6 and np.std(scores, axis=0).max() > 1e-4
+
+
+@pytest.mark.parametrize("name", ["cnn3d", "capsnet3d", "lda"])
+def test_a_saved_model_keeps_its_patch(tmp_path, name):
+    from robustemg.models import load_model, save_model
+
+    options = {} if name == "lda" else {"width": 0.0625, "time_scale": 0.5, "seed": 0}
+    model = build_model(name, n_grids=1, n_times=200, n_outputs=3, patch=PATCH, **options)
+    randomise_(model, 1)
+    if name == "lda":  # fitted weights, so that the scores differ per class
+        rng = np.random.default_rng(1)
+        model.set_fitted(rng.standard_normal((3, model.n_features)), rng.standard_normal(3),
+                         0.5 + rng.random(model.n_features))
+    loaded = load_model(save_model(model, tmp_path / "m.pt"))
+    assert type(loaded) is type(model) and loaded.patch == PATCH and loaded.hparams == model.hparams
+    x = torch.rand(2, 1, 200, 14, 4)
+    with torch.no_grad():
+        expected = model.eval()(x).numpy()
+        np.testing.assert_allclose(loaded.eval()(x).numpy(), expected, rtol=0, atol=0)
+    assert np.ptp(expected, axis=-1).min() > 0
+
+
 # ----------------------------------------------------------------------------- bad input
 
 
