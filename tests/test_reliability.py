@@ -488,7 +488,7 @@ def test_ui_command_carries_no_store_uri_and_its_environment_does():
     uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
     command = ui_command(uri, None, "127.0.0.1", 5000, 1)
     assert "--backend-store-uri" not in command and not [a for a in command if "S3cretPW" in a]
-    assert ui_environment(uri) == {"MLFLOW_BACKEND_STORE_URI": uri}
+    assert ui_environment(uri) == {"MLFLOW_BACKEND_STORE_URI": uri, "MLFLOW_REGISTRY_STORE_URI": uri}
 
 
 # --------------------------------------------------------------------------- 10. no results logged
