@@ -62,7 +62,8 @@ def test_each_model_runs_through_the_notebook_on_subject_1_and_the_summary_reads
         # Every test session, every rate, two masks each.
         assert sorted(per_mask["test_session"].unique()) == [1, 2, 3]
         assert per_mask.groupby("test_session").size().tolist() == [5 * 2] * 3
-        assert per_mask["n_windows"].eq(50 * 19 * 3).all()  # 50 segments x 19 windows x 3 shifts
+        # 50 segments of 4 s (5 s spans minus 0.5 s at both ends): (4.0 - 0.2) / 0.2 + 1 = 20 windows, x 3 shifts
+        assert per_mask["n_windows"].eq(50 * 20 * 3).all()
         metrics = run.data.metrics
         assert metrics["acc_0"] == pytest.approx(metrics["acc_0_test1"])
         for s in (1, 2, 3):

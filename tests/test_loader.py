@@ -322,6 +322,36 @@ def test_fingerprint_follows_content(tmp_path, tiny_recording, write_v73):
         fingerprint(tmp_path / "absent")
 
 
+def test_folder_fingerprint_follows_its_files_not_where_it_lies(tmp_path):
+    import hashlib
+
+    def make(root):
+        (root / "s1" / "train").mkdir(parents=True)
+        (root / "s1" / "train" / "trial1.mat").write_bytes(b"one")
+        (root / "s1" / "test.mat").write_bytes(b"two")
+        (root / ".git").mkdir()
+        (root / ".git" / "index").write_bytes(b"ignored")
+        return root
+
+    a, b = make(tmp_path / "a"), make(tmp_path / "b")
+    (b / "s1" / "late.mat.part").write_bytes(b"unfinished download")  # left out
+    assert fingerprint(a) == fingerprint(b) and fingerprint(a).startswith("tree:")
+    # Hand-computed: relative path, NUL, the file's own fingerprint, newline, in sorted order.
+    expected = hashlib.sha256(
+        "".join(f"{rel}\0{fingerprint(a / rel)}\n" for rel in ("s1/test.mat", "s1/train/trial1.mat")).encode()
+    ).hexdigest()[:16]
+    assert fingerprint(a) == f"tree:{expected}"
+    (b / "s1" / "test.mat").write_bytes(b"TWO")
+    assert fingerprint(b) != fingerprint(a)
+    (b / "s1" / "test.mat").rename(b / "s1" / "moved.mat")  # same bytes under another name
+    (b / "s1" / "moved.mat").write_bytes(b"two")
+    assert fingerprint(b) != fingerprint(a)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match="holds no files"):
+        fingerprint(empty)
+
+
 def test_large_chunks_get_a_chunk_cache_and_read_the_same(tmp_path, write_v73):
     """Chunks over 1 MiB (HDF5's default cache) make the loader reopen with a larger cache."""
     rng = np.random.default_rng(0)

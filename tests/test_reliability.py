@@ -388,9 +388,10 @@ def test_a_tracking_uri_password_stays_out_of_the_notebook_and_off_command_lines
     uri = tracking_server.url.replace("http://", f"http://alice:{secret}@")
     notebook = write_stub_notebook(tmp_path / "nb.ipynb", SEEN_BODY)
     grid_file = smoke_grid_file(tmp_path, name="t-secret-uri", notebook=notebook)
+    grid_command = [sys.executable, "-m", "robustemg", "grid", str(grid_file), "--only", "model=cnn3d", "--only",
+                    "augmentation=0", "--tracking-uri", uri, "--output-dir", str(tmp_path / "out"), "--no-progress"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "robustemg", "grid", str(grid_file), "--only", "model=cnn3d", "--only",
-         "augmentation=0", "--tracking-uri", uri, "--output-dir", str(tmp_path / "out"), "--no-progress"],
+        grid_command,
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         env={**os.environ, "PYTHONPATH": str(repo_root() / "src")},
     )
@@ -402,7 +403,9 @@ def test_a_tracking_uri_password_stays_out_of_the_notebook_and_off_command_lines
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
     assert proc.returncode == 0, err
-    commands = [" ".join(c) for c in seen.values()]
+    # A child caught between fork and exec still shows the grid's own command line (the one
+    # the user typed): not a new place for the password, so it is left out.
+    commands = [" ".join(c) for c in seen.values() if c[1:] != grid_command[1:]]
     assert any("ipykernel" in c for c in commands), commands  # the kernel was seen
     assert not [c for c in commands if secret in c], commands
     assert secret not in out + err and f"alice:***@127.0.0.1:{tracking_server.port}" in err + out

@@ -31,6 +31,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from .names import AUGMENTATIONS
+
 __all__ = [
     "TEST_RATES",
     "TRAIN_RATES",
@@ -69,7 +71,6 @@ GRID_SIZE = 8
 #: Valid values of ``mask_grids``: one mask for all grids, or one drawn per grid.
 MASK_GRIDS = ("shared", "independent")
 #: Valid augmentation specs, in the order the paper's tables list them.
-AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")
 
 # Candidates drawn per round of rejection sampling in make_mask_banks. Fixed (not
 # derived from how many masks are still needed) so that the stream of candidates,

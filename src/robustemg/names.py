@@ -1,4 +1,4 @@
-"""The model names grid files, the CLI and the model registry share (no imports, no torch).
+"""The model and augmentation names grid files, the CLI, the sources and the registries share (no imports, no torch).
 
 Grid files are checked without importing torch, so the names live here rather
 than beside the classes; :data:`robustemg.models.MODELS` maps the network names
@@ -7,7 +7,7 @@ to their classes.
 
 from __future__ import annotations
 
-__all__ = ["LDA", "MODEL_NAMES", "NETWORK_NAMES"]
+__all__ = ["AUGMENTATIONS", "LDA", "MODEL_NAMES", "NETWORK_NAMES"]
 
 #: The networks' names, the keys of :data:`robustemg.models.MODELS`.
 NETWORK_NAMES = ("cnn3d", "capsnet3d")
@@ -15,3 +15,6 @@ NETWORK_NAMES = ("cnn3d", "capsnet3d")
 LDA = "lda"
 #: Model names accepted by the ``model`` grid axis: the networks and the baseline.
 MODEL_NAMES = (*NETWORK_NAMES, LDA)
+#: Canonical augmentation specs (``grid.augmentation``): the paper's five rates, the
+#: combined and the online augmentation (:func:`robustemg.augment.parse_augmentation`).
+AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")

@@ -85,7 +85,14 @@ class StoreError(RuntimeError):
     """An MLflow store operation failed (read-only, full, corrupt or unreachable store).
 
     The message is one line: the store, what failed, the cause and what to do.
+    ``what`` and ``cause`` are kept apart (empty when unknown), so that a message
+    made on a worker can be worded again by the driver, which knows the store behind
+    the worker's URI (:func:`store_operation`'s ``store``).
     """
+
+    def __init__(self, message: str, *, what: str = "", cause: str = "") -> None:
+        super().__init__(message)
+        self.what, self.cause = what, cause
 
 
 # --------------------------------------------------------------------------- store
@@ -264,27 +271,40 @@ def store_advice(tracking_uri: str, cause: str = "") -> str:
     return f"check that the tracking server or database at {tracking_uri} is up and writable, then rerun"
 
 
+def store_error(tracking_uri: str, what: str, cause: str, *, store: str | None = None) -> StoreError:
+    """The one-line :class:`StoreError` for ``what`` failing on ``tracking_uri`` with ``cause``.
+
+    ``store``: the store the user named, where ``tracking_uri`` is the grid driver's own
+    server in front of it (``--workers`` on a SQLite file): the advice is about that file
+    (free space, corruption), not about a server the user never started.
+    """
+    store = store or tracking_uri
+    passwords = [uri_password(u) or "" for u in {tracking_uri, store}]
+    via = "" if store == tracking_uri else f" (through {tracking_uri})"
+    return StoreError(mask_credentials(
+        f"the MLflow store {store}{via} could not {what}: {cause}; {store_advice(store, cause)}", passwords,
+    ), what=what, cause=cause)
+
+
 @contextmanager
-def store_operation(tracking_uri: str, what: str) -> Iterator[None]:
+def store_operation(tracking_uri: str, what: str, *, store: str | None = None) -> Iterator[None]:
     """Turn any failure of the MLflow calls inside into a one-line :class:`StoreError`.
 
     Parameters
     ----------
     tracking_uri : str
-        The store, named in the message.
+        The URI the calls use, named in the message.
     what : str
         What the block does, e.g. "create the parent run".
+    store : str, optional
+        The store behind ``tracking_uri`` when that is the driver's own server (:func:`store_error`).
     """
     try:
         yield
     except StoreError:
         raise
     except Exception as err:
-        cause = _root_cause(err)
-        raise StoreError(mask_credentials(
-            f"the MLflow store {tracking_uri} could not {what}: {cause}; {store_advice(tracking_uri, cause)}",
-            [uri_password(tracking_uri) or ""],
-        )) from err
+        raise store_error(tracking_uri, what, _root_cause(err), store=store) from err
 
 
 @contextmanager

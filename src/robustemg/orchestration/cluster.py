@@ -88,6 +88,7 @@ from ..tracking import (
     safe_name,
     search_all_runs,
     sqlite_db_path,
+    store_error,
     store_operation,
 )
 from .claims import KeyClaims
@@ -409,8 +410,10 @@ def run_task(task: DistributedTask) -> RunOutcome:
             raise err.__cause__ from None
         # A store that cannot take the claim (full, read-only) is not helped by Dask retrying the
         # task (nor by a "Compute Failed" traceback per try): the driver stops on it in one line.
+        # What failed and why, apart: the driver words the line for the store behind this URI.
         return RunOutcome(task.run.key, "FAILED", task.task_id, time.monotonic() - start,
-                          error=STORE_ERROR_PREFIX + str(err))
+                          error=f"{STORE_ERROR_PREFIX}{err.what}\t{err.cause}" if err.what else
+                          STORE_ERROR_PREFIX + str(err))
     # The kernel is a child of this process and inherits its environment; every
     # task of this worker computes the same count, so concurrent tasks agree.
     for name in THREAD_ENV_VARS:
@@ -826,7 +829,7 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
         with _environment({**_QUIET_MLFLOW, **local_server}), \
                 open_cluster(scheduler, workers) as (dask_client, cluster):
             task_uri, server = starting.result()
-            with store_operation(task_uri, "create the parent run"):
+            with store_operation(task_uri, "create the parent run", store=uri):
                 client = make_client(task_uri)
                 report.parent_run_id = create_parent_run(
                     client, report.experiment_id, grid, force=force, n_to_run=len(to_run)
@@ -841,7 +844,7 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
             try:
                 _run_tasks(report, _Submission(
                     grid=grid, to_run=to_run, client=client, dask_client=dask_client, cluster=cluster,
-                    task_uri=task_uri, **submission,
+                    task_uri=task_uri, store_uri=uri, **submission,
                 ))
             except BaseException:
                 report.interrupted = True  # the parent ends KILLED, not FINISHED
@@ -860,6 +863,14 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
         pool.shutdown(wait=False)
 
 
+def _worker_store_error(error: str, job: _Submission) -> StoreError:
+    """The worker's store failure (``StoreError: what<TAB>cause``) as the driver's one line."""
+    what, tab, cause = error[len(STORE_ERROR_PREFIX):].partition("\t")
+    if not tab:  # worded on the worker already
+        return StoreError(what)
+    return store_error(job.task_uri, what, cause, store=job.store_uri)
+
+
 @dataclass(frozen=True)
 class _Submission:
     """What :func:`_run_tasks` needs besides the report: the keys, the clients, the run settings."""
@@ -870,6 +881,7 @@ class _Submission:
     dask_client: Client
     cluster: LocalCluster | None
     task_uri: str
+    store_uri: str  # the store the user named (task_uri may be this driver's server in front of it)
     output_root: str | os.PathLike | None
     progress: bool
     kernel_name: str
@@ -924,7 +936,7 @@ def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futur
 
     try:
         for planned in job.to_run:
-            with store_operation(job.task_uri, f"create the child run of {planned.key.name}"):
+            with store_operation(job.task_uri, f"create the child run of {planned.key.name}", store=job.store_uri):
                 first = create_child_run(
                     job.client, report.experiment_id, job.grid, planned.key,
                     parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
@@ -954,11 +966,11 @@ def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futur
         for future in as_completed(list(futures.values()), timeout=job.timeout_s):
             key = key_of[future.key]
             task = tasks[key]
-            with store_operation(job.task_uri, f"record the outcome of {key.name}"):
+            with store_operation(job.task_uri, f"record the outcome of {key.name}", store=job.store_uri):
                 if future.status == "finished":
                     outcome = future.result()
                     if outcome.status == "FAILED" and (outcome.error or "").startswith(STORE_ERROR_PREFIX):
-                        raise StoreError(outcome.error[len(STORE_ERROR_PREFIX):])  # its run is ended below
+                        raise _worker_store_error(outcome.error, job)  # its run is ended below
                 else:  # KilledWorker after allowed-failures, or an exception after the retries
                     error = _future_error(future)
                     _end_open_attempts(job.client, report.experiment_id, task.task_id, "FAILED",
@@ -1000,7 +1012,7 @@ def _end_unfinished(report: GridReport, job: _Submission, tasks: dict, futures: 
         if key in outcomes:
             continue
         # A store that fails here (full, read-only) is a StoreError like any other: one line.
-        with store_operation(job.task_uri, f"end the run of {key.name}"):
+        with store_operation(job.task_uri, f"end the run of {key.name}", store=job.store_uri):
             # On a cluster this driver does not own, a run already started may
             # still finish and end itself; SCHEDULED ones never start.
             if job.cluster is not None:

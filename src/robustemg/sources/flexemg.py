@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from ..augment import AUGMENTATIONS
 from ..data import flexemg as fx
 from ..data.geometry import ArrayGeometry
 from ..data.loader import SegmentTable
 from ..data.segments import DatabaseError, Segments
+from ..names import AUGMENTATIONS
 from .base import Data, Source, register_source
 
 __all__ = [
