@@ -4,6 +4,83 @@ A tracked reproduction of Tyacke et al., "From Unstable Contacts to Stable
 Control: A Deep Learning Paradigm for HD-sEMG in Neurorobotics": a 3D CNN and a
 3D Dilated Efficient CapsNet trained on ring-stratified channel-dropout and
 electrode-shift augmentation, evaluated under 0-75% electrode dropout.
+
+The package's face: what a researcher uses from plain arrays, one import away
+(``import robustemg as rg; rg.evaluate_dropout(...)``; docs/api.md shows the path
+arrays -> masks -> model -> protocol). Each name is imported from its stage on
+first use, so ``import robustemg`` stays cheap (no torch) and a stage's own
+imports never pass through here.
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 __version__ = "0.1.0"
+
+#: Public name -> the module that defines it (imported on first access).
+_EXPORTS: dict[str, str] = {
+    # data: the segments every stage takes
+    "Segments": "robustemg.data.segments",
+    "window_params": "robustemg.windows",
+    # preprocessing
+    "bandpass": "robustemg.preprocess",
+    "fit_zscore": "robustemg.preprocess",
+    "apply_zscore": "robustemg.preprocess",
+    "rectify": "robustemg.preprocess",
+    # augmentation: masks and shift patches
+    "TEST_RATES": "robustemg.augment",
+    "TRAIN_RATES": "robustemg.augment",
+    "PATCH_SIZE": "robustemg.augment",
+    "MaskBanks": "robustemg.augment",
+    "make_mask_banks": "robustemg.augment",
+    "ring_masks": "robustemg.augment",
+    "training_masks": "robustemg.augment",
+    "shift_offsets": "robustemg.augment",
+    "center_offset": "robustemg.augment",
+    "parse_augmentation": "robustemg.augment",
+    # models
+    "CNN3D": "robustemg.models.cnn3d",
+    "CapsNet3D": "robustemg.models.capsnet3d",
+    "build_model": "robustemg.models",
+    "LDADecoder": "robustemg.models.lda",
+    "fit_lda": "robustemg.lda_training",
+    # training
+    "TrainConfig": "robustemg.train",
+    "Trainer": "robustemg.train",
+    "WindowDataset": "robustemg.datasets",
+    "SegmentDataset": "robustemg.datasets",
+    "BatchLoader": "robustemg.datasets",
+    # evaluation: the dropout protocol and its statistics
+    "ProtocolResult": "robustemg.evaluate",
+    "evaluate_dropout": "robustemg.evaluate",
+    "evaluate_dropout_lda": "robustemg.lda_protocol",
+    "compare_rates": "robustemg.stats",
+    "compare_rates_paired": "robustemg.stats",
+    "rank_biserial": "robustemg.stats",
+    # faults: contact faults, the quality monitor, mitigation
+    "FAULT_TYPES": "robustemg.faults",
+    "inject_fault": "robustemg.faults",
+    "QualityThresholds": "robustemg.quality",
+    "QualityMonitor": "robustemg.quality",
+    "mitigate": "robustemg.mitigation",
+    # real time
+    "StreamingDecoder": "robustemg.realtime.decoder",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    """Import ``name`` from its module on first access (PEP 562), then keep it here."""
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'robustemg' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
