@@ -1,11 +1,22 @@
-"""The package's import graph, lazy imports inside functions included, has no cycles."""
+"""The package's import graph, lazy imports inside functions included: no cycles, no upward import.
+
+The stages are the folders of ``src/robustemg``, lowest first, in the order of the
+layout tree in docs/design.md (the one place that order is written): a module may
+import from its own stage and the stages before it, never from one after it.
+"""
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
+import pytest
+
 SRC = Path(__file__).resolve().parents[1] / "src"
+DESIGN = SRC.parent / "docs" / "design.md"
+#: Top-level modules that belong to no stage: the package's face and ``python -m``.
+UNSTAGED = {"robustemg", "robustemg.__main__"}
 
 
 def import_graph(src: Path = SRC) -> dict[str, set[str]]:
@@ -92,4 +103,65 @@ def test_drivers_share_runs_and_nothing_imports_them_back():
     graph = import_graph()
     drivers = {"robustemg.orchestration.local", "robustemg.orchestration.cluster"}
     importers = {name for name, deps in graph.items() if deps & drivers}
-    assert importers <= {"robustemg.cli"}, importers
+    assert all(name == "robustemg.cli" or name.startswith("robustemg.cli.") for name in importers), importers
+
+
+def stage_order(design: Path = DESIGN) -> list[str]:
+    """The stage folders, lowest first: the first-level folders of design.md's layout tree.
+
+    The tree is the fenced block after the ``<!-- stages -->`` marker; a first-level
+    entry is a line ``├── name/`` or ``└── name/``.
+    """
+    match = re.search(r"<!-- stages -->\s*```[a-z]*\n(.*?)```", design.read_text(), re.S)
+    assert match, f"{design}: no layout tree after a <!-- stages --> marker"
+    stages = re.findall(r"^[├└]── (\w+)/", match.group(1), re.M)
+    assert len(stages) == len(set(stages)) >= 2, f"{design}: stage tree lists {stages}"
+    return stages
+
+
+def stage_violations(graph: dict[str, set[str]], stages: list[str]) -> tuple[list[str], list[str]]:
+    """``(modules outside every stage, "a (s) imports b (t)" for every upward import)``."""
+    rank = {stage: i for i, stage in enumerate(stages)}
+
+    def stage_of(module: str) -> str | None:
+        parts = module.split(".")
+        return parts[1] if len(parts) > 1 and parts[1] in rank else None
+
+    unstaged = sorted(m for m in graph if m not in UNSTAGED and stage_of(m) is None)
+    upward = []
+    for module, deps in sorted(graph.items()):
+        own = stage_of(module)
+        for dep in sorted(deps):
+            theirs = stage_of(dep)
+            if own is not None and theirs is not None and rank[theirs] > rank[own]:
+                upward.append(f"{module} ({own}) imports {dep} ({theirs})")
+    return unstaged, upward
+
+
+def test_stage_check_finds_an_upward_lazy_import_and_an_unstaged_module(tmp_path):
+    package = tmp_path / "robustemg"
+    for folder in ("data", "models"):
+        (package / folder).mkdir(parents=True)
+        (package / folder / "__init__.py").write_text("")
+    (package / "__init__.py").write_text("")
+    (package / "data" / "loader.py").write_text("def f():\n    from ..models.net import Net\n")
+    (package / "models" / "net.py").write_text("from robustemg.data import loader\n")
+    (package / "helpers.py").write_text("")
+    design = tmp_path / "design.md"
+    design.write_text("<!-- stages -->\n```\nsrc/robustemg/\n├── data/   a\n│   └── x.py\n└── models/  b\n```\n")
+    assert stage_order(design) == ["data", "models"]
+    unstaged, upward = stage_violations(import_graph(tmp_path), stage_order(design))
+    assert unstaged == ["robustemg.helpers"]
+    assert upward == ["robustemg.data.loader (data) imports robustemg.models.net (models)"]
+
+
+def test_no_module_imports_from_a_stage_above_its_own():
+    stages = stage_order()
+    graph = import_graph()
+    top_level = sorted(m for m in graph if m.count(".") == 1 and m not in UNSTAGED and m.split(".")[1] not in stages)
+    if top_level:
+        pytest.skip(f"the stage layout is not applied yet ({len(top_level)} top-level modules, e.g. "
+                    f"{top_level[0]}); the lead applies it with relayout.py (issue 23)")
+    unstaged, upward = stage_violations(graph, stages)
+    assert not unstaged, f"modules outside every stage folder of docs/design.md: {unstaged}"
+    assert not upward, "imports from a stage above:\n" + "\n".join(upward)
