@@ -15,7 +15,6 @@ imports never pass through here.
 from __future__ import annotations
 
 import importlib
-from typing import Any
 
 __version__ = "0.1.0"
 
@@ -72,7 +71,7 @@ _EXPORTS: dict[str, str] = {
 __all__ = ["__version__", *_EXPORTS]
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> object:
     """Import ``name`` from its module on first access (PEP 562), then keep it here."""
     module = _EXPORTS.get(name)
     if module is None:
