@@ -12,10 +12,6 @@ first use, so ``import robustemg`` stays cheap (no torch) and a stage's own
 imports never pass through here.
 """
 
-from __future__ import annotations
-
-import importlib
-
 __version__ = "0.1.0"
 
 #: Public name -> the module that defines it (imported on first access).
@@ -76,7 +72,8 @@ def __getattr__(name: str) -> object:
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'robustemg' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
+    # __import__ (a builtin) rather than importlib: importing the package stays at one module.
+    value = getattr(__import__(module, fromlist=[name]), name)
     globals()[name] = value
     return value
 
