@@ -811,10 +811,21 @@ class QualityMonitor:
         limit = np.choose(which, self._neighbour_by_level)  # the reference at each window's level
         neighbour = live & (disagree > th.neighbour_ratio * limit)
         # Second pass without the first pass's suspects: a healthy channel beside a bad
-        # one disagrees only through that neighbour, and is cleared here.
-        disagree, _, _ = self._neighbour_scores(band, live & ~neighbour, closest=False)
-        neighbour = live & (disagree > th.neighbour_ratio * limit)
-        bridge = live & ~neighbour & (closest < th.bridge_ratio)
+        # one disagrees only through that neighbour, and is cleared here. A channel whose
+        # live neighbours were all suspects (a humming contact beside a held one: its
+        # other neighbours disagree through it) has no second opinion: its first stands where it
+        # disagrees more than any of those neighbours (it is the source; a healthy channel amid
+        # bad ones disagrees less than they do).
+        ratio1 = np.where(neighbour, disagree / (th.neighbour_ratio * limit), 0.0)
+        loudest_nb = np.zeros_like(ratio1)
+        for nb, ok in _neighbour_views(ratio1):
+            loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
+        disagree2, _, _ = self._neighbour_scores(band, live & ~neighbour, closest=False)
+        first_stands = neighbour & (ratio1 > loudest_nb)
+        neighbour = live & np.where(np.isnan(disagree2), first_stands, disagree2 > th.neighbour_ratio * limit)
+        # A bridge is judged on the band-passed signals, so a drifting channel is not spared it
+        # (bridged to a drifting contact, a healthy one drifts too).
+        bridge = ((first == 0) | drifting) & ~neighbour & ~(held & self._fit_masked) & (closest < th.bridge_ratio)
         first = np.where(neighbour, np.int8(7), first)
         first = np.where(bridge, np.int8(8), first)
         # Channels masked from the start: every window fires, with their criterion where none other.
@@ -823,9 +834,13 @@ class QualityMonitor:
         first = np.where(motion & (first == 0), np.int8(CRITERIA.index("motion") + 1), first)
         fired = first > 0
         windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
-        holds = {CRITERIA.index("low_freq") + 1: windows(th.low_freq_hold_s), int(drift_code): windows(th.low_freq_hold_s),
-                 CRITERIA.index("motion") + 1: windows(th.motion_hold_s)}
-        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, holds=holds)
+        # Clean windows each fired window asks for before the flag clears: the longest hold of
+        # the criteria that fired in it, not only of the one that names it (a motion burst
+        # also fires rms_high or neighbour, which come first in the order).
+        need = np.full(fired.shape, th.m, dtype=np.int64)
+        need = np.where(tests[5] | (first == drift_code), max(th.m, windows(th.low_freq_hold_s)), need)
+        need = np.where(motion, np.maximum(need, windows(th.motion_hold_s)), need)
+        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, need=need)
         drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
         bad |= fit_masked
@@ -899,12 +914,13 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
 
 
 def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
-                holds: dict[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                holds: dict[int, int] | None = None, need: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Flag after k of the last n windows fired; clear after m clean windows (axis 1 is time).
 
     A flag whose episode (or the n windows that raised it) saw a criterion
     code of ``holds`` clears after that code's number of clean windows instead
-    (the longest of those seen).
+    (the longest of those seen). ``need`` (the shape of ``fired``): the clean
+    windows each fired window asks for, given directly (``holds`` then unused).
     """
     n_win = fired.shape[1]
     bad = np.zeros_like(fired)
@@ -915,13 +931,15 @@ def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
     lookup = np.full(len(CRITERIA) + 1, m, dtype=np.int64)
     for code, windows in (holds or {}).items():
         lookup[code] = max(m, int(windows))
-    need_w = np.where(fired, lookup[first.astype(np.int64)], m)  # clean windows each fired window asks for
-    need = np.full(state.shape, m, dtype=np.int64)
+    if need is None:
+        need = lookup[first.astype(np.int64)]
+    need_w = np.where(fired, np.maximum(need, m), m)  # clean windows each fired window asks for
+    hold = np.full(state.shape, m, dtype=np.int64)  # clean windows the current episode asks for
     for w in range(n_win):
         recent = fired[:, max(0, w - n + 1) : w + 1].sum(axis=1)
         clean_run = np.where(fired[:, w], 0, clean_run + 1)
-        need = np.where(state, np.maximum(need, need_w[:, w]), need_w[:, max(0, w - n + 1) : w + 1].max(axis=1))
-        state = np.where(state, clean_run < need, recent >= k)
+        hold = np.where(state, np.maximum(hold, need_w[:, w]), need_w[:, max(0, w - n + 1) : w + 1].max(axis=1))
+        state = np.where(state, clean_run < hold, recent >= k)
         reason = np.where(fired[:, w], first[:, w], reason)
         bad[:, w] = state
         crit[:, w] = np.where(state, reason, 0)
