@@ -239,3 +239,84 @@ def test_real_session_2_channels_16_and_56_drift_from_the_start():
         assert rep.flagged[:, :, 0][(slice(None), slice(None), *where[ch])].mean() > 0.5
     masked = {ch: rep.bad[:, :, 0][(slice(None), slice(None), *where[ch])].mean() for ch in (16, 56)}
     assert masked[16] > masked[56]
+
+
+def _motion_bursts(n_seg, t, fs, starts_s, duration_s, amp_mv, seed):
+    """0.5-20 Hz noise under Hann envelopes starting at ``starts_s``, ``amp_mv`` RMS within a burst,
+    shape (n_seg, t)."""
+    rng = np.random.default_rng(seed)
+    sos = scipy.signal.butter(2, [0.5, 20.0], btype="band", fs=fs, output="sos")
+    base = scipy.signal.sosfilt(sos, rng.standard_normal((n_seg, t + 1000)), axis=1)[:, 1000:]
+    base /= base.std(axis=1, keepdims=True)
+    env = np.zeros(t)
+    n = int(duration_s * fs)
+    for s in starts_s:
+        a = int(s * fs)
+        env[a : a + n] = np.hanning(n)[: t - a]
+    return amp_mv * base * env
+
+
+@pytest.fixture(scope="module")
+def motion_case():
+    """A clean array (the bad contacts replaced by healthy ones' copies), contact (4, 4) with a
+    motion burst every 0.8 s from 0.5 s on (0.2 s each, 2 mV) in the scored segments."""
+    x = _array_with_bad_contacts(n_seg=6, seed=2)
+    x[:, :, :, 2, 3] = x[:, :, :, 1, 3]
+    x[:, :, :, 5, 5] = x[:, :, :, 4, 5]
+    x[:, :, :, 6, 1] = x[:, :, :, 7, 1]
+    x[:, :, :, 2, 3] += 0.2 * x.std() * np.random.default_rng(9).standard_normal(x.shape[2])  # not bridged
+    x[:, :, :, 5, 5] += 0.2 * x.std() * np.random.default_rng(10).standard_normal(x.shape[2])
+    x[:, :, :, 6, 1] += 0.2 * x.std() * np.random.default_rng(11).standard_normal(x.shape[2])
+    starts = np.arange(0.5, 2.6, 0.8)
+    moved = x[3:].copy()
+    moved[:, 0, :, 4, 4] += _motion_bursts(3, x.shape[2], 1000.0, starts, 0.2, 2.0, seed=3)
+    return x, moved, starts
+
+
+def test_a_moving_contact_is_flagged_by_motion_and_held_between_bursts(motion_case):
+    from robustemg.quality import CRITERIA
+
+    x, moved, starts = motion_case
+    monitor = QualityMonitor(1000.0).fit(x[:3])
+    assert not monitor.bad_at_fit_
+    rep = monitor.score(moved)
+    w = monitor.window_samples / 1000.0
+    span = slice(int((starts[0] + 0.2) / w), int((starts[-1] + 0.2) / w))  # first burst's end to the last's
+    assert rep.bad[:, span, 0, 4, 4].mean() > 0.95
+    assert (rep.criterion[:, :, 0, 4, 4] == CRITERIA.index("motion") + 1).any()
+    healthy = np.ones((8, 8), dtype=bool)
+    healthy[4, 4] = False
+    assert rep.bad[:, :, 0][:, :, healthy].mean() < 0.01
+    # Without the criterion the gaps between bursts (0.6 s) are not held: the others clear after m.
+    off = QualityMonitor(1000.0, QualityThresholds(motion_jump=1e9)).fit(x[:3]).score(moved)
+    assert off.bad[:, span, 0, 4, 4].mean() < rep.bad[:, span, 0, 4, 4].mean() - 0.2
+    assert not (off.criterion == CRITERIA.index("motion") + 1).any()
+
+
+def test_motion_of_the_whole_array_is_not_one_contact_moving(motion_case):
+    """The jump is against the grid's median jump in the same window: a movement that shifts every
+    contact alike (the arm, the cable) moves the median too."""
+    x, moved, starts = motion_case
+    monitor = QualityMonitor(1000.0).fit(x[:3])
+    one = monitor.features(moved)["jump"][:, :, 0]
+    common = x[3:].copy()
+    common += _motion_bursts(3, x.shape[2], 1000.0, starts, 0.2, 2.0, seed=3)[:, None, :, None, None]
+    every = monitor.features(common)["jump"][:, :, 0]
+    th = monitor.thresholds
+    assert one[..., 4, 4].max() > 10 * th.motion_jump
+    assert every.max() < th.motion_jump
+
+
+def test_hysteresis_holds_as_long_as_the_longest_criterion_that_fired():
+    from robustemg.quality import _hysteresis
+
+    fired = np.zeros(12, dtype=bool)
+    fired[[1, 2]] = True
+    fired = fired[None, :, None]
+    first = fired.astype(np.int8) * 4  # named rms_high ...
+    short, _ = _hysteresis(fired, first, k=2, n=3, m=2)
+    need = np.where(fired, 6, 2)  # ... but a criterion with a 6-window hold fired too
+    long, crit = _hysteresis(fired, first, k=2, n=3, m=2, need=need)
+    assert short[0, :, 0].tolist() == [False, False, True, True, False] + [False] * 7
+    assert long[0, :, 0].tolist() == [False, False] + [True] * 6 + [False] * 4  # 6 clean windows to clear
+    assert (crit[long] == 4).all()
