@@ -99,6 +99,7 @@ bins) unless set; :attr:`QualityMonitor.mains_hz_` holds it.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -199,6 +200,7 @@ class QualityThresholds:
     release_s: float = 20.0
     drift_release_s: float = 5.0
     active_ratio: float = 2.0
+    neighbour_array: float = 2.0
     motion_jump: float = 30.0
     motion_ratio: float = 10.0
     motion_hold_s: float = 1.0
@@ -796,9 +798,9 @@ class QualityMonitor:
             f["band_rms"] > th.rms_high * q99["band_rms"],
             f["band_rms"] < th.rms_low * q01["band_rms"],
             # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
-            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~known,
+            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
         ]
-        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~known
+        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~drifting
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
@@ -820,9 +822,23 @@ class QualityMonitor:
         loudest_nb = np.zeros_like(ratio1)
         for nb, ok in _neighbour_views(ratio1):
             loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
-        disagree2, _, _ = self._neighbour_scores(band, live & ~neighbour, closest=False)
+        live2 = live & ~neighbour
+        disagree2, _, _ = self._neighbour_scores(band, live2, closest=False)
         first_stands = neighbour & (ratio1 > loudest_nb)
-        neighbour = live & np.where(np.isnan(disagree2), first_stands, disagree2 > th.neighbour_ratio * limit)
+        # Against the array too: at least neighbour_array x the grid's median disagreement in the
+        # same window (its live channels). The per-channel references are the training
+        # session's; after the array is put on again a contact's disagreement shifts by its own
+        # impedance (session 1 -> 2 and 3: 1.7% of the channel-windows, median 2x the grid's),
+        # while a noisy or humming contact stands 3-30x above the grid's.
+        with warnings.catch_warnings():  # a window whose grid has no live channel left: NaN, no flag
+            warnings.simplefilter("ignore", RuntimeWarning)
+            grid1 = self._grid_median(np.where(live, disagree, np.nan), None)
+            grid2 = self._grid_median(np.where(live2, disagree2, np.nan), None)
+        neighbour = live & np.where(
+            np.isnan(disagree2),
+            first_stands & (disagree >= th.neighbour_array * grid1),
+            (disagree2 > th.neighbour_ratio * limit) & (disagree2 >= th.neighbour_array * grid2),
+        )
         # A bridge is judged on the band-passed signals, so a drifting channel is not spared it
         # (bridged to a drifting contact, a healthy one drifts too).
         bridge = ((first == 0) | drifting) & ~neighbour & ~(held & self._fit_masked) & (closest < th.bridge_ratio)
