@@ -320,3 +320,26 @@ def test_hysteresis_holds_as_long_as_the_longest_criterion_that_fired():
     assert short[0, :, 0].tolist() == [False, False, True, True, False] + [False] * 7
     assert long[0, :, 0].tolist() == [False, False] + [True] * 6 + [False] * 4  # 6 clean windows to clear
     assert (crit[long] == 4).all()
+
+
+def test_neighbour_criterion_is_judged_against_the_array_too(motion_case):
+    """Every contact noisier than in training (another wearing) is not a fault of each; one contact
+    far noisier than its grid is."""
+    from robustemg.quality import CRITERIA
+
+    x, _, _ = motion_case
+    rng = np.random.default_rng(4)
+    worn_again = x[3:] + 0.8 * x.std() * rng.standard_normal(x[3:].shape)
+    one_bad = worn_again.copy()
+    one_bad[:, 0, :, 3, 5] += 4 * x.std() * rng.standard_normal(one_bad.shape[2])
+    nb = CRITERIA.index("neighbour") + 1
+    default = QualityMonitor(1000.0).fit(x[:3])
+    per_channel = QualityMonitor(1000.0, QualityThresholds(neighbour_array=1e-6)).fit(x[:3])
+    share = lambda rep: (rep.criterion[:, 2:, 0] == nb).mean()  # noqa: E731
+    assert share(per_channel.score(worn_again)) > 0.2  # the training references alone: flagged widely
+    assert share(default.score(worn_again)) < 0.02
+    rep = default.score(one_bad)
+    assert rep.bad[:, 2:, 0, 3, 5].mean() > 0.95
+    others = np.ones((8, 8), dtype=bool)
+    others[3, 5] = False
+    assert rep.bad[:, 2:, 0][:, :, others].mean() < 0.05

@@ -32,13 +32,29 @@ fires names the flag):
    band-passed window, above ``neighbour_ratio`` times the channel's
    training 99th percentile at the same activity level (training windows in
    6 bins of the interpolation's RMS: at rest the neighbours' independent
-   noise makes healthy disagreement high, in movement low). It runs twice:
+   noise makes healthy disagreement high, in movement low), and at least
+   ``neighbour_array`` times the grid's median disagreement in the same
+   window (the per-channel references are the training session's; another
+   wearing shifts each contact's disagreement with its impedance, while a
+   noisy or humming contact stands 3-30 times above its grid). It runs twice:
    the second pass leaves the first pass's suspects out of the
-   interpolation, so a healthy channel beside a bad one is cleared. Farago &
-   Chan 2023 found this test far ahead of RMS rules.
+   interpolation, so a healthy channel beside a bad one is cleared; a channel
+   whose live neighbours were all suspects keeps its first verdict where it
+   disagrees more than each of them (it is the source). Farago & Chan 2023
+   found this test far ahead of RMS rules.
 7. ``bridge``: a neighbour identical to the channel,
    ``RMS(x - x_nb) / RMS(x)`` below ``bridge_ratio`` (a gel bridge; healthy
-   neighbours differ by their own noise at least).
+   neighbours differ by their own noise at least); judged on drifting
+   channels too (a contact bridged to a drifting one drifts with it).
+8. ``motion`` (named only where no other criterion fires): the window's jump
+   of the low-passed (below ``lf_hz``) signal, ``sqrt(var + step**2)`` with
+   ``step`` the change of its mean from the last window, over the grid's
+   median jump in the same window, above ``motion_jump`` and above
+   ``motion_ratio`` times the channel's training 99th percentile of that
+   ratio. A motion burst moves one contact by mV while its grid's slow signal
+   moves by uV; a movement that shifts the whole array (arm, cable) moves the
+   median too. Drifting channels are spared (their drift is what the
+   decoder's band-pass removes).
 
 Reference statistics are per channel, each clipped to within
 ``reference_spread`` times the grid's median of that statistic, so a
@@ -46,10 +62,12 @@ channel whose training recording was itself bad (a real contact problem
 from the start) is still judged against its grid.
 
 Hysteresis: a channel is flagged once at least ``k`` of its last ``n``
-windows fired a criterion, and cleared after ``m`` clean windows in a row
-(``low_freq_hold_s`` of clean windows where the flag's episode saw ``low_freq``
-or ``drift``: motion artefacts come in bursts 0.25-1 s apart, and a contact
-that moved is suspect between them).
+windows fired a criterion, and cleared after ``m`` clean windows in a row, or
+longer where the flag's episode saw a criterion with a hold (whichever
+criterion named the window: a motion burst fires ``rms_high`` or
+``neighbour`` too): ``low_freq_hold_s`` for ``low_freq`` and ``drift``,
+``motion_hold_s`` for ``motion`` (motion artefacts come in bursts 0.25-1 s
+apart, and a contact that moved is suspect between them).
 
 The array (real contacts are often bad for a whole session, in the training
 recordings too, where the per-channel references cannot see them):
@@ -72,6 +90,9 @@ recordings too, where the per-channel references cannot see them):
   the last ``span_s`` (the grid median over the channels not bad at fit), so
   a channel that drifts, hums or goes flat relative to its neighbours is
   flagged whatever its history (criteria ``drift``, ``powerline``, ``flat``).
+  The grid's median there is trimmed (``grid_trim``: taken again over the
+  channels within [median / trim, median * trim] of the first), so a quarter
+  of the grid gone loud does not make the rest look flat.
 * Flagged is not always masked. :attr:`QualityReport.bad` is the mask for
   decoding; :attr:`QualityReport.flagged` adds the channels that are flagged
   only. The rule for a drifting channel: the decoder sees its band-passed
@@ -80,7 +101,7 @@ recordings too, where the per-channel references cannot see them):
   running band-passed RMS >= ``drift_band`` x the grid median (the drift
   leaks into the band or the contact adds artefacts there), or one of the
   band-passed window criteria fires (flat, clipping, powerline, rms_high,
-  rms_low). ``low_freq`` (the drift itself) and ``neighbour`` (the leak of a
+  rms_low, bridge). ``low_freq`` and ``motion`` (the drift itself) and ``neighbour`` (the leak of a
   drift of tens of mV through the monitor's order-2 band edge at 10 Hz makes
   its disagreement high where the decoder's order-4 band-pass sees EMG) do not
   mask a drifting channel. Other array criteria (``flat``, ``powerline``) and
@@ -159,6 +180,12 @@ class QualityThresholds:
         ``drift_release_s`` of them. Subject 1's drifting contacts drift with
         one or two of the four gestures and read like their grid for up to 15 s
         between, hence the long ``release_s``.
+    neighbour_array : float
+        The ``neighbour`` criterion also needs the disagreement at least this
+        many times the grid's median disagreement in the window.
+    grid_trim : float
+        The array criteria's grid median at score, trimmed to the channels
+        within [median / trim, median * trim] of it.
     motion_jump, motion_ratio, motion_hold_s
         The ``motion`` criterion: the window's change of the low-passed
         (below ``lf_hz``) signal against the grid's median change in the same
@@ -201,6 +228,7 @@ class QualityThresholds:
     drift_release_s: float = 5.0
     active_ratio: float = 2.0
     neighbour_array: float = 2.0
+    grid_trim: float = 3.0
     motion_jump: float = 30.0
     motion_ratio: float = 10.0
     motion_hold_s: float = 1.0
@@ -220,6 +248,8 @@ class QualityThresholds:
         for name in ("drift_low_share", "fit_share"):
             if getattr(self, name) > 1:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected a share in (0, 1]")
+        if self.grid_trim <= 1:
+            raise ValueError(f"grid_trim={self.grid_trim!r}: expected above 1 (a band around the median)")
         if self.low_hz >= self.high_hz:
             raise ValueError(f"low_hz={self.low_hz}, high_hz={self.high_hz}: expected low_hz < high_hz")
 
@@ -769,7 +799,7 @@ class QualityMonitor:
         band = f.pop("_band")
         span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
         excl = self._fit_bad
-        med = {k: self._grid_median(v, excl, trim=3.0) for k, v in span.items()}
+        med = {k: self._grid_median(v, excl, trim=th.grid_trim) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
         healthy, against = self._health_evidence(raw_ratio, span, med)
