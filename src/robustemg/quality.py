@@ -228,6 +228,8 @@ class QualityThresholds:
     drift_release_s: float = 5.0
     active_ratio: float = 2.0
     neighbour_array: float = 2.0
+    flat_grid: float = 0.5
+    powerline_grid: float = 3.0
     grid_trim: float = 3.0
     motion_jump: float = 30.0
     motion_ratio: float = 10.0
@@ -809,7 +811,12 @@ class QualityMonitor:
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
         none = np.zeros_like(drift_a)
-        held = self._latch(none, healthy, against, self._fit_bad, th.release_s, sequential)
+        # Released, a channel that drifted at fit is held again on the evidence that released it
+        # the other way (raw RMS at least half-way to the criterion, geometrically, the grid active,
+        # mostly below lf_hz): a Schmitt trigger, so a contact that drifts with some gestures only
+        # is not let go for the rest of the wearing by one quiet stretch.
+        again = fit_drift & against & (span["low_share"] >= th.drift_low_share)
+        held = self._latch(again, healthy, against, self._fit_bad, th.release_s, sequential)
         drifting = self._latch(drift_a, healthy, against, none[0, 0], th.drift_release_s, sequential)
         known = held & fit_drift  # drifting since the fit: masked by its band-passed signal only
         drifting |= known
@@ -820,10 +827,16 @@ class QualityMonitor:
         band_high = span["band_rms"] >= th.drift_band * med["band_rms"]
         q01 = {k: v[0] for k, v in ref.items()}
         q99 = {k: v[2] for k, v in ref.items()}
+        # The per-channel flat and hum tests also against the grid in the same window: the
+        # references are the training session's, and a quieter wearing or a hum on the whole array
+        # (another session's mains) is no contact's fault.
+        grid_raw = self._grid_median(f["raw_std"], excl)
+        grid_hum = self._grid_median(f["powerline"], excl)
         tests = [
-            (f["raw_std"] < th.flat_ratio * q01["raw_std"]) | flat_a,
+            ((f["raw_std"] < th.flat_ratio * q01["raw_std"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
             f["clip_run"] >= th.clip_run_s,
-            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share))
+            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share)
+             & (f["powerline"] >= th.powerline_grid * grid_hum))
             | hum_a,
             f["band_rms"] > th.rms_high * q99["band_rms"],
             f["band_rms"] < th.rms_low * q01["band_rms"],
