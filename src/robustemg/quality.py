@@ -170,16 +170,23 @@ class QualityThresholds:
         The array criteria (see the module docstring); ``fit_share`` is the
         share of training segments a criterion must fail in for the channel
         to be bad at fit.
-    release_s, drift_release_s, active_ratio
-        A channel bad at fit is released only after ``release_s`` of windows
+    release_s, drift_release_s, fit_release_s, active_ratio
+        A channel bad at fit by ``drift`` is released only after ``release_s`` of windows
         that show it healthy against its grid while the grid is active (its
         running band-passed RMS at least ``active_ratio`` times its quietest so
         far in the segment), with no window against it in between (windows at
         rest count neither way: at rest a contact that drifts or goes flat with
         movement looks like its grid); a drift found at score after
-        ``drift_release_s`` of them. Subject 1's drifting contacts drift with
+        ``drift_release_s`` of them, one bad at fit by another criterion (flat,
+        powerline, neighbour: it reads so in any movement) after
+        ``fit_release_s``. Subject 1's drifting contacts drift with
         one or two of the four gestures and read like their grid for up to 15 s
         between, hence the long ``release_s``.
+    drift_again : float
+        Once released, a channel that drifted at fit is held again (for
+        ``release_s``) by a window whose running raw RMS is at least this many
+        times the grid's (below ``drift_rms``: a Schmitt trigger), the grid
+        active, at least ``drift_low_share`` of it below ``lf_hz``.
     neighbour_array : float
         The ``neighbour`` criterion also needs the disagreement at least this
         many times the grid's median disagreement in the window.
@@ -226,6 +233,8 @@ class QualityThresholds:
     fit_share: float = 0.5
     release_s: float = 20.0
     drift_release_s: float = 5.0
+    fit_release_s: float = 5.0
+    drift_again: float = 5.0
     active_ratio: float = 2.0
     neighbour_array: float = 2.0
     flat_grid: float = 0.5
@@ -648,7 +657,8 @@ class QualityMonitor:
         ``healthy`` windows with no window ``against`` in between; arrays (S, N, G, R, C), time on
         axis 1. ``sequential``: the segments are consecutive (the state and the evidence carry on
         from one segment's end to the next one's start; ``start_on`` holds at the first one)."""
-        n_release = max(1, int(round(release_s * self.fs / self.window_samples)))
+        # release_s: seconds, a number or per channel (G, R, C).
+        n_release = np.maximum(1, np.round(np.asarray(release_s) * self.fs / self.window_samples)).astype(np.int64)
         n_seg, n_win = trigger.shape[:2]
         out = np.zeros(trigger.shape, dtype=bool)
         groups = [np.arange(n_seg)] if not sequential else [np.array([s]) for s in range(n_seg)]
@@ -811,12 +821,14 @@ class QualityMonitor:
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
         none = np.zeros_like(drift_a)
-        # Released, a channel that drifted at fit is held again on the evidence that released it
-        # the other way (raw RMS at least half-way to the criterion, geometrically, the grid active,
-        # mostly below lf_hz): a Schmitt trigger, so a contact that drifts with some gestures only
-        # is not let go for the rest of the wearing by one quiet stretch.
-        again = fit_drift & against & (span["low_share"] >= th.drift_low_share)
-        held = self._latch(again, healthy, against, self._fit_bad, th.release_s, sequential)
+        # A drift (with some gestures only) needs release_s of evidence; a flat, humming or
+        # disagreeing contact reads so in any movement, and is let go after fit_release_s.
+        release = np.where(fit_drift, th.release_s, th.fit_release_s)
+        # Released, a channel that drifted at fit is held again where it drifts again at
+        # drift_again x the grid's raw RMS (below drift_rms: a Schmitt trigger, so a contact that
+        # drifts with some gestures only is not let go by one quiet stretch), the grid active.
+        again = fit_drift & against & (raw_ratio >= th.drift_again) & (span["low_share"] >= th.drift_low_share)
+        held = self._latch(again, healthy, against, self._fit_bad, release, sequential)
         drifting = self._latch(drift_a, healthy, against, none[0, 0], th.drift_release_s, sequential)
         known = held & fit_drift  # drifting since the fit: masked by its band-passed signal only
         drifting |= known
