@@ -18,7 +18,7 @@ Uses ``<repo>/../shared/real/flexemg`` (a monopolar 16 x 4 array at 1 kHz,
 
 Usage::
 
-    PYTHONPATH=src .venv/bin/python bench/faults_real.py [--masks 5] [--seed 0]
+    PYTHONPATH=src .venv/bin/python bench/faults_real.py [--masks 5] [--seed 0] [--exclude '3,4 11,4']
 """
 
 from __future__ import annotations
@@ -65,6 +65,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--recall-s", type=float, default=12.0,
                         help="seconds of each trial (from 4 s: rest, then gestures) the recall part scores")
+    parser.add_argument("--exclude", default=None,
+                        help="electrodes never faulted, 'row,col' 1-based separated by spaces (default: those "
+                             "this version flags in > 1%% of the clean windows); a fixed set draws the same masks "
+                             "for every version of the monitor")
     args = parser.parse_args(argv)
     folder = flexemg_folder(repo_root())
     if not folder.is_dir():
@@ -105,12 +109,17 @@ def main(argv=None) -> int:
 
     # 3. recall with injected faults on real backgrounds (monopolar: channel = contact).
     excluded = np.zeros((1, 16, 4), dtype=bool)
-    for r, c in [tuple(rc) for rc in np.argwhere(share > 0.01)]:
-        excluded[0, r, c] = True
+    if args.exclude is None:
+        for r, c in [tuple(rc) for rc in np.argwhere(share > 0.01)]:
+            excluded[0, r, c] = True
+    else:
+        for rc in args.exclude.split():
+            r, c = (int(v) for v in rc.split(","))
+            excluded[0, r - 1, c - 1] = True
     rng = np.random.default_rng(args.seed)
     healthy = np.flatnonzero(~excluded.reshape(-1))
     print(f"\nrecall on real backgrounds: 25% of the electrodes ({16} of 64, random, never the "
-          f"{int(excluded.sum())} flagged ones), first {args.recall_s:g} s from 4 s of each trial, {args.masks} masks per fault, trials scored by the "
+          f"{int(excluded.sum())} {'excluded' if args.exclude else 'flagged'} ones), first {args.recall_s:g} s from 4 s of each trial, {args.masks} masks per fault, trials scored by the "
           "monitor fitted on the other half:")
     print(f"  {'fault':12s} {'recall':>7s} {'electrode':>9s} {'false alarms':>12s}")
     halves = (np.arange(0, 5), np.arange(5, n_trials))
