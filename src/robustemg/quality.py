@@ -32,13 +32,29 @@ fires names the flag):
    band-passed window, above ``neighbour_ratio`` times the channel's
    training 99th percentile at the same activity level (training windows in
    6 bins of the interpolation's RMS: at rest the neighbours' independent
-   noise makes healthy disagreement high, in movement low). It runs twice:
+   noise makes healthy disagreement high, in movement low), and at least
+   ``neighbour_array`` times the grid's median disagreement in the same
+   window (the per-channel references are the training session's; another
+   wearing shifts each contact's disagreement with its impedance, while a
+   noisy or humming contact stands 3-30 times above its grid). It runs twice:
    the second pass leaves the first pass's suspects out of the
-   interpolation, so a healthy channel beside a bad one is cleared. Farago &
-   Chan 2023 found this test far ahead of RMS rules.
+   interpolation, so a healthy channel beside a bad one is cleared; a channel
+   whose live neighbours were all suspects keeps its first verdict where it
+   disagrees more than each of them (it is the source). Farago & Chan 2023
+   found this test far ahead of RMS rules.
 7. ``bridge``: a neighbour identical to the channel,
    ``RMS(x - x_nb) / RMS(x)`` below ``bridge_ratio`` (a gel bridge; healthy
-   neighbours differ by their own noise at least).
+   neighbours differ by their own noise at least); judged on drifting
+   channels too (a contact bridged to a drifting one drifts with it).
+8. ``motion`` (named only where no other criterion fires): the window's jump
+   of the low-passed (below ``lf_hz``) signal, ``sqrt(var + step**2)`` with
+   ``step`` the change of its mean from the last window, over the grid's
+   median jump in the same window, above ``motion_jump`` and above
+   ``motion_ratio`` times the channel's training 99th percentile of that
+   ratio. A motion burst moves one contact by mV while its grid's slow signal
+   moves by uV; a movement that shifts the whole array (arm, cable) moves the
+   median too. Drifting channels are spared (their drift is what the
+   decoder's band-pass removes).
 
 Reference statistics are per channel, each clipped to within
 ``reference_spread`` times the grid's median of that statistic, so a
@@ -46,10 +62,12 @@ channel whose training recording was itself bad (a real contact problem
 from the start) is still judged against its grid.
 
 Hysteresis: a channel is flagged once at least ``k`` of its last ``n``
-windows fired a criterion, and cleared after ``m`` clean windows in a row
-(``low_freq_hold_s`` of clean windows where the flag's episode saw ``low_freq``
-or ``drift``: motion artefacts come in bursts 0.25-1 s apart, and a contact
-that moved is suspect between them).
+windows fired a criterion, and cleared after ``m`` clean windows in a row, or
+longer where the flag's episode saw a criterion with a hold (whichever
+criterion named the window: a motion burst fires ``rms_high`` or
+``neighbour`` too): ``low_freq_hold_s`` for ``low_freq`` and ``drift``,
+``motion_hold_s`` for ``motion`` (motion artefacts come in bursts 0.25-1 s
+apart, and a contact that moved is suspect between them).
 
 The array (real contacts are often bad for a whole session, in the training
 recordings too, where the per-channel references cannot see them):
@@ -72,6 +90,9 @@ recordings too, where the per-channel references cannot see them):
   the last ``span_s`` (the grid median over the channels not bad at fit), so
   a channel that drifts, hums or goes flat relative to its neighbours is
   flagged whatever its history (criteria ``drift``, ``powerline``, ``flat``).
+  The grid's median there is trimmed (``grid_trim``: taken again over the
+  channels within [median / trim, median * trim] of the first), so a quarter
+  of the grid gone loud does not make the rest look flat.
 * Flagged is not always masked. :attr:`QualityReport.bad` is the mask for
   decoding; :attr:`QualityReport.flagged` adds the channels that are flagged
   only. The rule for a drifting channel: the decoder sees its band-passed
@@ -80,7 +101,7 @@ recordings too, where the per-channel references cannot see them):
   running band-passed RMS >= ``drift_band`` x the grid median (the drift
   leaks into the band or the contact adds artefacts there), or one of the
   band-passed window criteria fires (flat, clipping, powerline, rms_high,
-  rms_low). ``low_freq`` (the drift itself) and ``neighbour`` (the leak of a
+  rms_low, bridge). ``low_freq`` and ``motion`` (the drift itself) and ``neighbour`` (the leak of a
   drift of tens of mV through the monitor's order-2 band edge at 10 Hz makes
   its disagreement high where the decoder's order-4 band-pass sees EMG) do not
   mask a drifting channel. Other array criteria (``flat``, ``powerline``) and
@@ -99,6 +120,7 @@ bins) unless set; :attr:`QualityMonitor.mains_hz_` holds it.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -148,16 +170,29 @@ class QualityThresholds:
         The array criteria (see the module docstring); ``fit_share`` is the
         share of training segments a criterion must fail in for the channel
         to be bad at fit.
-    release_s, drift_release_s, active_ratio
-        A channel bad at fit is released only after ``release_s`` of windows
+    release_s, drift_release_s, fit_release_s, active_ratio
+        A channel bad at fit by ``drift`` is released only after ``release_s`` of windows
         that show it healthy against its grid while the grid is active (its
         running band-passed RMS at least ``active_ratio`` times its quietest so
         far in the segment), with no window against it in between (windows at
         rest count neither way: at rest a contact that drifts or goes flat with
         movement looks like its grid); a drift found at score after
-        ``drift_release_s`` of them. Subject 1's drifting contacts drift with
+        ``drift_release_s`` of them, one bad at fit by another criterion (flat,
+        powerline, neighbour: it reads so in any movement) after
+        ``fit_release_s``. Subject 1's drifting contacts drift with
         one or two of the four gestures and read like their grid for up to 15 s
         between, hence the long ``release_s``.
+    drift_again : float
+        Once released, a channel that drifted at fit is held again (for
+        ``release_s``) by a window whose running raw RMS is at least this many
+        times the grid's (below ``drift_rms``: a Schmitt trigger), the grid
+        active, at least ``drift_low_share`` of it below ``lf_hz``.
+    neighbour_array : float
+        The ``neighbour`` criterion also needs the disagreement at least this
+        many times the grid's median disagreement in the window.
+    grid_trim : float
+        The array criteria's grid median at score, trimmed to the channels
+        within [median / trim, median * trim] of it.
     motion_jump, motion_ratio, motion_hold_s
         The ``motion`` criterion: the window's change of the low-passed
         (below ``lf_hz``) signal against the grid's median change in the same
@@ -198,7 +233,13 @@ class QualityThresholds:
     fit_share: float = 0.5
     release_s: float = 20.0
     drift_release_s: float = 5.0
+    fit_release_s: float = 5.0
+    drift_again: float = 5.0
     active_ratio: float = 2.0
+    neighbour_array: float = 2.0
+    flat_grid: float = 0.5
+    powerline_grid: float = 3.0
+    grid_trim: float = 3.0
     motion_jump: float = 30.0
     motion_ratio: float = 10.0
     motion_hold_s: float = 1.0
@@ -218,6 +259,8 @@ class QualityThresholds:
         for name in ("drift_low_share", "fit_share"):
             if getattr(self, name) > 1:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected a share in (0, 1]")
+        if self.grid_trim <= 1:
+            raise ValueError(f"grid_trim={self.grid_trim!r}: expected above 1 (a band around the median)")
         if self.low_hz >= self.high_hz:
             raise ValueError(f"low_hz={self.low_hz}, high_hz={self.high_hz}: expected low_hz < high_hz")
 
@@ -614,7 +657,8 @@ class QualityMonitor:
         ``healthy`` windows with no window ``against`` in between; arrays (S, N, G, R, C), time on
         axis 1. ``sequential``: the segments are consecutive (the state and the evidence carry on
         from one segment's end to the next one's start; ``start_on`` holds at the first one)."""
-        n_release = max(1, int(round(release_s * self.fs / self.window_samples)))
+        # release_s: seconds, a number or per channel (G, R, C).
+        n_release = np.maximum(1, np.round(np.asarray(release_s) * self.fs / self.window_samples)).astype(np.int64)
         n_seg, n_win = trigger.shape[:2]
         out = np.zeros(trigger.shape, dtype=bool)
         groups = [np.arange(n_seg)] if not sequential else [np.array([s]) for s in range(n_seg)]
@@ -767,7 +811,7 @@ class QualityMonitor:
         band = f.pop("_band")
         span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
         excl = self._fit_bad
-        med = {k: self._grid_median(v, excl, trim=3.0) for k, v in span.items()}
+        med = {k: self._grid_median(v, excl, trim=th.grid_trim) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
         healthy, against = self._health_evidence(raw_ratio, span, med)
@@ -777,7 +821,14 @@ class QualityMonitor:
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
         none = np.zeros_like(drift_a)
-        held = self._latch(none, healthy, against, self._fit_bad, th.release_s, sequential)
+        # A drift (with some gestures only) needs release_s of evidence; a flat, humming or
+        # disagreeing contact reads so in any movement, and is let go after fit_release_s.
+        release = np.where(fit_drift, th.release_s, th.fit_release_s)
+        # Released, a channel that drifted at fit is held again where it drifts again at
+        # drift_again x the grid's raw RMS (below drift_rms: a Schmitt trigger, so a contact that
+        # drifts with some gestures only is not let go by one quiet stretch), the grid active.
+        again = fit_drift & against & (raw_ratio >= th.drift_again) & (span["low_share"] >= th.drift_low_share)
+        held = self._latch(again, healthy, against, self._fit_bad, release, sequential)
         drifting = self._latch(drift_a, healthy, against, none[0, 0], th.drift_release_s, sequential)
         known = held & fit_drift  # drifting since the fit: masked by its band-passed signal only
         drifting |= known
@@ -788,17 +839,23 @@ class QualityMonitor:
         band_high = span["band_rms"] >= th.drift_band * med["band_rms"]
         q01 = {k: v[0] for k, v in ref.items()}
         q99 = {k: v[2] for k, v in ref.items()}
+        # The per-channel flat and hum tests also against the grid in the same window: the
+        # references are the training session's, and a quieter wearing or a hum on the whole array
+        # (another session's mains) is no contact's fault.
+        grid_raw = self._grid_median(f["raw_std"], excl)
+        grid_hum = self._grid_median(f["powerline"], excl)
         tests = [
-            (f["raw_std"] < th.flat_ratio * q01["raw_std"]) | flat_a,
+            ((f["raw_std"] < th.flat_ratio * q01["raw_std"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
             f["clip_run"] >= th.clip_run_s,
-            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share))
+            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share)
+             & (f["powerline"] >= th.powerline_grid * grid_hum))
             | hum_a,
             f["band_rms"] > th.rms_high * q99["band_rms"],
             f["band_rms"] < th.rms_low * q01["band_rms"],
             # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
-            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~known,
+            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
         ]
-        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~known
+        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~drifting
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
@@ -811,10 +868,35 @@ class QualityMonitor:
         limit = np.choose(which, self._neighbour_by_level)  # the reference at each window's level
         neighbour = live & (disagree > th.neighbour_ratio * limit)
         # Second pass without the first pass's suspects: a healthy channel beside a bad
-        # one disagrees only through that neighbour, and is cleared here.
-        disagree, _, _ = self._neighbour_scores(band, live & ~neighbour, closest=False)
-        neighbour = live & (disagree > th.neighbour_ratio * limit)
-        bridge = live & ~neighbour & (closest < th.bridge_ratio)
+        # one disagrees only through that neighbour, and is cleared here. A channel whose
+        # live neighbours were all suspects (a humming contact beside a held one: its
+        # other neighbours disagree through it) has no second opinion: its first stands where it
+        # disagrees more than any of those neighbours (it is the source; a healthy channel amid
+        # bad ones disagrees less than they do).
+        ratio1 = np.where(neighbour, disagree / (th.neighbour_ratio * limit), 0.0)
+        loudest_nb = np.zeros_like(ratio1)
+        for nb, ok in _neighbour_views(ratio1):
+            loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
+        live2 = live & ~neighbour
+        disagree2, _, _ = self._neighbour_scores(band, live2, closest=False)
+        first_stands = neighbour & (ratio1 > loudest_nb)
+        # Against the array too: at least neighbour_array x the grid's median disagreement in the
+        # same window (its live channels). The per-channel references are the training
+        # session's; after the array is put on again a contact's disagreement shifts by its own
+        # impedance (session 1 -> 2 and 3: 1.7% of the channel-windows, median 2x the grid's),
+        # while a noisy or humming contact stands 3-30x above the grid's.
+        with warnings.catch_warnings():  # a window whose grid has no live channel left: NaN, no flag
+            warnings.simplefilter("ignore", RuntimeWarning)
+            grid1 = self._grid_median(np.where(live, disagree, np.nan), None)
+            grid2 = self._grid_median(np.where(live2, disagree2, np.nan), None)
+        neighbour = live & np.where(
+            np.isnan(disagree2),
+            first_stands & (disagree >= th.neighbour_array * grid1),
+            (disagree2 > th.neighbour_ratio * limit) & (disagree2 >= th.neighbour_array * grid2),
+        )
+        # A bridge is judged on the band-passed signals, so a drifting channel is not spared it
+        # (bridged to a drifting contact, a healthy one drifts too).
+        bridge = ((first == 0) | drifting) & ~neighbour & ~(held & self._fit_masked) & (closest < th.bridge_ratio)
         first = np.where(neighbour, np.int8(7), first)
         first = np.where(bridge, np.int8(8), first)
         # Channels masked from the start: every window fires, with their criterion where none other.
@@ -823,9 +905,13 @@ class QualityMonitor:
         first = np.where(motion & (first == 0), np.int8(CRITERIA.index("motion") + 1), first)
         fired = first > 0
         windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
-        holds = {CRITERIA.index("low_freq") + 1: windows(th.low_freq_hold_s), int(drift_code): windows(th.low_freq_hold_s),
-                 CRITERIA.index("motion") + 1: windows(th.motion_hold_s)}
-        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, holds=holds)
+        # Clean windows each fired window asks for before the flag clears: the longest hold of
+        # the criteria that fired in it, not only of the one that names it (a motion burst
+        # also fires rms_high or neighbour, which come first in the order).
+        need = np.full(fired.shape, th.m, dtype=np.int64)
+        need = np.where(tests[5] | (first == drift_code), max(th.m, windows(th.low_freq_hold_s)), need)
+        need = np.where(motion, np.maximum(need, windows(th.motion_hold_s)), need)
+        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, need=need)
         drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
         bad |= fit_masked
@@ -899,12 +985,13 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
 
 
 def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
-                holds: dict[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                holds: dict[int, int] | None = None, need: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Flag after k of the last n windows fired; clear after m clean windows (axis 1 is time).
 
     A flag whose episode (or the n windows that raised it) saw a criterion
     code of ``holds`` clears after that code's number of clean windows instead
-    (the longest of those seen).
+    (the longest of those seen). ``need`` (the shape of ``fired``): the clean
+    windows each fired window asks for, given directly (``holds`` then unused).
     """
     n_win = fired.shape[1]
     bad = np.zeros_like(fired)
@@ -915,13 +1002,15 @@ def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
     lookup = np.full(len(CRITERIA) + 1, m, dtype=np.int64)
     for code, windows in (holds or {}).items():
         lookup[code] = max(m, int(windows))
-    need_w = np.where(fired, lookup[first.astype(np.int64)], m)  # clean windows each fired window asks for
-    need = np.full(state.shape, m, dtype=np.int64)
+    if need is None:
+        need = lookup[first.astype(np.int64)]
+    need_w = np.where(fired, np.maximum(need, m), m)  # clean windows each fired window asks for
+    hold = np.full(state.shape, m, dtype=np.int64)  # clean windows the current episode asks for
     for w in range(n_win):
         recent = fired[:, max(0, w - n + 1) : w + 1].sum(axis=1)
         clean_run = np.where(fired[:, w], 0, clean_run + 1)
-        need = np.where(state, np.maximum(need, need_w[:, w]), need_w[:, max(0, w - n + 1) : w + 1].max(axis=1))
-        state = np.where(state, clean_run < need, recent >= k)
+        hold = np.where(state, np.maximum(hold, need_w[:, w]), need_w[:, max(0, w - n + 1) : w + 1].max(axis=1))
+        state = np.where(state, clean_run < hold, recent >= k)
         reason = np.where(fired[:, w], first[:, w], reason)
         bad[:, w] = state
         crit[:, w] = np.where(state, reason, 0)
