@@ -18,6 +18,7 @@ __version__ = "0.1.0"
 _EXPORTS: dict[str, str] = {
     # data: the segments every stage takes
     "Segments": "robustemg.data.segments",
+    "ArrayGeometry": "robustemg.data.geometry",
     "window_params": "robustemg.windows",
     # preprocessing
     "bandpass": "robustemg.preprocess",
@@ -38,7 +39,10 @@ _EXPORTS: dict[str, str] = {
     # models
     "CNN3D": "robustemg.models.cnn3d",
     "CapsNet3D": "robustemg.models.capsnet3d",
-    "build_model": "robustemg.models",
+    "build_model": "robustemg.models.registry",
+    "Decoder": "robustemg.models.decoder",
+    "save_model": "robustemg.models.saved",
+    "load_model": "robustemg.models.saved",
     "LDADecoder": "robustemg.models.lda",
     "fit_lda": "robustemg.lda_training",
     # training
