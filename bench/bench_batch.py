@@ -32,15 +32,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import repeat_times  # noqa: E402
-from robustemg.augment import (  # noqa: E402
+from robustemg.augmentation.masks import (  # noqa: E402
     TEST_RATES,
     OnlineMasks,
     make_mask_banks,
     training_masks,
 )
 from robustemg.data import Segments  # noqa: E402
-from robustemg.datasets import SegmentDataset, WindowDataset  # noqa: E402
-from robustemg.windows import seconds_to_samples, window_params  # noqa: E402
+from robustemg.data.windows import seconds_to_samples, window_params  # noqa: E402
+from robustemg.training.datasets import SegmentDataset, WindowDataset  # noqa: E402
 
 
 def median_time(function, repeats: int, warmup: int = 1) -> float:

@@ -37,8 +37,10 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, repeat_times  # noqa: E402
-from robustemg._reference import conv3d_folded  # noqa: E402
 from robustemg.models import fastconv  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test oracles
+from reference import conv3d_folded  # noqa: E402
 
 # (model, layer number, C_in, C_out, kernel time, dilation, grid side at the layer's input)
 LAYERS = [

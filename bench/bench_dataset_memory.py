@@ -28,15 +28,16 @@ import argparse
 import ctypes
 import gc
 import importlib.util
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from robustemg.augment import TEST_RATES, make_mask_banks, training_masks
+from robustemg.augmentation.masks import TEST_RATES, make_mask_banks, training_masks
 from robustemg.data import Segments
-from robustemg.datasets import BatchLoader, SegmentDataset, WindowDataset
-from robustemg.windows import seconds_to_samples, window_params
+from robustemg.data.windows import seconds_to_samples, window_params
+from robustemg.training.datasets import BatchLoader, SegmentDataset, WindowDataset
 
 MB = 2**20
 
@@ -96,8 +97,10 @@ def random_prepared(seed: int, fs: float = 2048.0) -> tuple[Segments, Segments]:
 
 def synthetic_prepared(seed: int) -> tuple[Segments, Segments]:
     """The full-size synthetic subject, loaded and prepared like a database file."""
-    from robustemg._reference import prepare_subject
-    from robustemg.data import load_subject, synthetic
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test oracles
+    from reference import prepare_subject
+    from robustemg.data import load_subject
+    from robustemg.simulation import synthetic
 
     with tempfile.TemporaryDirectory() as folder:
         path = synthetic.write_subject_file(Path(folder) / "s1.mat", seed)
@@ -109,7 +112,7 @@ def synthetic_prepared(seed: int) -> tuple[Segments, Segments]:
 def have_synthetic() -> bool:
     return all(
         importlib.util.find_spec(name) is not None
-        for name in ("robustemg.data.synthetic", "robustemg.preprocess")
+        for name in ("robustemg.simulation.synthetic", "robustemg.preprocessing.prepare")
     )
 
 
@@ -124,7 +127,7 @@ def main() -> None:
     if source == "auto":
         source = "synthetic" if have_synthetic() else "random"
         if source == "random":
-            print("robustemg.data.synthetic / robustemg.preprocess not available: random arrays")
+            print("robustemg.simulation.synthetic / robustemg.preprocessing.prepare not available: random arrays")
     train, test = (
         synthetic_prepared(args.seed) if source == "synthetic" else random_prepared(args.seed)
     )

@@ -24,10 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from robustemg.config import load_grid
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import load_grid
 from robustemg.orchestration.cluster import run_grid_on_cluster
 from robustemg.orchestration.local import run_grid
-from robustemg.paths import repo_root
 
 LOCK_PATTERNS = re.compile(r"database is locked|sqlite3\.OperationalError", re.IGNORECASE)
 

@@ -33,9 +33,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, repeat_times  # noqa: E402
+from robustemg.data.windows import window_params  # noqa: E402
 from robustemg.models import build_model, fast_paths  # noqa: E402
 from robustemg.realtime import StreamingDecoder  # noqa: E402
-from robustemg.windows import window_params  # noqa: E402
 
 TARGET_MS = {"cnn3d": 2.0, "capsnet3d": 5.0}
 

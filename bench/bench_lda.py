@@ -4,9 +4,9 @@ For a grid file's settings (``--params``, default the demo) on random signed seg
 the prepared size (the costs depend on shapes only), at one thread (torch and BLAS):
 
 - LDA: the closed-form fit on the combined training space (clean + 24 masked copies,
-  the grid's training offsets; ``robustemg.lda_training.fit_lda``, training metrics
+  the grid's training offsets; ``robustemg.models.lda.training.fit_lda``, training metrics
   included), the dropout protocol from clean features
-  (``robustemg.lda_protocol.evaluate_dropout_lda``), and ``forward`` of one window
+  (``robustemg.evaluation.lda.evaluate_dropout_lda``), and ``forward`` of one window
   (features of the window + the linear map): the decision time per step of a decoder
   without caching;
 - each network at the grid's model options: ``forward`` of one window (eval, no
@@ -36,14 +36,15 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line  # noqa: E402
-from robustemg import augment, models  # noqa: E402
-from robustemg.config import load_run_config  # noqa: E402
+from robustemg import models  # noqa: E402
+from robustemg.augmentation import masks as augment  # noqa: E402
+from robustemg.core.paths import repo_root  # noqa: E402
 from robustemg.data import Segments  # noqa: E402
-from robustemg.lda_protocol import evaluate_dropout_lda  # noqa: E402
-from robustemg.lda_training import fit_lda  # noqa: E402
-from robustemg.models.lda import LDADecoder  # noqa: E402
-from robustemg.paths import repo_root  # noqa: E402
-from robustemg.windows import n_windows, seconds_to_samples, window_params  # noqa: E402
+from robustemg.data.windows import n_windows, seconds_to_samples, window_params  # noqa: E402
+from robustemg.evaluation.lda import evaluate_dropout_lda  # noqa: E402
+from robustemg.experiment.config import load_run_config  # noqa: E402
+from robustemg.models.lda.model import LDADecoder  # noqa: E402
+from robustemg.models.lda.training import fit_lda  # noqa: E402
 
 
 def timed(function, repeats: int, warmup: bool = True) -> tuple[float, float]:

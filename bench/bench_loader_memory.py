@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     from robustemg.data.loader import LABEL_VARIABLES
-    from robustemg.data.synthetic import write_subject_file
+    from robustemg.simulation.synthetic import write_subject_file
 
     tmpdir = None
     if args.path:

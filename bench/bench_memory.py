@@ -6,7 +6,7 @@ side in one process (1.2 s segments with ``--context-s`` of filter context on ea
 band-pass, z-score, rectify; train repetitions 1, 3, 4 and test 2, 5):
 
 - two-step: ``load_subject`` then ``prepare_subject``, the loaded segments dropped once
-  prepared (the reference, ``robustemg._reference.prepare_subject``);
+  prepared (the reference, ``tests.reference.prepare_subject``);
 - fused: ``load_prepared_subject``, a chunk of segments at a time into the prepared
   arrays, what ``experiment.load_run_data`` runs.
 
@@ -37,17 +37,19 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import BENCH_DATA  # noqa: E402
-from robustemg._reference import prepare_subject  # noqa: E402
-from robustemg.augment import make_mask_banks, training_masks  # noqa: E402
+from robustemg.augmentation.masks import make_mask_banks, training_masks  # noqa: E402
 from robustemg.data import load_subject  # noqa: E402
-from robustemg.data.synthetic import ensure_subject_file  # noqa: E402
-from robustemg.datasets import SegmentDataset, WindowDataset  # noqa: E402
-from robustemg.preprocess import (  # noqa: E402
+from robustemg.data.windows import window_params  # noqa: E402
+from robustemg.preprocessing.prepare import (  # noqa: E402
     DEFAULT_CHUNK_SEGMENTS,
     PreparedSubject,
     load_prepared_subject,
 )
-from robustemg.windows import window_params  # noqa: E402
+from robustemg.simulation.synthetic import ensure_subject_file  # noqa: E402
+from robustemg.training.datasets import SegmentDataset, WindowDataset  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test oracles
+from reference import prepare_subject  # noqa: E402
 
 MB = 2**20
 

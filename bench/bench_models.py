@@ -21,8 +21,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import repeat_times  # noqa: E402
+from robustemg.data.windows import n_windows  # noqa: E402
 from robustemg.models import MODELS, build_model  # noqa: E402
-from robustemg.windows import n_windows  # noqa: E402
 
 
 def best_time(function, repeats: int) -> float:

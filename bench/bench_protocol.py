@@ -44,11 +44,13 @@ from common import (  # noqa: E402
     repeat_times,
     timed,
 )
-from robustemg._reference import evaluate_dropout_reference, prepare_subject  # noqa: E402
-from robustemg.augment import MaskBanks, make_mask_banks  # noqa: E402
-from robustemg.evaluate import evaluate_dropout  # noqa: E402
+from robustemg.augmentation.masks import MaskBanks, make_mask_banks  # noqa: E402
+from robustemg.data.windows import n_windows, window_params  # noqa: E402
+from robustemg.evaluation.protocol import evaluate_dropout  # noqa: E402
 from robustemg.models import build_model, fast_paths  # noqa: E402
-from robustemg.windows import n_windows, window_params  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test oracles
+from reference import evaluate_dropout_reference, prepare_subject  # noqa: E402
 
 TARGETS = {"cnn3d": 5.0, "capsnet3d": 10.0}
 FULL = {"segments": 130, "offsets": 9, "masks": 121}

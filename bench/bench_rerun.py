@@ -26,9 +26,9 @@ from common import cpu_name  # noqa: E402
 
 def fill_store(grid_file: str, uri: str) -> int:
     """One FINISHED run with a result per key of ``grid_file``; returns the number of runs."""
-    from robustemg.config import load_grid, load_run_config
+    from robustemg.experiment.config import load_grid, load_run_config
+    from robustemg.experiment.tracking import get_or_create_experiment, make_client
     from robustemg.orchestration.standalone import standalone_run_tags
-    from robustemg.tracking import get_or_create_experiment, make_client
 
     grid = load_grid(grid_file)
     client = make_client(uri)

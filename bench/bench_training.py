@@ -1,6 +1,6 @@
 """Benchmark 2: training throughput in sequence vs windows mode, and the data pipeline's overhead.
 
-For each model, the real :class:`robustemg.train.Trainer` runs one capped epoch
+For each model, the real :class:`robustemg.training.trainer.Trainer` runs one capped epoch
 (``--batches`` batches after a warm-up batch) on the "combined" augmentation (25
 mask copies x 9 shift patches) of prepared training segments, in both modes:
 
@@ -34,11 +34,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, random_prepared  # noqa: E402
-from robustemg.augment import make_mask_banks, training_masks  # noqa: E402
-from robustemg.datasets import BatchLoader, SegmentDataset, WindowDataset  # noqa: E402
+from robustemg.augmentation.masks import make_mask_banks, training_masks  # noqa: E402
+from robustemg.data.windows import window_params  # noqa: E402
 from robustemg.models import build_model  # noqa: E402
-from robustemg.train import TrainConfig, Trainer  # noqa: E402
-from robustemg.windows import window_params  # noqa: E402
+from robustemg.training.datasets import BatchLoader, SegmentDataset, WindowDataset  # noqa: E402
+from robustemg.training.trainer import TrainConfig, Trainer  # noqa: E402
 
 PRESETS = {
     "paper": dict(

@@ -69,7 +69,7 @@ def full_size_subject(seed_subject: int = 1, *, context_s: float = 0.25):
     robustemg.data.Segments
     """
     from robustemg.data import load_subject
-    from robustemg.data.synthetic import ensure_subject_file
+    from robustemg.simulation.synthetic import ensure_subject_file
 
     path = ensure_subject_file(BENCH_DATA, seed_subject)
     return load_subject(path, context_s=context_s)
@@ -80,7 +80,7 @@ def random_prepared(
 ):
     """Random rectified float32 segments of the prepared size (timings depend on shapes only)."""
     from robustemg.data import Segments
-    from robustemg.windows import seconds_to_samples
+    from robustemg.data.windows import seconds_to_samples
 
     rng = np.random.default_rng(seed)
     n_samples = seconds_to_samples(duration_s, fs)

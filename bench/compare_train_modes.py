@@ -20,9 +20,9 @@ from pathlib import Path
 
 import torch
 
-from robustemg import experiment
-from robustemg.config import apply_overrides, load_grid, load_run_config
-from robustemg.windows import n_windows
+from robustemg.data.windows import n_windows
+from robustemg.experiment import run as experiment
+from robustemg.experiment.config import apply_overrides, load_grid, load_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 

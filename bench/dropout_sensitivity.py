@@ -36,9 +36,9 @@ from pathlib import Path
 
 import torch
 
-from robustemg.config import load_run_config
-from robustemg.experiment import run_experiment
-from robustemg.paths import repo_root
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import load_run_config
+from robustemg.experiment.run import run_experiment
 
 #: factor -> (subject-file folder name, overrides of the demo's run config)
 FACTORS: dict[str, tuple[str, dict]] = {

@@ -30,10 +30,15 @@ import time
 import numpy as np
 import scipy.signal
 
-from robustemg.data.realism import FLEXEMG_FS, flexemg_folder, read_flexemg_trials
-from robustemg.faults import CONTACT_FAULTS, inject_fault
-from robustemg.paths import repo_root
-from robustemg.quality import CRITERIA, QualityMonitor, QualityThresholds, live_neighbour_mean
+from robustemg.core.paths import repo_root
+from robustemg.faults.injection import CONTACT_FAULTS, inject_fault
+from robustemg.faults.quality import (
+    CRITERIA,
+    QualityMonitor,
+    QualityThresholds,
+    live_neighbour_mean,
+)
+from robustemg.simulation.realism import FLEXEMG_FS, flexemg_folder, read_flexemg_trials
 
 FS = FLEXEMG_FS
 

@@ -21,7 +21,7 @@ import numpy as np
 from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 
 from robustemg.data.flexemg import read_session
-from robustemg.preprocess import apply_zscore, bandpass, fit_zscore
+from robustemg.preprocessing.prepare import apply_zscore, bandpass, fit_zscore
 
 FS = 1000.0
 

@@ -47,10 +47,15 @@ from grid_cost import (  # noqa: E402
     paper_settings,
     step_cost,
 )
-from robustemg.augment import MaskBanks, make_mask_banks, parse_augmentation, training_masks  # noqa: E402
-from robustemg.evaluate import evaluate_dropout  # noqa: E402
+from robustemg.augmentation.masks import (  # noqa: E402
+    MaskBanks,
+    make_mask_banks,
+    parse_augmentation,
+    training_masks,
+)
+from robustemg.data.windows import n_windows  # noqa: E402
+from robustemg.evaluation.protocol import evaluate_dropout  # noqa: E402
 from robustemg.models import build_model  # noqa: E402
-from robustemg.windows import n_windows  # noqa: E402
 
 #: (fs, n_samples, window, step, n_outputs, model options) of each size.
 SIZES = {

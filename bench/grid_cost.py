@@ -5,7 +5,7 @@ samples = 103 per segment, 65 gestures, full-width seeded models on random prepa
 data: the cost depends on shapes only), this script
 
 - measures the per-process CPU time (``time.process_time``, one torch thread) of real
-  :class:`robustemg.train.Trainer` steps in windows, span (``--spans``) and sequence
+  :class:`robustemg.training.trainer.Trainer` steps in windows, span (``--spans``) and sequence
   mode, after one warm-up step, and turns it into CPU seconds per training window;
 - counts the FLOPs of one training window in each mode (forward on the meta device
   with the layers' native convolutions, ``torch.utils.flop_counter``; a training step
@@ -38,11 +38,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, random_prepared  # noqa: E402
-from robustemg.augment import make_mask_banks, parse_augmentation, training_masks  # noqa: E402
-from robustemg.datasets import BatchLoader, SegmentDataset, SpanDataset, WindowDataset  # noqa: E402
+from robustemg.augmentation.masks import make_mask_banks, parse_augmentation, training_masks  # noqa: E402
+from robustemg.data.windows import n_windows, window_params  # noqa: E402
 from robustemg.models import build_model  # noqa: E402
-from robustemg.train import TrainConfig, Trainer  # noqa: E402
-from robustemg.windows import n_windows, window_params  # noqa: E402
+from robustemg.training.datasets import BatchLoader, SegmentDataset, SpanDataset, WindowDataset  # noqa: E402
+from robustemg.training.trainer import TrainConfig, Trainer  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 FS, N_SAMPLES, N_OUTPUTS = 2048.0, 2458, 65
@@ -70,7 +70,7 @@ class Paper:
 
 def paper_settings(path: Path = REPO / "params" / "paper.yaml", model: str | None = None) -> Paper:
     """The grid's settings, or those of ``model`` (its ``per_model`` section applied)."""
-    from robustemg.config import load_grid
+    from robustemg.experiment.config import load_grid
 
     os.environ.setdefault("ROBUSTEMG_DATA", "unused-for-costing")  # the file names no folder
     grid = load_grid(path)

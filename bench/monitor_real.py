@@ -38,9 +38,9 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
-from robustemg.data.realism import FLEXEMG_FS, flexemg_folder, read_flexemg
-from robustemg.paths import repo_root
-from robustemg.quality import CRITERIA, QualityMonitor, QualityThresholds
+from robustemg.core.paths import repo_root
+from robustemg.faults.quality import CRITERIA, QualityMonitor, QualityThresholds
+from robustemg.simulation.realism import FLEXEMG_FS, flexemg_folder, read_flexemg
 
 FS = FLEXEMG_FS
 FOLDERS = ("001-Session1Train", "001-Session1Test", "001-Session2Test", "001-Session3Train", "001-Session3Test")

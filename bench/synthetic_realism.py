@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import tempfile
 import time
 import warnings
@@ -50,10 +51,11 @@ import numpy as np
 import scipy.signal
 from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 
-from robustemg._reference import prepare_subject
+from robustemg.core.paths import repo_root
 from robustemg.data import Segments, load_subject, open_subject
 from robustemg.data.derivation import differentiate
-from robustemg.data.realism import (
+from robustemg.data.windows import window_params, window_starts
+from robustemg.simulation.realism import (
     FLEXEMG_FS,
     contact_problems,
     flexemg_folder,
@@ -62,9 +64,14 @@ from robustemg.data.realism import (
     read_flexemg,
     spectrum_figures,
 )
-from robustemg.data.synthetic import monopolar_contacts, recording_settings, write_subject_file
-from robustemg.paths import repo_root
-from robustemg.windows import window_params, window_starts
+from robustemg.simulation.synthetic import (
+    monopolar_contacts,
+    recording_settings,
+    write_subject_file,
+)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test oracles
+from reference import prepare_subject  # noqa: E402
 
 SETTINGS = {
     "full": {},  # the simulator's defaults: 65 gestures x 5 repetitions at 2048 Hz

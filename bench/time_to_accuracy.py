@@ -1,6 +1,6 @@
 """Held-out accuracy against training CPU time and windows seen, per training mode.
 
-For both models on two subjects, the real :class:`robustemg.train.Trainer` trains in
+For both models on two subjects, the real :class:`robustemg.training.trainer.Trainer` trains in
 windows mode, span mode (``--spans``, windows per span) and sequence mode, each for the
 same budget of **per-process CPU time** (``time.process_time`` with one torch thread:
 the machine is shared, and CPU time is what load inflates least), with the same
@@ -40,9 +40,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line  # noqa: E402
-from robustemg import datasets, experiment  # noqa: E402
-from robustemg.config import load_run_config  # noqa: E402
-from robustemg.train import TrainConfig, Trainer  # noqa: E402
+from robustemg.experiment import run as experiment  # noqa: E402
+from robustemg.experiment.config import load_run_config  # noqa: E402
+from robustemg.training import datasets  # noqa: E402
+from robustemg.training.trainer import TrainConfig, Trainer  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "params" / "demo.yaml"

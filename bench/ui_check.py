@@ -29,15 +29,15 @@ CHROMIUM = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disabl
 
 def fill_store(uri: str) -> tuple[str, str]:
     """A fake finished grid and its summary run; returns (experiment id, summary run id)."""
-    from robustemg.config import load_grid
-    from robustemg.orchestration.summary import log_headline, summary_run_name, summary_run_tags
-    from robustemg.paths import repo_root
-    from robustemg.tracking import (
+    from robustemg.core.paths import repo_root
+    from robustemg.experiment.config import load_grid
+    from robustemg.experiment.tracking import (
         RunLogger,
         get_or_create_experiment,
         make_client,
         set_accuracy_view,
     )
+    from robustemg.orchestration.summary import log_headline, summary_run_name, summary_run_tags
 
     grid = load_grid(repo_root() / "params" / "smoke.yaml")
     client = make_client(uri)
@@ -84,8 +84,8 @@ def main() -> None:
     args = parser.parse_args()
     if shutil.which("chromium") is None:
         sys.exit("bench/ui_check.py: no chromium on PATH (apt-get install -y chromium)")
-    from robustemg.tracking import SUMMARY_VIEW, runs_table_url
-    from robustemg.ui import wait_until_up
+    from robustemg.experiment.tracking import SUMMARY_VIEW, runs_table_url
+    from robustemg.orchestration.ui import wait_until_up
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -51,7 +51,7 @@ per_model:
     train: {mode: windows, batch_size: 128}
   capsnet3d:
     train: {mode: span, span_windows: 13, batch_size: 16}
-# Contact faults (robustemg.fault_protocol) for the 0% and combined CNN3D: 8 fault types x
+# Contact faults (robustemg.faults.protocol) for the 0% and combined CNN3D: 8 fault types x
 # 25/50% x the first test mask x 5 handlings at the centre patch. Measured with 2 masks: the
 # fault protocol took 4.0x the run's dropout protocol (121 masks) on a loaded machine, so one
 # mask keeps it near 2x that (docs/faults.md).

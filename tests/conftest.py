@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from robustemg.data.synthetic import write_subject_file
+from robustemg.simulation.synthetic import write_subject_file
 
 #: Sampling rate of the hand-made recordings (Hz): 0.2 s = 20 samples.
 TINY_FS = 100.0
@@ -116,7 +116,7 @@ def synthetic_subject_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 import yaml  # noqa: E402
 
-from robustemg.paths import repo_root  # noqa: E402
+from robustemg.core.paths import repo_root  # noqa: E402
 
 #: The ``parameters`` cell of a stub run notebook: the names the grid injects.
 STUB_RUN_PARAMS = '''params_file = ""  # grid file
@@ -189,7 +189,7 @@ def _empty_store_template(request: pytest.FixtureRequest, tmp_path_factory: pyte
     """
     import mlflow
 
-    from robustemg.tracking import make_client
+    from robustemg.experiment.tracking import make_client
 
     cache = getattr(request.config, "cache", None)
     if cache is None:  # -p no:cacheprovider

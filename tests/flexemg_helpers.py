@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from robustemg.paths import repo_root
+from robustemg.core.paths import repo_root
 
 _RELATIVE = Path("shared") / "real" / "flexemg"
 

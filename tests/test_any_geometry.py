@@ -20,9 +20,9 @@ import torch
 import yaml
 
 from model_helpers import randomise_
-from robustemg import augment
-from robustemg._reference import evaluate_dropout_reference, prepare_subject
-from robustemg.augment import (
+from reference import evaluate_dropout_reference, prepare_subject
+from robustemg.augmentation import masks as augment
+from robustemg.augmentation.masks import (
     OnlineMasks,
     default_patch,
     make_mask_banks,
@@ -36,18 +36,18 @@ from robustemg.data import Segments
 from robustemg.data.derivation import channels_of_contact, derivation_matrix
 from robustemg.data.geometry import DATABASE_GEOMETRY, ArrayGeometry
 from robustemg.data.loader import check_subject_header
-from robustemg.data.synthetic import monopolar_contacts
-from robustemg.datasets import SegmentDataset
-from robustemg.evaluate import evaluate_dropout
-from robustemg.fault_protocol import evaluate_faults
-from robustemg.lda_protocol import evaluate_dropout_lda
-from robustemg.lda_training import fit_lda
+from robustemg.evaluation.lda import evaluate_dropout_lda
+from robustemg.evaluation.protocol import evaluate_dropout
+from robustemg.faults.protocol import evaluate_faults
 from robustemg.models import CNN3D, CapsNet3D, build_model, fast_paths
 from robustemg.models.base import spatial_kernels
-from robustemg.models.lda import LDADecoder
-from robustemg.preprocess import load_prepared_subject
+from robustemg.models.lda.model import LDADecoder
+from robustemg.models.lda.training import fit_lda
+from robustemg.preprocessing.prepare import load_prepared_subject
 from robustemg.realtime import StreamingDecoder
+from robustemg.simulation.synthetic import monopolar_contacts
 from robustemg.sources import get_source
+from robustemg.training.datasets import SegmentDataset
 
 REPO = Path(__file__).resolve().parents[1]
 FLEX = {"n_grids": 1, "grid": [16, 4], "recording": "monopolar", "fs": 1000.0, "n_gestures": 3,
@@ -345,7 +345,7 @@ def _grid_file(tmp_path: Path, **changes) -> Path:
 
 
 def test_bad_geometry_settings_name_the_setting(tmp_path):
-    from robustemg.config import ConfigError, load_grid
+    from robustemg.experiment.config import ConfigError, load_grid
 
     grid = load_grid(_grid_file(tmp_path))  # the smoke file itself is sound
     assert len(grid.runs) == 6
@@ -375,7 +375,8 @@ def test_banks_and_weights_of_another_geometry_are_refused(tmp_path):
     with pytest.raises(ValueError, match=r"patch 9x9 \('augment.patch'\) does not fit in the 16x4 grid"):
         SegmentDataset(seg, window_samples=24, step_samples=4, patch_size=9)
     # A state dict of the paper's 6x6 model does not load into the 14x4 one: one line naming the patch.
-    from robustemg.cli import UsageError, _load_weights
+    from robustemg.cli import UsageError
+    from robustemg.cli.stream import _load_weights
 
     paper = build_model("cnn3d", n_grids=1, n_times=24, n_outputs=3, width=0.0625, time_scale=0.06, seed=1)
     with pytest.raises(UsageError, match=r"n_grids=1, patch 14x4 \('augment.patch'\)"):
@@ -389,7 +390,7 @@ def test_banks_and_weights_of_another_geometry_are_refused(tmp_path):
 def test_smoke_16x4_grid_runs_all_three_models_through_the_notebooks_and_the_summary(tmp_path, sqlite_store):
     from mlflow.tracking import MlflowClient
 
-    from robustemg.config import load_grid
+    from robustemg.experiment.config import load_grid
     from robustemg.orchestration.local import run_grid
     from robustemg.orchestration.summary import run_summary
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from robustemg.augment import (
+from robustemg.augmentation.masks import (
     AUGMENTATIONS,
     TEST_RATES,
     OnlineMasks,

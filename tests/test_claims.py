@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from robustemg.config import RunKey
+from robustemg.experiment.config import RunKey
 from robustemg.orchestration.claims import KeyClaims
 
 
@@ -32,7 +32,7 @@ def test_a_claim_excludes_another_driver_until_released(tmp_path):
 def test_a_claim_dies_with_its_process(tmp_path):
     # Another process holds the claim until it exits (SIGKILL included: the kernel drops the lock).
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    code = ("import sys, time\nfrom robustemg.config import RunKey\nfrom robustemg.orchestration.claims import KeyClaims\n"
+    code = ("import sys, time\nfrom robustemg.experiment.config import RunKey\nfrom robustemg.orchestration.claims import KeyClaims\n"
             f"c = KeyClaims({uri!r}, '1'); assert c.claim(RunKey('lda', '0', 1), 'h')\n"
             "print('held', flush=True); time.sleep(60)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
@@ -54,7 +54,7 @@ def test_a_claim_dies_with_its_process(tmp_path):
 def test_opening_a_read_only_store_goes_on_without_the_lock(tmp_path, monkeypatch):
     import filelock
 
-    from robustemg.tracking import _file_lock
+    from robustemg.experiment.tracking import _file_lock
 
     with _file_lock(tmp_path / "x.lock"):  # held: another lock on the file times out
         with pytest.raises(filelock.Timeout):

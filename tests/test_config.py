@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from robustemg.config import (
+from robustemg.experiment.config import (
     ConfigError,
     RunKey,
     apply_overrides,

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from robustemg.augment import OnlineMasks, shift_offsets
+from robustemg.augmentation.masks import OnlineMasks, shift_offsets
 from robustemg.data import Segments
-from robustemg.datasets import BatchLoader, SegmentDataset, WindowDataset
+from robustemg.training.datasets import BatchLoader, SegmentDataset, WindowDataset
 
 WINDOW, STEP = 10, 5  # 30 samples -> 5 windows
 

@@ -1,6 +1,6 @@
 """One decoder protocol: the LDA through the networks' methods, saved models, exception safety.
 
-- The LDA scored by :func:`robustemg.evaluate.evaluate_dropout` (its ``masked_scorer``)
+- The LDA scored by :func:`robustemg.evaluation.protocol.evaluate_dropout` (its ``masked_scorer``)
   gives the accuracies of the LDA protocol at commit b3e0f82 (pinned counts) and of
   the window-by-window reference.
 - :func:`robustemg.models.load_model` rebuilds each of the three models from a file
@@ -15,13 +15,15 @@ import numpy as np
 import pytest
 import torch
 
-from robustemg import experiment
-from robustemg._reference import evaluate_dropout_reference
-from robustemg.augment import make_mask_banks
-from robustemg.config import load_run_config
+from reference import evaluate_dropout_reference
+from robustemg.augmentation.masks import make_mask_banks
+from robustemg.core.names import MODEL_NAMES
+from robustemg.core.paths import repo_root
 from robustemg.data import Segments
-from robustemg.evaluate import evaluate_dropout
-from robustemg.fault_protocol import evaluate_faults
+from robustemg.evaluation.protocol import evaluate_dropout
+from robustemg.experiment import run as experiment
+from robustemg.experiment.config import load_run_config
+from robustemg.faults.protocol import evaluate_faults
 from robustemg.models import (
     CNN3D,
     DECODERS,
@@ -33,9 +35,7 @@ from robustemg.models import (
     save_model,
 )
 from robustemg.models.decoder import ClosedFormDecoder
-from robustemg.names import MODEL_NAMES
-from robustemg.paths import repo_root
-from robustemg.preprocess import PreparedSubject
+from robustemg.preprocessing.prepare import PreparedSubject
 from robustemg.realtime import StreamingDecoder
 
 torch.set_num_threads(1)
@@ -154,7 +154,7 @@ def test_load_model_round_trip_from_a_file(tmp_path):
 
 
 def test_load_model_round_trip_from_a_runs_uri(tmp_path, sqlite_store):
-    from robustemg.tracking import RunLogger, make_client
+    from robustemg.experiment.tracking import RunLogger, make_client
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     client = make_client(uri)
@@ -277,7 +277,7 @@ def test_streaming_decoder_scores_the_lda_on_the_newest_signed_window():
 @pytest.mark.slow  # a tracked smoke run, then the stream replay and the fault protocol
 def test_stream_and_faults_take_a_tracked_lda_run(tmp_path, capsys, sqlite_store, smoke_grid_file):
     from robustemg.cli import main
-    from robustemg.tracking import make_client
+    from robustemg.experiment.tracking import make_client
 
     grid_file = smoke_grid_file(tmp_path)
     uri = sqlite_store(tmp_path / "mlflow.db")

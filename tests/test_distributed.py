@@ -21,7 +21,9 @@ from types import SimpleNamespace
 import pytest
 
 from robustemg.cli import main
-from robustemg.config import RunKey, load_grid
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import RunKey, load_grid
+from robustemg.experiment.tracking import get_or_create_experiment, make_client, search_all_runs
 from robustemg.orchestration.cluster import (
     TASK_TAG,
     DistributedTask,
@@ -38,8 +40,6 @@ from robustemg.orchestration.server import (
     start_server,
     wait_until_healthy,
 )
-from robustemg.paths import repo_root
-from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
 
 RATES = (0, 10, 25, 50, 75)
 
@@ -53,7 +53,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from robustemg.tracking import RunLogger
+from robustemg.experiment.tracking import RunLogger
 
 key = f"{model}-aug{augmentation}-s{subject}"
 logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)

@@ -5,10 +5,10 @@ import pytest
 import torch
 from torch import nn
 
-from robustemg._reference import evaluate_dropout_reference
-from robustemg.augment import make_mask_banks
+from reference import evaluate_dropout_reference
+from robustemg.augmentation.masks import make_mask_banks
 from robustemg.data import Segments
-from robustemg.evaluate import evaluate_dropout
+from robustemg.evaluation.protocol import evaluate_dropout
 from robustemg.models import build_model, fast_paths
 
 

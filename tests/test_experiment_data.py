@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from robustemg import experiment
-from robustemg._reference import prepare_subject
-from robustemg.config import load_run_config
-from robustemg.paths import repo_root
+from reference import prepare_subject
+from robustemg.core.paths import repo_root
+from robustemg.experiment import run as experiment
+from robustemg.experiment.config import load_run_config
 
 
 def test_load_run_data_keeps_only_the_prepared_arrays_unless_asked(tmp_path):
@@ -52,7 +52,7 @@ def test_load_run_data_keeps_only_the_prepared_arrays_unless_asked(tmp_path):
 
 
 def test_synthetic_cache_folder_from_the_environment_keeps_the_settings_hash(tmp_path, monkeypatch):
-    from robustemg.config import config_hash
+    from robustemg.experiment.config import config_hash
 
     def config():
         return load_run_config(repo_root() / "params" / "smoke.yaml", model="cnn3d", augmentation="0", subject=2)

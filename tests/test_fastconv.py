@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from robustemg._reference import conv3d_folded
+from reference import conv3d_folded
 from robustemg.models import CNN3D, CapsNet3D, fastconv
 from robustemg.models.base import run_sequential
 

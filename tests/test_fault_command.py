@@ -5,8 +5,8 @@ import pytest
 import yaml
 
 from robustemg.cli import main
-from robustemg.paths import repo_root
-from robustemg.tracking import make_client
+from robustemg.core.paths import repo_root
+from robustemg.experiment.tracking import make_client
 
 
 @pytest.mark.slow

@@ -2,7 +2,7 @@
 
 import pytest
 
-from robustemg.config import ConfigError, load_grid
+from robustemg.experiment.config import ConfigError, load_grid
 
 
 def write(tmp_path, faults: str):

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from robustemg._reference import prepare_subject
-from robustemg.augment import make_mask_banks
+from reference import prepare_subject
+from robustemg.augmentation.masks import make_mask_banks
 from robustemg.data import load_subject
-from robustemg.evaluate import evaluate_dropout
-from robustemg.fault_protocol import evaluate_faults
+from robustemg.evaluation.protocol import evaluate_dropout
+from robustemg.faults.protocol import evaluate_faults
+from robustemg.faults.quality import QualityMonitor
 from robustemg.models import build_model
-from robustemg.quality import QualityMonitor
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_raw_test_contacts_derive_to_the_test_channels(subject, synthetic_subjec
     import h5py
 
     from robustemg.data.derivation import differentiate
-    from robustemg.fault_protocol import raw_test_contacts
+    from robustemg.faults.protocol import raw_test_contacts
 
     _, _, raw_test, _ = subject
     contacts = raw_test_contacts(_config(), synthetic_subject_file, raw_test)
@@ -116,7 +116,7 @@ def test_raw_test_contacts_derive_to_the_test_channels(subject, synthetic_subjec
 
 
 def test_database_file_has_no_contacts(tmp_path, tiny_recording, write_v73):
-    from robustemg.data.synthetic import file_contacts
+    from robustemg.simulation.synthetic import file_contacts
 
     path = write_v73(tmp_path / "s1.mat", tiny_recording)
     assert file_contacts(path, [0, 10], 20) is None
@@ -126,7 +126,7 @@ def test_a_flat_contact_loses_its_emg_only_when_the_contacts_are_known(subject, 
     """Through the derivation alone a flat contact is a DC step the band-pass removes (never
     flagged); replaced at the contact, its two channels read the neighbours' monopolar signals."""
     from robustemg.data.derivation import derivation_matrix
-    from robustemg.fault_protocol import raw_test_contacts
+    from robustemg.faults.protocol import raw_test_contacts
 
     segments, prepared, raw_test, raw_train = subject
     model = tiny_model(3, 205, segments.fs)
@@ -150,8 +150,8 @@ def test_fault_examples_plot_takes_the_contacts(subject, synthetic_subject_file)
     import matplotlib.pyplot as plt
 
     from robustemg.data.derivation import derivation_matrix
-    from robustemg.fault_protocol import raw_test_contacts
-    from robustemg.faults import FAULT_TYPES
+    from robustemg.faults.injection import FAULT_TYPES
+    from robustemg.faults.protocol import raw_test_contacts
     from robustemg.report.faults import plot_fault_examples
 
     segments, prepared, raw_test, raw_train = subject

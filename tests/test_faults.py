@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from robustemg.data.derivation import channels_of_contact, derivation_matrix, differentiate
-from robustemg.faults import FAULT_TYPES, FaultRanges, inject_fault
+from robustemg.faults.injection import FAULT_TYPES, FaultRanges, inject_fault
 
 FS = 1000.0
 

@@ -14,7 +14,7 @@ import yaml
 from mlflow import MlflowClient
 
 from flexemg_helpers import real_flexemg_folder
-from robustemg.config import config_hash, load_grid
+from robustemg.experiment.config import config_hash, load_grid
 
 pytestmark = pytest.mark.slow  # three kernels train and score on the real recordings
 

@@ -7,8 +7,15 @@ import pytest
 import scipy.signal
 
 from flexemg_helpers import real_flexemg_folder
-from robustemg.config import ConfigError, RunKey, config_hash, load_grid, load_run_config, run_key
 from robustemg.data.flexemg import read_session
+from robustemg.experiment.config import (
+    ConfigError,
+    RunKey,
+    config_hash,
+    load_grid,
+    load_run_config,
+    run_key,
+)
 from robustemg.sources import get_source
 from robustemg.sources.flexemg import check_run_subject
 
@@ -94,7 +101,7 @@ def test_a_session_axis_on_a_source_without_sessions_is_refused(tmp_path):
 
 @pytest.mark.slow
 def test_a_run_trains_on_its_session_and_tests_on_every_session(tmp_path):
-    from robustemg.experiment import load_run_data
+    from robustemg.experiment.run import load_run_data
 
     root = real_flexemg_folder()
     grid = _grid(tmp_path, folder=str(root), session=", session: [3]")

@@ -16,7 +16,8 @@ import pandas as pd
 import pytest
 
 from robustemg.cli import main, parse_assignments, parse_only
-from robustemg.config import RunKey, load_grid
+from robustemg.experiment.config import RunKey, load_grid
+from robustemg.experiment.tracking import get_or_create_experiment, make_client, search_all_runs
 from robustemg.orchestration import kernel as kernel_mod
 from robustemg.orchestration import notebook as notebook_mod
 from robustemg.orchestration import runs as runs_mod
@@ -31,13 +32,12 @@ from robustemg.orchestration.runs import (
     plan_grid,
 )
 from robustemg.orchestration.summary import load_grid_results, run_summary
-from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
 
 RUN_BODY = '''from pathlib import Path
 
 import pandas as pd
 
-from robustemg.tracking import RunLogger
+from robustemg.experiment.tracking import RunLogger
 
 key = f"{model}-aug{augmentation}-s{subject}"
 fail = Path("fail.txt")
@@ -63,9 +63,9 @@ run_id = None
 
 SUMMARY_BODY = '''from pathlib import Path
 
-from robustemg.config import load_grid
+from robustemg.experiment.config import load_grid
 from robustemg.orchestration.summary import load_grid_results
-from robustemg.tracking import RunLogger
+from robustemg.experiment.tracking import RunLogger
 
 results = load_grid_results(load_grid(params_file), tracking_uri=tracking_uri)
 table = results.per_mask.groupby(["model", "rate"])["accuracy"].mean().reset_index()
@@ -378,7 +378,7 @@ def test_summary_runs_into_its_own_run_and_logs_outputs(tmp_path, capsys, write_
 
 
 def test_run_command_builds_the_config_and_prints_accuracy(tmp_path, monkeypatch, capsys, write_stub_notebook):
-    import robustemg.experiment as experiment
+    import robustemg.experiment.run as experiment
 
     seen = {}
 
@@ -442,7 +442,7 @@ def test_planner_tells_a_missing_result_from_a_store_that_cannot_say(tmp_path, s
     from mlflow.exceptions import MlflowException
     from mlflow.protos.databricks_pb2 import RESOURCE_DOES_NOT_EXIST
 
-    from robustemg.config import config_hash
+    from robustemg.experiment.config import config_hash
     from robustemg.orchestration.runs import result_status
 
     grid = load_grid(smoke_grid_file(tmp_path))

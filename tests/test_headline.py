@@ -5,8 +5,8 @@ import pandas as pd
 import pytest
 from scipy.stats import mannwhitneyu
 
+from robustemg.evaluation.stats import marker
 from robustemg.report.headline import format_headline, headline_metrics, headline_table, metric_name
-from robustemg.stats import marker
 
 
 def _per_mask(seed: int = 0) -> pd.DataFrame:

@@ -8,18 +8,18 @@ import pytest
 import torch
 from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 
-from robustemg import experiment
-from robustemg._reference import evaluate_dropout_reference
-from robustemg.augment import make_mask_banks
-from robustemg.config import ConfigError, load_run_config
+from reference import evaluate_dropout_reference
+from robustemg.augmentation.masks import make_mask_banks
+from robustemg.core.paths import repo_root
 from robustemg.data import Segments
-from robustemg.datasets import WindowDataset
-from robustemg.evaluate import evaluate_dropout
-from robustemg.lda_protocol import evaluate_dropout_lda
-from robustemg.lda_training import fit_lda
-from robustemg.models.features import sliding_features, window_features
-from robustemg.models.lda import LDADecoder
-from robustemg.paths import repo_root
+from robustemg.evaluation.lda import evaluate_dropout_lda
+from robustemg.evaluation.protocol import evaluate_dropout
+from robustemg.experiment import run as experiment
+from robustemg.experiment.config import ConfigError, load_run_config
+from robustemg.models.lda.features import sliding_features, window_features
+from robustemg.models.lda.model import LDADecoder
+from robustemg.models.lda.training import fit_lda
+from robustemg.training.datasets import WindowDataset
 
 torch.set_num_threads(1)
 
@@ -228,7 +228,7 @@ def test_augmented_lda_is_more_robust_than_clean_on_the_smoke_subject(tmp_path):
 
 
 def test_unrectified_preparation_is_the_signed_signal_of_the_rectified_one(synthetic_subject_file):
-    from robustemg.preprocess import load_prepared_subject
+    from robustemg.preprocessing.prepare import load_prepared_subject
 
     kwargs = {"duration_s": 0.6, "context_s": 0.1}
     rectified = load_prepared_subject(synthetic_subject_file, **kwargs)

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robustemg._reference import prepare_subject
+from reference import prepare_subject
 from robustemg.data import DatabaseError, DatabaseWarning, SubjectReader, load_subject
-from robustemg.preprocess import PreparedSubject, bandpass, load_prepared_subject
+from robustemg.preprocessing.prepare import PreparedSubject, bandpass, load_prepared_subject
 
 FS = 1024.0
 BAND = {"low_hz": 10.0, "high_hz": 400.0}

@@ -13,8 +13,8 @@ import pandas as pd
 import pytest
 
 from robustemg.cli import main
-from robustemg.config import ConfigError, load_grid
-from robustemg.paths import repo_root
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import ConfigError, load_grid
 
 SMOKE = repo_root() / "params" / "smoke.yaml"
 
@@ -23,14 +23,14 @@ SMOKE = repo_root() / "params" / "smoke.yaml"
 
 
 def _view(client, experiment_id, view_id):
-    from robustemg.tracking import SAVED_VIEW_PREFIX
+    from robustemg.experiment.tracking import SAVED_VIEW_PREFIX
 
     envelope = json.loads(client.get_experiment(experiment_id).tags[SAVED_VIEW_PREFIX + view_id])
     return envelope, json.loads(envelope["state"])
 
 
 def test_a_new_experiment_has_the_accuracy_view_the_link_opens(tmp_path, sqlite_store):
-    from robustemg.tracking import (
+    from robustemg.experiment.tracking import (
         ACCURACY_VIEW,
         get_or_create_experiment,
         make_client,
@@ -51,8 +51,8 @@ def test_a_new_experiment_has_the_accuracy_view_the_link_opens(tmp_path, sqlite_
 
 
 def test_the_accuracy_view_follows_the_grids_rates_and_is_rewritten_only_when_it_changes(tmp_path, sqlite_store):
-    from robustemg.experiment import rate_metric_name
-    from robustemg.tracking import (
+    from robustemg.experiment.run import rate_metric_name
+    from robustemg.experiment.tracking import (
         ACCURACY_VIEW,
         get_or_create_experiment,
         make_client,
@@ -72,8 +72,13 @@ def test_the_accuracy_view_follows_the_grids_rates_and_is_rewritten_only_when_it
 
 
 def test_log_headline_logs_the_summary_metrics_and_the_summary_view(tmp_path, sqlite_store):
+    from robustemg.experiment.tracking import (
+        SUMMARY_VIEW,
+        RunLogger,
+        get_or_create_experiment,
+        make_client,
+    )
     from robustemg.orchestration.summary import log_headline
-    from robustemg.tracking import SUMMARY_VIEW, RunLogger, get_or_create_experiment, make_client
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(SMOKE)
@@ -124,12 +129,12 @@ def fake_server():
 
 
 def test_ui_on_a_port_our_ui_holds_prints_its_links_and_exits_0(tmp_path, sqlite_store, fake_server, capsys):
-    from robustemg.tracking import get_or_create_experiment
-    from robustemg.ui import existing_ui
+    from robustemg.experiment.tracking import get_or_create_experiment
+    from robustemg.orchestration.ui import existing_ui
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     get_or_create_experiment("smoke", uri)
-    from robustemg.tracking import make_client
+    from robustemg.experiment.tracking import make_client
 
     experiments = [{"experiment_id": e.experiment_id, "name": e.name, "creation_time": e.creation_time}
                    for e in make_client(uri).search_experiments()]
@@ -156,7 +161,7 @@ def test_ui_on_a_port_something_else_holds_says_so_and_offers_port(tmp_path, sql
 
 
 def test_port_in_use():
-    from robustemg.ui import port_in_use
+    from robustemg.orchestration.ui import port_in_use
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -167,7 +172,7 @@ def test_port_in_use():
 
 
 def test_mlflow_ui_noise_is_filtered_and_the_rest_kept():
-    from robustemg.ui import is_noise
+    from robustemg.orchestration.ui import is_noise
 
     noise = [
         "Registry store URI not provided. Using backend store URI.",
@@ -235,8 +240,8 @@ def test_notebook_stage_is_the_heading_above_the_running_cell(tmp_path):
 
 
 def test_stage_watcher_reports_the_epoch_from_the_runs_metric(tmp_path, sqlite_store):
+    from robustemg.experiment.tracking import RunLogger
     from robustemg.orchestration.progress import StageWatcher
-    from robustemg.tracking import RunLogger
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     logger = RunLogger.open(tracking_uri=uri, experiment_name="g")
@@ -275,7 +280,7 @@ def test_interrupt_before_any_run_does_not_claim_a_killed_run(tmp_path, sqlite_s
 
 def test_interrupt_names_the_killed_run(tmp_path, sqlite_store, monkeypatch, capsys):
     import robustemg.orchestration.local as local
-    from robustemg.config import RunKey
+    from robustemg.experiment.config import RunKey
     from robustemg.orchestration.runs import RunOutcome
 
     uri = sqlite_store(tmp_path / "mlflow.db")
@@ -287,7 +292,7 @@ def test_interrupt_names_the_killed_run(tmp_path, sqlite_store, monkeypatch, cap
 
 
 def test_finished_phrase_counts_and_says_selected():
-    from robustemg.cli import _finished_phrase
+    from robustemg.cli.grid import _finished_phrase
 
     assert _finished_phrase(1, True) == "the 1 selected run is"
     assert _finished_phrase(1, False) == "the 1 run is"
@@ -329,9 +334,9 @@ def test_quiet_kernel_spec_adds_the_flag_once(tmp_path):
 
 
 def test_summary_notebook_run_by_hand_gets_the_clis_name_tags_and_folder(tmp_path, sqlite_store):
+    from robustemg.experiment.tracking import make_client
     from robustemg.orchestration.runs import output_root_path
     from robustemg.orchestration.summary import open_summary_run, summary_output_dir
-    from robustemg.tracking import make_client
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(SMOKE)

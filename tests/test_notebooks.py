@@ -9,7 +9,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from scipy.stats import mannwhitneyu
 
-from robustemg.config import load_grid
+from robustemg.experiment.config import load_grid
 from robustemg.models import load_model
 from robustemg.orchestration.kernel import KERNEL_NAME, ensure_kernel
 from robustemg.orchestration.local import run_grid

@@ -23,12 +23,12 @@ from pathlib import Path
 import psutil
 import pytest
 
-from robustemg.config import load_grid
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import load_grid
+from robustemg.experiment.tracking import get_or_create_experiment, make_client, search_all_runs
 from robustemg.orchestration.notebook import KERNEL_DIR_PREFIX
 from robustemg.orchestration.server import free_port, is_healthy
 from robustemg.orchestration.summary import load_grid_results
-from robustemg.paths import repo_root
-from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +42,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from robustemg.tracking import RunLogger
+from robustemg.experiment.tracking import RunLogger
 
 key = f"{model}-aug{augmentation}-s{subject}"
 if Path("sleep.txt").exists() and key in Path("sleep.txt").read_text().split():

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-from robustemg import augment, datasets
-from robustemg.augment import TEST_RATES, OnlineMasks, make_mask_banks, training_masks
+from robustemg.augmentation import masks as augment
+from robustemg.augmentation.masks import TEST_RATES, OnlineMasks, make_mask_banks, training_masks
 from robustemg.data import Segments
 from robustemg.models import CNN3D, CapsNet3D
+from robustemg.training import datasets
 
 
 def digest(a) -> str:

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from robustemg.config import config_hash, load_grid
-from robustemg.paths import repo_root
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import config_hash, load_grid
 
 pytestmark = pytest.mark.slow  # each test starts a kernel and trains a tiny model
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from robustemg import preprocess
-from robustemg._reference import prepare_subject
+from reference import prepare_subject
 from robustemg.data import Segments
-from robustemg.preprocess import (
+from robustemg.preprocessing import prepare as preprocess
+from robustemg.preprocessing.prepare import (
     apply_zscore,
     bandpass,
     bandpass_sos,

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from robustemg.augment import make_mask_banks
+from robustemg.augmentation.masks import make_mask_banks
 from robustemg.data import load_subject
-from robustemg.faults import FAULT_TYPES, FaultRanges, inject_fault
-from robustemg.mitigation import mitigate
-from robustemg.quality import QualityMonitor, QualityThresholds, live_neighbour_mean
+from robustemg.faults.injection import FAULT_TYPES, FaultRanges, inject_fault
+from robustemg.faults.mitigation import mitigate
+from robustemg.faults.quality import QualityMonitor, QualityThresholds, live_neighbour_mean
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_bad_thresholds_name_the_parameter():
 
 
 def test_hysteresis_flags_after_k_of_n_and_clears_after_m():
-    from robustemg.quality import _hysteresis
+    from robustemg.faults.quality import _hysteresis
 
     fired = np.array([0, 1, 0, 1, 1, 0, 0, 0, 0, 0], dtype=bool)[None, :, None]
     bad, crit = _hysteresis(fired, fired.astype(np.int8) * 3, k=2, n=3, m=2)
@@ -101,8 +101,8 @@ def test_live_neighbour_mean_and_interpolation_against_a_loop():
 
 @pytest.mark.slow  # reads the real recordings
 def test_real_recordings_clean_channels_are_rarely_flagged():
-    from robustemg.data.realism import flexemg_folder, read_flexemg_trials
-    from robustemg.paths import repo_root
+    from robustemg.core.paths import repo_root
+    from robustemg.simulation.realism import flexemg_folder, read_flexemg_trials
 
     folder = flexemg_folder(repo_root())
     if not folder.is_dir():
@@ -153,7 +153,7 @@ def test_contacts_bad_from_the_start_are_found_at_fit_with_their_criterion(bad_c
 
 
 def test_contacts_bad_from_the_start_are_flagged_in_every_window(bad_contact_monitor):
-    from robustemg.quality import CRITERIA
+    from robustemg.faults.quality import CRITERIA
 
     monitor, test = bad_contact_monitor
     rep = monitor.score(test)
@@ -200,7 +200,7 @@ def test_a_drifting_contact_is_masked_where_its_band_passed_signal_is_bad():
 
 
 def test_mains_is_found_or_set():
-    from robustemg.quality import find_mains
+    from robustemg.faults.quality import find_mains
 
     rng = np.random.default_rng(0)
     t = np.arange(2000) / 1000.0
@@ -214,8 +214,8 @@ def test_mains_is_found_or_set():
 
 @pytest.mark.slow  # reads the real recordings
 def test_real_session_2_channels_16_and_56_drift_from_the_start():
-    from robustemg.data.realism import flexemg_folder, read_flexemg
-    from robustemg.paths import repo_root
+    from robustemg.core.paths import repo_root
+    from robustemg.simulation.realism import flexemg_folder, read_flexemg
 
     folder = flexemg_folder(repo_root())
     if not folder.is_dir():
@@ -274,7 +274,7 @@ def motion_case():
 
 
 def test_a_moving_contact_is_flagged_by_motion_and_held_between_bursts(motion_case):
-    from robustemg.quality import CRITERIA
+    from robustemg.faults.quality import CRITERIA
 
     x, moved, starts = motion_case
     monitor = QualityMonitor(1000.0).fit(x[:3])
@@ -308,7 +308,7 @@ def test_motion_of_the_whole_array_is_not_one_contact_moving(motion_case):
 
 
 def test_hysteresis_holds_as_long_as_the_longest_criterion_that_fired():
-    from robustemg.quality import _hysteresis
+    from robustemg.faults.quality import _hysteresis
 
     fired = np.zeros(12, dtype=bool)
     fired[[1, 2]] = True
@@ -325,7 +325,7 @@ def test_hysteresis_holds_as_long_as_the_longest_criterion_that_fired():
 def test_neighbour_criterion_is_judged_against_the_array_too(motion_case):
     """Every contact noisier than in training (another wearing) is not a fault of each; one contact
     far noisier than its grid is."""
-    from robustemg.quality import CRITERIA
+    from robustemg.faults.quality import CRITERIA
 
     x, _, _ = motion_case
     rng = np.random.default_rng(4)

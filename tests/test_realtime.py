@@ -282,10 +282,10 @@ def test_replay_paces_chunks_and_scores_labelled_windows():
 def test_stream_command(tmp_path, capsys):
     """``python -m robustemg stream`` on the smoke grid's subject with an untrained model."""
     from robustemg import cli
-    from robustemg.config import load_run_config
-    from robustemg.experiment import load_run_data, make_model
+    from robustemg.core.paths import repo_root
+    from robustemg.experiment.config import load_run_config
+    from robustemg.experiment.run import load_run_data, make_model
     from robustemg.models import save_model
-    from robustemg.paths import repo_root
 
     params = str(repo_root() / "params" / "smoke.yaml")
     folder = {"data.folder": str(tmp_path / "data")}  # the generated subject stays in tmp_path

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from robustemg.config import ConfigError, load_grid, load_run_config
-from robustemg.paths import repo_root
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import ConfigError, load_grid, load_run_config
 
 SMOKE = repo_root() / "params" / "smoke.yaml"
 
@@ -185,9 +185,9 @@ def test_full_store_during_a_sequential_grid_stops_in_one_line_with_the_outcome_
     import time
 
     from robustemg.cli import main
+    from robustemg.experiment.tracking import make_client, search_all_runs
     from robustemg.orchestration import claims as claims_mod
     from robustemg.orchestration import runs as runs_mod
-    from robustemg.tracking import make_client, search_all_runs
 
     store = sqlite_store(tmp_path / "store" / "mlflow.db")
     notebook = write_stub_notebook(tmp_path / "nb.ipynb", "x = 1\n")
@@ -195,7 +195,7 @@ def test_full_store_during_a_sequential_grid_stops_in_one_line_with_the_outcome_
     def logs_its_result(notebook, output, parameters, **kwargs):
         import pandas as pd
 
-        from robustemg.tracking import RunLogger
+        from robustemg.experiment.tracking import RunLogger
 
         logger = RunLogger.open(tracking_uri=parameters["tracking_uri"], run_id=parameters["run_id"])
         logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [4]}),
@@ -232,7 +232,7 @@ def test_full_store_during_a_sequential_grid_stops_in_one_line_with_the_outcome_
 
 
 def test_mask_credentials_hides_uri_passwords_in_any_text():
-    from robustemg.tracking import mask_credentials, uri_password
+    from robustemg.experiment.tracking import mask_credentials, uri_password
 
     uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
     assert mask_credentials(f"backend {uri}; log") == "backend postgresql://alice:***@127.0.0.1:1/db; log"
@@ -303,9 +303,9 @@ def tracking_server(tmp_path_factory, sqlite_store):
 def test_claims_through_a_tracking_server_let_one_driver_hold_a_key(tracking_server):
     import threading
 
-    from robustemg.config import RunKey
+    from robustemg.experiment.config import RunKey
+    from robustemg.experiment.tracking import get_or_create_experiment, make_client, search_all_runs
     from robustemg.orchestration.claims import KeyClaims
-    from robustemg.tracking import get_or_create_experiment, make_client, search_all_runs
 
     uri = tracking_server.url
     experiment = get_or_create_experiment("t-claims", uri)
@@ -342,7 +342,7 @@ import time
 
 import pandas as pd
 
-from robustemg.tracking import RunLogger
+from robustemg.experiment.tracking import RunLogger
 
 with open("seen.json", "w") as f:
     json.dump({"parameter": tracking_uri, "environment": os.environ.get("MLFLOW_TRACKING_URI")}, f)
@@ -382,7 +382,7 @@ def test_a_tracking_uri_password_stays_out_of_the_notebook_and_off_command_lines
     import subprocess
     import sys
 
-    from robustemg.tracking import make_client, search_all_runs
+    from robustemg.experiment.tracking import make_client, search_all_runs
 
     secret = "S3cretPW"
     uri = tracking_server.url.replace("http://", f"http://alice:{secret}@")
@@ -486,7 +486,7 @@ def test_ui_keeps_the_store_password_off_mlflow_uis_command_line(tmp_path):
 
 
 def test_ui_command_carries_no_store_uri_and_its_environment_does():
-    from robustemg.ui import ui_command, ui_environment
+    from robustemg.orchestration.ui import ui_command, ui_environment
 
     uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
     command = ui_command(uri, None, "127.0.0.1", 5000, 1)
@@ -499,9 +499,9 @@ def test_ui_command_carries_no_store_uri_and_its_environment_does():
 
 def test_a_notebook_that_logs_no_results_ends_failed(tmp_path, monkeypatch, smoke_grid_file, write_stub_notebook,
                                                      sqlite_store):
+    from robustemg.experiment.tracking import make_client
     from robustemg.orchestration import runs as runs_mod
     from robustemg.orchestration.local import run_grid
-    from robustemg.tracking import make_client
 
     store = sqlite_store(tmp_path / "store" / "mlflow.db")
     grid = load_grid(smoke_grid_file(tmp_path, name="t-no-results",

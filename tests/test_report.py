@@ -18,8 +18,8 @@ from scipy.stats import mannwhitneyu, wilcoxon
 from statsmodels.stats.multitest import multipletests
 
 from robustemg.data import Segments
+from robustemg.evaluation.stats import marker
 from robustemg.report import paper, plots, significance, tables
-from robustemg.stats import marker
 
 SUBJECTS = ["s10", "s2", "s1"]
 

@@ -9,12 +9,23 @@ import numpy as np
 import pytest
 import torch
 
-from robustemg.augment import OnlineMasks, make_mask_banks, parse_augmentation, training_masks
-from robustemg.config import ConfigError, load_run_config
+from robustemg.augmentation.masks import (
+    OnlineMasks,
+    make_mask_banks,
+    parse_augmentation,
+    training_masks,
+)
 from robustemg.data import Segments
-from robustemg.datasets import BatchLoader, SegmentDataset, SpanDataset, WindowDataset, span_starts
+from robustemg.experiment.config import ConfigError, load_run_config
 from robustemg.models import build_model
-from robustemg.train import TrainConfig, Trainer
+from robustemg.training.datasets import (
+    BatchLoader,
+    SegmentDataset,
+    SpanDataset,
+    WindowDataset,
+    span_starts,
+)
+from robustemg.training.trainer import TrainConfig, Trainer
 
 torch.set_num_threads(1)
 
@@ -240,8 +251,8 @@ def test_span_settings_are_checked():
 
 
 def test_grid_span_mode_needs_span_windows_and_builds_span_batches(tmp_path):
-    from robustemg import experiment
-    from robustemg.paths import repo_root
+    from robustemg.core.paths import repo_root
+    from robustemg.experiment import run as experiment
 
     smoke = repo_root() / "params" / "smoke.yaml"
     with pytest.raises(ConfigError, match="span_windows"):

@@ -1,4 +1,4 @@
-"""robustemg.stats: Mann-Whitney U and the signed-rank test against the baseline, Bonferroni,
+"""robustemg.evaluation.stats: Mann-Whitney U and the signed-rank test against the baseline, Bonferroni,
 markers, effect size, resolution; the grid files' ``stats`` section."""
 
 from __future__ import annotations
@@ -14,9 +14,8 @@ import pytest
 from scipy.stats import mannwhitneyu, wilcoxon
 from statsmodels.stats.multitest import multipletests
 
-from robustemg import stats
-from robustemg.config import ConfigError, load_grid
-from robustemg.stats import (
+from robustemg.evaluation import stats
+from robustemg.evaluation.stats import (
     COMPARISON_COLUMNS,
     PAIRED_COLUMNS,
     compare_rates,
@@ -27,6 +26,7 @@ from robustemg.stats import (
     rank_biserial,
     wilcoxon_min_p,
 )
+from robustemg.experiment.config import ConfigError, load_grid
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -176,9 +176,9 @@ def test_rank_biserial_rejects_empty_samples():
 @pytest.mark.slow  # a fresh interpreter
 def test_stats_does_not_import_the_report_package():
     # The tables import stats; stats importing them back would be a cycle.
-    code = "import sys, robustemg.stats; print(sorted(m for m in sys.modules if m.startswith('robustemg.')))"
+    code = "import sys, robustemg.evaluation.stats; print(sorted(m for m in sys.modules if m.startswith('robustemg.')))"
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert "robustemg.report" not in loaded and "robustemg.stats" in loaded
+    assert "robustemg.report" not in loaded and "robustemg.evaluation.stats" in loaded
     assert not hasattr(stats, "accuracy_table")
 
 

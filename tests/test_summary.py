@@ -7,10 +7,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from robustemg.config import config_hash, load_grid
+from robustemg.experiment.config import config_hash, load_grid
+from robustemg.experiment.tracking import get_or_create_experiment, make_client
 from robustemg.orchestration.summary import load_grid_results
 from robustemg.report.tables import PER_MASK_COLUMNS
-from robustemg.tracking import get_or_create_experiment, make_client
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,11 @@ import pytest
 import scipy.signal
 
 from conftest import SMALL_SYNTHETIC
-from robustemg.data import DatabaseWarning, load_subject, open_subject, synthetic
+from robustemg.data import DatabaseWarning, load_subject, open_subject
 from robustemg.data.derivation import differentiate
 from robustemg.data.matfile import mat_format
-from robustemg.data.realism import (
+from robustemg.simulation import synthetic
+from robustemg.simulation.realism import (
     contact_problems,
     flexemg_folder,
     neighbour_correlations,

@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from robustemg.paths import repo_root
-from robustemg.tracking import (
+from robustemg.core.paths import repo_root
+from robustemg.experiment.tracking import (
     RunLogger,
     artifact_root,
     default_tracking_uri,

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from robustemg.data import Segments
-from robustemg.datasets import BatchLoader, SegmentDataset, WindowDataset
 from robustemg.models import build_model
-from robustemg.train import TrainConfig, Trainer
+from robustemg.training.datasets import BatchLoader, SegmentDataset, WindowDataset
+from robustemg.training.trainer import TrainConfig, Trainer
 
 WINDOW, STEP, N_SAMPLES = 24, 4, 48
 
@@ -79,7 +79,7 @@ def test_windows_mode_trains_the_same_objective():
 
 def test_resume_from_checkpoint_gives_the_uninterrupted_weights(tmp_path):
     """Dropout (CapsNet's 0.5), shuffling, masks and lr decay all have to line up."""
-    from robustemg.augment import make_mask_banks, parse_augmentation, training_masks
+    from robustemg.augmentation.masks import make_mask_banks, parse_augmentation, training_masks
 
     train = patterned_segments(seed=2)
     banks = make_mask_banks([0.0, 0.25], n_train=2, n_test=2, seed=0)

@@ -9,10 +9,10 @@ import torch
 import yaml
 
 from robustemg.cli import main
-from robustemg.config import ConfigError, RunKey, config_hash, load_grid
+from robustemg.core.paths import repo_root
+from robustemg.experiment.config import ConfigError, RunKey, config_hash, load_grid
+from robustemg.experiment.preflight import DataCheckError, check_grid_data, check_subject_header
 from robustemg.orchestration.failstop import FailureStreak, error_signature
-from robustemg.orchestration.preflight import DataCheckError, check_grid_data, check_subject_header
-from robustemg.paths import repo_root
 
 SMOKE = repo_root() / "params" / "smoke.yaml"
 
@@ -164,9 +164,9 @@ def test_file_tracking_uri_on_the_command_line_is_refused(capsys):
 
 
 def test_retry_continues_from_the_previous_attempts_checkpoint(tmp_path, sqlite_store):
+    from robustemg.experiment.tracking import get_or_create_experiment, make_client
     from robustemg.orchestration.resume import carry_checkpoint
     from robustemg.orchestration.runs import make_run_task
-    from robustemg.tracking import get_or_create_experiment, make_client
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(SMOKE)
@@ -212,15 +212,15 @@ def test_params_file_is_found_from_the_repository_and_from_notebooks(tmp_path):
 
 
 def test_standalone_run_has_the_grid_childs_name_tags_and_hash(tmp_path, sqlite_store):
-    from robustemg.config import load_run_config
-    from robustemg.orchestration.runs import create_child_run
-    from robustemg.orchestration.standalone import open_standalone_run
-    from robustemg.tracking import (
+    from robustemg.experiment.config import load_run_config
+    from robustemg.experiment.tracking import (
         EXPERIMENT_KIND,
         EXPERIMENT_KIND_TAG,
         get_or_create_experiment,
         make_client,
     )
+    from robustemg.orchestration.runs import create_child_run
+    from robustemg.orchestration.standalone import open_standalone_run
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(SMOKE)
@@ -327,7 +327,7 @@ def test_stream_run_reference_is_checked(tmp_path, capsys, sqlite_store):
 
 
 def test_stream_rebuilds_a_runs_config_from_its_tags_and_params(tmp_path, sqlite_store):
-    from robustemg.config import load_run_config
+    from robustemg.experiment.config import load_run_config
     from robustemg.orchestration.run_lookup import parse_run_reference, run_config
     from robustemg.orchestration.standalone import open_standalone_run
 
@@ -350,13 +350,13 @@ def test_help_texts(capsys):
 
 
 def test_ui_workers_follow_the_core_count():
-    from robustemg.ui import ui_workers
+    from robustemg.orchestration.ui import ui_workers
 
     assert [ui_workers(n) for n in (1, 2, 4, 8, 64)] == [1, 1, 2, 4, 4]
 
 
 def test_runs_table_url():
-    from robustemg.tracking import runs_table_url
+    from robustemg.experiment.tracking import runs_table_url
 
     view = "viewStateShareKey=accuracy&workflowType=machine_learning"
     assert runs_table_url("sqlite:////x/mlflow.db", "3") == f"http://127.0.0.1:5000/#/experiments/3/runs?{view}"
@@ -404,7 +404,7 @@ def test_notebook_html_renders_cells(tmp_path, write_stub_notebook):
 
 _FAIL_BODY = 'raise RuntimeError(f"/data/s{subject}.mat: file not found")\n'
 _OK_BODY = '''import pandas as pd
-from robustemg.tracking import RunLogger
+from robustemg.experiment.tracking import RunLogger
 logger = RunLogger.open(tracking_uri=tracking_uri, run_id=run_id)
 logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5], "n_windows": [1]}),
                      "results/per_mask.csv")
@@ -415,8 +415,8 @@ logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5]
 def test_grid_stops_after_identical_failures_and_a_finished_rerun_adds_no_parent(
     tmp_path, smoke_grid_file, write_stub_notebook, sqlite_store
 ):
+    from robustemg.experiment.tracking import make_client
     from robustemg.orchestration.local import run_grid
-    from robustemg.tracking import make_client
 
     uri = sqlite_store(tmp_path / "mlflow.db")
     failing = write_stub_notebook(tmp_path / "fail.ipynb", _FAIL_BODY)

@@ -1,10 +1,9 @@
-"""Data layer: the shared data model, the database loader and the synthetic subject.
+"""Data layer: the shared data model, the database readers, derivation and windows.
 
-``robustemg.data.synthetic`` (imported here) simulates subjects and writes them
-in the database's file format, so the same loader reads real and synthetic data.
+The synthetic subject (``robustemg.simulation.synthetic``) writes the database's file
+format, so the same loader reads real and synthetic data.
 """
 
-from . import synthetic
 from .fingerprint import fingerprint
 from .loader import (
     DatabaseWarning,
@@ -32,5 +31,4 @@ __all__ = [
     "load_subject",
     "open_subject",
     "subject_files",
-    "synthetic",
 ]

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from filelock import FileLock
 
-from ..paths import repo_root
+from ..core.paths import repo_root
 
 __all__ = [
     "BASE_URL_ENV",

@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from ..windows import seconds_to_samples
 from .segments import DatabaseError
+from .windows import seconds_to_samples
 
 __all__ = [
     "ARRAYMAP_FILE",

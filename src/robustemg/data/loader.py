@@ -8,7 +8,7 @@ few tens of MB), then reads only each segment's samples from the two signal
 datasets, so its memory is about the returned arrays plus the label vectors.
 :func:`open_subject` is the first half on its own: the segment table, then
 :meth:`SubjectReader.read` for any subset of segments, so a caller can
-process a subject a chunk at a time (``robustemg.preprocess.load_prepared_subject``).
+process a subject a chunk at a time (``robustemg.preprocessing.prepare.load_prepared_subject``).
 
 Both MATLAB v7.3 (HDF5, read with h5py) and v5 files (``scipy.io.loadmat``,
 which reads the variables whole) are accepted; the format is read from the
@@ -28,10 +28,10 @@ import h5py
 import numpy as np
 import scipy.io
 
-from ..windows import seconds_to_samples
 from .geometry import DATABASE_GEOMETRY, ArrayGeometry
 from .matfile import mat_format
 from .segments import GRID_NAMES, N_GESTURES, DatabaseError, Segments
+from .windows import seconds_to_samples
 
 __all__ = [
     "DATABASE_FS",

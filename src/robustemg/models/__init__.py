@@ -18,7 +18,7 @@ from .capsnet3d import CapsNet3D
 from .capsules import FCCaps, margin_loss, squash
 from .cnn3d import CNN3D
 from .decoder import Decoder
-from .lda import LDADecoder
+from .lda.model import LDADecoder
 from .registry import DECODERS, MODELS, build_model
 from .saved import MODEL_ARTIFACT, load_model, save_model
 from .switches import fast_paths, fast_paths_enabled

@@ -18,8 +18,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..augment import PATCH_SIZE, patch_shape
-from ..windows import n_windows
+from ..augmentation.masks import PATCH_SIZE, patch_shape
+from ..data.windows import n_windows
 from . import fastconv
 from .decoder import Decoder
 
@@ -73,7 +73,7 @@ def spatial_kernels(patch: tuple[int, int], n_layers: int, kernel: int = 2) -> l
 
 
 def round_half_up(x: float) -> int:
-    """``floor(x + 0.5)``: the rounding :func:`robustemg.windows.seconds_to_samples` uses."""
+    """``floor(x + 0.5)``: the rounding :func:`robustemg.data.windows.seconds_to_samples` uses."""
     return int(math.floor(x + 0.5))
 
 
@@ -459,7 +459,7 @@ class WindowModel(Decoder):
         """Scores of every sliding window of whole segments, from one trunk pass.
 
         Window ``w`` covers samples ``[w * step_samples, w * step_samples + window_samples)``
-        (:func:`robustemg.windows.window_starts`). The trunk runs once over each segment;
+        (:func:`robustemg.data.windows.window_starts`). The trunk runs once over each segment;
         window ``w`` reads trunk outputs ``[w * step_samples / trunk_stride, ... +
         feature_times)``, exactly what :meth:`forward` computes on that window, and all
         windows go through :meth:`head` in one batched call. In eval mode the result equals

@@ -1,8 +1,8 @@
 """The decoder protocol: the methods every model of the grid (CNN3D, CapsNet3D, LDA) provides.
 
-The dropout protocol (:func:`robustemg.evaluate.evaluate_dropout`), the trainer
-(:func:`robustemg.experiment.train_model`), the fault protocol
-(:func:`robustemg.fault_protocol.evaluate_faults`), the streaming decoder
+The dropout protocol (:func:`robustemg.evaluation.protocol.evaluate_dropout`), the trainer
+(:func:`robustemg.experiment.run.train_model`), the fault protocol
+(:func:`robustemg.faults.protocol.evaluate_faults`), the streaming decoder
 (:class:`robustemg.realtime.StreamingDecoder`) and :func:`robustemg.models.load_model`
 call these and nothing else, so none of them asks which model it holds: every model
 derives from :class:`Decoder` (a small ``nn.Module`` base class, so that the type
@@ -74,11 +74,11 @@ class Decoder(nn.Module):
     Attributes
     ----------
     name : str (class attribute)
-        The registry name (:data:`robustemg.names.MODEL_NAMES`): ``build_model(name, **hparams)``.
+        The registry name (:data:`robustemg.core.names.MODEL_NAMES`): ``build_model(name, **hparams)``.
     closed_form : bool (class attribute)
         True for a :class:`ClosedFormDecoder` (fitted by ``fit(X, y, ...)``,
         scikit-learn style); False for one trained by gradient descent on ``loss``
-        (:class:`robustemg.train.Trainer`).
+        (:class:`robustemg.training.trainer.Trainer`).
     rectified_input : bool (class attribute)
         True when the decoder takes the rectified prepared signal (the networks),
         False for the signed one (the LDA: zero crossings need the sign); the data
@@ -177,7 +177,7 @@ class WindowScorer:
     electrodes of every segment on the fly, so nothing of size masks x segments is
     stored. ``batch_size`` segments (times masks) go through one forward pass. The
     patch ``(p, q)`` is the masks' (checked against the model's by the protocols,
-    :func:`robustemg.evaluate.check_patch_inputs`), so a plain module without a
+    :func:`robustemg.evaluation.protocol.check_patch_inputs`), so a plain module without a
     ``patch`` attribute scores as well.
 
     Parameters

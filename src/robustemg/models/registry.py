@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..names import NETWORK_NAMES
+from ..core.names import NETWORK_NAMES
 from .base import WindowModel
 from .capsnet3d import CapsNet3D
 from .cnn3d import CNN3D
-from .lda import LDADecoder
+from .lda.model import LDADecoder
 
 __all__ = ["DECODERS", "MODELS", "build_model"]
 
-#: Model classes by the names grid files and the CLI use (:data:`robustemg.names.NETWORK_NAMES`).
+#: Model classes by the names grid files and the CLI use (:data:`robustemg.core.names.NETWORK_NAMES`).
 MODELS: dict[str, type[WindowModel]] = dict(zip(NETWORK_NAMES, (CNN3D, CapsNet3D), strict=True))
-#: Every decoder class by its registry name (:data:`robustemg.names.MODEL_NAMES`), the LDA included.
+#: Every decoder class by its registry name (:data:`robustemg.core.names.MODEL_NAMES`), the LDA included.
 DECODERS: dict[str, type[WindowModel] | type[LDADecoder]] = {
     cls.name: cls for cls in (CNN3D, CapsNet3D, LDADecoder)
 }

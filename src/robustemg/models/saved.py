@@ -23,7 +23,7 @@ from .registry import DECODERS, build_model
 
 __all__ = ["MODEL_ARTIFACT", "save_model", "load_model", "model_from_payload", "parse_runs_uri"]
 
-#: Where a training run logs its model (:meth:`robustemg.tracking.RunLogger.log_model`).
+#: Where a training run logs its model (:meth:`robustemg.experiment.tracking.RunLogger.log_model`).
 MODEL_ARTIFACT = "model/model.pt"
 _RUNS_URI = re.compile(r"^runs:/(?P<id>[0-9a-fA-F]{8,})(?:/(?P<path>.*))?$")
 
@@ -87,7 +87,7 @@ def load_model(
     ----------
     path_or_uri : str or path
         A file written by :func:`save_model`, an LDA's ``.npz``
-        (:meth:`~robustemg.models.lda.LDADecoder.save_npz`), or ``runs:/<run
+        (:meth:`~robustemg.models.lda.model.LDADecoder.save_npz`), or ``runs:/<run
         id>[/artifact path]`` (default :data:`MODEL_ARTIFACT`).
     tracking_uri : str, optional
         The MLflow store of a ``runs:/`` URI (default: MLflow's current tracking URI).
@@ -118,7 +118,7 @@ def load_model(
 
 def _load_file(path: Path, source: str) -> Decoder:
     if path.suffix == ".npz":
-        from .lda import LDADecoder
+        from .lda.model import LDADecoder
 
         return LDADecoder.load_npz(path).eval()
     try:

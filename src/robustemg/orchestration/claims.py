@@ -31,8 +31,14 @@ from pathlib import Path
 
 from filelock import FileLock, Timeout
 
-from ..config import RunKey
-from ..tracking import make_client, safe_name, search_all_runs, sqlite_db_path, store_operation
+from ..experiment.config import RunKey
+from ..experiment.tracking import (
+    make_client,
+    safe_name,
+    search_all_runs,
+    sqlite_db_path,
+    store_operation,
+)
 
 __all__ = ["KeyClaims"]
 

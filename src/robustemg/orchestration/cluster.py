@@ -77,9 +77,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..config import Grid
-from ..paths import repo_root
-from ..tracking import (
+from ..core.paths import repo_root
+from ..experiment.config import Grid
+from ..experiment.tracking import (
     TERMINAL_STATUSES,
     StoreError,
     artifact_root,

@@ -19,8 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import Grid
-from ..tracking import StoreError, make_client, mask_credentials, store_operation
+from ..experiment.config import Grid
+from ..experiment.tracking import StoreError, make_client, mask_credentials, store_operation
 from .claims import KeyClaims
 from .failstop import DEFAULT_STOP_AFTER, FailureStreak
 from .kernel import KERNEL_NAME
@@ -64,9 +64,9 @@ def run_grid(
     Parameters
     ----------
     grid : Grid
-        From :func:`robustemg.config.load_grid` (``only`` filters applied there).
+        From :func:`robustemg.experiment.config.load_grid` (``only`` filters applied there).
     tracking_uri : str, optional
-        Resolved with :func:`robustemg.tracking.resolve_tracking_uri`.
+        Resolved with :func:`robustemg.experiment.tracking.resolve_tracking_uri`.
     force : bool
         Rerun keys that already finished.
     dry_run : bool

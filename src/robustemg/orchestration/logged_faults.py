@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..config import apply_overrides, load_run_config
-from ..experiment import load_run_data, make_banks
-from ..fault_protocol import FaultResult, run_fault_protocol
+from ..experiment.config import apply_overrides, load_run_config
+from ..experiment.run import load_run_data, make_banks
+from ..experiment.tracking import RunLogger, make_client, resolve_tracking_uri
+from ..faults.protocol import FaultResult, run_fault_protocol
 from ..models import MODEL_ARTIFACT, load_model
-from ..tracking import RunLogger, make_client, resolve_tracking_uri
 from .run_lookup import get_run, run_config
 
 __all__ = ["evaluate_logged_run"]
@@ -50,7 +50,7 @@ def evaluate_logged_run(
 
     Raises
     ------
-    robustemg.config.ConfigError
+    robustemg.experiment.config.ConfigError
         The run does not exist, is not a training run, or its settings cannot be rebuilt.
     ValueError
         The run has no saved model (``model/model.pt``).

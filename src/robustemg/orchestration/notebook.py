@@ -300,7 +300,7 @@ def _credential_free(parameters: Mapping[str, Any]) -> tuple[dict[str, Any], str
     run. The notebooks' ``tracking_uri = None`` means ``$MLFLOW_TRACKING_URI``, which the
     kernel gets instead (:func:`kernel_tracking_uri`).
     """
-    from ..tracking import has_credentials
+    from ..experiment.tracking import has_credentials
 
     parameters = dict(parameters)
     uri = parameters.get("tracking_uri")

@@ -30,7 +30,7 @@ class NotebookRun:
     Attributes
     ----------
     config : dict
-    logger : robustemg.tracking.RunLogger
+    logger : robustemg.experiment.tracking.RunLogger
     output_dir : str
     params_file : Path
     output_notebook : Path or None
@@ -129,7 +129,7 @@ def parse_overrides(value: Any) -> dict:
     """
     import yaml
 
-    from ..config import ConfigError
+    from ..experiment.config import ConfigError
 
     expected = 'expected a mapping of settings, e.g. {"train.epochs": 2} (papermill: -p overrides \'{"train.epochs": 2}\')'
     if value is None:
@@ -191,8 +191,8 @@ def open_notebook_run(
     -------
     NotebookRun
     """
-    from ..config import load_run_config, run_key
-    from ..tracking import RunLogger, safe_name
+    from ..experiment.config import load_run_config, run_key
+    from ..experiment.tracking import RunLogger, safe_name
     from .runs import output_root_path
     from .standalone import open_standalone_run, resolve_params_file
 

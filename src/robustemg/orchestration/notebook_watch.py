@@ -66,7 +66,7 @@ def _notebook_error(nb) -> str | None:
 
 def finish_run(run_id: str, tracking_uri: str, notebook: Path | None) -> str:
     """Attach the notebook (when there is one) and end the run if still open; returns its status."""
-    from ..tracking import TERMINAL_STATUSES, make_client
+    from ..experiment.tracking import TERMINAL_STATUSES, make_client
     from .notebook_html import log_notebook_html
 
     client = make_client(tracking_uri)

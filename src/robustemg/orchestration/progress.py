@@ -4,7 +4,7 @@ Papermill saves the output notebook when a cell starts (the cell's
 ``metadata.papermill.status`` is ``"running"``), so the stage is the heading of the
 markdown cell above the running cell (``Training``, ``Dropout protocol``...). The
 epoch is the last step of the run's ``train_loss`` metric, which
-:func:`robustemg.experiment.train_model` logs after every epoch. A
+:func:`robustemg.experiment.run.train_model` logs after every epoch. A
 :class:`StageWatcher` thread polls both every few seconds and hands a short
 status text (``Training, epoch 3/20``) to a callback (the grid's bar postfix).
 """

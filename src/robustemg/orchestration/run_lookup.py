@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..config import SCHEMA, ConfigError, config_hash, load_run_config
+from ..experiment.config import SCHEMA, ConfigError, config_hash, load_run_config
 from ..models.saved import MODEL_ARTIFACT
 
 if TYPE_CHECKING:

@@ -22,9 +22,10 @@ from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from ..config import Grid, RunKey, config_hash
-from ..paths import repo_root
-from ..tracking import (
+from ..core.paths import repo_root
+from ..experiment.config import Grid, RunKey, config_hash
+from ..experiment.preflight import check_grid_data
+from ..experiment.tracking import (
     StoreError,
     get_or_create_experiment,
     git_tags,
@@ -44,7 +45,6 @@ from .notebook import (
     mark_notebook_failed,
 )
 from .notebook_html import log_notebook_html
-from .preflight import check_grid_data
 from .resume import carry_checkpoint
 from .stale import close_stale_runs, driver_tags, remove_stale_kernel_dirs
 
@@ -695,7 +695,7 @@ def open_grid(
     ----------
     grid : Grid
     tracking_uri : str, optional
-        Resolved with :func:`robustemg.tracking.resolve_tracking_uri`.
+        Resolved with :func:`robustemg.experiment.tracking.resolve_tracking_uri`.
     force : bool
         Rerun keys that already finished.
     dry_run : bool

@@ -36,8 +36,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
-from ..paths import repo_root
-from ..tracking import (
+from ..core.paths import repo_root
+from ..experiment.tracking import (
     absolute_sqlite,
     artifact_root,
     default_tracking_uri,

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..tracking import search_all_runs
+from ..experiment.tracking import search_all_runs
 from .notebook import KERNEL_DIR_PREFIX
 
 if TYPE_CHECKING:

@@ -14,8 +14,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, config_hash, run_key
-from ..paths import repo_root
+from ..core.paths import repo_root
+from ..experiment.config import ConfigError, config_hash, run_key
 
 __all__ = ["LAUNCHERS", "resolve_params_file", "standalone_run_tags", "open_standalone_run"]
 
@@ -53,7 +53,7 @@ def resolve_params_file(path: str | os.PathLike, *, cwd: str | os.PathLike | Non
 
 def standalone_run_tags(cfg: dict[str, Any], grid_file: str | os.PathLike, launcher: str) -> dict[str, str]:
     """The tags of a grid's child run, for a run started by ``launcher`` (no parent)."""
-    from ..tracking import git_tags
+    from ..experiment.tracking import git_tags
 
     if launcher not in LAUNCHERS:
         raise ValueError(f"launcher = {launcher!r}: expected one of {list(LAUNCHERS)}")
@@ -77,8 +77,8 @@ def open_standalone_run(cfg: dict[str, Any], grid_file: str | os.PathLike, *, tr
     The tracking URI resolves as for the grid (explicit, ``$MLFLOW_TRACKING_URI``,
     the grid file's ``tracking_uri``, the project's store).
     """
-    from ..config import load_grid
-    from ..tracking import RunLogger, resolve_tracking_uri
+    from ..experiment.config import load_grid
+    from ..experiment.tracking import RunLogger, resolve_tracking_uri
 
     uri = resolve_tracking_uri(tracking_uri, load_grid(grid_file))
     key = run_key(cfg)

@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from ..config import ConfigError, Grid, RunKey, config_hash
-from ..tracking import (
+from ..experiment.config import ConfigError, Grid, RunKey, config_hash
+from ..experiment.tracking import (
     get_or_create_experiment,
     git_tags,
     make_client,
@@ -55,6 +55,10 @@ __all__ = [
     "summary_output_dir",
     "open_summary_run",
     "log_headline",
+    "FAULT_ARTIFACTS",
+    "load_fault_results",
+    "OFFSET_ARTIFACT",
+    "load_offset_results",
 ]
 
 #: Artifact of each child run with one row per (rate, mask).
@@ -302,7 +306,7 @@ def open_summary_run(grid: Grid, *, tracking_uri: str | None = None, run_id: str
         outputs and ends it) and the output folder (created;
         default :func:`summary_output_dir`).
     """
-    from ..tracking import RunLogger
+    from ..experiment.tracking import RunLogger
     from .notebook_run import papermill_output_path
 
     uri = resolve_tracking_uri(tracking_uri, grid)
@@ -322,16 +326,16 @@ def log_headline(logger: Any, grid: Grid, per_mask: pd.DataFrame) -> str:
 
     The metrics are :func:`robustemg.report.headline.headline_metrics`
     (``acc_<model>_aug<augmentation>_<rate>``); the experiment's saved view
-    :data:`robustemg.tracking.SUMMARY_VIEW` shows the summary runs with the
+    :data:`robustemg.experiment.tracking.SUMMARY_VIEW` shows the summary runs with the
     combined-augmentation columns (every column when the grid has no combined model).
     """
-    from ..report.headline import format_headline, headline_metrics
-    from ..tracking import (
+    from ..experiment.tracking import (
         SUMMARY_VIEW,
         get_or_create_experiment,
         set_saved_view,
         summary_view_state,
     )
+    from ..report.headline import format_headline, headline_metrics
 
     metrics = headline_metrics(per_mask)
     logger.log_metrics(metrics)
@@ -427,3 +431,93 @@ def _log_outputs(client: MlflowClient, run_id: str, folder: Path, *, skip: Path)
         if path.is_file() and path != skip:
             parent = path.parent.relative_to(folder).as_posix()
             client.log_artifact(run_id, str(path), artifact_path=None if parent == "." else parent)
+
+
+FAULT_ARTIFACTS = ("faults/per_mask.csv", "faults/detection.csv")
+
+
+def load_fault_results(results: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The fault protocol's per-mask accuracies and detector counts of a grid's chosen runs.
+
+    Parameters
+    ----------
+    results : GridResults
+
+    Returns
+    -------
+    per_mask, detection : DataFrame
+        ``faults/per_mask.csv`` and ``faults/detection.csv`` of every run that
+        has them (runs without a fault protocol are left out), with columns
+        ``model, augmentation, subject`` (and ``train_session`` in a grid with
+        ``grid.session``) from the run's key.
+    """
+    from mlflow.exceptions import MlflowException
+
+    from ..experiment.tracking import make_client, quiet_artifact_downloads
+
+    frames: dict[str, list[pd.DataFrame]] = {a: [] for a in FAULT_ARTIFACTS}
+    if len(results.runs) == 0:
+        return pd.DataFrame(), pd.DataFrame()
+    client = make_client(results.tracking_uri)
+    with tempfile.TemporaryDirectory() as tmp, quiet_artifact_downloads():
+        has_session = "train_session" in results.runs.columns  # a grid with grid.session
+        for i, row in enumerate(results.runs.itertuples(index=False)):
+            for artifact in FAULT_ARTIFACTS:
+                dst = Path(tmp) / f"{i}-{artifact.replace('/', '-')}"
+                dst.mkdir()
+                try:
+                    local = client.download_artifacts(row.run_id, artifact, dst_path=str(dst))
+                except (MlflowException, OSError):
+                    continue
+                frame = pd.read_csv(local).drop(columns=["model", "augmentation", "subject"], errors="ignore")
+                frame.insert(0, "model", row.model)
+                frame.insert(1, "augmentation", str(row.augmentation))
+                frame.insert(2, "subject", int(row.subject))
+                if has_session:
+                    frame.insert(3, "train_session", int(row.train_session))
+                frames[artifact].append(frame)
+    per_mask, detection = (pd.concat(f, ignore_index=True) if f else pd.DataFrame() for f in frames.values())
+    return per_mask, detection
+
+
+#: Each run's clean accuracy per (test session, shift offset).
+OFFSET_ARTIFACT = "results/per_offset.csv"
+
+
+def load_offset_results(results: Any) -> pd.DataFrame:
+    """The runs' clean per-offset scores (:data:`OFFSET_ARTIFACT`), with their keys.
+
+    Parameters
+    ----------
+    results : robustemg.orchestration.summary.GridResults
+
+    Returns
+    -------
+    DataFrame
+        Columns ``model, augmentation, subject[, train_session], test_session, row, col,
+        centre, accuracy, train_offsets``; empty when no run logged the artifact.
+    """
+    from mlflow.exceptions import MlflowException
+
+    from ..experiment.tracking import make_client
+
+    if len(results.runs) == 0:
+        return pd.DataFrame()
+    client = make_client(results.tracking_uri)
+    parts = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, row in enumerate(results.runs.to_dict("records")):
+            dst = Path(tmp) / str(i)
+            dst.mkdir()
+            try:
+                local = client.download_artifacts(row["run_id"], OFFSET_ARTIFACT, dst_path=str(dst))
+            except (MlflowException, OSError):
+                continue
+            frame = pd.read_csv(local).drop(columns=["model", "augmentation", "subject"], errors="ignore")
+            frame.insert(0, "model", row["model"])
+            frame.insert(1, "augmentation", str(row["augmentation"]))
+            frame.insert(2, "subject", int(row["subject"]))
+            if "train_session" in row:
+                frame.insert(3, "train_session", int(row["train_session"]))
+            parts.append(frame)
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()

@@ -19,7 +19,7 @@ import scipy.fft
 import torch
 from torch import nn
 
-from ..augment import PATCH_SIZE
+from ..augmentation.masks import PATCH_SIZE
 from ..models import WindowModel
 from ..models.fastconv import FFT_MIN_KERNEL
 from .ring import Ring

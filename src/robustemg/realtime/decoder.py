@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..augment import resolve_offsets
+from ..augmentation.masks import resolve_offsets
 from ..models.base import WindowModel
 from ..models.decoder import Decoder
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
@@ -50,7 +50,7 @@ class StreamingDecoder:
     returns the model's scores for the newest window (the last ``window_samples``
     preprocessed samples); before that it returns None.
 
-    Preprocessing. The offline pipeline (:func:`robustemg.preprocess.load_prepared_subject`)
+    Preprocessing. The offline pipeline (:func:`robustemg.preprocessing.prepare.load_prepared_subject`)
     filters each segment with a *zero-phase* Butterworth band-pass (``sosfiltfilt``),
     which needs the future of the signal. A stream cannot do that, so the decoder uses
     the *causal* filter with the same design (``bandpass_sos``: order ``order`` at each

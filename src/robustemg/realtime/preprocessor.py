@@ -1,9 +1,9 @@
 """Causal preprocessing of a raw stream: band-pass with carried filter state, z-score, rectify, crop.
 
-The offline pipeline (:func:`robustemg.preprocess.load_prepared_subject`) filters
+The offline pipeline (:func:`robustemg.preprocessing.prepare.load_prepared_subject`) filters
 each segment with a zero-phase Butterworth band-pass (``sosfiltfilt``), which needs
 the future of the signal. A stream cannot do that, so :class:`CausalPreprocessor`
-runs the causal filter of the same design (:func:`robustemg.preprocess.bandpass_sos`)
+runs the causal filter of the same design (:func:`robustemg.preprocessing.prepare.bandpass_sos`)
 through ``scipy.signal.sosfilt`` with a state per channel carried from chunk to
 chunk. Its magnitude response is the square root of the offline one's and its phase
 is not zero: a model trained offline sees slightly different filtering when
@@ -26,8 +26,8 @@ import math
 import numpy as np
 import scipy.signal
 
-from ..augment import GRID_SIZE, PATCH_SIZE, patch_shape
-from ..preprocess import bandpass_sos
+from ..augmentation.masks import GRID_SIZE, PATCH_SIZE, patch_shape
+from ..preprocessing.prepare import bandpass_sos
 
 __all__ = ["DEFAULT_MAX_ABS_Z", "CausalPreprocessor", "check_chunk"]
 

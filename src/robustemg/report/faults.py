@@ -2,59 +2,9 @@
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-from typing import Any
-
 import pandas as pd
 
-__all__ = ["load_fault_results", "fault_table", "detector_table", "plot_fault_accuracy"]
-
-FAULT_ARTIFACTS = ("faults/per_mask.csv", "faults/detection.csv")
-
-
-def load_fault_results(results: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The fault protocol's per-mask accuracies and detector counts of a grid's chosen runs.
-
-    Parameters
-    ----------
-    results : robustemg.tracking.GridResults
-
-    Returns
-    -------
-    per_mask, detection : DataFrame
-        ``faults/per_mask.csv`` and ``faults/detection.csv`` of every run that
-        has them (runs without a fault protocol are left out), with columns
-        ``model, augmentation, subject`` (and ``train_session`` in a grid with
-        ``grid.session``) from the run's key.
-    """
-    from mlflow.exceptions import MlflowException
-
-    from ..tracking import make_client, quiet_artifact_downloads
-
-    frames: dict[str, list[pd.DataFrame]] = {a: [] for a in FAULT_ARTIFACTS}
-    if len(results.runs) == 0:
-        return pd.DataFrame(), pd.DataFrame()
-    client = make_client(results.tracking_uri)
-    with tempfile.TemporaryDirectory() as tmp, quiet_artifact_downloads():
-        has_session = "train_session" in results.runs.columns  # a grid with grid.session
-        for i, row in enumerate(results.runs.itertuples(index=False)):
-            for artifact in FAULT_ARTIFACTS:
-                dst = Path(tmp) / f"{i}-{artifact.replace('/', '-')}"
-                dst.mkdir()
-                try:
-                    local = client.download_artifacts(row.run_id, artifact, dst_path=str(dst))
-                except (MlflowException, OSError):
-                    continue
-                frame = pd.read_csv(local).drop(columns=["model", "augmentation", "subject"], errors="ignore")
-                frame.insert(0, "model", row.model)
-                frame.insert(1, "augmentation", str(row.augmentation))
-                frame.insert(2, "subject", int(row.subject))
-                if has_session:
-                    frame.insert(3, "train_session", int(row.train_session))
-                frames[artifact].append(frame)
-    per_mask, detection = (pd.concat(f, ignore_index=True) if f else pd.DataFrame() for f in frames.values())
-    return per_mask, detection
+__all__ = ["fault_table", "detector_table", "plot_fault_accuracy"]
 
 
 def fault_table(per_mask: pd.DataFrame, model: str, augmentation: str, rates=None) -> pd.DataFrame:
@@ -120,7 +70,7 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
         The electrode shown; it is faulty in every row, with ``rate`` of the
         other electrodes of the 8 x 8 grids drawn at random (seeded).
     derivation, contacts : optional
-        As :func:`robustemg.fault_protocol.evaluate_faults`: the recording's
+        As :func:`robustemg.faults.protocol.evaluate_faults`: the recording's
         contact->channel matrix and, where known, the contacts behind
         ``segments`` (shape of ``segments.emg``).
 
@@ -134,9 +84,9 @@ def plot_fault_examples(segments, prepared, monitor, *, segment: int = 0, electr
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from ..faults import FAULT_TYPES, inject_fault
-    from ..preprocess import apply_zscore, bandpass
-    from ..quality import CRITERIA
+    from ..faults.injection import FAULT_TYPES, inject_fault
+    from ..faults.quality import CRITERIA
+    from ..preprocessing.prepare import apply_zscore, bandpass
 
     g, r, c = electrode
     rng = np.random.default_rng(seed)

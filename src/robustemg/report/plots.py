@@ -22,6 +22,14 @@ from matplotlib.patches import Circle, Rectangle
 from matplotlib.ticker import MaxNLocator
 
 from robustemg.data import GRID_NAMES, Segments
+from robustemg.evaluation.stats import (
+    TEST_MANN_WHITNEY,
+    TEST_WILCOXON,
+    TESTS,
+    UNIT_SUBJECT,
+    compare_rates,
+    compare_rates_paired,
+)
 from robustemg.report.tables import (
     augmentation_key,
     augmentation_label,
@@ -29,14 +37,6 @@ from robustemg.report.tables import (
     rate_label,
     rate_samples,
     resolve_unit,
-)
-from robustemg.stats import (
-    TEST_MANN_WHITNEY,
-    TEST_WILCOXON,
-    TESTS,
-    UNIT_SUBJECT,
-    compare_rates,
-    compare_rates_paired,
 )
 
 __all__ = [
@@ -153,8 +153,8 @@ def plot_rate_boxes(
     A box per rate holds the values of the statistical unit the test uses: one per
     subject (its mean over test masks) or one per test mask (averaged over
     subjects). Above each non-baseline box is the marker of its Bonferroni-corrected
-    test against the baseline (:func:`robustemg.stats.compare_rates`, or
-    :func:`robustemg.stats.compare_rates_paired` for ``test="wilcoxon"``).
+    test against the baseline (:func:`robustemg.evaluation.stats.compare_rates`, or
+    :func:`robustemg.evaluation.stats.compare_rates_paired` for ``test="wilcoxon"``).
 
     Parameters
     ----------
@@ -555,7 +555,7 @@ def plot_label_timeline(
         that starts in the shown range.
     """
     from robustemg.data.loader import label_runs
-    from robustemg.windows import seconds_to_samples
+    from robustemg.data.windows import seconds_to_samples
 
     if not fs > 0:
         raise ValueError(f"fs must be > 0 Hz, got {fs}")
@@ -599,7 +599,7 @@ def plot_shift_patches(
 ) -> Figure:
     """The electrode-shift patches: each patch cut from the grid (9 for 6x6 of 8x8, 3 for 14x4 of 16x4).
 
-    Offsets come from :func:`robustemg.augment.shift_offsets` (the one owner of that
+    Offsets come from :func:`robustemg.augmentation.masks.shift_offsets` (the one owner of that
     decision); panel (i, j) shows the patch at the i-th row offset and j-th column
     offset. Sizes are ints (square) or ``(rows, cols)``.
 
@@ -609,7 +609,7 @@ def plot_shift_patches(
         One panel per offset: the grid's electrodes as dots, the patch's filled, and
         one rectangle around the patch.
     """
-    from robustemg.augment import patch_shape, shift_offsets
+    from robustemg.augmentation.masks import patch_shape, shift_offsets
 
     (n_rows, n_cols), (p, q) = patch_shape(grid_size, "grid_size"), patch_shape(patch_size, "patch_size")
     offsets = shift_offsets((n_rows, n_cols), (p, q))

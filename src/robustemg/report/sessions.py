@@ -5,7 +5,7 @@ A run of such a grid trains on one session (``train_session``, the grid's
 (``test_session`` in its per-mask table). The paper's tables are made per
 (training session, test session) from :func:`session_views`; the cross-session
 table (:func:`cross_session_table`) reads the runs' clean per-offset scores
-(``results/per_offset.csv``, :func:`robustemg.experiment.clean_offset_table`).
+(``results/per_offset.csv``, :func:`robustemg.experiment.run.clean_offset_table`).
 
 Shift testing on a 16x4 array: the 14x4 patch has three offsets along the
 array's long axis, rows 0-13, 1-14 (the centre) and 2-15; none across its 4
@@ -17,26 +17,18 @@ what an array moved by one row would need).
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-from typing import Any
-
 import numpy as np
 import pandas as pd
 
 from .tables import augmentation_label, augmentation_order, check_per_mask
 
 __all__ = [
-    "OFFSET_ARTIFACT",
     "session_views",
     "session_label",
     "dropout_session_table",
-    "load_offset_results",
     "cross_session_table",
 ]
 
-#: Each run's clean accuracy per (test session, shift offset).
-OFFSET_ARTIFACT = "results/per_offset.csv"
 _SESSION_COLUMNS = ("train_session", "test_session")
 
 
@@ -117,45 +109,6 @@ def dropout_session_table(
     )
     table["augmentation"] = [augmentation_label(a) for a in table["augmentation"]]
     return table.set_index(keys)
-
-
-def load_offset_results(results: Any) -> pd.DataFrame:
-    """The runs' clean per-offset scores (:data:`OFFSET_ARTIFACT`), with their keys.
-
-    Parameters
-    ----------
-    results : robustemg.orchestration.summary.GridResults
-
-    Returns
-    -------
-    DataFrame
-        Columns ``model, augmentation, subject[, train_session], test_session, row, col,
-        centre, accuracy, train_offsets``; empty when no run logged the artifact.
-    """
-    from mlflow.exceptions import MlflowException
-
-    from ..tracking import make_client
-
-    if len(results.runs) == 0:
-        return pd.DataFrame()
-    client = make_client(results.tracking_uri)
-    parts = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i, row in enumerate(results.runs.to_dict("records")):
-            dst = Path(tmp) / str(i)
-            dst.mkdir()
-            try:
-                local = client.download_artifacts(row["run_id"], OFFSET_ARTIFACT, dst_path=str(dst))
-            except (MlflowException, OSError):
-                continue
-            frame = pd.read_csv(local).drop(columns=["model", "augmentation", "subject"], errors="ignore")
-            frame.insert(0, "model", row["model"])
-            frame.insert(1, "augmentation", str(row["augmentation"]))
-            frame.insert(2, "subject", int(row["subject"]))
-            if "train_session" in row:
-                frame.insert(3, "train_session", int(row["train_session"]))
-            parts.append(frame)
-    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
 
 def cross_session_table(per_offset: pd.DataFrame) -> pd.DataFrame:

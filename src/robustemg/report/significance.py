@@ -18,18 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from robustemg.report.paper import paper_significance
-from robustemg.report.tables import (
-    augmentation_label,
-    comparison_table,
-    paired_comparison_table,
-    rate_label,
-    resolve_unit,
-    significance_table,
-    to_markdown,
-    unit_values,
-)
-from robustemg.stats import (
+from robustemg.evaluation.stats import (
     EXACT_MAX_N,
     METHOD_EXACT,
     TEST_MANN_WHITNEY,
@@ -42,6 +31,17 @@ from robustemg.stats import (
     marker,
     min_p,
     wilcoxon_min_p,
+)
+from robustemg.report.paper import paper_significance
+from robustemg.report.tables import (
+    augmentation_label,
+    comparison_table,
+    paired_comparison_table,
+    rate_label,
+    resolve_unit,
+    significance_table,
+    to_markdown,
+    unit_values,
 )
 
 __all__ = [

@@ -9,7 +9,7 @@ rate, test mask) with columns ``model`` (``"cnn3d"``/``"capsnet3d"``),
 
 A table cell is the mean over subjects and test masks (every subject weighted
 equally). The significance tests, box plots and bootstrap intervals work on one
-statistical unit (``unit``, :data:`robustemg.stats.UNITS`):
+statistical unit (``unit``, :data:`robustemg.evaluation.stats.UNITS`):
 
 - ``"subject"`` (the paper's, the default with 2 or more subjects): one value per
   subject, the mean over its test masks at that rate (:func:`subject_means`); the 0%
@@ -27,8 +27,7 @@ import re
 import numpy as np
 import pandas as pd
 
-from robustemg.report.paper import paper_accuracy
-from robustemg.stats import (
+from robustemg.evaluation.stats import (
     COMPARISON_COLUMNS,
     PAIRED_COLUMNS,
     TEST_MANN_WHITNEY,
@@ -40,6 +39,7 @@ from robustemg.stats import (
     compare_rates,
     compare_rates_paired,
 )
+from robustemg.report.paper import paper_accuracy
 
 __all__ = [
     "PER_MASK_COLUMNS",
@@ -360,8 +360,8 @@ def rate_samples(
     dict float -> ndarray of float64, shape (n_items,)
         Rates ascending; values one per subject (natural order, the same at every
         rate) or one per test mask (mask order). The input of
-        :func:`robustemg.stats.compare_rates` and
-        :func:`robustemg.stats.compare_rates_paired`.
+        :func:`robustemg.evaluation.stats.compare_rates` and
+        :func:`robustemg.evaluation.stats.compare_rates_paired`.
     """
     values = unit_values(per_mask, model, unit)
     key = augmentation_key(augmentation)
@@ -455,9 +455,9 @@ def comparison_table(
     -------
     pandas.DataFrame
         Index (augmentation label, rate), columns
-        :data:`robustemg.stats.COMPARISON_COLUMNS` (the Mann-Whitney test); at the
+        :data:`robustemg.evaluation.stats.COMPARISON_COLUMNS` (the Mann-Whitney test); at the
         subject unit also the paired signed-rank test's own columns, each
-        :data:`robustemg.stats.PAIRED_COLUMNS` name but ``n`` prefixed with
+        :data:`robustemg.evaluation.stats.PAIRED_COLUMNS` name but ``n`` prefixed with
         ``"wilcoxon_"`` (``wilcoxon_p_bonferroni``, ``wilcoxon_marker``, ...). One row
         per augmentation and compared rate, Bonferroni within each augmentation (the
         paper's 4 tests per row).
@@ -479,7 +479,7 @@ def paired_comparison_table(per_mask: pd.DataFrame, model: str, baseline: float 
     Returns
     -------
     pandas.DataFrame
-        Index (augmentation label, rate), columns :data:`robustemg.stats.PAIRED_COLUMNS`.
+        Index (augmentation label, rate), columns :data:`robustemg.evaluation.stats.PAIRED_COLUMNS`.
 
     Raises
     ------
@@ -513,7 +513,7 @@ def significance_table(
     -------
     pandas.DataFrame, shape (n_augmentations, n_rates)
         Same labels as :func:`accuracy_table`; str cells: ``"-"`` at the baseline
-        rate, else :func:`robustemg.stats.marker` of the corrected p-value; ``""``
+        rate, else :func:`robustemg.evaluation.stats.marker` of the corrected p-value; ``""``
         for a rate an augmentation has no results at. ``attrs`` holds ``unit`` and
         ``test``.
     """

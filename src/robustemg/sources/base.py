@@ -182,7 +182,7 @@ class Source:
 
     def centre_twin_augmentations(self, data: Data) -> tuple[str, ...]:
         """Augmentations whose runs also train a twin at the centre patch (see
-        :func:`robustemg.experiment.score_centre_trained_twin`); default none."""
+        :func:`robustemg.experiment.run.score_centre_trained_twin`); default none."""
         return ()
 
     # -- pre-flight --------------------------------------------------------------------

@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from ..core.names import AUGMENTATIONS
 from ..data import flexemg as fx
 from ..data.geometry import ArrayGeometry
 from ..data.loader import SegmentTable
 from ..data.segments import DatabaseError, Segments
-from ..names import AUGMENTATIONS
 from .base import Data, Source, register_source
 
 __all__ = [
@@ -89,7 +89,7 @@ class FlexEMGReader:
     """The segments of one run's trials (training session's Train, each test session's Test).
 
     The interface of :class:`robustemg.data.SubjectReader` (``table``, ``read``,
-    ``close``, a context manager), for :func:`robustemg.preprocess.load_prepared_subject`.
+    ``close``, a context manager), for :func:`robustemg.preprocessing.prepare.load_prepared_subject`.
     The trials are small (28 s at 1 kHz, 64 channels), so they are read when the
     reader opens; ``read`` copies rows.
     """

@@ -17,7 +17,7 @@ __all__ = ["SyntheticSource", "synthetic_cache_folder", "simulator_geometry"]
 
 def synthetic_cache_folder(data: Data) -> Path:
     """Where synthetic subject files are cached: ``data.folder``, else $ROBUSTEMG_SYNTHETIC_CACHE, else data/synthetic."""
-    from ..paths import repo_root
+    from ..core.paths import repo_root
 
     # The cache's place is not part of a run's settings (the files are a function of
     # data.synthetic), so the environment may move it without making runs stale.
@@ -27,11 +27,11 @@ def synthetic_cache_folder(data: Data) -> Path:
 
 
 def simulator_geometry(options: dict[str, Any]) -> ArrayGeometry:
-    """The array :func:`robustemg.data.synthetic.simulate_recording` writes with ``options``.
+    """The array :func:`robustemg.simulation.synthetic.simulate_recording` writes with ``options``.
 
-    See :func:`robustemg.data.synthetic.settings_geometry`.
+    See :func:`robustemg.simulation.synthetic.settings_geometry`.
     """
-    from ..data.synthetic import settings_geometry
+    from ..simulation.synthetic import settings_geometry
 
     return settings_geometry(0, **options)
 
@@ -40,7 +40,7 @@ class SyntheticSource(Source):
     """``data.source: synthetic``: subjects simulated from ``data.synthetic`` and cached.
 
     ``data.synthetic`` holds keyword arguments of
-    :func:`robustemg.data.synthetic.simulate_recording` (the array's shape,
+    :func:`robustemg.simulation.synthetic.simulate_recording` (the array's shape,
     recording, fs, gestures, ...); files are cached as ``s<N>.mat`` in
     :func:`synthetic_cache_folder` and never written over a file the
     simulator did not write. Models predict the gestures the subject has.
@@ -56,7 +56,9 @@ class SyntheticSource(Source):
 
     def check_options(self, options: Any) -> str | None:
         """Check ``data.synthetic`` against the simulator (``recording``, ``n_gestures``, ...)."""
-        from ..data.synthetic import recording_settings  # the simulator imports nothing from config
+        from ..simulation.synthetic import (
+            recording_settings,  # the simulator imports nothing from config
+        )
 
         try:
             recording_settings(0, **options)
@@ -66,7 +68,7 @@ class SyntheticSource(Source):
         return None
 
     def check_run(self, data: Data) -> str | None:
-        from ..data.synthetic import simulate_recording
+        from ..simulation.synthetic import simulate_recording
 
         # Unknown or invalid simulator keys are refused by config's own check of
         # data.synthetic (against the simulator); here only the cross-field rule.
@@ -92,7 +94,7 @@ class SyntheticSource(Source):
             The cache's ``s<N>.mat`` exists and the simulator did not write it
             (e.g. ``data.folder`` points at the real database): it is never overwritten.
         """
-        from ..data.synthetic import ensure_subject_file
+        from ..simulation.synthetic import ensure_subject_file
 
         return ensure_subject_file(self.folder(data), int(subject), **dict(data.get("synthetic") or {}))
 
@@ -101,7 +103,7 @@ class SyntheticSource(Source):
 
     def blocked_target(self, data: Data, subject: int) -> Path | None:
         """The cache file, if it exists and the simulator did not write it (a recording?)."""
-        from ..data.synthetic import written_by_simulator
+        from ..simulation.synthetic import written_by_simulator
 
         path = self.subject_file(data, subject)
         if (path.exists() or path.is_symlink()) and not (path.is_file() and written_by_simulator(path)):
@@ -118,7 +120,7 @@ class SyntheticSource(Source):
         """
         from ..data.derivation import differentiate
         from ..data.loader import open_subject
-        from ..data.synthetic import file_contacts
+        from ..simulation.synthetic import file_contacts
 
         geometry = self.geometry(data)
         with open_subject(path, duration_s=data["duration_s"], context_s=data["context_s"],

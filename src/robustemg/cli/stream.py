@@ -1,0 +1,207 @@
+"""The ``stream`` subcommand.
+
+``stream (--run ID|runs:/ID | --model-state PATH) [--params FILE] [--subject N] [--speed 1.0] ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from robustemg.cli.common import (
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    _error,
+    parse_assignments,
+    subcommand,
+)
+from robustemg.cli.run import _input_errors, _params_file, _subject_number
+
+
+@subcommand
+def add_stream(subparsers: Any) -> None:
+    """``stream (--run ID|runs:/ID | --model-state PATH) [--params FILE] [--subject N] [--speed 1.0] ...``."""
+    p = subparsers.add_parser(
+        "stream",
+        help="replay test recordings through the real-time decoder; latency and decisions",
+        description="Load a trained model, replay the subject's raw test segments chunk by chunk "
+        "through robustemg.realtime.StreamingDecoder (causal filter, cached trunk) and print the "
+        "latency of each step and the decisions. Give a run (--run ID or runs:/ID): its model, "
+        "settings, subject and weights come from MLflow. Or give a saved model file with "
+        "--model-state and the grid file of its data (--params). Every model the grid trains "
+        "streams, the LDA included (its features over the newest window).",
+    )
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", "--run-id", dest="run", metavar="ID|runs:/ID",
+                       help="a training run: its id or a runs:/<id>[/path to the saved model] URI")
+    which.add_argument("--model-state", metavar="PATH",
+                       help="a saved model (robustemg.models.save_model), an LDA's .npz or a bare state_dict (.pt)")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI of --run (same precedence as for grid)")
+    p.add_argument("--params", help="with --model-state: grid file the model was trained with "
+                   "(default params/demo.yaml)")
+    p.add_argument("--model", help="with a bare state_dict: cnn3d, capsnet3d or lda (a saved model names itself)")
+    p.add_argument("--subject", type=_subject_number,
+                   help="subject whose test repetitions to replay (default: the run's, else 1)")
+    p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
+    p.add_argument("--segments", type=int, help="replay only the first N test segments")
+    p.add_argument("--vote-steps", type=int, default=10, help="steps in the majority decision")
+    p.add_argument("--offset", default="center", help="patch offset ROW,COL (default center)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
+                   help="with --model-state: override a setting of the grid file; repeatable")
+    p.set_defaults(func=cmd_stream)
+
+
+def _stream_model(args: argparse.Namespace) -> tuple[dict, Any, str]:
+    """(config, model builder, where the model came from) for ``stream``.
+
+    The builder takes the run's data (:class:`robustemg.experiment.run.RunData`) and returns
+    the model with its weights: a saved model (a run's ``model/model.pt`` or a file of
+    :func:`robustemg.models.save_model`) rebuilds itself from its name and
+    hyper-parameters; a bare state_dict needs ``--model`` and the grid file.
+    """
+    import torch
+
+    from ..experiment.config import load_run_config
+    from ..models import load_model
+    from ..models.saved import model_from_payload
+
+    if args.run is not None:
+        from ..experiment.tracking import make_client, resolve_tracking_uri
+        from ..orchestration.run_lookup import get_run, parse_run_reference, run_config
+
+        if args.params or args.model or args.overrides:
+            raise UsageError("--params, --model, --set: only with --model-state (a run brings its own settings)")
+        run_id, artifact = parse_run_reference(args.run)
+        uri = resolve_tracking_uri(args.tracking_uri)
+        cfg = run_config(get_run(make_client(uri), run_id, uri))
+        if args.subject is not None:
+            cfg["subject"] = args.subject
+        try:
+            model = load_model(f"runs:/{run_id}/{artifact}", tracking_uri=uri)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        source = f"run {run_id} ({cfg['model']}-aug{cfg['augmentation']}, grid '{cfg['grid']}')"
+        return cfg, lambda run: model, source
+    path = Path(args.model_state)
+    if not path.is_file():
+        raise UsageError(f"--model-state {args.model_state}: file not found")
+    source = str(path)
+    saved = None
+    if path.suffix == ".npz":  # an LDA's numpy.savez file (LDADecoder.save_npz)
+        saved = load_model(path)
+    else:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError for bad files
+            first = str(err).split(". ")[0].splitlines()[0] if str(err).strip() else ""
+            raise UsageError(f"{path}: not a saved model or a state_dict saved with torch.save "
+                             f"({type(err).__name__}: {_clip(first)})") from err
+        if isinstance(state, dict) and "format" in state:
+            try:
+                saved = model_from_payload(state, source)
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+        elif not isinstance(state, dict) or not all(hasattr(v, "shape") for v in state.values()):
+            raise UsageError(f"{path}: expected a saved model or a state_dict (a mapping of parameter "
+                             f"names to tensors), found {type(state).__name__}")
+    if saved is not None:
+        if args.model and args.model != saved.name:
+            raise UsageError(f"--model {args.model}: {path} holds a {saved.name} model")
+        name = saved.name
+    elif args.model:
+        name = args.model
+    else:
+        raise UsageError(f"{path}: a bare state_dict does not say which model it is: give --model "
+                         "(cnn3d, capsnet3d, lda), or save the model with robustemg.models.save_model")
+    cfg = load_run_config(
+        _params_file(args.params), model=name, augmentation="0", subject=args.subject or 1,
+        overrides=parse_assignments(args.overrides, option="--set"),
+    )
+    if saved is not None:
+        return cfg, lambda run: saved, source
+
+    def build(run: Any) -> Any:
+        from ..experiment.run import make_model
+
+        model = make_model(cfg, run)
+        _load_weights(model, state, source)
+        return model
+
+    return cfg, build, source
+
+
+def _clip(text: str, limit: int = 160) -> str:
+    """One error detail kept to a readable length (state_dict key lists run to pages)."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _load_weights(model: Any, state: dict, source: str) -> None:
+    """Load ``state`` into ``model``; a mismatch is bad input, named in one line."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        detail = lines[1] if len(lines) > 1 else (lines[0] if lines else "")
+        patch = getattr(model, "patch", None)
+        shape = (f"n_grids={model.n_grids}, patch {patch[0]}x{patch[1]} ('augment.patch'), "
+                 if patch is not None else "")
+        raise UsageError(
+            f"{source}: the weights do not fit a {type(model).__name__} built with these settings "
+            f"({shape}{_clip(detail)}); give the grid file and --set values the model was trained with "
+            "(the same data source, array and patch), or use --run"
+        ) from err
+
+
+def cmd_stream(args: argparse.Namespace) -> int:
+    """Replay a subject's test segments through the streaming decoder and print the figures."""
+    try:
+        return _stream(args)
+    except _input_errors() as err:
+        _error("stream", f"{type(err).__name__}: {err}")
+        return EXIT_USAGE
+
+
+def _stream(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from ..experiment.run import load_run_data
+    from ..realtime import StreamingDecoder, replay
+
+    cfg, build_model, source = _stream_model(args)
+    offset = args.offset if args.offset in ("center", "centre") else tuple(
+        int(v) for v in args.offset.split(",")
+    )
+    torch.set_num_threads(args.threads)
+    name = cfg["model"]
+    run = load_run_data(cfg, keep_segments=True)  # the raw test segments are replayed
+    model = build_model(run)
+    pre = cfg["preprocess"]
+    decoder = StreamingDecoder(
+        model, fs=run.segments.fs, mean=run.prepared.mean, std=run.prepared.std, offset=offset,
+        low_hz=pre["low_hz"], high_hz=pre["high_hz"], order=pre["order"],
+        window_samples=run.window_samples, step_samples=run.step_samples,
+    )
+    test = run.segments.select(np.flatnonzero(np.isin(run.segments.repetition, pre["test_repetitions"])))
+    if args.segments:
+        test = test.select(np.arange(min(args.segments, test.n_segments)))
+    period_ms = 1e3 * run.step_samples / run.segments.fs
+    print(f"{name} from {source}; subject {cfg['subject']}: {test.n_segments} raw test "
+          f"segments of {test.n_samples} samples at {run.segments.fs:g} Hz; window "
+          f"{run.window_samples}, step {run.step_samples} ({period_ms:.2f} ms); speed {args.speed:g}")
+    report = replay(decoder, test, speed=args.speed, vote_steps=args.vote_steps)
+    for row in report.segments.itertuples():
+        print(f"  segment {row.segment:3d}  gesture {row.gesture + 1:2d} rep {row.repetition}  "
+              f"decision {row.decision + 1:2d} {'ok' if row.correct else '--'}  "
+              f"step accuracy {row.step_accuracy:6.1%} over {row.n_steps} steps")
+    q = report.percentiles()
+    print(f"latency per step (ms): p50 {q['p50']:.2f}  p90 {q['p90']:.2f}  p99 {q['p99']:.2f}  "
+          f"max {q['max']:.2f} over {report.step_ms.size} steps (budget {period_ms:.2f} ms; "
+          f"{report.late_steps} late)")
+    print(f"decisions (majority of the last {args.vote_steps} steps): "
+          f"{report.segments['correct'].mean():.1%} correct; per-step accuracy "
+          f"{report.segments['step_accuracy'].mean():.1%}")
+    return EXIT_OK

@@ -1,0 +1,20 @@
+"""The model and augmentation names grid files, the CLI, the sources and the registries share (no imports, no torch).
+
+Grid files are checked without importing torch, so the names live here rather
+than beside the classes; :data:`robustemg.models.MODELS` maps the network names
+to their classes.
+"""
+
+from __future__ import annotations
+
+__all__ = ["AUGMENTATIONS", "LDA", "MODEL_NAMES", "NETWORK_NAMES"]
+
+#: The networks' names, the keys of :data:`robustemg.models.MODELS`.
+NETWORK_NAMES = ("cnn3d", "capsnet3d")
+#: The classic baseline (time-domain features + LDA, :class:`robustemg.models.lda.model.LDADecoder`).
+LDA = "lda"
+#: Model names accepted by the ``model`` grid axis: the networks and the baseline.
+MODEL_NAMES = (*NETWORK_NAMES, LDA)
+#: Canonical augmentation specs (``grid.augmentation``): the paper's five rates, the
+#: combined and the online augmentation (:func:`robustemg.augmentation.masks.parse_augmentation`).
+AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")

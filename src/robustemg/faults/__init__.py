@@ -1,0 +1,47 @@
+"""When contacts really fail: fault models injected into raw signals, the channel-quality
+monitor, mitigation (drop or interpolate) and the fault protocol.
+
+Modules: ``injection``, ``mitigation``, ``protocol``, ``quality``.
+
+The public names of its modules are exported here lazily (PEP 562): importing one
+module of this package does not load its neighbours (grid checks stay free of torch).
+"""
+
+#: Public name -> the module that defines it (imported on first access).
+_EXPORTS: dict[str, str] = {
+    "FAULT_TYPES": "robustemg.faults.injection",
+    "CONTACT_FAULTS": "robustemg.faults.injection",
+    "FaultRanges": "robustemg.faults.injection",
+    "FaultedSignal": "robustemg.faults.injection",
+    "affected_channels": "robustemg.faults.injection",
+    "check_fault_type": "robustemg.faults.injection",
+    "inject_fault": "robustemg.faults.injection",
+    "HANDLINGS": "robustemg.faults.mitigation",
+    "MITIGATIONS": "robustemg.faults.mitigation",
+    "mitigate": "robustemg.faults.mitigation",
+    "FaultResult": "robustemg.faults.protocol",
+    "evaluate_faults": "robustemg.faults.protocol",
+    "fault_metric_name": "robustemg.faults.protocol",
+    "DEFAULT_FAULT_RATES": "robustemg.faults.protocol",
+    "CRITERIA": "robustemg.faults.quality",
+    "QualityThresholds": "robustemg.faults.quality",
+    "QualityReport": "robustemg.faults.quality",
+    "QualityMonitor": "robustemg.faults.quality",
+    "find_mains": "robustemg.faults.quality",
+    "live_neighbour_mean": "robustemg.faults.quality",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> object:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(__import__(module, fromlist=[name]), name)  # a builtin: no importlib to load
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
