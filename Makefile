@@ -33,7 +33,7 @@ demo-real: $(STAMP)
 
 ## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto
 
 ## The tests not marked slow: the quick check while editing.
 ## The quick tests (not marked slow), spread over every core by pytest-xdist.
