@@ -205,6 +205,9 @@ def ui_command(tracking_uri: str) -> str:
 def make_client(tracking_uri: str) -> MlflowClient:
     """An :class:`mlflow.MlflowClient` on ``tracking_uri``, creating a SQLite store if needed.
 
+    With a password in ``tracking_uri``, MLflow's "View run ... at: URL" lines are turned
+    off for this process (they would print the password).
+
     The first connection to a SQLite store creates (or migrates) its schema.
     Two processes doing that at once on a new store collide (``duplicate column
     name``), so each process makes its first connection to a store under a
@@ -212,6 +215,10 @@ def make_client(tracking_uri: str) -> MlflowClient:
     """
     from mlflow import MlflowClient
 
+    if has_credentials(tracking_uri):
+        # MLflow prints "View run NAME at: <tracking URI>/#/..." when a run ends on a server,
+        # password included: that line reaches terminals, logs and notebook outputs.
+        os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
     db = sqlite_db_path(tracking_uri)
     if db is None or tracking_uri in _OPENED:
         return MlflowClient(tracking_uri=tracking_uri)
@@ -452,9 +459,10 @@ def runs_table_url(tracking_uri: str, experiment_id: str, ui_url: str = DEFAULT_
 
     ``<ui>/#/experiments/<id>/runs?viewStateShareKey=accuracy&workflowType=machine_learning``.
     An http(s) tracking URI is itself the UI; a SQLite store is seen through
-    ``make ui`` at ``ui_url``. ``view`` None: the plain table.
+    ``make ui`` at ``ui_url``. ``view`` None: the plain table. A password in the
+    tracking URI is masked (the link is printed and logged; the browser asks for it).
     """
-    base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else ui_url
+    base = mask_credentials(tracking_uri) if tracking_uri.startswith(("http://", "https://")) else ui_url
     # workflowType picks the UI's "Model training" mode; without it MLflow 3 opens its GenAI pages
     # (MLflow 3.18 ignores the experiment's mlflow.experimentKind tag for this).
     query = ("" if view is None else f"viewStateShareKey={view}&") + "workflowType=machine_learning"
