@@ -27,7 +27,7 @@ import hashlib
 import json
 import numbers
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ from ..core.names import MODEL_NAMES, NETWORK_NAMES
 from ..core.paths import repo_root
 from ..core.validation import ValidationError, check_int
 from ..evaluation.stats import UNIT_MASK, UNIT_SUBJECT, UNITS
-from ..faults.injection import FAULT_TYPES
+from ..faults.injection import FAULT_MODELS, FAULT_TYPES
 from ..faults.mitigation import HANDLINGS
 from ..sources import get_source, source_names
 from .grid_checks import GridFileError, check_grid, check_run_config, load_grid_yaml
@@ -149,7 +149,7 @@ def _source_fields() -> dict[str, Field]:
 _NUM = (int, float)
 
 
-def _names(valid: Sequence[str], what: str) -> Callable[[Any], str | None]:
+def _names(valid: Collection[str], what: str) -> Callable[[Any], str | None]:
     def check(v: Any) -> str | None:
         ok = isinstance(v, list) and v and all(isinstance(x, str) and x in valid for x in v)
         return None if ok else f"a non-empty list of {what} from {list(valid)}"
@@ -274,7 +274,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         ),
         "models": Field((list,), list(MODEL_NAMES), "models whose runs evaluate faults",
                         _names(MODEL_NAMES, "models")),
-        "types": Field((list,), list(_FAULT_TYPES), "fault types", _names(_FAULT_TYPES, "fault types")),
+        # The default is the built-in types; the check reads the live registry, so a type registered
+        # with register_fault is valid in a grid file too.
+        "types": Field((list,), list(_FAULT_TYPES), "fault types", _names(FAULT_MODELS, "fault types")),
         "rates": Field((list,), [0.1, 0.25, 0.5, 0.75], "rates whose test masks select faulty electrodes",
                        _fault_rates),
         "n_masks": Field((int,), None, "first N test masks per rate (default: all)", _positive, nullable=True),

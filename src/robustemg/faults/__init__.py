@@ -11,6 +11,12 @@ module of this package does not load its neighbours (grid checks stay free of to
 _EXPORTS: dict[str, str] = {
     "FAULT_TYPES": "robustemg.faults.injection",
     "CONTACT_FAULTS": "robustemg.faults.injection",
+    "FAULT_MODELS": "robustemg.faults.injection",
+    "FaultContext": "robustemg.faults.injection",
+    "FaultModel": "robustemg.faults.injection",
+    "register_fault": "robustemg.faults.injection",
+    "fault_types": "robustemg.faults.injection",
+    "contact_faults": "robustemg.faults.injection",
     "FaultRanges": "robustemg.faults.injection",
     "FaultedSignal": "robustemg.faults.injection",
     "affected_channels": "robustemg.faults.injection",

@@ -80,12 +80,19 @@ saturates.
 
 Everything is drawn from ``numpy.random.default_rng(seed)``: the same seed,
 mask and signal give the same faulted signal.
+
+The models are a registry (:data:`FAULT_MODELS`): one function per type,
+``fn(ctx: FaultContext) -> channels``, registered with
+``@register_fault("name")``. Adding a fault type is one such function; it is
+then valid in :func:`inject_fault`, :func:`check_fault_type` and a grid file's
+``faults.types``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 import numpy as np
 import scipy.signal
@@ -93,23 +100,96 @@ import scipy.signal
 __all__ = [
     "FAULT_TYPES",
     "CONTACT_FAULTS",
+    "FAULT_MODELS",
+    "FaultContext",
+    "FaultModel",
     "FaultRanges",
     "FaultedSignal",
     "affected_channels",
     "check_fault_type",
+    "contact_faults",
+    "fault_types",
     "inject_fault",
+    "register_fault",
 ]
 
-#: Fault models, the paper's ``zero`` first.
-FAULT_TYPES = ("zero", "flat", "powerline", "saturation", "motion", "noise", "intermittent", "bridge")
-#: The models that act on a contact (through the derivation where there is one).
-CONTACT_FAULTS = FAULT_TYPES[1:]
+
+@dataclass(frozen=True)
+class FaultModel:
+    """One registered fault type.
+
+    Attributes
+    ----------
+    name : str
+        The fault type, as ``inject_fault(..., fault=name)`` and a grid file's
+        ``faults.types`` name it.
+    apply : callable
+        ``apply(ctx: FaultContext) -> ndarray of float64, shape (S, T, n)``:
+        the faulted channels, flat positions last. It draws its parameters
+        from ``ctx.rng``, records them in ``ctx.params`` and may add contacts to
+        ``ctx.faulty`` (the bridge partners).
+    acts_on : {"contacts", "channels"}
+        ``contacts``: the fault reaches the channels through the derivation
+        (the oracle mask is :func:`affected_channels`); ``channels``: it acts
+        on the masked channels themselves (``zero``, the paper's dropout).
+    """
+
+    name: str
+    apply: Callable[[FaultContext], np.ndarray]
+    acts_on: str = "contacts"
+
+
+#: Fault type -> its model, in registration order (the built-ins: the paper's ``zero`` first).
+FAULT_MODELS: dict[str, FaultModel] = {}
+
+
+def register_fault(name: str, *, acts_on: str = "contacts") -> Callable[[Callable], Callable]:
+    """Decorator registering ``fn(ctx: FaultContext) -> channels`` as the fault type ``name``.
+
+    Parameters
+    ----------
+    name : str
+        The new fault type; a ValueError if it is already registered (a
+        silent replacement would change what a grid file's name means).
+    acts_on : {"contacts", "channels"}
+        See :class:`FaultModel`.
+
+    Returns
+    -------
+    callable
+        The decorator; it returns ``fn`` unchanged.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"register_fault: name={name!r}: expected a non-empty string")
+    if acts_on not in ("contacts", "channels"):
+        raise ValueError(f"register_fault({name!r}): acts_on={acts_on!r}: expected 'contacts' or 'channels'")
+
+    def decorate(fn: Callable[[FaultContext], np.ndarray]) -> Callable[[FaultContext], np.ndarray]:
+        if name in FAULT_MODELS:
+            raise ValueError(
+                f"register_fault: fault type {name!r} is already registered "
+                f"(by {FAULT_MODELS[name].apply.__qualname__}); pick another name"
+            )
+        FAULT_MODELS[name] = FaultModel(name, fn, acts_on)
+        return fn
+
+    return decorate
+
+
+def fault_types() -> tuple[str, ...]:
+    """Every registered fault type (the built-ins of :data:`FAULT_TYPES`, then any registered since)."""
+    return tuple(FAULT_MODELS)
+
+
+def contact_faults() -> tuple[str, ...]:
+    """The registered fault types that act on a contact (through the derivation where there is one)."""
+    return tuple(name for name, model in FAULT_MODELS.items() if model.acts_on == "contacts")
 
 
 def check_fault_type(fault: str, name: str = "fault") -> str:
-    """``fault`` if it is one of :data:`FAULT_TYPES`, else a ValueError naming ``name``."""
-    if fault not in FAULT_TYPES:
-        raise ValueError(f"{name}={fault!r}: expected one of {list(FAULT_TYPES)}")
+    """``fault`` if it is a registered fault type, else a ValueError naming ``name``."""
+    if fault not in FAULT_MODELS:
+        raise ValueError(f"{name}={fault!r}: expected one of {list(FAULT_MODELS)}")
     return fault
 
 
@@ -309,6 +389,211 @@ def _bridge_partners(index: np.ndarray, shape: tuple[int, int, int], d: np.ndarr
     return out
 
 
+@dataclass
+class FaultContext:
+    """What a fault model sees: the recording flattened, the faulty contacts, the seeded stream.
+
+    Attributes
+    ----------
+    flat : ndarray of float64, shape (S, T, n)
+        The recorded channels, flat positions ``grid * R * C + r * C + c`` last.
+    index : ndarray of int, shape (K,)
+        Flat positions of the faulty contacts (``np.flatnonzero(mask)``), K >= 1.
+    faulty : ndarray of bool, shape (n_grids, R, C)
+        The faulty contacts, the mask to begin with; a model may add to it
+        (``bridge``: the partners). The oracle mask is derived from it.
+    derivation : ndarray of float64, shape (n, n), or None
+        Contact->channel matrix; None: monopolar (channel = contact).
+    contacts : ndarray, shape (S, n_grids, T, R, C), or None
+        The monopolar contact signals behind ``flat``, where they exist.
+    rng : numpy.random.Generator
+        The fault's one stream: a model draws from it in a fixed order (the
+        outputs are pinned bit for bit by ``tests/test_fault_registry.py``).
+    fs : float
+        Sampling rate in Hz.
+    ranges : FaultRanges
+        The parameter ranges.
+    params : dict of str -> ndarray
+        Filled by the model: its drawn per-electrode parameters, shape (K,).
+    """
+
+    flat: np.ndarray
+    index: np.ndarray
+    faulty: np.ndarray
+    derivation: np.ndarray | None
+    contacts: np.ndarray | None
+    rng: np.random.Generator
+    fs: float
+    ranges: FaultRanges
+    params: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @cached_property
+    def contact_flat(self) -> np.ndarray | None:
+        """The contact signals flattened like ``flat``, shape (S, T, n) float64, or None."""
+        if self.contacts is None:
+            return None
+        n_seg, n_samples, n = self.flat.shape
+        return np.moveaxis(np.asarray(self.contacts, dtype=np.float64), 2, 1).reshape(n_seg, n_samples, n)
+
+    @cached_property
+    def clean(self) -> np.ndarray | None:
+        """The faulty contacts' clean signals, shape (S, T, K); None where only differential channels exist."""
+        if self.derivation is None:
+            return self.flat[..., self.index]
+        if self.contact_flat is not None:
+            return self.contact_flat[..., self.index]
+        return None
+
+    @cached_property
+    def base(self) -> np.ndarray:
+        """``clean``, or zeros of shape (S, T, K) where the contacts are unknown (a model adds to it)."""
+        if self.clean is not None:
+            return self.clean
+        n_seg, n_samples, _ = self.flat.shape
+        return np.zeros((n_seg, n_samples, self.index.size))
+
+    @cached_property
+    def t(self) -> np.ndarray:
+        """Sample times in s, shape (T,)."""
+        return np.arange(self.flat.shape[1]) / self.fs
+
+    def derive(self, new: np.ndarray) -> np.ndarray:
+        """The channels, shape (S, T, n), once the faulty contacts read ``new`` (S, T, K) instead of ``base``.
+
+        Monopolar: the channels are the contacts. With the contact signals: the
+        contacts are replaced and the channels derived again. With the channels
+        only: each contact's change ``new - base`` reaches its channels with the
+        derivation's signs.
+        """
+        delta = new - self.base  # change of each faulty contact's potential, (S, T, K)
+        d = self.derivation
+        if d is None:
+            out = self.flat.copy()
+            out[..., self.index] += delta
+        elif self.contact_flat is not None:
+            cnew = self.contact_flat.copy()
+            cnew[..., self.index] += delta
+            out = cnew @ d.T  # (S, T, n) channels derived again from the contacts
+        else:
+            out = self.flat + delta @ d[:, self.index].T  # each contact onto its channels with the derivation's signs
+        return out
+
+
+# The built-in models, in the order of FAULT_TYPES. Each draws its parameters from ctx.rng in
+# the order written: a change of order changes every faulted signal (the pins would fail).
+
+
+@register_fault("zero", acts_on="channels")
+def _zero(ctx: FaultContext) -> np.ndarray:
+    """The paper's dropout: the masked channels read 0 (no draw)."""
+    out = ctx.flat.copy()
+    out[..., ctx.index] = 0.0
+    return out
+
+
+@register_fault("flat")
+def _flat(ctx: FaultContext) -> np.ndarray:
+    """Contact lost, input held: a constant offset plus the amplifier's input noise."""
+    k, (n_seg, n_samples, _) = ctx.index.size, ctx.flat.shape
+    ctx.params["offset_mv"] = _uniform(ctx.rng, ctx.ranges.flat_offset_mv, k)
+    ctx.params["noise_mv"] = _uniform(ctx.rng, ctx.ranges.flat_noise_mv, k)
+    new = ctx.params["offset_mv"] + ctx.params["noise_mv"] * ctx.rng.standard_normal((n_seg, n_samples, k))
+    return ctx.derive(new)
+
+
+def _lifted(ctx: FaultContext) -> np.ndarray:
+    """A lifted contact's potential, shape (S, T, K): attenuated EMG plus mains hum (draws its parameters)."""
+    k, ranges = ctx.index.size, ctx.ranges
+    ctx.params["amplitude_mv"] = _uniform(ctx.rng, ranges.powerline_mv, k)
+    ctx.params["harmonic3"] = _uniform(ctx.rng, ranges.harmonic3, k)
+    ctx.params["harmonic5"] = _uniform(ctx.rng, ranges.harmonic5, k)
+    ctx.params["emg_gain"] = _uniform(ctx.rng, ranges.emg_gain, k)
+    hum = _powerline_wave(
+        ctx.rng, ctx.t, ctx.params["amplitude_mv"], ctx.params["harmonic3"], ctx.params["harmonic5"],
+        ranges.mains_hz, ctx.flat.shape[0],
+    )
+    gain = ctx.params["emg_gain"] if ctx.clean is not None else 1.0  # the EMG's removal needs the contact
+    return gain * ctx.base + hum
+
+
+@register_fault("powerline")
+def _powerline(ctx: FaultContext) -> np.ndarray:
+    """Lifted contact: attenuated EMG and mains hum with its odd harmonics."""
+    return ctx.derive(_lifted(ctx))
+
+
+@register_fault("saturation")
+def _saturation(ctx: FaultContext) -> np.ndarray:
+    """Drift to the amplifier's range, the channels it reaches clipped at +-``range_mv``."""
+    k, ranges = ctx.index.size, ctx.ranges
+    ctx.params["target"] = _uniform(ctx.rng, ranges.saturation_target, k) * ranges.range_mv
+    ctx.params["sign"] = ctx.rng.choice([-1.0, 1.0], size=k)
+    ctx.params["tau_s"] = _uniform(ctx.rng, ranges.saturation_tau_s, k)
+    ctx.params["onset_s"] = _uniform(ctx.rng, ranges.saturation_onset_s, k)
+    since = np.clip(ctx.t[:, None] - ctx.params["onset_s"], 0.0, None)  # (T, K)
+    drift = ctx.params["sign"] * ctx.params["target"] * (1.0 - np.exp(-since / ctx.params["tau_s"]))
+    out = ctx.derive(ctx.base + drift[None])
+    # The amplifier's output saturates: the recorded channels clip, after the derivation.
+    hit = affected_channels(ctx.faulty, ctx.derivation).reshape(-1)
+    out[..., hit] = np.clip(out[..., hit], -ranges.range_mv, ranges.range_mv)
+    return out
+
+
+@register_fault("motion")
+def _motion(ctx: FaultContext) -> np.ndarray:
+    """Bursts of 0.5-20 Hz motion artefact on top of the EMG."""
+    k, ranges = ctx.index.size, ctx.ranges
+    n_seg, n_samples, _ = ctx.flat.shape
+    ctx.params["amplitude_mv"] = _uniform(ctx.rng, ranges.motion_mv, k)
+    ctx.params["rate_hz"] = _uniform(ctx.rng, ranges.motion_rate_hz, k)
+    ctx.params["duration_s"] = _uniform(ctx.rng, ranges.motion_duration_s, k)
+    wave = _motion_wave(
+        ctx.rng, n_seg, n_samples, k, ctx.fs, ctx.params["amplitude_mv"], ctx.params["rate_hz"],
+        ctx.params["duration_s"],
+    )
+    return ctx.derive(ctx.base + wave)
+
+
+@register_fault("noise")
+def _noise(ctx: FaultContext) -> np.ndarray:
+    """Broadband Gaussian contact noise at a drawn SNR against the channel's own RMS."""
+    k, (n_seg, n_samples, _) = ctx.index.size, ctx.flat.shape
+    ctx.params["snr_db"] = _uniform(ctx.rng, ctx.ranges.noise_snr_db, k)
+    if ctx.clean is not None:
+        ref = ctx.clean
+    else:  # the contact's own channel (where it enters with -1) stands for its signal
+        d = ctx.derivation
+        assert d is not None  # clean is None only for a differential recording without contacts
+        ref = ctx.flat[..., [int(np.flatnonzero(d[:, j] < 0)[0]) for j in ctx.index]]
+    signal_rms = np.sqrt(np.mean((ref - ref.mean(axis=1, keepdims=True)) ** 2, axis=1, keepdims=True))
+    noise_rms = signal_rms * 10.0 ** (-ctx.params["snr_db"] / 20.0)
+    return ctx.derive(ctx.base + noise_rms * ctx.rng.standard_normal((n_seg, n_samples, k)))
+
+
+@register_fault("intermittent")
+def _intermittent(ctx: FaultContext) -> np.ndarray:
+    """A contact toggling between good and lifted (the ``powerline`` model) with uniform dwell times."""
+    lifted = _lifted(ctx)
+    n_seg, n_samples, _ = ctx.flat.shape
+    bad = _dwell_states(ctx.rng, n_seg, n_samples, ctx.index.size, ctx.fs, ctx.ranges.dwell_s)
+    return ctx.derive(np.where(bad, lifted, ctx.base))
+
+
+@register_fault("bridge")
+def _bridge_fault(ctx: FaultContext) -> np.ndarray:
+    """Contacts shorted to their partners (no draw): each shorted group reads its mean."""
+    partners = _bridge_partners(ctx.index, ctx.faulty.shape, ctx.derivation)
+    ctx.params["partner"] = partners
+    ctx.faulty.reshape(-1)[partners] = True
+    return _bridge(ctx.flat, ctx.index, partners, ctx.derivation, ctx.contact_flat)
+
+
+#: The built-in fault models, the paper's ``zero`` first (:func:`fault_types` adds any registered since).
+FAULT_TYPES = fault_types()
+#: The built-in models that act on a contact (through the derivation where there is one).
+CONTACT_FAULTS = contact_faults()
+
+
 def inject_fault(
     emg: np.ndarray,
     fault: str,
@@ -327,7 +612,7 @@ def inject_fault(
     emg : ndarray, shape (n_segments, n_grids, n_samples, R, C)
         Raw recorded channels in mV (e.g. loaded segments with their context).
     fault : str
-        One of :data:`FAULT_TYPES`.
+        A registered fault type (:data:`FAULT_TYPES`, :func:`register_fault`).
     mask : ndarray of bool, shape (n_grids, R, C)
         The faulty electrodes (contacts); for ``zero`` the dropped channels.
     fs : float
@@ -375,92 +660,13 @@ def inject_fault(
     # (S, G, T, R, C) -> (S, T, G*R*C): flat positions last.
     flat = np.ascontiguousarray(np.moveaxis(x, 2, 1), dtype=np.float64).reshape(n_seg, n_samples, n)
     index = np.flatnonzero(mask)
-    k = index.size
-    faulty = mask.copy()
-    params: dict[str, np.ndarray] = {}
-
-    if fault == "zero" or k == 0:
-        out = flat.copy()
-        if fault == "zero":
-            out[..., index] = 0.0
-        affected = mask.copy() if fault == "zero" else affected_channels(mask, d)
-        return FaultedSignal(_unflatten(out, x.shape), faulty, affected, params)
-
-    # The contacts' clean signals (None where only differential channels exist).
-    if d is None:
-        clean = flat[..., index]
-    elif contacts is not None:
-        cflat = np.moveaxis(np.asarray(contacts, dtype=np.float64), 2, 1).reshape(n_seg, n_samples, n)
-        clean = cflat[..., index]
-    else:
-        clean = None
-    base = clean if clean is not None else np.zeros((n_seg, n_samples, k))
-    t = np.arange(n_samples) / fs
-
-    if fault == "flat":
-        params["offset_mv"] = _uniform(rng, ranges.flat_offset_mv, k)
-        params["noise_mv"] = _uniform(rng, ranges.flat_noise_mv, k)
-        new = params["offset_mv"] + params["noise_mv"] * rng.standard_normal((n_seg, n_samples, k))
-    elif fault in ("powerline", "intermittent"):
-        params["amplitude_mv"] = _uniform(rng, ranges.powerline_mv, k)
-        params["harmonic3"] = _uniform(rng, ranges.harmonic3, k)
-        params["harmonic5"] = _uniform(rng, ranges.harmonic5, k)
-        params["emg_gain"] = _uniform(rng, ranges.emg_gain, k)
-        hum = _powerline_wave(
-            rng, t, params["amplitude_mv"], params["harmonic3"], params["harmonic5"], ranges.mains_hz, n_seg
-        )
-        gain = params["emg_gain"] if clean is not None else 1.0  # the EMG's removal needs the contact
-        lifted = gain * base + hum
-        if fault == "powerline":
-            new = lifted
-        else:
-            bad = _dwell_states(rng, n_seg, n_samples, k, fs, ranges.dwell_s)
-            new = np.where(bad, lifted, base)
-    elif fault == "saturation":
-        params["target"] = _uniform(rng, ranges.saturation_target, k) * ranges.range_mv
-        params["sign"] = rng.choice([-1.0, 1.0], size=k)
-        params["tau_s"] = _uniform(rng, ranges.saturation_tau_s, k)
-        params["onset_s"] = _uniform(rng, ranges.saturation_onset_s, k)
-        since = np.clip(t[:, None] - params["onset_s"], 0.0, None)  # (T, K)
-        drift = params["sign"] * params["target"] * (1.0 - np.exp(-since / params["tau_s"]))
-        new = base + drift[None]
-    elif fault == "motion":
-        params["amplitude_mv"] = _uniform(rng, ranges.motion_mv, k)
-        params["rate_hz"] = _uniform(rng, ranges.motion_rate_hz, k)
-        params["duration_s"] = _uniform(rng, ranges.motion_duration_s, k)
-        new = base + _motion_wave(
-            rng, n_seg, n_samples, k, fs, params["amplitude_mv"], params["rate_hz"], params["duration_s"]
-        )
-    elif fault == "noise":
-        params["snr_db"] = _uniform(rng, ranges.noise_snr_db, k)
-        if clean is not None:
-            ref = clean
-        else:  # the contact's own channel (where it enters with -1) stands for its signal
-            ref = flat[..., [int(np.flatnonzero(d[:, j] < 0)[0]) for j in index]]
-        signal_rms = np.sqrt(np.mean((ref - ref.mean(axis=1, keepdims=True)) ** 2, axis=1, keepdims=True))
-        noise_rms = signal_rms * 10.0 ** (-params["snr_db"] / 20.0)
-        new = base + noise_rms * rng.standard_normal((n_seg, n_samples, k))
-    else:  # bridge
-        partners = _bridge_partners(index, mask.shape, d)
-        params["partner"] = partners
-        faulty.reshape(-1)[partners] = True
-        return _bridge(flat, index, partners, d, contacts, x.shape, faulty, params)
-
-    delta = new - base  # change of each faulty contact's potential, (S, T, K)
-    if d is None:
-        out = flat.copy()
-        out[..., index] += delta
-    elif contacts is not None:
-        cnew = cflat.copy()
-        cnew[..., index] += delta
-        out = cnew @ d.T  # (S, T, n) channels derived again from the contacts
-    else:
-        out = flat + delta @ d[:, index].T  # each contact onto its channels with the derivation's signs
-    affected = affected_channels(faulty, d)
-    if fault == "saturation":
-        hit = affected.reshape(-1)
-        out[..., hit] = np.clip(out[..., hit], -ranges.range_mv, ranges.range_mv)
-    return FaultedSignal(_unflatten(out, x.shape), faulty, affected, params)
+    if index.size == 0:  # nothing faulty: the signal as it is, nothing drawn
+        return FaultedSignal(_unflatten(flat.copy(), x.shape), mask.copy(), affected_channels(mask, d), {})
+    model = FAULT_MODELS[fault]
+    ctx = FaultContext(flat, index, mask.copy(), d, contacts, rng, fs, ranges)
+    out = model.apply(ctx)
+    affected = ctx.faulty.copy() if model.acts_on == "channels" else affected_channels(ctx.faulty, d)
+    return FaultedSignal(_unflatten(out, x.shape), ctx.faulty, affected, ctx.params)
 
 
 def _bridge_groups(index: np.ndarray, partners: np.ndarray) -> list[list[int]]:
@@ -480,16 +686,19 @@ def _bridge_groups(index: np.ndarray, partners: np.ndarray) -> list[list[int]]:
     return [sorted(g) for g in groups.values()]
 
 
-def _bridge(flat, index, partners, d, contacts, shape, faulty, params) -> FaultedSignal:
-    """Shorted groups read their mean; exact with channels only (differences along the chain)."""
+def _bridge(flat, index, partners, d, contact_flat) -> np.ndarray:
+    """Shorted groups read their mean; exact with channels only (differences along the chain).
+
+    ``flat`` (S, T, n) channels, ``contact_flat`` (S, T, n) contacts or None; returns the channels (S, T, n).
+    """
     n_seg, n_samples, n = flat.shape
     groups = _bridge_groups(index, partners)
     if d is None:
         out = flat.copy()
         for g in groups:
             out[..., g] = out[..., g].mean(axis=-1, keepdims=True)
-    elif contacts is not None:
-        c = np.moveaxis(np.asarray(contacts, dtype=np.float64), 2, 1).reshape(n_seg, n_samples, n).copy()
+    elif contact_flat is not None:
+        c = contact_flat.copy()
         for g in groups:
             c[..., g] = c[..., g].mean(axis=-1, keepdims=True)
         out = c @ d.T
@@ -511,7 +720,7 @@ def _bridge(flat, index, partners, d, contacts, shape, faulty, params) -> Faulte
             for k, v in rel.items():
                 delta[..., k] = mean - v
         out = flat + delta @ d.T
-    return FaultedSignal(_unflatten(out, shape), faulty, affected_channels(faulty, d), params)
+    return out
 
 
 def _unflatten(flat: np.ndarray, shape: Sequence[int]) -> np.ndarray:
