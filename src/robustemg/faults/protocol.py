@@ -121,6 +121,386 @@ def _seed(seed: int, *parts: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([seed, *parts])
 
 
+@dataclass(frozen=True)
+class _RatePlan:
+    """The test masks scored at one rate.
+
+    Attributes
+    ----------
+    rate : float
+        The dropout rate of the bank.
+    n_bank : int
+        Bank masks the rate stands for (``n_masks`` of them at most).
+    masks : ndarray of bool, shape (m, n_grids, p, q)
+        The masks scored: the first ``n_bank``; at rate 0 only the first (all
+        of them are empty), its scores repeated ``n_bank`` times in the table.
+    """
+
+    rate: float
+    n_bank: int
+    masks: np.ndarray
+
+    @property
+    def repeat(self) -> int:
+        """How many table rows each scored mask gives (``n_bank`` at rate 0, else 1)."""
+        return self.n_bank if self.rate == 0.0 else 1
+
+
+@dataclass(frozen=True)
+class _Scoring:
+    """What stays fixed while the protocol loops over faults, rates, masks and offsets.
+
+    Attributes
+    ----------
+    model : Decoder
+        The model, in eval mode while the protocol runs.
+    device : torch.device
+        Where the model's inputs go.
+    raw_test : Segments
+        Raw test segments (mV) with their context, ``emg`` (S, G, context + T + context, rows, cols).
+    prepared : PreparedSubject
+        The run's prepared subject (test split, band, z-score statistics).
+    handlings : tuple of str
+        From :data:`robustemg.faults.mitigation.HANDLINGS`.
+    monitor : QualityMonitor or None
+        The fitted quality monitor (the ``detect-*`` handlings need it).
+    window_samples, step_samples, n_win : int
+        Window geometry and windows per labelled segment.
+    batch_size : int
+        Segments per forward pass.
+    patch : (int, int)
+        The model's patch ``(p, q)``.
+    offsets : list of (int, int)
+        The shift offsets ``(row, col)`` of the patch scored.
+    clean_z : ndarray of float32, shape (S, G, T, rows, cols)
+        The clean test segments prepared (signed), the ``zero`` fault's input.
+    gesture : torch.Tensor of int, shape (S,)
+        The test segments' gestures, on ``device``.
+    ranges, derivation, contacts
+        As :func:`evaluate_faults` takes them.
+    first_win, last_win : int
+        The monitor windows wholly inside the labelled part (their flags are scored).
+    """
+
+    model: Decoder
+    device: torch.device
+    raw_test: Segments
+    prepared: PreparedSubject
+    handlings: tuple[str, ...]
+    monitor: QualityMonitor | None
+    window_samples: int
+    step_samples: int
+    n_win: int
+    batch_size: int
+    patch: tuple[int, int]
+    offsets: list[tuple[int, int]]
+    clean_z: np.ndarray
+    gesture: torch.Tensor
+    ranges: FaultRanges | None
+    derivation: np.ndarray | None
+    contacts: np.ndarray | None
+    first_win: int
+    last_win: int
+
+    @property
+    def detect(self) -> bool:
+        """True when the monitor runs: it is given and a ``detect-*`` handling asks for it."""
+        return self.monitor is not None and any(h.startswith("detect") for h in self.handlings)
+
+    def rectify(self, x: np.ndarray) -> np.ndarray:
+        """The decoder's input: rectified for the networks, signed for the LDA."""
+        return np.abs(x) if getattr(self.model, "rectified_input", True) else np.asarray(x)
+
+
+def _check_fault_inputs(
+    model: Decoder, raw_test: Segments, prepared: PreparedSubject, *, window_samples: int,
+    monitor: QualityMonitor | None, faults: Sequence[str], handlings: Sequence[str],
+    contacts: np.ndarray | None, n_masks: int | None,
+) -> tuple[str, ...]:
+    """Check :func:`evaluate_faults`'s inputs (a ValueError naming the parameter); the handlings as a tuple."""
+    test = prepared.test
+    _check_inputs(model, test, window_samples)
+    for f in faults:
+        check_fault_type(f, "faults")
+    handlings = _check_handlings(handlings)
+    if any(h.startswith("detect") for h in handlings) and monitor is None:
+        raise ValueError("monitor: the detect-* handlings need a fitted QualityMonitor")
+    if raw_test.n_segments != test.n_segments or not np.array_equal(raw_test.gesture, test.gesture):
+        raise ValueError(
+            f"raw_test: {raw_test.n_segments} segments whose gestures do not match the "
+            f"{test.n_segments} prepared test segments (expected the same segments, in order)"
+        )
+    if raw_test.labelled_samples != test.n_samples:
+        raise ValueError(
+            f"raw_test: {raw_test.labelled_samples} labelled samples per segment, expected "
+            f"{test.n_samples} like the prepared test segments"
+        )
+    if contacts is not None and np.shape(contacts) != raw_test.emg.shape:
+        raise ValueError(
+            f"contacts: shape {np.shape(contacts)}, expected raw_test.emg's {raw_test.emg.shape}"
+        )
+    if n_masks is not None and (int(n_masks) != n_masks or n_masks < 1):
+        raise ValueError(f"n_masks={n_masks!r}: expected a positive integer or None")
+    return handlings
+
+
+def _plan(banks: MaskBanks, rates: Sequence[float], n_masks: int | None) -> list[_RatePlan]:
+    """The masks scored at each rate, in the order of ``rates`` (a ValueError for a rate the bank lacks)."""
+    plan = []
+    for rate in rates:
+        rate = float(rate)
+        if rate not in banks.test:
+            raise ValueError(f"rate {rate} has no test masks in the bank (has {sorted(banks.test)})")
+        masks = np.asarray(banks.test[rate], dtype=bool)
+        n_bank = len(masks) if n_masks is None else min(int(n_masks), len(masks))
+        plan.append(_RatePlan(rate, n_bank, masks[:1] if rate == 0.0 else masks[:n_bank]))
+    return plan
+
+
+def _inject(
+    sc: _Scoring, fault: str, patch_mask: np.ndarray, offset: tuple[int, int], seed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fault the raw test segments at one mask placed at one offset, and prepare them.
+
+    Parameters
+    ----------
+    sc : _Scoring
+    fault : str
+        The fault type.
+    patch_mask : ndarray of bool, shape (G, p, q)
+        The faulty electrodes of the patch.
+    offset : (int, int)
+        Where the patch sits on the grids.
+    seed : int
+        The fault's seed (one per fault, rate, mask, offset).
+
+    Returns
+    -------
+    raw : ndarray of float32, shape (S, G, context + T + context, rows, cols)
+        The faulted raw segments (mV), what the monitor reads.
+    affected : ndarray of bool, shape (G, rows, cols)
+        The channels the fault reaches (the oracle mask).
+    z : ndarray of float32, shape (S, G, T, rows, cols)
+        The faulted segments prepared (signed); for ``zero`` the clean ones with the
+        affected channels zeroed (the paper's dropout after preprocessing).
+    """
+    raw_test, prepared = sc.raw_test, sc.prepared
+    (r, c), (pr, pc) = offset, sc.patch
+    grid_mask = np.zeros((prepared.test.n_grids, *raw_test.emg.shape[-2:]), dtype=bool)  # the mask on the whole grids
+    grid_mask[:, r : r + pr, c : c + pc] = patch_mask
+    faulted = inject_fault(
+        raw_test.emg, fault, grid_mask, fs=raw_test.fs, ranges=sc.ranges, derivation=sc.derivation,
+        contacts=sc.contacts, seed=seed,
+    )
+    affected = faulted.affected
+    if fault == "zero":
+        z = np.where(affected[:, None], np.float32(0), sc.clean_z)
+    else:
+        z = _preprocess(faulted.emg, prepared, raw_test.fs, raw_test.context_samples)
+    return faulted.emg, affected, z
+
+
+def _detect(sc: _Scoring, raw: np.ndarray, affected: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The monitor's flags on a faulted recording, and their confusion counts against the oracle.
+
+    Parameters
+    ----------
+    sc : _Scoring
+        With a monitor.
+    raw : ndarray, shape (S, G, context + T + context, rows, cols)
+        The faulted raw segments.
+    affected : ndarray of bool, shape (G, rows, cols)
+        The oracle mask.
+
+    Returns
+    -------
+    detected : ndarray of bool, shape (S, G, T, rows, cols)
+        The per-sample flags over the labelled part (what ``detect-*`` mitigates).
+    counts : ndarray of int64, shape (4,)
+        ``tp, fp, fn, tn`` over the monitor windows wholly inside the labelled
+        part, every electrode.
+    """
+    assert sc.monitor is not None  # _Scoring.detect
+    ctx = sc.raw_test.context_samples
+    report = sc.monitor.score(raw)
+    bad_w = report.bad[:, sc.first_win : sc.last_win]  # (S, n, G, rows, cols)
+    truth = np.broadcast_to(affected, bad_w.shape)
+    counts = np.array([
+        (bad_w & truth).sum(), (bad_w & ~truth).sum(), (~bad_w & truth).sum(), (~bad_w & ~truth).sum(),
+    ], dtype=np.int64)
+    detected = report.sample_mask(sc.raw_test.n_samples, start=ctx)[:, :, : sc.prepared.test.n_samples]
+    return detected, counts
+
+
+def _handle(
+    sc: _Scoring, handling: str, fault: str, z: np.ndarray, affected: np.ndarray,
+    detected: np.ndarray | None, offset: tuple[int, int],
+) -> np.ndarray:
+    """The model's input under one handling: the patch at ``offset``, mitigated or not.
+
+    Parameters
+    ----------
+    sc : _Scoring
+    handling : str
+        ``none``, ``oracle-zero``, ``oracle-interpolate``, ``detect-zero`` or ``detect-interpolate``.
+    fault : str
+        The fault type (``zero`` with ``oracle-zero`` is the dropout protocol's arithmetic).
+    z : ndarray of float32, shape (S, G, T, rows, cols)
+        The faulted segments prepared.
+    affected : ndarray of bool, shape (G, rows, cols)
+        The oracle mask.
+    detected : ndarray of bool, shape (S, G, T, rows, cols), or None
+        The monitor's flags (None without a monitor).
+    offset : (int, int)
+        The patch's offset.
+
+    Returns
+    -------
+    ndarray of float32, shape (S, G, T, p, q)
+    """
+    (r, c), (pr, pc) = offset, sc.patch
+    if handling == "none":
+        return sc.rectify(z[..., r : r + pr, c : c + pc])
+    if handling == "oracle-zero" and fault == "zero":
+        # The dropout protocol's own arithmetic: prepared test times the keep mask.
+        keep_patch = ~affected[:, r : r + pr, c : c + pc]
+        return sc.prepared.test.emg[..., r : r + pr, c : c + pc] * keep_patch[:, None].astype(np.float32)
+    source, how = handling.split("-")
+    bad = affected if source == "oracle" else detected
+    assert bad is not None  # detect-* handlings have a monitor (checked)
+    return sc.rectify(mitigate(z, bad, how)[..., r : r + pr, c : c + pc])
+
+
+def _score(sc: _Scoring, inputs: list[np.ndarray]) -> np.ndarray:
+    """Correct windows of each mask's input, scored in batches of ``batch_size`` segments.
+
+    Parameters
+    ----------
+    sc : _Scoring
+    inputs : list of m ndarrays of shape (S, G, T, p, q)
+        One handling's inputs, one per mask of a chunk.
+
+    Returns
+    -------
+    ndarray of int64, shape (m,)
+        Windows whose prediction is the segment's gesture, over all segments.
+    """
+    stack = torch.from_numpy(np.stack(inputs)).to(sc.device)  # (m, S, G, T, p, q)
+    m, n_seg = stack.shape[:2]
+    correct = np.zeros(m, dtype=np.int64)
+    for s0 in range(0, n_seg, max(1, sc.batch_size)):
+        part = stack[:, s0 : s0 + sc.batch_size]
+        s = part.shape[1]
+        part = part.reshape(m * s, *part.shape[2:])  # (m * s, G, T, p, q)
+        pred = sc.model.forward_windows(part, sc.window_samples, sc.step_samples).argmax(-1)
+        pred = pred.reshape(m, s, sc.n_win)
+        target = sc.gesture[s0 : s0 + s].view(1, s, 1)
+        correct += (pred == target).sum(dim=(1, 2)).cpu().numpy()
+    return correct
+
+
+def _score_chunk(
+    sc: _Scoring, fault: str, chunk: np.ndarray, seeds: list[list[int]],
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Inject, handle and score a chunk of masks at every offset.
+
+    Parameters
+    ----------
+    sc : _Scoring
+    fault : str
+    chunk : ndarray of bool, shape (m, G, p, q)
+        The masks scored together (their inputs share forward passes).
+    seeds : list of m lists of int
+        ``seeds[j][oi]``: the fault's seed for mask ``j`` at offset ``oi``.
+
+    Returns
+    -------
+    correct : dict of str -> ndarray of int64, shape (m,)
+        Correct windows per handling, summed over the offsets.
+    counts : ndarray of int64, shape (m, 4)
+        The monitor's ``tp, fp, fn, tn`` (zeros without a monitor).
+    """
+    correct = {h: np.zeros(len(chunk), dtype=np.int64) for h in sc.handlings}
+    counts = np.zeros((len(chunk), 4), dtype=np.int64)
+    for oi, offset in enumerate(sc.offsets):
+        inputs: dict[str, list[np.ndarray]] = {h: [] for h in sc.handlings}
+        for j, patch_mask in enumerate(chunk):
+            raw, affected, z = _inject(sc, fault, patch_mask, offset, seeds[j][oi])
+            detected = None
+            if sc.detect:
+                detected, cnt = _detect(sc, raw, affected)
+                counts[j] += cnt
+            for h in sc.handlings:
+                inputs[h].append(_handle(sc, h, fault, z, affected, detected, offset))
+        for h in sc.handlings:
+            correct[h] += _score(sc, inputs[h])
+    return correct, counts
+
+
+def _rate_rows(
+    sc: _Scoring, fault: str, plan: _RatePlan, correct: dict[str, np.ndarray], counts: np.ndarray,
+) -> tuple[list[dict], list[dict]]:
+    """The result rows of one fault at one rate: accuracies per (mask, handling), detector counts per mask.
+
+    ``correct[h]`` and ``counts`` have one entry per scored mask (shape (m,) and (m, 4)); at
+    rate 0 each is repeated ``plan.n_bank`` times, so the table has a row per bank mask.
+    """
+    subject = sc.prepared.test.subject
+    n_scored = sc.prepared.test.n_segments * sc.n_win * len(sc.offsets)
+    rows: list[dict] = []
+    for h in sc.handlings:
+        acc = np.repeat(correct[h] / n_scored, plan.repeat)
+        rows.extend(
+            {"subject": subject, "fault": fault, "rate": plan.rate, "mask": i, "handling": h,
+             "accuracy": float(a), "n_windows": n_scored}
+            for i, a in enumerate(acc)
+        )
+    det_rows: list[dict] = []
+    if sc.detect:
+        for i, cnt in enumerate(np.repeat(counts, plan.repeat, axis=0)):
+            det_rows.append({"subject": subject, "fault": fault, "rate": plan.rate, "mask": i,
+                             "tp": int(cnt[0]), "fp": int(cnt[1]), "fn": int(cnt[2]), "tn": int(cnt[3])})
+    return rows, det_rows
+
+
+def _score_rate(
+    sc: _Scoring, fault: str, plan: _RatePlan, seed_prefix: tuple[int, int, int], masks_per_pass: int, bar,
+) -> tuple[list[dict], list[dict]]:
+    """Score one fault at one rate: its masks in chunks of ``masks_per_pass``, every offset, every handling.
+
+    Parameters
+    ----------
+    sc : _Scoring
+    fault : str
+    plan : _RatePlan
+        The rate's masks, shape (m, G, p, q).
+    seed_prefix : (int, int, int)
+        ``(seed, fault index, rate index)``: mask ``i`` at offset ``oi`` is faulted with
+        the seed drawn from ``SeedSequence([*seed_prefix, i, oi])``, whatever the chunking.
+    masks_per_pass : int
+        Masks whose inputs share forward passes.
+    bar : tqdm
+        Advanced by the masks scored.
+
+    Returns
+    -------
+    rows, det_rows : list of dict
+        The rows of :attr:`FaultResult.per_mask` and :attr:`FaultResult.detection`.
+    """
+    masks = plan.masks
+    correct = {h: np.zeros(len(masks), dtype=np.int64) for h in sc.handlings}
+    counts = np.zeros((len(masks), 4), dtype=np.int64)
+    for m0 in range(0, len(masks), masks_per_pass):
+        chunk = masks[m0 : m0 + masks_per_pass]
+        seeds = [[int(_seed(*seed_prefix, m0 + j, oi).generate_state(1)[0]) for oi in range(len(sc.offsets))]
+                 for j in range(len(chunk))]
+        chunk_correct, counts[m0 : m0 + len(chunk)] = _score_chunk(sc, fault, chunk, seeds)
+        for h in sc.handlings:
+            correct[h][m0 : m0 + len(chunk)] = chunk_correct[h]
+        bar.update(len(chunk))
+    return _rate_rows(sc, fault, plan, correct, counts)
+
+
 @torch.inference_mode()
 def evaluate_faults(
     model: Decoder,
@@ -197,130 +577,44 @@ def evaluate_faults(
     -------
     FaultResult
     """
+    handlings = _check_fault_inputs(
+        model, raw_test, prepared, window_samples=window_samples, monitor=monitor, faults=faults,
+        handlings=handlings, contacts=contacts, n_masks=n_masks,
+    )
     test = prepared.test
-    _check_inputs(model, test, window_samples)
-    for f in faults:
-        check_fault_type(f, "faults")
-    handlings = _check_handlings(handlings)
-    if any(h.startswith("detect") for h in handlings) and monitor is None:
-        raise ValueError("monitor: the detect-* handlings need a fitted QualityMonitor")
-    ctx = raw_test.context_samples
-    if raw_test.n_segments != test.n_segments or not np.array_equal(raw_test.gesture, test.gesture):
-        raise ValueError(
-            f"raw_test: {raw_test.n_segments} segments whose gestures do not match the "
-            f"{test.n_segments} prepared test segments (expected the same segments, in order)"
-        )
-    if raw_test.labelled_samples != test.n_samples:
-        raise ValueError(
-            f"raw_test: {raw_test.labelled_samples} labelled samples per segment, expected "
-            f"{test.n_samples} like the prepared test segments"
-        )
-    if contacts is not None and np.shape(contacts) != raw_test.emg.shape:
-        raise ValueError(
-            f"contacts: shape {np.shape(contacts)}, expected raw_test.emg's {raw_test.emg.shape}"
-        )
-    if n_masks is not None and (int(n_masks) != n_masks or n_masks < 1):
-        raise ValueError(f"n_masks={n_masks!r}: expected a positive integer or None")
     device = _model_device(model)
-    # The decoder's input: rectified for the networks, signed for the LDA.
-    rectify = np.abs if getattr(model, "rectified_input", True) else np.asarray
-    pr, pc = check_patch_inputs(model, test, banks)
-    grid = raw_test.emg.shape[-2:]
-    offsets = resolve_offsets(offsets, grid, (pr, pc))
+    patch = check_patch_inputs(model, test, banks)
+    offsets = resolve_offsets(offsets, raw_test.emg.shape[-2:], patch)
     n_win = n_windows(test.n_samples, window_samples, step_samples)
-    n_seg, n_grids = test.n_segments, test.n_grids
-    fs = raw_test.fs
     gesture = torch.from_numpy(test.gesture).to(device)
-    clean_z = _preprocess(raw_test.emg, prepared, fs, ctx)  # (S, G, T, rows, cols), signed
-    plan = []
-    for rate in rates:
-        rate = float(rate)
-        if rate not in banks.test:
-            raise ValueError(f"rate {rate} has no test masks in the bank (has {sorted(banks.test)})")
-        masks = np.asarray(banks.test[rate], dtype=bool)
-        n_bank = len(masks) if n_masks is None else min(int(n_masks), len(masks))
-        plan.append((rate, n_bank, masks[:1] if rate == 0.0 else masks[:n_bank]))
+    ctx = raw_test.context_samples
+    clean_z = _preprocess(raw_test.emg, prepared, raw_test.fs, ctx)  # (S, G, T, rows, cols), signed
+    w_det = monitor.window_samples if monitor is not None else 1
+    sc = _Scoring(
+        model=model, device=device, raw_test=raw_test, prepared=prepared, handlings=handlings,
+        monitor=monitor, window_samples=window_samples, step_samples=step_samples, n_win=n_win,
+        batch_size=batch_size, patch=patch, offsets=offsets, clean_z=clean_z, gesture=gesture,
+        ranges=ranges, derivation=derivation, contacts=contacts,
+        # Monitor windows wholly inside the labelled part (their flags are scored).
+        first_win=-(-ctx // w_det), last_win=(ctx + test.n_samples) // w_det,
+    )
+    plan = _plan(banks, rates, n_masks)
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(faults) * sum(len(m) for *_, m in plan), desc="fault protocol", unit="mask",
+    bar = tqdm(total=len(faults) * sum(len(p.masks) for p in plan), desc="fault protocol", unit="mask",
                disable=not progress, mininterval=1.0)
     was_training = model.training
     try:
         model.eval()
         rows: list[dict] = []
         det_rows: list[dict] = []
-        w_det = monitor.window_samples if monitor is not None else 1
-        # Monitor windows wholly inside the labelled part (their flags are scored).
-        first_win = -(-ctx // w_det)
-        last_win = (ctx + test.n_samples) // w_det
-        masks_per_pass = max(1, batch_size // n_seg)
+        masks_per_pass = max(1, batch_size // test.n_segments)
         for fi, fault in enumerate(faults):
-            for ri, (rate, n_bank, masks) in enumerate(plan):
-                correct = {h: np.zeros(len(masks), dtype=np.int64) for h in handlings}
-                counts = np.zeros((len(masks), 4), dtype=np.int64)
-                for m0 in range(0, len(masks), masks_per_pass):
-                    chunk = masks[m0 : m0 + masks_per_pass]
-                    for oi, (r, c) in enumerate(offsets):
-                        inputs: dict[str, list[np.ndarray]] = {h: [] for h in handlings}
-                        for j, patch_mask in enumerate(chunk):
-                            grid_mask = np.zeros((n_grids, *grid), dtype=bool)  # the mask on the whole grids
-                            grid_mask[:, r : r + pr, c : c + pc] = patch_mask
-                            faulted = inject_fault(
-                                raw_test.emg, fault, grid_mask, fs=fs, ranges=ranges, derivation=derivation,
-                                contacts=contacts, seed=_seed(seed, fi, ri, m0 + j, oi).generate_state(1)[0],
-                            )
-                            affected = faulted.affected
-                            z = clean_z if fault == "zero" else _preprocess(faulted.emg, prepared, fs, ctx)
-                            if fault == "zero":
-                                z = np.where(affected[:, None], np.float32(0), z)
-                            detected = None
-                            if monitor is not None and any(h.startswith("detect") for h in handlings):
-                                report = monitor.score(faulted.emg)
-                                bad_w = report.bad[:, first_win:last_win]  # (S, n, G, rows, cols)
-                                truth = np.broadcast_to(affected, bad_w.shape)
-                                counts[m0 + j] += [
-                                    (bad_w & truth).sum(), (bad_w & ~truth).sum(),
-                                    (~bad_w & truth).sum(), (~bad_w & ~truth).sum(),
-                                ]
-                                detected = report.sample_mask(raw_test.n_samples, start=ctx)[:, :, : test.n_samples]
-                            keep_patch = ~affected[:, r : r + pr, c : c + pc]
-                            for h in handlings:
-                                if h == "none":
-                                    x = rectify(z[..., r : r + pr, c : c + pc])
-                                elif h == "oracle-zero" and fault == "zero":
-                                    # The dropout protocol's own arithmetic: prepared test times the keep mask.
-                                    x = test.emg[..., r : r + pr, c : c + pc] * keep_patch[:, None].astype(np.float32)
-                                else:
-                                    source, how = h.split("-")
-                                    bad = affected if source == "oracle" else detected
-                                    assert bad is not None  # detect-* handlings have a monitor (checked)
-                                    x = rectify(mitigate(z, bad, how)[..., r : r + pr, c : c + pc])
-                                inputs[h].append(x)
-                        for h in handlings:
-                            stack = torch.from_numpy(np.stack(inputs[h])).to(device)  # (m, S, G, T, p, q)
-                            m = stack.shape[0]
-                            for s0 in range(0, n_seg, max(1, batch_size)):
-                                part = stack[:, s0 : s0 + batch_size]
-                                s = part.shape[1]
-                                part = part.reshape(m * s, *part.shape[2:])  # (m * s, G, T, p, q)
-                                pred = model.forward_windows(part, window_samples, step_samples).argmax(-1)
-                                pred = pred.reshape(m, s, n_win)
-                                target = gesture[s0 : s0 + s].view(1, s, 1)
-                                correct[h][m0 : m0 + m] += (pred == target).sum(dim=(1, 2)).cpu().numpy()
-                    bar.update(len(chunk))
-                n_scored = n_seg * n_win * len(offsets)
-                repeat = n_bank if rate == 0.0 else 1
-                for h in handlings:
-                    acc = np.repeat(correct[h] / n_scored, repeat)
-                    rows.extend(
-                        {"subject": test.subject, "fault": fault, "rate": rate, "mask": i, "handling": h,
-                         "accuracy": float(a), "n_windows": n_scored}
-                        for i, a in enumerate(acc)
-                    )
-                if monitor is not None and any(h.startswith("detect") for h in handlings):
-                    for i, cnt in enumerate(np.repeat(counts, repeat, axis=0)):
-                        det_rows.append({"subject": test.subject, "fault": fault, "rate": rate, "mask": i,
-                                         "tp": int(cnt[0]), "fp": int(cnt[1]), "fn": int(cnt[2]), "tn": int(cnt[3])})
+            for ri, rate_plan in enumerate(plan):
+                # One seed stream per fault, rate, mask and offset: (seed, fi, ri, mask, offset).
+                r_rows, r_det = _score_rate(sc, fault, rate_plan, (seed, fi, ri), masks_per_pass, bar)
+                rows.extend(r_rows)
+                det_rows.extend(r_det)
     finally:
         bar.close()
         model.train(was_training)
