@@ -44,14 +44,15 @@ class _Probe(torch.nn.Module):
         # Centred across channels: rectified means share a positive level that would pick one class.
         return (feats - feats.mean(-1, keepdim=True)) @ self.weight.T
 
-#: SHA-256 of the CSV of ``per_mask`` and of ``detection`` (floats at 17 significant digits: exact),
-#: computed by running the pre-split evaluate_faults (commit adcc150).
-PER_MASK_SHA256 = "c3ae4f84e96f9a055491cc1cb239aa649d687b7fa154839d4e549223180037ad"
+#: SHA-256 of the CSV of ``per_mask`` and of ``detection`` (floats at 9 significant digits: the last
+#: bits of sums may differ between CPUs, a changed protocol moves far more),
+#: computed by running the pre-split evaluate_faults (commit adcc150; the 17-digit pin matched too).
+PER_MASK_SHA256 = "4b8b1bb8efc3ac8af9a1f2f8e3906c19facf2b4f1051101edf454a0cf1634c36"
 DETECTION_SHA256 = "d01a08fa8f03be74a241b65beb03f7a02096d90c6b5d990441ca862552911ce2"
 
 
 def _sha256(frame) -> str:
-    return hashlib.sha256(frame.to_csv(index=False, float_format="%.17g").encode()).hexdigest()
+    return hashlib.sha256(frame.to_csv(index=False, float_format="%.9g").encode()).hexdigest()
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,10 @@
 The SHA-256 digests below were computed by running ``inject_fault`` as it was
 before the fault models became a registry (commit 0b48825, the ``elif`` per
 type): the registry must draw the same random numbers in the same order, so
-every fault type gives the same bytes, monopolar, differential with and without
-the contacts, and with no faulty contact at all.
+every fault type gives the same output, monopolar, differential with and without
+the contacts, and with no faulty contact at all. The refactor was checked on the
+exact bytes; the digests kept here hash the values rounded to 1e-6 (``_stable``),
+so that another CPU's last bits do not fail them.
 """
 
 import hashlib
@@ -20,38 +22,38 @@ S, G, T, R, C, FS = 2, 2, 240, 4, 3, 500.0
 
 #: (fault, case) -> SHA-256 of the FaultedSignal (emg, contacts, affected, params), from the pre-registry code.
 PINNED = {
-    ("zero", "monopolar"): "37772cb8b78d1df4c29a8662149687ee4507c181428c658d813970d68adc175a",
-    ("zero", "differential"): "cd1ec809411ce84c2e89a8ec87ce1924820ec476d3eb4e60b68e13022ace511f",
-    ("zero", "contacts"): "cd1ec809411ce84c2e89a8ec87ce1924820ec476d3eb4e60b68e13022ace511f",
-    ("flat", "monopolar"): "a19e0d26f2356cd761c5bcf83630d175104db134d27e1bd9ed12b7ec0f640d86",
-    ("flat", "differential"): "d31bb06f49cb8f4f72bfe39b568f629b4078660dae637c39e4379f1cdadd048b",
-    ("flat", "contacts"): "951f4718f8b9c37a55c205914b1d0e529e117cbde3b0fa374282c55eb5f8d888",
-    ("powerline", "monopolar"): "5509b9c7eee4b4f30f78349c94c0ee68bb14e3f41cfa90dd374cd885c6819038",
-    ("powerline", "differential"): "92b0785920438cf2ecae61a6825558541fdd2c3fd331922932ceda42ac5305b1",
-    ("powerline", "contacts"): "457d04d81ae6841de63545b44ed5f56a395244b1ee8e50752120a33c86d27965",
-    ("saturation", "monopolar"): "d4896d9721b382b3cf0be89cc2d9371de107a6121f7ee9d06ee595b4fcb912fb",
-    ("saturation", "differential"): "290ab176f2b79da1bdaac8e18cb21a60afdb880a5ad256bb4b8111a62c05c721",
-    ("saturation", "contacts"): "e3a295be631d833c1d0fd928e3f1d42089f65e2bad0777e6840968ce0aae2eed",
-    ("motion", "monopolar"): "d6290ddca30c4b2671b024845a7cc8e57e2b707ab78c2ec53a8d1d9165f668ca",
-    ("motion", "differential"): "e78c0b5b96d7f605f4571eb9f51e86d33803fd0c9e52d5caf72b1ff5cd7a3aac",
-    ("motion", "contacts"): "37aadc8f056cd8984cb0e58532815d08a607ce58e3219c9ac663b954404da991",
-    ("noise", "monopolar"): "3b419e9eea5131f6ea0cac24777c720c37901907a6fbd27d80dacedd91055a3a",
-    ("noise", "differential"): "0909c1fbc1587ccb62810b69a043e139805eb12cf58294e1588b54834dfbedc6",
-    ("noise", "contacts"): "4ae90b1817aa1cd86fb566b7d00865c0a479e7a8d6b0f5c35b977d759e487884",
-    ("intermittent", "monopolar"): "7e7aeb017023c7e14fb047722be9489b13e210ba2eb8a807ec4bda6d9cdc4666",
-    ("intermittent", "differential"): "be107eca28dab47b47809c3ae53609d8442e970af016bc896dad6951e075761f",
-    ("intermittent", "contacts"): "52d1366afe68796f1d195bab02cc74ac030873398cb8497da4bf006b3d0d4d2f",
-    ("bridge", "monopolar"): "317d1e4fd7e3427eee361b09be56d9883c63a0c71514ffa95ea75c490db6bb93",
-    ("bridge", "differential"): "9319f56f72333bb20435b9ece228093ed57af442abb976aa2ec1c404f5daf847",
-    ("bridge", "contacts"): "34d5ad96972d9fcc7096fdffc6c1b64fa28600f5182836e36354a8382ed7fd98",
-    ("zero", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("flat", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("powerline", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("saturation", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("motion", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("noise", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("intermittent", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
-    ("bridge", "none-faulty"): "08afb48925b7a496160324e343866c08641027381636a131f357d5ac2e4301f7",
+    ("zero", "monopolar"): "081a4c2be0dec9d40f57d5700418f3aed86e28ae108b3b9b6ae19d4896755560",
+    ("zero", "differential"): "f767ce46821ad8aef1c37a2cfe7ce41c51c2ba18f49471591af50bc73b5a3eb3",
+    ("zero", "contacts"): "f767ce46821ad8aef1c37a2cfe7ce41c51c2ba18f49471591af50bc73b5a3eb3",
+    ("flat", "monopolar"): "def153ffbb7c2600e304164cd7745c7f4129a872e35cc4a68951a97743e23e03",
+    ("flat", "differential"): "89d6af1cf780298ee9ea720ed445028dcb4a659ab6057531972c376cb542b6cf",
+    ("flat", "contacts"): "b6ee10d0087e4bd47cbe2b3951e99797d32084d90c373d41a427a7ba3b35d844",
+    ("powerline", "monopolar"): "9717a689448edfeffaaae7adabf0d757bd0dc179ad56d3b9e3a93d2ad8a34acc",
+    ("powerline", "differential"): "e134cd52916bdefb41b9d403ced6a928edf6dd8f54420e5af51703490e448469",
+    ("powerline", "contacts"): "6d16a9a4b0e8aa83b47f8c47d348fe754fc65768ada95ff8c54f7bc86fbeae34",
+    ("saturation", "monopolar"): "e6ea03e3cb4e02efd6648535b739e381b4421cb3f9473aa154604c0a231ae895",
+    ("saturation", "differential"): "550df008895905b5c643583fc8c8acd2c55dbd330cac0ce41612052559246697",
+    ("saturation", "contacts"): "5fcc15263e41636f5c94a0d381a31b08d713d2128f67329384fd22c892df2bb0",
+    ("motion", "monopolar"): "9a204febb58ea7e785cb69df3c70ea6fd8b578196a75a516c905143bc7389f16",
+    ("motion", "differential"): "630ca0b90579f8094aec4ab0f1f15640c95dd53b1e6963ea25fa0a59802bbb60",
+    ("motion", "contacts"): "9aaedaee4cf967974201b65acd88ec1f6d3ee190a73bd034ca262da1d4ecc2e3",
+    ("noise", "monopolar"): "8095337784a5eb18adcb41aa1f7eae7d62d640fea185434c3d98eb289b8cdeb0",
+    ("noise", "differential"): "7eb7fa4f084c30fe0966e397730e1f23ac8921bb5088719147cba60f404dd52c",
+    ("noise", "contacts"): "6ae676e0de2fc7d053c9d2c0157d61c095bf395ac1216ee64e7f58297834f65c",
+    ("intermittent", "monopolar"): "dff57e40f54c9218db0b072410a2c9fbd07db7049b188a5b64f520214e7dd1e0",
+    ("intermittent", "differential"): "cccbb8a40cd9249364cf2aad45a10985621af2229e73bf9d9cc3ead0b8a8fe0e",
+    ("intermittent", "contacts"): "956b50d2cee8dd3e81e5d8487c6c9d6cff60ffebfe0eb1622d4c135477c25c7f",
+    ("bridge", "monopolar"): "d5fc55521538fa035ee655a6d1b461ddf639de8943d356001bbda93c3eb5e63d",
+    ("bridge", "differential"): "bb8e4764553fd46a50850f7c0cb7ac0ffc7644aafd49f91f27592cf6db399e3b",
+    ("bridge", "contacts"): "ac2023a2d60eed2749a400a9eff75d2bc6f7f0fc8fa07af2d666989967084911",
+    ("zero", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("flat", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("powerline", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("saturation", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("motion", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("noise", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("intermittent", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
+    ("bridge", "none-faulty"): "b760f726bb79391057be4e687ced337ce01c445915c4a23543d0b8b188bb8569",
 }
 
 
@@ -72,16 +74,25 @@ def _inputs():
     return cont, emg, d, mask
 
 
+def _stable(a: np.ndarray) -> np.ndarray:
+    """Floats rounded to 1e-6 (in mV: far below any fault's amplitude, far above the last bits).
+
+    numpy's sin/exp and BLAS may differ in the last bits between CPUs (SIMD paths); a
+    changed draw or formula moves values by orders of magnitude more than the rounding.
+    """
+    return np.round(a.astype(np.float64), 6) + 0.0 if np.issubdtype(a.dtype, np.floating) else a
+
+
 def _digest(out) -> str:
-    """SHA-256 over the dtype, shape and bytes of every array of a FaultedSignal, params in their order."""
+    """SHA-256 over the dtype, shape and (rounded) values of every array of a FaultedSignal, params in order."""
     h = hashlib.sha256()
     for a in (out.emg, out.contacts, out.affected):
         h.update(repr((a.dtype.str, a.shape)).encode())
-        h.update(np.ascontiguousarray(a).tobytes())
+        h.update(np.ascontiguousarray(_stable(a)).tobytes())
     for k, v in out.params.items():
         v = np.asarray(v)
         h.update(repr((k, v.dtype.str, v.shape)).encode())
-        h.update(v.tobytes())
+        h.update(np.ascontiguousarray(_stable(v)).tobytes())
     return h.hexdigest()
 
 
