@@ -32,6 +32,7 @@ from ..augmentation.masks import resolve_offsets
 from ..models.base import WindowModel
 from ..models.decoder import Decoder
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
+from .head import check_head_dtype, head_weight_bytes, reduce_head
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
 from .ring import Ring
 
@@ -125,11 +126,25 @@ class StreamingDecoder:
         A preprocessed value beyond this many training standard deviations marks its
         electrode's chunk as out of range (dropped). The default only catches readings
         no electrode produces; ``inf`` checks for NaN and infinity alone.
+    head_dtype : {None, "float32", "bfloat16", "float16", "int8"}
+        Storage type of the head's weights (the layers outside the trunk: CapsNet3D's
+        ``FCCaps``, CNN3D's dense layers), opt in. None or ``"float32"`` (default) runs
+        the model's own head. ``"bfloat16"``/``"float16"`` keep them at half the
+        bytes, ``"int8"`` at about 0.28 times (symmetric, float32 scales per row);
+        the arithmetic, the capsule routing included, stays float32 (see
+        :mod:`robustemg.realtime.head`), so the scores differ from the float32
+        head's by the weights' rounding only. At paper size CapsNet3D's step reads
+        32 MB of capsule weights in float32: the narrower copy is the step's
+        memory saving. Not for a model without a convolutional trunk (the LDA).
 
     Attributes
     ----------
     n_received : int
         Raw samples pushed so far.
+    head_dtype : str
+        The head's storage type, ``"float32"`` for the model's own head.
+    head_weight_bytes : int
+        Bytes of the head's weights (parameters and buffers outside the trunk).
     """
 
     def __init__(
@@ -147,7 +162,9 @@ class StreamingDecoder:
         step_samples: int,
         use_fft: bool | None = None,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
+        head_dtype: str | None = None,
     ):
+        self.head_dtype = check_head_dtype(head_dtype)
         if not isinstance(model, Decoder):
             raise ValueError(
                 "model must be a robustemg decoder (a WindowModel such as CNN3D or CapsNet3D, or an "
@@ -198,6 +215,14 @@ class StreamingDecoder:
         # The first decoded window ends with the first chunk that completes it.
         self._first_end = -(-window_samples // step_samples) * step_samples
         self.n_received = 0
+        if self.head_dtype != "float32":
+            if not self._cached_trunk:
+                raise ValueError(
+                    f"head_dtype={self.head_dtype!r}: {type(model).__name__} has no convolutional "
+                    "trunk and head to reduce; expected head_dtype=None or 'float32'"
+                )
+            reduce_head(self._model, self.head_dtype)
+        self.head_weight_bytes = head_weight_bytes(self._model)
         if not self._cached_trunk:
             self._stages: list[Stage] = []
             self._input = Ring(window_samples, (*self.patch, self.n_grids), torch.float32)
