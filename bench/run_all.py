@@ -28,6 +28,7 @@ SCRIPTS: list[tuple[str, list[str], int]] = [
     ("bench_training", [], 400),
     ("bench_memory", [], 200),
     ("bench_latency", [], 200),
+    ("bench_head_precision", ["--segments", "2"], 200),
     ("bench_conv", [], 200),
     ("bench_models", ["--repeats", "1"], 300),
     ("bench_batch", [], 300),
