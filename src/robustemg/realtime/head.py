@@ -104,12 +104,13 @@ class ReducedLinear(nn.Module):
         """``x @ W.T + b`` in float32: (..., in_features) -> (..., out_features)."""
         # The head's Linears are small (CNN3D's largest is 0.7 MB in float32): one
         # up-cast of the whole weight per call costs microseconds.
-        y = F.linear(x, self.weight.float())
+        weight = self.weight.float()
         if self.scale is not None:
-            y = y.mul_(self.scale)
-        if self.bias is not None:
-            y = y.add_(self.bias.float())
-        return y
+            y = F.linear(x, weight).mul_(self.scale)
+            return y if self.bias is None else y.add_(self.bias)
+        if self.bias is None:
+            return F.linear(x, weight)
+        return F.linear(x, weight, self.bias.float())  # one addmm, as nn.Linear
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}, out_features={self.out_features}, dtype={self.dtype_name}"
