@@ -130,7 +130,7 @@ class StreamingDecoder:
         Storage type of the head's weights (the layers outside the trunk: CapsNet3D's
         ``FCCaps``, CNN3D's dense layers), opt in. None or ``"float32"`` (default) runs
         the model's own head. ``"bfloat16"``/``"float16"`` keep them at half the
-        bytes, ``"int8"`` at about 0.28 times (symmetric, float32 scales per row);
+        bytes, ``"int8"`` at about a quarter (symmetric, float32 scales per row);
         the arithmetic, the capsule routing included, stays float32 (see
         :mod:`robustemg.realtime.head`), so the scores differ from the float32
         head's by the weights' rounding only. At paper size CapsNet3D's step reads

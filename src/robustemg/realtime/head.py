@@ -7,10 +7,11 @@ the trunk ``features``) for copies that keep their weights in a narrower type:
 
 - ``"bfloat16"`` / ``"float16"``: the weights (and biases, the routing prior) rounded
   to that type, half the bytes;
-- ``"int8"``: symmetric 8-bit weights with one float32 scale per output row of a
-  ``Linear`` and per prediction matrix ``W[k, i]`` of an ``FCCaps`` (input capsule
-  ``i`` to output capsule ``k``), biases and the prior in float32: about 0.28 times
-  the bytes.
+- ``"int8"``: symmetric 8-bit weights with float32 scales, one per output row of a
+  ``Linear`` and, for an ``FCCaps``, one per input capsule ``i`` and input dimension
+  ``d`` (the rows ``W[:, i, d, :]`` that ``u[i, d]`` multiplies, so the scale is
+  applied to ``u`` instead of the weights); biases and the prior in float32: about
+  a quarter of the bytes (0.26 times at paper size).
 
 Every layer computes in float32: the weights are up-cast a block at a time into a
 small buffer that stays in cache (for ``FCCaps`` a block of input capsules; a
@@ -86,6 +87,10 @@ class ReducedLinear(nn.Module):
         Storage type; int8 has one float32 scale per output row.
     """
 
+    weight: torch.Tensor  # (out, in), narrow
+    scale: torch.Tensor | None  # (out,) for int8
+    bias: torch.Tensor | None  # (out,)
+
     def __init__(self, linear: nn.Linear, dtype: str):
         super().__init__()
         self.dtype_name = dtype
@@ -138,6 +143,10 @@ class ReducedFCCaps(nn.Module):
     chunk : int
         Input capsules per block.
     """
+
+    weight: torch.Tensor  # (n_in, d_in, n_out * d_out), narrow
+    scale: torch.Tensor | None  # (n_in, d_in) for int8
+    prior: torch.Tensor  # (n_in, n_out)
 
     def __init__(self, caps: FCCaps, dtype: str, *, chunk: int = 128):
         super().__init__()
@@ -233,7 +242,7 @@ def reduce_head(model: nn.Module, dtype: str) -> int:
     ValueError
         If the head has no ``FCCaps`` or ``nn.Linear`` layer to reduce.
     """
-    swaps = []
+    swaps: list[tuple[nn.Module, str, nn.Module]] = []
     for parent, name, child in _head_modules(model):
         if isinstance(child, FCCaps):
             swaps.append((parent, name, ReducedFCCaps(child, dtype)))
