@@ -7,6 +7,8 @@ The public names of its modules are exported here lazily (PEP 562): importing on
 module of this package does not load its neighbours (grid checks stay free of torch).
 """
 
+from ..core.lazy import lazy_exports
+
 #: Public name -> the module that defines it (imported on first access).
 _EXPORTS: dict[str, str] = {
     "evaluate_dropout_lda": "robustemg.evaluation.lda",
@@ -39,14 +41,4 @@ _EXPORTS: dict[str, str] = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str) -> object:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(__import__(module, fromlist=[name]), name)  # a builtin: no importlib to load
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
