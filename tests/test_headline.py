@@ -56,3 +56,26 @@ def test_headline_metrics_names_and_values():
     assert metrics["acc_cnn3d_augcombined_50"] == pytest.approx(sel["accuracy"].mean())
     assert metrics["acc_lda_aug0_0"] == pytest.approx(0.8)
     assert metric_name("capsnet3d", "0.10", 0.25) == "acc_capsnet3d_aug0.1_25"
+
+
+def test_a_session_grid_is_headlined_by_its_first_training_session_tested_on_itself():
+    import pandas as pd
+
+    from robustemg.report.headline import headline_metrics, headline_view
+
+    rows = []
+    for train in (1, 3):
+        for test in (1, 2, 3):
+            for rate in (0.0, 0.1):
+                for mask in (0, 1):
+                    # Accuracy encodes the pairing, so the kept rows are known by their values.
+                    rows.append({"model": "cnn3d", "augmentation": "0", "subject": "1", "rate": rate, "mask": mask,
+                                 "accuracy": train / 10 + test / 100 + rate, "n_windows": 10,
+                                 "train_session": train, "test_session": test})
+    per_mask = pd.DataFrame(rows)
+    view = headline_view(per_mask)
+    assert len(view) == 4 and "test_session" not in view.columns
+    assert view["accuracy"].round(6).tolist() == [0.11, 0.11, 0.21, 0.21]
+    assert headline_metrics(per_mask) == pytest.approx(headline_metrics(view))
+    plain = per_mask.drop(columns=["train_session", "test_session"]).iloc[:4]
+    assert headline_view(plain) is plain  # a grid without sessions is read as it is

@@ -25,10 +25,27 @@ from robustemg.report.tables import (
     significance_table,
 )
 
-__all__ = ["MODEL_LABELS", "model_label", "headline_table", "format_headline", "headline_metrics", "metric_name"]
+__all__ = ["MODEL_LABELS", "model_label", "headline_view", "headline_table", "format_headline", "headline_metrics",
+           "metric_name"]
 
 #: How the paper (and the README) spell the models.
 MODEL_LABELS = {"cnn3d": "CNN3D", "capsnet3d": "CapsNet3D", "lda": "LDA"}
+
+
+def headline_view(per_mask: pd.DataFrame) -> pd.DataFrame:
+    """The rows the headline reads: one score per (model, augmentation, subject, rate, mask).
+
+    A grid recorded in sessions (``train_session`` / ``test_session`` columns, e.g.
+    FlexEMG) is headlined by its first training session tested on itself (within
+    session); the summary's per-session tables show every other pairing.
+    """
+    if "test_session" not in per_mask.columns:
+        return per_mask
+    first = per_mask["train_session"].min() if "train_session" in per_mask.columns else per_mask["test_session"].min()
+    keep = per_mask["test_session"] == first
+    if "train_session" in per_mask.columns:
+        keep &= per_mask["train_session"] == first
+    return per_mask[keep].drop(columns=[c for c in ("train_session", "test_session") if c in per_mask.columns])
 
 
 def model_label(model: str) -> str:
@@ -66,7 +83,7 @@ def headline_table(per_mask: pd.DataFrame, *, unit: str | None = None, models: l
         Columns ``model``, ``augmentation`` (the paper's labels), then "0%", "10%", ...;
         str cells ``"0.789 ns"`` (the 0% column: the accuracy alone).
     """
-    frame = check_per_mask(per_mask)
+    frame = check_per_mask(headline_view(per_mask))
     rows = []
     for model in _models(frame, models):
         acc = accuracy_table(frame, model)
@@ -103,8 +120,9 @@ def format_headline(per_mask: pd.DataFrame, *, unit: str | None = None, models: 
         trailing newline).
     """
     table = headline_table(per_mask, unit=unit, models=models, digits=digits)
-    first = next(iter(_models(check_per_mask(per_mask), models)))
-    used = significance_table(per_mask, first, unit=unit).attrs["unit"]
+    view = headline_view(per_mask)
+    first = next(iter(_models(check_per_mask(view), models)))
+    used = significance_table(view, first, unit=unit).attrs["unit"]
     if title is None:
         title = (f"accuracy under test dropout (mean over subjects and test masks); beside it the "
                  f"Mann-Whitney U marker against 0%, Bonferroni, unit: {used}")
@@ -129,7 +147,7 @@ def headline_metrics(per_mask: pd.DataFrame) -> dict[str, float]:
         One entry per (model, augmentation, rate) with results; values as in
         :func:`headline_table` (unrounded).
     """
-    frame = check_per_mask(per_mask)
+    frame = check_per_mask(headline_view(per_mask))
     out: dict[str, float] = {}
     for model in _models(frame, None):
         acc = accuracy_table(frame, model)
