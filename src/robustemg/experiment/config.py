@@ -814,6 +814,23 @@ def load_grid(
     return grid
 
 
+def _run_number(path: Any, name: str, value: Any, meaning: str) -> int:
+    """A run parameter that must be a whole number >= 1 (``subject``, ``session``), as an int.
+
+    papermill's ``-r`` gives strings and numpy gives its own ints: both are taken; a float
+    (``-p subject 1.7``), a bool or a number below 1 is refused naming the parameter.
+    """
+    try:
+        if isinstance(value, str) and value.strip().isdigit():
+            value = int(value)
+        elif isinstance(value, numbers.Integral) and not isinstance(value, bool):
+            value = int(value)
+        check_int(name, value, 1)
+    except ValidationError as err:
+        raise ConfigError(f"{path}: {err} ({meaning})") from None
+    return value
+
+
 def load_run_config(
     params_file: str | os.PathLike,
     *,
@@ -837,14 +854,7 @@ def load_run_config(
         Naming the parameter (``subject``, ``model``, ...) or the key.
     """
     grid = load_grid(params_file)
-    try:
-        if isinstance(subject, str) and subject.strip().isdigit():  # papermill -r gives strings
-            subject = int(subject)
-        elif isinstance(subject, numbers.Integral) and not isinstance(subject, bool):  # numpy ints
-            subject = int(subject)
-        check_int("subject", subject, 1)
-    except ValidationError as err:
-        raise ConfigError(f"{grid.path}: {err} (the subject number: s<N>.mat, or the synthetic seed)") from None
+    subject = _run_number(grid.path, "subject", subject, "the subject number: s<N>.mat, or the synthetic seed")
     sessions = grid.axes.get("session")
     if session is None and sessions:
         if len(sessions) > 1:
@@ -854,14 +864,7 @@ def load_run_config(
         raise ConfigError(f"{grid.path}: session={session} was asked for but the grid has no 'grid.session' "
                           f"(data source {grid.settings['data']['source']!r})")
     if session is not None:
-        try:
-            if isinstance(session, str) and session.strip().isdigit():
-                session = int(session)
-            elif isinstance(session, numbers.Integral) and not isinstance(session, bool):
-                session = int(session)
-            check_int("session", session, 1)
-        except ValidationError as err:
-            raise ConfigError(f"{grid.path}: {err} (the training session)") from None
+        session = _run_number(grid.path, "session", session, "the training session")
     key = RunKey(model, _augmentation_name(augmentation), subject, session)
     cfg = grid.run_config(key)
     cfg = apply_overrides(cfg, overrides, source=str(grid.path))
