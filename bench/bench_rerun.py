@@ -3,7 +3,8 @@
 A temporary SQLite store is filled with one FINISHED run per key of the grid file
 (the tags and ``param_hash`` a grid's child has, and a ``results/per_mask.csv``), so no
 training runs; then ``python -m robustemg grid FILE --tracking-uri ...`` is timed as a
-subprocess (interpreter start and imports included, as a user sees it), ``--repeat`` times.
+subprocess (interpreter start and imports included, as a user sees it), ``--repeat`` times; the
+CPU time beside the wall time reads the same on a busy machine.
 
     PYTHONPATH=src .venv/bin/python bench/bench_rerun.py params/smoke.yaml
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -58,12 +60,15 @@ def main() -> None:
         print(f"{args.file}: {n} finished runs in a temporary store; machine: {cpu_name()}, "
               f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
         for i in range(args.repeat):
-            start = time.perf_counter()
+            start, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
             done = subprocess.run([sys.executable, "-m", "robustemg", "grid", args.file, "--tracking-uri", uri],
                                   capture_output=True, text=True)
             seconds = time.perf_counter() - start
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            # CPU time of the command: what it costs whatever else the machine is doing.
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
             answer = next((line for line in done.stdout.splitlines() if "nothing to run" in line), "(no answer)")
-            print(f"  try {i + 1}: {seconds:.1f} s, exit {done.returncode}: {answer.strip()}")
+            print(f"  try {i + 1}: {seconds:.1f} s wall, {cpu:.1f} s CPU, exit {done.returncode}: {answer.strip()}")
 
 
 if __name__ == "__main__":

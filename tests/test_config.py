@@ -162,3 +162,35 @@ def test_notch_defaults_off_and_is_passed_as_a_number(tmp_path):
     assert cfg["preprocess"]["notch_hz"] is None and cfg["preprocess"]["notch_q"] == 30.0
     on = load_grid(write(tmp_path, GOOD + "preprocess: {notch_hz: 60}\n")).run_config(RunKey("cnn3d", "0", 1))
     assert on["preprocess"]["notch_hz"] == 60.0 and config_hash(on) != config_hash(cfg)
+
+
+def test_network_options_are_the_constructors_keywords_less_what_the_experiment_passes():
+    import inspect
+
+    from robustemg.core.names import NETWORK_CLASSES, NETWORK_OPTIONS
+    from robustemg.models import MODELS
+
+    supplied = {"self", "n_grids", "n_times", "n_outputs", "patch", "seed"}
+    assert set(NETWORK_OPTIONS) == set(MODELS)
+    for name, cls in MODELS.items():
+        keywords = set(inspect.signature(cls.__init__).parameters) - supplied
+        assert set(NETWORK_OPTIONS[name]) == keywords, name
+        assert NETWORK_CLASSES[name] == cls.__name__
+
+
+def test_checking_every_shipped_grid_file_imports_no_torch():
+    # `grid FILE` on a finished grid answers "nothing to do" after these checks: torch's
+    # import (over a second) has no part in it.
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    code = (
+        "import sys\n"
+        "from robustemg.experiment.config import load_grid\n"
+        f"for name in {['demo.yaml', 'smoke.yaml', 'smoke_16x4.yaml']!r}:\n"
+        f"    load_grid({str(root / 'params')!r} + '/' + name)\n"
+        "print(sorted(m for m in ('torch', 'mlflow') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -18,7 +18,7 @@ def repo_root() -> Path:
     An editable install (or ``PYTHONPATH=src``) runs from the checkout, so the
     store lands next to the code whatever directory a command runs in
     (papermill runs notebooks from ``notebooks/``). A non-editable install
-    lives in ``site-packages``, which has no ``pyproject.toml`` two levels up:
+    lives in ``site-packages``, which has no ``pyproject.toml`` beside a ``src/robustemg``:
     there the project is wherever the command runs, the cwd.
 
     Returns
@@ -26,7 +26,7 @@ def repo_root() -> Path:
     Path
         Absolute.
     """
-    candidate = Path(__file__).resolve().parents[2]
+    candidate = Path(__file__).resolve().parents[3]  # src/robustemg/core/paths.py
     if (candidate / "pyproject.toml").is_file() and (candidate / "src" / "robustemg").is_dir():
         return candidate
     return Path.cwd().resolve()

@@ -22,6 +22,7 @@ from typing import Any
 
 import yaml
 
+from ..core.names import NETWORK_CLASSES, NETWORK_OPTIONS
 from ..core.validation import ValidationError, check_int, check_option, check_range, check_unique
 
 __all__ = ["GridFileError", "load_grid_yaml", "check_axes_unique", "check_name", "check_tracking_uri",
@@ -65,8 +66,6 @@ IMPOSSIBLE_PAIRS = {
     ("lda", "online"): "the lda model fits a fixed augmented space (a rate or 'combined'); online "
     "masks have none",
 }
-# Arguments the experiment passes itself, never from model_options / data.synthetic.
-_SUPPLIED = {"self", "n_grids", "n_times", "n_outputs", "patch", "seed"}
 
 
 class GridFileError(ValidationError):
@@ -213,14 +212,6 @@ def _walk_numbers(node: Any, dotted: str):
         yield dotted, node
 
 
-def _keyword_names(func: Any) -> set[str] | None:
-    """Keyword arguments ``func`` takes, or None when it takes ``**kwargs`` (anything goes)."""
-    params = inspect.signature(func).parameters.values()
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
-        return None
-    return {p.name for p in params} - _SUPPLIED
-
-
 def _check_options(options: Any, accepted: set[str] | None, key: str, what: str) -> None:
     if accepted is None or not isinstance(options, Mapping):
         return
@@ -353,11 +344,9 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
     model = cfg.get("model")
     options = cfg.get("model_options", {})
     if isinstance(model, str) and isinstance(options.get(model), Mapping):
-        from ..models import MODELS
-
-        if model in MODELS:
-            _check_options(options[model], _keyword_names(MODELS[model].__init__), f"model_options.{model}",
-                           MODELS[model].__name__)
+        if model in NETWORK_OPTIONS:
+            _check_options(options[model], set(NETWORK_OPTIONS[model]), f"model_options.{model}",
+                           NETWORK_CLASSES[model])
             _check_model_option_values(model, options[model])
     check_pair(model, cfg.get("augmentation"))
 
@@ -393,8 +382,6 @@ def _check_ranges(cfg: Mapping[str, Any]) -> None:
 
 def _check_model_option_values(model: str, options: Mapping[str, Any]) -> None:
     """Values of ``model_options.<model>`` with the checks the model's constructor applies itself."""
-    from ..models import base
-
     for name, value in options.items():
         dotted = f"model_options.{model}.{name}"
         if name in _NETWORK_OPTION_RANGES:
@@ -405,6 +392,8 @@ def _check_model_option_values(model: str, options: Mapping[str, Any]) -> None:
         elif name == "batch_norm":
             check_option(dotted, value, (True, False))
         elif name == "activation":
+            from ..models import base  # torch: only for a grid file that names an activation
+
             try:
                 base.check_activation(value)
             except ValueError as err:
