@@ -56,6 +56,11 @@ fires names the flag):
    median too. Drifting channels are spared (their drift is what the
    decoder's band-pass removes).
 
+9. ``nonfinite``: a NaN or infinite sample in the window (a corrupt
+   reading or a dropped packet). It names the window whatever else fires,
+   and the filters see the channel's last finite sample in its place, so
+   the reading spoils no later window; the hysteresis is the others'.
+
 Reference statistics are per channel, each clipped to within
 ``reference_spread`` times the grid's median of that statistic, so a
 channel whose training recording was itself bad (a real contact problem
@@ -126,11 +131,12 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 import scipy.signal
 
-__all__ = ["CRITERIA", "QualityThresholds", "QualityReport", "QualityMonitor", "find_mains", "live_neighbour_mean"]
+__all__ = ["CRITERIA", "QualityThresholds", "QualityReport", "QualityMonitor", "find_mains", "hold_nonfinite",
+           "live_neighbour_mean"]
 
 #: Criterion names; ``QualityReport.criterion`` holds 1 + the index (0 = none).
 CRITERIA = ("flat", "clipping", "powerline", "rms_high", "rms_low", "low_freq", "neighbour", "bridge", "drift",
-            "motion")
+            "motion", "nonfinite")
 _QUANTILES = (0.01, 0.5, 0.99)
 #: Activity-level bins of the neighbour criterion's reference.
 _LEVEL_BINS = 6
@@ -457,13 +463,24 @@ class QualityMonitor:
 
     def features(self, emg: np.ndarray) -> dict[str, np.ndarray]:
         """Window features, each of shape (n_segments, n_windows, n_grids, R, C) (``neighbour`` aside)."""
-        th = self.thresholds
         x = np.asarray(emg, dtype=np.float64)
         if x.ndim != 5:
             raise ValueError(f"emg: expected shape (n_segments, n_grids, n_samples, R, C), got {x.shape}")
-        raw = self._windows(x)  # (S, N, G, W, R, C)
-        band = self._windows(self._causal(self._band, x))
-        low = self._windows(self._causal(self._low, x))
+        return self._window_features(
+            self._windows(x),
+            self._windows(self._causal(self._band, x)),
+            self._windows(self._causal(self._low, x)),
+            self._windows(self._causal(self._clean, x)),
+        )
+
+    def _window_features(self, raw: np.ndarray, band: np.ndarray, low: np.ndarray, clean: np.ndarray,
+                         prev_low_mean: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The features of whole windows, each (S, N, G, W, R, C): raw, band-passed, low-passed and
+        the array criteria's band. ``prev_low_mean`` (S, G, R, C): the low-passed mean of the window
+        before the first (a stream's last window; None: the first window has none, its step is 0).
+        A window's features depend on nothing else, so a stream scoring one window at a time
+        (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers."""
+        th = self.thresholds
         centred = raw - raw.mean(axis=3, keepdims=True)
         feats = {"raw_std": centred.std(axis=3)}
         band_rms = np.sqrt(np.mean(band**2, axis=3))
@@ -494,7 +511,7 @@ class QualityMonitor:
         # the grid's median jump in the same window: a motion burst moves one contact by mV while the
         # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
         low_mean = low.mean(axis=3)
-        step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1])
+        step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None])
         jump = np.sqrt(low_c.var(axis=3) + step**2)
         feats["jump"] = jump / (np.median(jump, axis=(-2, -1), keepdims=True) + 1e-12)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
@@ -504,7 +521,6 @@ class QualityMonitor:
         feats["_low_var"] = low_c.var(axis=3)
         feats["_hum_power"] = hum_power
         feats["_band_power"] = total
-        clean = self._windows(self._causal(self._clean, x))
         feats["_clean_power"] = np.mean(clean**2, axis=3)
         feats["_clean"] = clean.astype(np.float32)
         return feats
@@ -531,7 +547,8 @@ class QualityMonitor:
         return disagree, nearest, level
 
     # -- the array's statistics
-    def _span_stats(self, f: dict[str, np.ndarray], span: int | None) -> dict[str, np.ndarray]:
+    def _span_stats(self, f: dict[str, np.ndarray], span: int | None,
+                    trail: _Trail | None = None) -> dict[str, np.ndarray]:
         """Running statistics over the trailing ``span`` windows (None: the whole segment).
 
         Pops the window features' private parts; each output has shape
@@ -539,31 +556,27 @@ class QualityMonitor:
         of the raw signal with the span's mean removed, ``low_share`` the
         share of that power below ``lf_hz``, ``band_rms`` the RMS band-passed
         from 20 Hz (order 4),
-        ``mains_share`` the hum's share of the band power.
+        ``mains_share`` the hum's share of the band power. ``trail``: the
+        running sums of the windows before these (a stream's; None: these
+        windows are the segment's first), advanced past them.
         """
         raw_mean, low_mean, low_var = f.pop("_raw_mean"), f.pop("_low_mean"), f.pop("_low_var")
         hum, total, clean = f.pop("_hum_power"), f.pop("_band_power"), f.pop("_clean_power")
         f.pop("_clean", None)
         n_win = raw_mean.shape[1]
-        L = n_win if span is None else max(1, min(int(span), n_win))
-
-        def trail(a: np.ndarray) -> np.ndarray:
-            # Mean over windows (w - L, w], fewer at the start: causal.
-            cs = np.cumsum(a, axis=1)
-            out = cs.copy()
-            out[:, L:] -= cs[:, :-L]
-            return out / np.minimum(np.arange(1, n_win + 1), L).reshape(1, -1, *([1] * (a.ndim - 2)))
-
+        if trail is None:
+            trail = _Trail(n_win if span is None else max(1, int(span)))
         # Variance over the span = mean within-window variance + variance of the window means.
-        raw_var = trail(f["raw_std"] ** 2) + trail(raw_mean**2) - trail(raw_mean) ** 2
-        low_var_span = trail(low_var) + trail(low_mean**2) - trail(low_mean) ** 2
+        raw_var = trail("raw_sq", f["raw_std"] ** 2) + trail("mean_sq", raw_mean**2) - trail("mean", raw_mean) ** 2
+        low_var_span = trail("low_var", low_var) + trail("low_sq", low_mean**2) - trail("low", low_mean) ** 2
         raw_var = np.maximum(raw_var, 0.0)
         out = {
             "raw_rms": np.sqrt(raw_var),
             "low_share": np.clip(low_var_span, 0.0, None) / (raw_var + 1e-30),
-            "band_rms": np.sqrt(trail(clean)),
-            "mains_share": trail(hum) / (trail(total) + 1e-30),
+            "band_rms": np.sqrt(trail("clean", clean)),
+            "mains_share": trail("hum", hum) / (trail("total", total) + 1e-30),
         }
+        trail.advance(n_win)
         if span is None:
             out = {k: v[:, -1] for k, v in out.items()}
         return out
@@ -619,7 +632,7 @@ class QualityMonitor:
             hum |= np.abs(freqs - h * self.mains_hz_) <= max(2.0, self.fs / nper)
         return psd[:, :, hum & in_band].sum(axis=2) / (psd[:, :, in_band].sum(axis=2) + 1e-30)
 
-    def _health_evidence(self, raw_ratio, span, med) -> tuple[np.ndarray, np.ndarray]:
+    def _health_evidence(self, raw_ratio, span, med, state: _ScoreState) -> tuple[np.ndarray, np.ndarray]:
         """Windows (S, N, G, R, C) that show each channel clearly healthy against its grid, and
         windows that show it not, for the criterion it is held by (its fit-time criterion;
         ``drift`` where it has none).
@@ -635,7 +648,7 @@ class QualityMonitor:
         th = self.thresholds
         code = self._fit_code if self._fit_code is not None else np.zeros(raw_ratio.shape[2:], dtype=np.int8)
         level = med["band_rms"]  # (S, N, G, 1, 1)
-        active = level >= th.active_ratio * np.minimum.accumulate(level, axis=1)
+        active = level >= th.active_ratio * state.quietest(level)
         active = np.broadcast_to(active, raw_ratio.shape)
         band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
         ok = raw_ratio < np.sqrt(th.drift_rms)
@@ -650,30 +663,6 @@ class QualityMonitor:
             ok = np.where(here, fine, ok)
             gate = np.where(here, gated, gate)
         return gate & ok, gate & ~ok
-
-    def _latch(self, trigger: np.ndarray, healthy: np.ndarray, against: np.ndarray, start_on: np.ndarray,
-               release_s: float, sequential: bool) -> np.ndarray:
-        """Held from a trigger (or the first window, ``start_on`` (G, R, C)) until ``release_s`` of
-        ``healthy`` windows with no window ``against`` in between; arrays (S, N, G, R, C), time on
-        axis 1. ``sequential``: the segments are consecutive (the state and the evidence carry on
-        from one segment's end to the next one's start; ``start_on`` holds at the first one)."""
-        # release_s: seconds, a number or per channel (G, R, C).
-        n_release = np.maximum(1, np.round(np.asarray(release_s) * self.fs / self.window_samples)).astype(np.int64)
-        n_seg, n_win = trigger.shape[:2]
-        out = np.zeros(trigger.shape, dtype=bool)
-        groups = [np.arange(n_seg)] if not sequential else [np.array([s]) for s in range(n_seg)]
-        state = np.broadcast_to(start_on, (len(groups[0]), *trigger.shape[2:])).copy()
-        run = np.zeros(state.shape, dtype=np.int64)
-        for idx in groups:
-            if not sequential:
-                state = np.broadcast_to(start_on, (len(idx), *trigger.shape[2:])).copy()
-                run = np.zeros(state.shape, dtype=np.int64)
-            for w in range(n_win):
-                run = np.where(against[idx, w], 0, run + healthy[idx, w])
-                state = (state & (run < n_release)) | trigger[idx, w]
-                run = np.where(state, run, 0)
-                out[idx, w] = state
-        return out
 
     # -- fitting and scoring
     def fit(self, emg: np.ndarray, *, chunk_segments: int = 16) -> QualityMonitor:
@@ -797,6 +786,12 @@ class QualityMonitor:
         Returns
         -------
         QualityReport
+
+        Notes
+        -----
+        A non-finite sample (NaN, infinity) fires the criterion ``nonfinite``
+        in its window, and the filters see the channel's last finite sample
+        in its place (0 before the first), so it spoils no later window.
         """
         if self.reference is None:
             raise ValueError("QualityMonitor.score: fit the monitor on training data first")
@@ -806,30 +801,70 @@ class QualityMonitor:
                 f"emg: expected shape (n_segments, {self.shape[0]}, n_samples, {self.shape[1]}, "
                 f"{self.shape[2]}) like the training data, got {x.shape}"
             )
+        nonfinite = ~np.isfinite(x)
+        if nonfinite.any():
+            x = hold_nonfinite(x, axis=2)
+        state = self.score_state(x.shape[0], sequential=sequential)
+        nonfinite_w = self._windows(nonfinite).any(axis=3)  # (S, N, G, R, C)
+        return self.decide(self.features(x), nonfinite_w, state)
+
+    def score_state(self, n_segments: int, *, sequential: bool = True) -> _ScoreState:
+        """The sequential part of :meth:`score` before its first window: the running sums of
+        the array criteria, the latches and the hysteresis. :meth:`decide` moves it on."""
+        if self.reference is None:
+            raise ValueError("QualityMonitor: fit the monitor on training data first")
+        th = self.thresholds
+        span = max(1, int(round(th.span_s * self.fs / self.window_samples)))
+        none = np.zeros(self._fit_bad.shape, dtype=bool)
+        drift_code = np.int8(CRITERIA.index("drift") + 1)
+        fit_drift = self._fit_bad & (self._fit_code == drift_code)
+        # A drift (with some gestures only) needs release_s of evidence; a flat, humming or
+        # disagreeing contact reads so in any movement, and is let go after fit_release_s.
+        release = np.where(fit_drift, th.release_s, th.fit_release_s)
+        n_release = lambda s: np.maximum(1, np.round(np.asarray(s) * self.fs / self.window_samples)).astype(np.int64)  # noqa: E731
+        return _ScoreState(
+            trail=_Trail(span),
+            held=_Latch(self._fit_bad, n_release(release), n_segments, sequential),
+            drifting=_Latch(none, n_release(th.drift_release_s), n_segments, sequential),
+            hysteresis=_Hysteresis(th.k, th.n, th.m, (n_segments, *self._fit_bad.shape)),
+        )
+
+    def decide(self, f: dict[str, np.ndarray], nonfinite: np.ndarray, state: _ScoreState) -> QualityReport:
+        """The flags of windows from their features (:meth:`features`), moving ``state`` on.
+
+        Parameters
+        ----------
+        f : dict of ndarray
+            The windows' features, (S, N, G, R, C) each (``_band`` (S, N, G, W, R, C)); consumed.
+        nonfinite : ndarray of bool, shape (S, N, G, R, C)
+            Channels with a non-finite sample in the window.
+        state : _ScoreState
+            From :meth:`score_state`, or as the windows before these left it.
+
+        Returns
+        -------
+        QualityReport
+            Of these N windows.
+        """
         th, ref = self.thresholds, self.reference
-        f = self.features(x)
         band = f.pop("_band")
-        span = self._span_stats(f, max(1, int(round(th.span_s * self.fs / self.window_samples))))
+        span = self._span_stats(f, state.trail.span, trail=state.trail)
         excl = self._fit_bad
         med = {k: self._grid_median(v, excl, trim=th.grid_trim) for k, v in span.items()}
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
-        healthy, against = self._health_evidence(raw_ratio, span, med)
+        healthy, against = self._health_evidence(raw_ratio, span, med, state)
         drift_code = np.int8(CRITERIA.index("drift") + 1)
         fit_drift = self._fit_bad & (self._fit_code == drift_code)
         # Bad at fit: held from the first window until clear evidence of health (release_s of
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
-        none = np.zeros_like(drift_a)
-        # A drift (with some gestures only) needs release_s of evidence; a flat, humming or
-        # disagreeing contact reads so in any movement, and is let go after fit_release_s.
-        release = np.where(fit_drift, th.release_s, th.fit_release_s)
         # Released, a channel that drifted at fit is held again where it drifts again at
         # drift_again x the grid's raw RMS (below drift_rms: a Schmitt trigger, so a contact that
         # drifts with some gestures only is not let go by one quiet stretch), the grid active.
         again = fit_drift & against & (raw_ratio >= th.drift_again) & (span["low_share"] >= th.drift_low_share)
-        held = self._latch(again, healthy, against, self._fit_bad, release, sequential)
-        drifting = self._latch(drift_a, healthy, against, none[0, 0], th.drift_release_s, sequential)
+        held = state.held(again, healthy, against)
+        drifting = state.drifting(drift_a, healthy, against)
         known = held & fit_drift  # drifting since the fit: masked by its band-passed signal only
         drifting |= known
         excl = held
@@ -861,6 +896,9 @@ class QualityMonitor:
             first = np.where(tests[i], np.int8(i + 1), first)
         # A drifting channel is masked where its band-passed signal is bad against the grid's.
         first = np.where(drifting & (first == 0) & band_high, drift_code, first)
+        # A non-finite sample names its window whatever else fired (the filters saw it held).
+        nonfinite_code = np.int8(CRITERIA.index("nonfinite") + 1)
+        first = np.where(nonfinite, nonfinite_code, first)
         # Drifting channels and the channels held bad from the fit are no one's interpolation.
         live = (first == 0) & ~drifting & ~excl
         disagree, closest, level = self._neighbour_scores(band, live)
@@ -903,6 +941,7 @@ class QualityMonitor:
         fit_masked = held & self._fit_masked
         first = np.where(fit_masked & (first == 0), self._fit_code, first)
         first = np.where(motion & (first == 0), np.int8(CRITERIA.index("motion") + 1), first)
+        first = np.where(nonfinite, nonfinite_code, first)  # (a bridge or motion may have named it)
         fired = first > 0
         windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
         # Clean windows each fired window asks for before the flag clears: the longest hold of
@@ -911,7 +950,7 @@ class QualityMonitor:
         need = np.full(fired.shape, th.m, dtype=np.int64)
         need = np.where(tests[5] | (first == drift_code), max(th.m, windows(th.low_freq_hold_s)), need)
         need = np.where(motion, np.maximum(need, windows(th.motion_hold_s)), need)
-        bad, criterion = _hysteresis(fired, first, th.k, th.n, th.m, need=need)
+        bad, criterion = state.hysteresis(fired, first, need)
         drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
         bad |= fit_masked
@@ -984,6 +1023,152 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     return best
 
 
+def hold_nonfinite(x: np.ndarray, *, axis: int, hold: np.ndarray | None = None) -> np.ndarray:
+    """``x`` with each non-finite sample replaced by the last finite one before it along ``axis``.
+
+    Parameters
+    ----------
+    x : ndarray
+        Samples, time on ``axis``.
+    axis : int
+    hold : ndarray, optional
+        The value before the first sample (``x``'s shape without ``axis``): a stream's last
+        finite sample; 0 where None.
+
+    Returns
+    -------
+    ndarray of float64, shape of ``x`` (a new array)
+    """
+    x = np.moveaxis(np.asarray(x, dtype=np.float64), axis, -1)
+    finite = np.isfinite(x)
+    start = np.zeros(x.shape[:-1]) if hold is None else np.asarray(hold, dtype=np.float64)
+    # Index of the last finite sample at or before each one (-1: none yet, the hold).
+    last = np.maximum.accumulate(np.where(finite, np.arange(x.shape[-1]), -1), axis=-1)
+    filled = np.take_along_axis(np.where(finite, x, 0.0), np.maximum(last, 0), axis=-1)
+    out = np.where(last >= 0, filled, start[..., None])
+    return np.moveaxis(out, -1, axis)
+
+
+class _Trail:
+    """Running means over the trailing ``span`` windows (axis 1), carried from call to call.
+
+    A mean is a cumulative sum's difference, as a whole segment's ``np.cumsum`` computes it:
+    a stream scoring one window at a time adds the same numbers in the same order, so its
+    means equal the offline ones bit for bit.
+    """
+
+    def __init__(self, span: int):
+        self.span = int(span)
+        self.seen = 0  # windows before the current call
+        self._carry: dict[str, np.ndarray] = {}  # each sum's last value, (S, ...)
+        self._history: dict[str, np.ndarray] = {}  # each sum's last `span` values, (S, <=span, ...)
+
+    def __call__(self, key: str, a: np.ndarray) -> np.ndarray:
+        """Means over windows (w - span, w] of ``a`` (S, N, ...), fewer at the start: causal."""
+        n, L = a.shape[1], self.span
+        carry = self._carry.get(key, np.zeros_like(a[:, :1]))
+        cs = np.cumsum(np.concatenate([carry, a], axis=1), axis=1)[:, 1:]  # 0 + a0 == a0: exact
+        past = self._history.get(key, cs[:, :0])
+        full = np.concatenate([past, cs], axis=1)
+        h = past.shape[1]
+        out = cs.copy()
+        j0 = max(0, L - self.seen)  # the first window with a predecessor `span` windows back
+        if j0 < n:
+            out[:, j0:] -= full[:, h + j0 - L : h + n - L]
+        self._carry[key] = cs[:, -1:]
+        self._history[key] = full[:, -L:]
+        count = np.minimum(np.arange(self.seen + 1, self.seen + n + 1), L)
+        return out / count.reshape(1, -1, *([1] * (a.ndim - 2)))
+
+    def advance(self, n: int) -> None:
+        """The call's ``n`` windows are done (every sum of them has been taken)."""
+        self.seen += n
+
+
+class _Latch:
+    """Held from a trigger (or the first window, ``start_on`` (G, R, C)) until ``n_release``
+    ``healthy`` windows with no window ``against`` in between; arrays (S, N, G, R, C), time on
+    axis 1. ``sequential``: the segments are consecutive (the state and the evidence carry on
+    from one segment's end to the next one's start; ``start_on`` holds at the first one). The
+    state carries on from call to call (a stream)."""
+
+    def __init__(self, start_on: np.ndarray, n_release: np.ndarray, n_segments: int, sequential: bool):
+        self.start_on, self.n_release, self.sequential = start_on, n_release, sequential
+        rows = 1 if sequential else n_segments
+        self.state = np.broadcast_to(start_on, (rows, *start_on.shape)).copy()
+        self.run = np.zeros(self.state.shape, dtype=np.int64)
+
+    def __call__(self, trigger: np.ndarray, healthy: np.ndarray, against: np.ndarray) -> np.ndarray:
+        n_seg, n_win = trigger.shape[:2]
+        out = np.zeros(trigger.shape, dtype=bool)
+        groups = [np.array([s]) for s in range(n_seg)] if self.sequential else [np.arange(n_seg)]
+        state, run = self.state, self.run
+        for idx in groups:
+            for w in range(n_win):
+                run = np.where(against[idx, w], 0, run + healthy[idx, w])
+                state = (state & (run < self.n_release)) | trigger[idx, w]
+                run = np.where(state, run, 0)
+                out[idx, w] = state
+        self.state, self.run = state, run
+        return out
+
+
+class _Hysteresis:
+    """Flag after k of the last n windows fired; clear after the clean windows the episode asks
+    for (axis 1 is time); the state and the last n - 1 windows carry on from call to call."""
+
+    def __init__(self, k: int, n: int, m: int, shape: tuple[int, ...]):
+        self.k, self.n, self.m = k, n, m
+        self.state = np.zeros(shape, dtype=bool)
+        self.reason = np.zeros(shape, dtype=np.int8)
+        self.clean_run = np.zeros(shape, dtype=np.int64)
+        self.hold = np.full(shape, m, dtype=np.int64)  # clean windows the current episode asks for
+        self._fired = np.zeros((shape[0], 0, *shape[1:]), dtype=bool)  # the last n - 1 windows
+        self._need = np.zeros(self._fired.shape, dtype=np.int64)
+
+    def __call__(self, fired: np.ndarray, first: np.ndarray, need: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k, n, m = self.k, self.n, self.m
+        need_w = np.where(fired, np.maximum(need, m), m)  # clean windows each fired window asks for
+        h = self._fired.shape[1]
+        all_fired = np.concatenate([self._fired, fired], axis=1)
+        all_need = np.concatenate([self._need, need_w], axis=1)
+        bad = np.zeros_like(fired)
+        crit = np.zeros_like(first)
+        state, reason, clean_run, hold = self.state, self.reason, self.clean_run, self.hold
+        for w in range(fired.shape[1]):
+            lo, hi = max(0, h + w - n + 1), h + w + 1
+            recent = all_fired[:, lo:hi].sum(axis=1)
+            clean_run = np.where(fired[:, w], 0, clean_run + 1)
+            hold = np.where(state, np.maximum(hold, need_w[:, w]), all_need[:, lo:hi].max(axis=1))
+            state = np.where(state, clean_run < hold, recent >= k)
+            reason = np.where(fired[:, w], first[:, w], reason)
+            bad[:, w] = state
+            crit[:, w] = np.where(state, reason, 0)
+        self.state, self.reason, self.clean_run, self.hold = state, reason, clean_run, hold
+        self._fired, self._need = all_fired[:, -(n - 1):] if n > 1 else all_fired[:, :0], \
+            all_need[:, -(n - 1):] if n > 1 else all_need[:, :0]
+        return bad, crit
+
+
+@dataclass
+class _ScoreState:
+    """What :meth:`QualityMonitor.decide` carries from window to window of a segment."""
+
+    trail: _Trail
+    held: _Latch
+    drifting: _Latch
+    hysteresis: _Hysteresis
+    quiet: np.ndarray | None = None  # the grid's quietest running band-passed RMS so far, (S, 1, G, 1, 1)
+
+    def quietest(self, level: np.ndarray) -> np.ndarray:
+        """The running minimum of ``level`` (S, N, G, 1, 1) along the windows, this call's included."""
+        low = np.minimum.accumulate(level, axis=1)
+        if self.quiet is not None:
+            low = np.minimum(low, self.quiet)
+        self.quiet = low[:, -1:]
+        return low
+
+
 def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
                 holds: dict[int, int] | None = None, need: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Flag after k of the last n windows fired; clear after m clean windows (axis 1 is time).
@@ -993,25 +1178,9 @@ def _hysteresis(fired: np.ndarray, first: np.ndarray, k: int, n: int, m: int, *,
     (the longest of those seen). ``need`` (the shape of ``fired``): the clean
     windows each fired window asks for, given directly (``holds`` then unused).
     """
-    n_win = fired.shape[1]
-    bad = np.zeros_like(fired)
-    crit = np.zeros_like(first)
-    state = np.zeros(fired.shape[:1] + fired.shape[2:], dtype=bool)
-    reason = np.zeros(state.shape, dtype=np.int8)
-    clean_run = np.zeros(state.shape, dtype=np.int64)
     lookup = np.full(len(CRITERIA) + 1, m, dtype=np.int64)
     for code, windows in (holds or {}).items():
         lookup[code] = max(m, int(windows))
     if need is None:
         need = lookup[first.astype(np.int64)]
-    need_w = np.where(fired, np.maximum(need, m), m)  # clean windows each fired window asks for
-    hold = np.full(state.shape, m, dtype=np.int64)  # clean windows the current episode asks for
-    for w in range(n_win):
-        recent = fired[:, max(0, w - n + 1) : w + 1].sum(axis=1)
-        clean_run = np.where(fired[:, w], 0, clean_run + 1)
-        hold = np.where(state, np.maximum(hold, need_w[:, w]), need_w[:, max(0, w - n + 1) : w + 1].max(axis=1))
-        state = np.where(state, clean_run < hold, recent >= k)
-        reason = np.where(fired[:, w], first[:, w], reason)
-        bad[:, w] = state
-        crit[:, w] = np.where(state, reason, 0)
-    return bad, crit
+    return _Hysteresis(k, n, m, fired.shape[:1] + fired.shape[2:])(fired, first, need)
