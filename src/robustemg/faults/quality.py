@@ -588,10 +588,10 @@ class QualityMonitor:
         that a quarter of the grid gone loud (hum, motion) does not make the rest look flat."""
         if exclude is not None and exclude.any():
             a = np.where(exclude, np.nan, a)
-        med = np.nanmedian(a, axis=(-2, -1), keepdims=True)
+        med = _grid_nanmedian(a)
         if trim is not None:
             near = (a >= med / trim) & (a <= med * trim)
-            med = np.nanmedian(np.where(near, a, np.nan), axis=(-2, -1), keepdims=True)
+            med = _grid_nanmedian(np.where(near, a, np.nan))
         return med
 
     def _fit_criteria(self, stats: dict[str, np.ndarray], band: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -961,6 +961,28 @@ class QualityMonitor:
                              window_samples=self.window_samples, flagged=flagged)
 
 
+def _grid_nanmedian(a: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(a, axis=(-2, -1), keepdims=True)``, the same numbers at a fraction of the cost.
+
+    NumPy's nanmedian of small slices goes through masked arrays (about 1 ms for a
+    window's grids, most of a stream's scoring step); this is its arithmetic (the
+    sorted values, NaN last, the two middle ones summed and halved) on plain arrays.
+    All-NaN slices give NaN (without nanmedian's warning).
+    """
+    a = np.asarray(a)
+    flat = np.sort(a.reshape(*a.shape[:-2], -1), axis=-1)  # NaN sort last
+    count = (~np.isnan(flat)).sum(axis=-1, keepdims=True)
+    high = count // 2
+    low = np.where(count % 2 == 1, high, high - 1)
+    last = flat.shape[-1] - 1
+    rows = flat.reshape(-1, flat.shape[-1])
+    at = np.arange(rows.shape[0])
+    pick = lambda i: rows[at, np.clip(i, 0, last).ravel()].reshape(count.shape)  # noqa: E731
+    med = (pick(low) + pick(high)) / 2.0
+    med = np.where(count > 0, med, np.nan)
+    return med.reshape(*a.shape[:-2], 1, 1)
+
+
 def _grid_fill(a: np.ndarray, bad: np.ndarray) -> np.ndarray:
     """``a`` (..., G, R, C) with the ``bad`` channels' values set to their grid's median of the others."""
     if not bad.any():
@@ -1015,12 +1037,12 @@ def find_mains(emg: np.ndarray, fs: float, *, default: float = 50.0, prominence:
 def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     """Length of the longest run of True along ``axis``."""
     a = np.moveaxis(a, axis, -1)
-    best = np.zeros(a.shape[:-1], dtype=np.int64)
-    cur = np.zeros(a.shape[:-1], dtype=np.int64)
-    for i in range(a.shape[-1]):
-        cur = np.where(a[..., i], cur + 1, 0)
-        np.maximum(best, cur, out=best)
-    return best
+    if a.shape[-1] == 0:
+        return np.zeros(a.shape[:-1], dtype=np.int64)
+    # Each sample's distance to the last False at or before it is the run it ends (0 at a False).
+    index = np.arange(a.shape[-1])
+    last_false = np.maximum.accumulate(np.where(a, -1, index), axis=-1)
+    return (index - last_false).max(axis=-1).astype(np.int64)
 
 
 def hold_nonfinite(x: np.ndarray, *, axis: int, hold: np.ndarray | None = None) -> np.ndarray:

@@ -1,0 +1,210 @@
+"""The quality monitor on a stream: raw chunks in, the bad-electrode mask out, as ``score`` flags it.
+
+:class:`StreamingQuality` runs a fitted :class:`~robustemg.faults.quality.QualityMonitor`
+causally on raw chunks of any length. It keeps each of the monitor's causal filters'
+state from chunk to chunk (started at the stream's first sample, as ``score`` starts
+them at a segment's), buffers the samples of the window in progress, and when a
+window is complete computes its features and its decision with the monitor's own
+code (:meth:`~robustemg.faults.quality.QualityMonitor.decide`, whose running sums,
+latches and hysteresis carry on from window to window). The flags are therefore those
+of ``monitor.score`` on the same recording (one segment), bit for bit, on every
+electrode of the array.
+
+A window's decision holds from the window's end on (as
+:meth:`~robustemg.faults.quality.QualityReport.sample_mask`): :meth:`StreamingQuality.push`
+returns the mask of each sample of the chunk, so a window that ends inside a chunk
+changes the mask from that sample on.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.signal
+
+from ..faults.quality import CRITERIA, QualityMonitor, hold_nonfinite
+
+__all__ = ["QualityEvent", "StreamingQuality"]
+
+log = logging.getLogger("robustemg.realtime.quality")
+
+
+@dataclass(frozen=True)
+class QualityEvent:
+    """One change of an electrode's state.
+
+    Attributes
+    ----------
+    grid, row, col : int
+        The electrode (0-based).
+    bad : bool
+        True: flagged bad (masked for decoding) from ``time_s`` on; False: cleared.
+    criterion : str
+        What fired (:data:`~robustemg.faults.quality.CRITERIA`); for a clear, the
+        criterion of the flag that ends.
+    time_s : float
+        Stream time of the change: the end of the window that decided it, seconds
+        since the first sample (or the last :meth:`StreamingQuality.reset`).
+    window : int
+        Index of that window.
+    """
+
+    grid: int
+    row: int
+    col: int
+    bad: bool
+    criterion: str
+    time_s: float
+    window: int
+
+    def __str__(self) -> str:
+        what = "bad" if self.bad else "clear"
+        return (f"electrode grid {self.grid} row {self.row} col {self.col}: {what} ({self.criterion}) "
+                f"at {self.time_s:.3f} s")
+
+
+class StreamingQuality:
+    """A fitted :class:`~robustemg.faults.quality.QualityMonitor`, fed chunk by chunk.
+
+    Parameters
+    ----------
+    monitor : QualityMonitor
+        Fitted on the stream's array (its ``shape`` ``(n_grids, R, C)``) at the
+        stream's sampling rate.
+    on_change : callable, optional
+        Called with each :class:`QualityEvent` as it happens (besides the log line on
+        the ``robustemg.realtime.quality`` logger, level INFO).
+
+    Attributes
+    ----------
+    bad : ndarray of bool, shape (n_grids, R, C)
+        The electrodes flagged bad (to mask) after the last complete window.
+    criterion : ndarray of int8, shape (n_grids, R, C)
+        1 + index into :data:`~robustemg.faults.quality.CRITERIA` of what fired, where
+        flagged (``flagged``), else 0.
+    flagged : ndarray of bool, shape (n_grids, R, C)
+        ``bad`` and the channels flagged but kept for decoding (drifting with a
+        healthy band-passed signal).
+    events : list of QualityEvent
+        The changes of the last :meth:`push`.
+    n_windows : int
+        Windows decided since the last :meth:`reset`.
+    """
+
+    def __init__(self, monitor: QualityMonitor, *, on_change: Callable[[QualityEvent], None] | None = None):
+        if not isinstance(monitor, QualityMonitor):
+            raise ValueError(f"quality: expected a fitted robustemg.faults.quality.QualityMonitor, got "
+                             f"{type(monitor).__name__}")
+        if monitor.reference is None or monitor.shape is None:
+            raise ValueError("quality: the QualityMonitor is not fitted; expected one fitted on the "
+                             "subject's training recordings (QualityMonitor(fs).fit(train_raw))")
+        self.monitor = monitor
+        self.fs = monitor.fs
+        self.shape = tuple(monitor.shape)
+        self.window_samples = monitor.window_samples
+        self.on_change = on_change
+        # The monitor's causal filters, in the order of QualityMonitor.features.
+        self._sos = (monitor._band, monitor._low, monitor._clean)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream: the next chunk starts a new recording (filters, running sums, flags)."""
+        g, r, c = self.shape
+        self._zi: list[np.ndarray] | None = None  # per filter (sections, 1, G, R, C, 2)
+        self._pending = np.zeros((1, g, r, c, 0))  # raw samples of the window in progress
+        self._pending_nonfinite = np.zeros((1, g, r, c, 0), dtype=bool)
+        self._hold = np.zeros((1, g, r, c))  # last finite sample of each channel
+        self._prev_low_mean: np.ndarray | None = None
+        self._state = self.monitor.score_state(1)
+        self.bad = np.zeros(self.shape, dtype=bool)
+        self.criterion = np.zeros(self.shape, dtype=np.int8)
+        self.flagged = np.zeros(self.shape, dtype=bool)
+        self.events: list[QualityEvent] = []
+        self.n_windows = 0
+        self.n_received = 0
+
+    def push(self, chunk: np.ndarray) -> np.ndarray:
+        """Feed raw samples; the bad mask that holds at each of them.
+
+        Parameters
+        ----------
+        chunk : array_like, shape (n_grids, n_samples, R, C)
+            Raw signal in the monitor's units (mV), any number of samples.
+
+        Returns
+        -------
+        ndarray of bool, shape (n_samples, n_grids, R, C)
+            :attr:`bad` as it holds at each sample: a window's decision holds from
+            its end on, so the mask changes inside a chunk where a window ends.
+        """
+        x = np.asarray(chunk)
+        g, r, c = self.shape
+        if x.ndim != 4 or (x.shape[0], *x.shape[2:]) != self.shape:
+            raise ValueError(f"chunk has shape {x.shape}; expected (n_grids={g}, n_samples, {r}, {c}) like "
+                             "the monitor's training data")
+        n = x.shape[1]
+        self.events = []
+        masks = np.empty((n, *self.shape), dtype=bool)
+        x_t = np.moveaxis(x, 1, -1)[None]  # (1, G, R, C, n): time last, as QualityMonitor._causal
+        nonfinite = ~np.isfinite(x_t)
+        if nonfinite.any():
+            x_t = hold_nonfinite(x_t, axis=-1, hold=self._hold)
+        x_t = x_t.astype(np.float64, copy=False)
+        if n:
+            self._hold = x_t[..., -1]
+        done = 0
+        w = self.window_samples
+        while done < n:
+            take = min(n - done, w - self._pending.shape[-1])
+            self._pending = np.concatenate([self._pending, x_t[..., done : done + take]], axis=-1)
+            self._pending_nonfinite = np.concatenate(
+                [self._pending_nonfinite, nonfinite[..., done : done + take]], axis=-1)
+            masks[done : done + take] = self.bad  # the last decision holds until a window ends
+            done += take
+            self.n_received += take
+            if self._pending.shape[-1] == w:
+                self._decide()
+        return masks
+
+    def _decide(self) -> None:
+        """Score the complete window in ``_pending`` and update the flags."""
+        monitor = self.monitor
+        raw_t = self._pending  # (1, G, R, C, W)
+        if self._zi is None:
+            # Started at the stream's first sample, as QualityMonitor._causal starts a segment's.
+            self._zi = [scipy.signal.sosfilt_zi(sos)[:, None, None, None, None, :] * raw_t[None, ..., :1]
+                        for sos in self._sos]
+        filtered = []
+        for i, sos in enumerate(self._sos):
+            y, self._zi[i] = scipy.signal.sosfilt(sos, raw_t, axis=-1, zi=self._zi[i])
+            filtered.append(monitor._windows(np.moveaxis(y, -1, 2)))  # (1, 1, G, W, R, C)
+        raw = monitor._windows(np.moveaxis(raw_t, -1, 2))
+        f = monitor._window_features(raw, *filtered, prev_low_mean=self._prev_low_mean)
+        self._prev_low_mean = f["_low_mean"][:, -1]
+        nonfinite = np.moveaxis(self._pending_nonfinite, -1, 2).any(axis=2)[:, None]  # (1, 1, G, R, C)
+        report = monitor.decide(f, nonfinite, self._state)
+        g, r, c = self.shape
+        self._pending = np.zeros((1, g, r, c, 0))
+        self._pending_nonfinite = np.zeros((1, g, r, c, 0), dtype=bool)
+        bad = report.bad[0, 0]
+        criterion = report.criterion[0, 0]
+        changed = bad != self.bad
+        time_s = self.n_received / self.fs
+        for gi, ri, ci in zip(*np.nonzero(changed), strict=True):
+            code = criterion[gi, ri, ci] if bad[gi, ri, ci] else self.criterion[gi, ri, ci]
+            event = QualityEvent(int(gi), int(ri), int(ci), bool(bad[gi, ri, ci]),
+                                 CRITERIA[code - 1] if code > 0 else "none", time_s, self.n_windows)
+            self.events.append(event)
+            log.info("%s", event)
+            if self.on_change is not None:
+                self.on_change(event)
+        self.bad, self.criterion, self.flagged = bad, criterion, report.flagged[0, 0]
+        self.n_windows += 1
+
+    def criteria(self) -> np.ndarray:
+        """The criterion of each flagged electrode by name, ``""`` elsewhere, str ``(n_grids, R, C)``."""
+        names = np.array(["", *CRITERIA], dtype=object)
+        return names[self.criterion]
