@@ -8,7 +8,9 @@ and reports the step latency and the decisions.
 """
 
 from .compiler import ELEMENTWISE_MODULES
-from .decoder import StreamingDecoder
+from .decoder import MITIGATIONS, StreamingDecoder
+from .quality_stream import QualityEvent, StreamingQuality
 from .replay import ReplayReport, replay
 
-__all__ = ["StreamingDecoder", "ELEMENTWISE_MODULES", "ReplayReport", "replay"]
+__all__ = ["StreamingDecoder", "ELEMENTWISE_MODULES", "MITIGATIONS", "QualityEvent", "ReplayReport", "StreamingQuality",
+           "replay"]

@@ -22,6 +22,7 @@ contiguous: one im2col GEMM for short kernels and an overlap-save FFT for long o
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from typing import cast
 
 import numpy as np
@@ -29,14 +30,20 @@ import torch
 from torch import nn
 
 from ..augmentation.masks import resolve_offsets
+from ..core.validation import check_option
+from ..faults.mitigation import mitigate
 from ..models.base import WindowModel
 from ..models.decoder import Decoder
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
 from .head import check_head_dtype, head_weight_bytes, reduce_head
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
+from .quality_stream import QualityEvent, StreamingQuality
 from .ring import Ring
 
-__all__ = ["ELEMENTWISE_MODULES", "StreamingDecoder"]
+__all__ = ["ELEMENTWISE_MODULES", "MITIGATIONS", "StreamingDecoder"]
+
+#: What the decoder does with the electrodes its quality monitor flags.
+MITIGATIONS = ("zero", "interpolate", "none")
 
 #: Kernels of at most this many taps are one GEMM per tap on the unfolded input rows
 #: (no copy); longer ones are one GEMM over an im2col copy of the taps.
@@ -136,6 +143,27 @@ class StreamingDecoder:
         head's by the weights' rounding only. At paper size CapsNet3D's step reads
         32 MB of capsule weights in float32: the narrower copy is the step's
         memory saving. Not for a model without a convolutional trunk (the LDA).
+    quality : QualityMonitor, optional
+        A :class:`~robustemg.faults.quality.QualityMonitor` fitted on the subject's
+        training recordings (raw, the stream's array ``(n_grids, rows, cols)`` and
+        ``fs``). It runs causally on every raw chunk, on every electrode of the array
+        (:class:`~robustemg.realtime.quality_stream.StreamingQuality`: its flags are
+        ``monitor.score``'s on the same recording), and the electrodes it flags bad
+        are mitigated in the preprocessed frames the trunk sees, from the sample
+        where the window that flagged them ends. :attr:`quality` holds the monitor's
+        state after each step.
+    mitigation : {"zero", "interpolate", "none", None}
+        With ``quality``: ``"zero"`` (default) zeroes the flagged patch electrodes
+        (the paper's dropout, which the dropout augmentation trained for);
+        ``"interpolate"`` replaces each by the mean of its live 4-neighbours in the
+        patch (signed z-score, then rectified; 0 where none is live; an electrode
+        dropped for bad samples counts as flagged); ``"none"`` or None only
+        monitors. Without ``quality`` it has no effect.
+    on_quality_change : callable, optional
+        With ``quality``: called with each
+        :class:`~robustemg.realtime.quality_stream.QualityEvent` (an electrode
+        flagged or cleared: grid, row, col, criterion, time), besides the INFO line
+        on the ``robustemg.realtime.quality`` logger.
 
     Attributes
     ----------
@@ -145,6 +173,21 @@ class StreamingDecoder:
         The head's storage type, ``"float32"`` for the model's own head.
     head_weight_bytes : int
         Bytes of the head's weights (parameters and buffers outside the trunk).
+    quality : StreamingQuality or None
+        The monitor on the stream (None without ``quality``): after each
+        :meth:`push`, ``quality.bad`` (bool ``(n_grids, rows, cols)``, the mask),
+        ``quality.criteria()`` (what fired, by name), ``quality.events`` (the
+        changes of the step).
+    mitigation : str
+        ``"zero"``, ``"interpolate"`` or ``"none"``.
+
+    Transition. A mask enters the trunk like any other frame: the frames from the
+    flagging sample on have the electrode zeroed (or interpolated), the earlier ones
+    in the window still hold it live, and so do the cached positions of every layer
+    computed from them. The scores equal the model's ``forward`` on the window with
+    the electrode zeroed only once the newest window starts at or after the flagging
+    sample (``window_samples`` later, 200 ms in the paper); until then they are
+    those of a window whose older part still carries the fault.
     """
 
     def __init__(
@@ -163,8 +206,12 @@ class StreamingDecoder:
         use_fft: bool | None = None,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
         head_dtype: str | None = None,
+        quality=None,
+        mitigation: str | None = "zero",
+        on_quality_change: Callable[[QualityEvent], None] | None = None,
     ):
         self.head_dtype = check_head_dtype(head_dtype)
+        self.mitigation = "none" if mitigation is None else check_option("mitigation", mitigation, MITIGATIONS)
         if not isinstance(model, Decoder):
             raise ValueError(
                 "model must be a robustemg decoder (a WindowModel such as CNN3D or CapsNet3D, or an "
@@ -196,6 +243,7 @@ class StreamingDecoder:
             patch=self.patch,
             rectified=model.rectified_input,
         )
+        self.quality = None if quality is None else self._monitor(quality, grid, on_quality_change)
         # A trunk the compiler can cache positions of; without one, the whole window.
         self._cached_trunk = isinstance(getattr(model, "features", None), nn.Sequential)
         self._model = copy.deepcopy(model).cpu().eval()
@@ -274,6 +322,38 @@ class StreamingDecoder:
         """
         return self._pre(chunk)
 
+    def _monitor(self, quality, grid: tuple[int, int], on_change) -> StreamingQuality:
+        """The stream's :class:`StreamingQuality`, or a clear error for a monitor that does not fit it."""
+        stream = StreamingQuality(quality, on_change=on_change)  # refuses an unfitted monitor
+        want = (self.n_grids, *grid)
+        if stream.shape != want:
+            raise ValueError(
+                f"quality: the QualityMonitor was fitted on an array of {stream.shape} (n_grids, rows, cols); "
+                f"expected one fitted on the stream's {want}"
+            )
+        if stream.fs != self.fs:
+            raise ValueError(
+                f"quality: the QualityMonitor was fitted at fs={stream.fs:g} Hz; expected the stream's "
+                f"fs={self.fs:g} Hz"
+            )
+        return stream
+
+    def _mitigated(self, chunk: np.ndarray) -> np.ndarray:
+        """The preprocessed patch (G, n, p, q) with the monitor's flagged electrodes mitigated."""
+        mask = self.quality.push(chunk)  # (n, G, rows, cols): the bad mask at each sample
+        r, c = self.offset
+        p, q = self.patch
+        bad = mask[:, :, r : r + p, c : c + q].transpose(1, 0, 2, 3)  # (G, n, p, q)
+        if self.mitigation == "interpolate":
+            signed = self._pre(chunk, signed=True)
+            # An electrode dropped for bad samples is zero: no one's neighbour, interpolated too.
+            z = mitigate(signed, bad | self._pre.dropped[:, None], "interpolate")
+            return np.abs(z) if self._pre.rectified else z
+        z = self._pre(chunk)
+        if self.mitigation == "zero":
+            z[bad] = 0.0  # zeroing commutes with the rectification: the paper's dropout
+        return z
+
     @property
     def dropped(self) -> np.ndarray:
         """The patch electrodes zeroed in the last chunk, bool ``(n_grids, p, q)``.
@@ -312,7 +392,7 @@ class StreamingDecoder:
                 f"chunk has shape {chunk.shape}; expected (n_grids={self.n_grids}, "
                 f"step_samples={self.step_samples}, {grid[0]}, {grid[1]})"
             )
-        z = self.preprocess(chunk)  # (G, step, p, q)
+        z = self.preprocess(chunk) if self.quality is None else self._mitigated(chunk)  # (G, step, p, q)
         frames = torch.from_numpy(z.transpose(1, 2, 3, 0))  # (step, p, q, G): time-major
         # Input position 0 is the first window's first sample; earlier samples only
         # moved the filter state on, as do samples older than the newest window when
@@ -485,12 +565,15 @@ class StreamingDecoder:
         Clears the filter state (the next chunk starts it at the steady state of its
         first sample), the samples received (the next window is full after
         ``window_samples`` more samples: :meth:`push` returns None until then), the
-        cached trunk activations and the dropped-electrode counts. The model and the
-        z-score statistics are kept. Call it between recordings: without it the
+        cached trunk activations, the dropped-electrode counts and the quality
+        monitor's filters, running statistics and flags. The model, the z-score
+        statistics and the fitted monitor are kept. Call it between recordings: without it the
         filter and the cached activations would join the end of one to the start of
         the next.
         """
         self._pre.reset()
+        if self.quality is not None:
+            self.quality.reset()
         self.n_received = 0
         self._input.clear()  # (may be the first layer's source, cleared again below)
         if self._cached_trunk:

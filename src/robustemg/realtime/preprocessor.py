@@ -160,13 +160,16 @@ class CausalPreprocessor:
         self.dropped = np.zeros(shape, dtype=bool)
         self.dropped_chunks = np.zeros(shape, dtype=np.int64)
 
-    def __call__(self, chunk) -> np.ndarray:
+    def __call__(self, chunk, *, signed: bool = False) -> np.ndarray:
         """Causally filter, z-score, rectify and crop one raw chunk, advancing the filter state.
 
         Parameters
         ----------
         chunk : array_like, shape (n_grids, n_samples, rows, cols)
             Raw signal of all electrodes, real numbers.
+        signed : bool
+            Return the signed z-score even where ``rectified`` (an interpolation of
+            flagged channels is made on the signed signal, then rectified).
 
         Returns
         -------
@@ -178,6 +181,7 @@ class CausalPreprocessor:
         TypeError, ValueError
             As :func:`check_chunk`.
         """
+        signed_out = signed
         chunk = check_chunk(chunk, self.n_grids, grid=self.grid)
         n = chunk.shape[1]
         r, c = self.offset
@@ -198,7 +202,7 @@ class CausalPreprocessor:
         with np.errstate(over="ignore", invalid="ignore"):
             signed = (filtered - self.mean) / self.std  # (n, G*p*q) float64
             magnitude = np.abs(signed)
-            z = magnitude if self.rectified else signed
+            z = magnitude if self.rectified and not signed_out else signed
             good = np.isfinite(flat).all(axis=0) & (magnitude <= self.max_abs_z).all(axis=0)
         if not good.all():
             bad = ~good
