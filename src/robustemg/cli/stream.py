@@ -51,6 +51,23 @@ def add_stream(subparsers: Any) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
                    help="with --model-state: override a setting of the grid file; repeatable")
+    f = p.add_argument_group(
+        "a contact fault mid-stream",
+        "Inject a fault (robustemg.faults.injection) into the raw test segments from --fault-at on, "
+        "fit the quality monitor on the raw training segments, and print the detection latency per "
+        "electrode, the majority decisions before and after the fault with and without mitigation "
+        "(and with the faulty electrodes zeroed from the onset: the paper's dropout) and the step times.")
+    f.add_argument("--fault", metavar="TYPE", help="a registered fault type (flat, powerline, saturation, "
+                   "motion, intermittent, ...)")
+    f.add_argument("--fault-at", type=float, metavar="SECONDS",
+                   help="onset in each replayed segment, seconds from its first sample (default: the middle "
+                   "of the labelled part)")
+    f.add_argument("--fault-electrodes", metavar="RATE|LIST", default="0.25",
+                   help="a share of the decoded patch's electrodes (0.25: the paper's test mask at that rate) "
+                   "or a list GRID:ROW:COL,... (0-based, anywhere on the array); default 0.25")
+    f.add_argument("--mitigation", choices=["zero", "interpolate", "none"], default="zero",
+                   help="what the decoder does with the electrodes its monitor flags (default zero)")
+    f.add_argument("--fault-seed", type=int, default=0, help="seed of the fault's parameters and mask")
     p.set_defaults(func=cmd_stream)
 
 
@@ -192,6 +209,10 @@ def _stream(args: argparse.Namespace) -> int:
     print(f"{name} from {source}; subject {cfg['subject']}: {test.n_segments} raw test "
           f"segments of {test.n_samples} samples at {run.segments.fs:g} Hz; window "
           f"{run.window_samples}, step {run.step_samples} ({period_ms:.2f} ms); speed {args.speed:g}")
+    if args.fault is not None:
+        return _stream_fault(args, cfg, run, model, decoder, test)
+    if args.fault_at is not None:
+        raise UsageError("--fault-at: only with --fault TYPE")
     report = replay(decoder, test, speed=args.speed, vote_steps=args.vote_steps)
     for row in report.segments.itertuples():
         print(f"  segment {row.segment:3d}  gesture {row.gesture + 1:2d} rep {row.repetition}  "
@@ -204,4 +225,114 @@ def _stream(args: argparse.Namespace) -> int:
     print(f"decisions (majority of the last {args.vote_steps} steps): "
           f"{report.segments['correct'].mean():.1%} correct; per-step accuracy "
           f"{report.segments['step_accuracy'].mean():.1%}")
+    return EXIT_OK
+
+
+def _fault_mask(spec: str, decoder: Any, seed: int) -> Any:
+    """The faulty electrodes (n_grids, rows, cols) of ``--fault-electrodes``: a rate or a list."""
+    import numpy as np
+
+    from ..augmentation.masks import make_mask_banks
+
+    grid = decoder._pre.grid
+    mask = np.zeros((decoder.n_grids, *grid), dtype=bool)
+    if ":" not in spec:
+        try:
+            rate = float(spec)
+        except ValueError:
+            raise UsageError(f"--fault-electrodes {spec}: expected a rate in (0, 1) or GRID:ROW:COL,...") from None
+        if not 0 < rate < 1:
+            raise UsageError(f"--fault-electrodes {spec}: expected a rate in (0, 1)")
+        banks = make_mask_banks([rate], n_train=1, n_test=1, seed=seed, n_grids=decoder.n_grids,
+                                size=decoder.patch)
+        patch = np.broadcast_to(np.asarray(banks.test[rate][0], dtype=bool), (decoder.n_grids, *decoder.patch))
+        r, c = decoder.offset
+        mask[:, r : r + decoder.patch[0], c : c + decoder.patch[1]] = patch
+        return mask
+    for item in spec.split(","):
+        try:
+            g, r, c = (int(v) for v in item.split(":"))
+        except ValueError:
+            raise UsageError(f"--fault-electrodes: {item!r}: expected GRID:ROW:COL (integers)") from None
+        if not (0 <= g < decoder.n_grids and 0 <= r < grid[0] and 0 <= c < grid[1]):
+            raise UsageError(f"--fault-electrodes: {item!r}: expected grid < {decoder.n_grids}, row < {grid[0]}, "
+                             f"col < {grid[1]} (0-based)")
+        mask[g, r, c] = True
+    return mask
+
+
+def _stream_fault(args: argparse.Namespace, cfg: dict, run: Any, model: Any, plain: Any, test: Any) -> int:
+    """``stream --fault``: the fault mid-stream, with and without the monitor's mitigation."""
+    import numpy as np
+
+    from ..faults.injection import FaultRanges, check_fault_type, inject_fault
+    from ..faults.protocol import raw_test_contacts, recording_derivation
+    from ..faults.quality import QualityMonitor, QualityThresholds
+    from ..realtime import StreamingDecoder
+    from ..realtime.fault_replay import OracleMask, replay_fault
+    from ..sources import get_source
+
+    try:
+        check_fault_type(args.fault, "--fault")
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    fs = run.segments.fs
+    onset_s = args.fault_at if args.fault_at is not None else (
+        (test.context_samples + test.labelled_samples / 2) / fs)
+    onset = int(round(onset_s * fs))
+    if not 0 < onset < test.context_samples + test.labelled_samples:
+        raise UsageError(f"--fault-at {onset_s:g}: expected within the labelled part's end "
+                         f"({(test.context_samples + test.labelled_samples) / fs:g} s)")
+    mask = _fault_mask(args.fault_electrodes, plain, args.fault_seed)
+    pre, data = cfg["preprocess"], cfg["data"]
+    source = get_source(data["source"])
+    train_reps, _ = source.splits(data, int(cfg["subject"]), pre)
+    train = run.segments.select_repetitions(train_reps)
+    f = cfg.get("faults", {}) or {}
+    thresholds = QualityThresholds.from_dict(f.get("detector"), name="faults.detector")
+    monitor = QualityMonitor(fs, thresholds).fit(train.emg)
+    derivation = recording_derivation(cfg) if "faults" in cfg else None
+    contacts = raw_test_contacts(cfg, run.path, test) if derivation is not None else None
+    faulted = inject_fault(test.emg, args.fault, mask, fs=fs, seed=args.fault_seed,
+                           ranges=FaultRanges.from_dict(f.get("ranges"), name="faults.ranges"),
+                           derivation=derivation, contacts=contacts)
+    stream = np.array(test.emg, dtype=np.float64)
+    stream[:, :, onset:] = faulted.emg[:, :, onset:]
+    common = dict(fs=fs, mean=run.prepared.mean, std=run.prepared.std, offset=plain.offset,
+                  low_hz=pre["low_hz"], high_hz=pre["high_hz"], order=pre["order"],
+                  window_samples=run.window_samples, step_samples=run.step_samples)
+    with_monitor = StreamingDecoder(model, **common, quality=monitor, mitigation=args.mitigation)
+    oracle = StreamingDecoder(model, **common, quality=monitor, mitigation="zero")
+    oracle.quality = OracleMask(faulted.affected, onset)
+    decoders = {f"monitor + {args.mitigation}": with_monitor, "no monitor": plain,
+                "zero dropout (true electrodes)": oracle}
+    r0, c0 = plain.offset
+    in_patch = int(mask[:, r0 : r0 + plain.patch[0], c0 : c0 + plain.patch[1]].sum())
+    print(f"fault {args.fault} from {onset_s:g} s on {int(mask.sum())} electrode(s) ({in_patch} in the decoded "
+          f"patch; {int(faulted.affected.sum())} channels affected); monitor fitted on {train.n_segments} raw "
+          f"training segments (mains {monitor.mains_hz_:g} Hz, window {monitor.window_samples} samples, "
+          f"{len(monitor.bad_at_fit_)} bad at fit)")
+    result = replay_fault(decoders, test, stream, faulted.affected, onset, vote_steps=args.vote_steps)
+    lat = result.latency_ms
+    print("detection latency per electrode (ms from the onset to the step that flagged it):")
+    for (g, r, c), rows in lat.groupby(["grid", "row", "col"], sort=True):
+        found = rows["latency_ms"].dropna()
+        crit = rows["criterion"][rows["criterion"] != ""]
+        what = crit.value_counts().index[0] if len(crit) else "-"
+        span = (f"median {found.median():6.1f}  min {found.min():6.1f}  max {found.max():6.1f}"
+                if len(found) else "never flagged")
+        print(f"  grid {g} row {r} col {c}: flagged in {len(found)}/{len(rows)} segments  {span}  ({what})")
+    found = lat["latency_ms"].dropna()
+    if len(found):
+        print(f"  all: median {found.median():.1f} ms over {len(found)} of {len(lat)} (electrode, segment)")
+    acc = result.accuracy()
+    print(f"decisions (majority of the last {args.vote_steps} steps) over {test.n_segments} segments:")
+    for name, row in acc.iterrows():
+        print(f"  {name:32s} before the fault {row['correct_before']:6.1%}   after {row['correct_after']:6.1%}")
+    print("latency per step (ms):")
+    period_ms = 1e3 * run.step_samples / fs
+    for name in decoders:
+        q = result.percentiles(name)
+        print(f"  {name:32s} p50 {q['p50']:.2f}  p90 {q['p90']:.2f}  p99 {q['p99']:.2f}  max {q['max']:.2f} "
+              f"(budget {period_ms:.2f} ms)")
     return EXIT_OK
