@@ -850,7 +850,11 @@ class QualityMonitor:
         band = f.pop("_band")
         span = self._span_stats(f, state.trail.span, trail=state.trail)
         excl = self._fit_bad
-        med = {k: self._grid_median(v, excl, trim=th.grid_trim) for k, v in span.items()}
+        # One median over the stacked statistics (the same numbers per slice, a quarter of the calls:
+        # what a stream pays per window is mostly NumPy's per-call cost).
+        keys = list(span)
+        stacked = self._grid_median(np.stack([span[k] for k in keys]), excl, trim=th.grid_trim)
+        med = dict(zip(keys, stacked, strict=True))
         raw_ratio = span["raw_rms"] / (med["raw_rms"] + 1e-30)
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
         healthy, against = self._health_evidence(raw_ratio, span, med, state)
@@ -877,8 +881,7 @@ class QualityMonitor:
         # The per-channel flat and hum tests also against the grid in the same window: the
         # references are the training session's, and a quieter wearing or a hum on the whole array
         # (another session's mains) is no contact's fault.
-        grid_raw = self._grid_median(f["raw_std"], excl)
-        grid_hum = self._grid_median(f["powerline"], excl)
+        grid_raw, grid_hum = self._grid_median(np.stack([f["raw_std"], f["powerline"]]), excl)
         tests = [
             ((f["raw_std"] < th.flat_ratio * q01["raw_std"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
             f["clip_run"] >= th.clip_run_s,
@@ -911,13 +914,18 @@ class QualityMonitor:
         # other neighbours disagree through it) has no second opinion: its first stands where it
         # disagrees more than any of those neighbours (it is the source; a healthy channel amid
         # bad ones disagrees less than they do).
-        ratio1 = np.where(neighbour, disagree / (th.neighbour_ratio * limit), 0.0)
-        loudest_nb = np.zeros_like(ratio1)
-        for nb, ok in _neighbour_views(ratio1):
-            loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
         live2 = live & ~neighbour
-        disagree2, _, _ = self._neighbour_scores(band, live2, closest=False)
-        first_stands = neighbour & (ratio1 > loudest_nb)
+        if neighbour.any():
+            ratio1 = np.where(neighbour, disagree / (th.neighbour_ratio * limit), 0.0)
+            loudest_nb = np.zeros_like(ratio1)
+            for nb, ok in _neighbour_views(ratio1):
+                loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
+            disagree2, _, _ = self._neighbour_scores(band, live2, closest=False)
+            first_stands = neighbour & (ratio1 > loudest_nb)
+        else:
+            # No suspect: the second pass's interpolation is the first's (the same numbers; a
+            # stream's usual window skips half the neighbour work).
+            disagree2, first_stands = disagree, neighbour
         # Against the array too: at least neighbour_array x the grid's median disagreement in the
         # same window (its live channels). The per-channel references are the training
         # session's; after the array is put on again a contact's disagreement shifts by its own
@@ -925,8 +933,8 @@ class QualityMonitor:
         # while a noisy or humming contact stands 3-30x above the grid's.
         with warnings.catch_warnings():  # a window whose grid has no live channel left: NaN, no flag
             warnings.simplefilter("ignore", RuntimeWarning)
-            grid1 = self._grid_median(np.where(live, disagree, np.nan), None)
-            grid2 = self._grid_median(np.where(live2, disagree2, np.nan), None)
+            grid1, grid2 = self._grid_median(
+                np.stack([np.where(live, disagree, np.nan), np.where(live2, disagree2, np.nan)]), None)
         neighbour = live & np.where(
             np.isnan(disagree2),
             first_stands & (disagree >= th.neighbour_array * grid1),
