@@ -255,3 +255,32 @@ def test_without_a_monitor_the_decoder_is_unchanged():
         x, y = a.push(emg[:, s : s + 16]), b.push(emg[:, s : s + 16])
         assert (x is None and y is None) or np.array_equal(x, y)  # "none" only monitors
     assert a.quality is None and b.mitigation == "none"
+
+
+@pytest.mark.slow  # builds the smoke grid's subject and replays it three times
+def test_stream_command_with_a_fault_mid_stream(tmp_path, capsys):
+    from robustemg import cli
+    from robustemg.core.paths import repo_root
+    from robustemg.experiment.config import load_run_config
+    from robustemg.experiment.run import load_run_data, make_model
+    from robustemg.models import save_model
+
+    params = str(repo_root() / "params" / "smoke.yaml")
+    folder = {"data.folder": str(tmp_path / "data")}
+    cfg = load_run_config(params, model="cnn3d", augmentation="0", subject=1, overrides=folder)
+    state = save_model(make_model(cfg, load_run_data(cfg)), tmp_path / "model.pt")
+    argv = ["stream", "--model-state", str(state), "--params", params, "--speed", "0", "--segments", "2",
+            "--set", f"data.folder={folder['data.folder']}"]
+    assert cli.main([*argv, "--fault", "powerline", "--fault-at", "0.3", "--fault-electrodes", "0:3:3,1:2:4",
+                     "--mitigation", "interpolate"]) == 0
+    out = capsys.readouterr().out
+    assert "fault powerline from 0.3 s on 2 electrode(s)" in out
+    assert "detection latency per electrode" in out and "grid 0 row 3 col 3: flagged in" in out
+    for name in ("monitor + interpolate", "no monitor", "zero dropout (true electrodes)"):
+        assert out.count(name) == 2  # a decisions line and a step-time line
+    assert "before the fault" in out and "p99" in out
+    assert cli.main([*argv, "--fault", "nosuch"]) == cli.EXIT_USAGE
+    assert "--fault='nosuch': expected one of" in capsys.readouterr().err
+    assert cli.main([*argv, "--fault-at", "0.3"]) == cli.EXIT_USAGE
+    assert cli.main([*argv, "--fault", "flat", "--fault-electrodes", "0:9:0"]) == cli.EXIT_USAGE
+    assert "expected grid < 2, row < 8, col < 8" in capsys.readouterr().err

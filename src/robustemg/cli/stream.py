@@ -292,7 +292,12 @@ def _stream_fault(args: argparse.Namespace, cfg: dict, run: Any, model: Any, pla
     thresholds = QualityThresholds.from_dict(f.get("detector"), name="faults.detector")
     monitor = QualityMonitor(fs, thresholds).fit(train.emg)
     derivation = recording_derivation(cfg) if "faults" in cfg else None
-    contacts = raw_test_contacts(cfg, run.path, test) if derivation is not None else None
+    contacts = None
+    if derivation is not None:
+        # The source's contacts come for its whole test split (--segments replays the first ones).
+        full = run.segments.select(np.flatnonzero(np.isin(run.segments.repetition, pre["test_repetitions"])))
+        contacts = raw_test_contacts(cfg, run.path, full)
+        contacts = None if contacts is None else contacts[: test.n_segments]
     faulted = inject_fault(test.emg, args.fault, mask, fs=fs, seed=args.fault_seed,
                            ranges=FaultRanges.from_dict(f.get("ranges"), name="faults.ranges"),
                            derivation=derivation, contacts=contacts)
