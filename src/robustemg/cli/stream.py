@@ -313,7 +313,7 @@ def _stream_fault(args: argparse.Namespace, cfg: dict, run: Any, model: Any, pla
                 "zero dropout (true electrodes)": oracle}
     r0, c0 = plain.offset
     in_patch = int(mask[:, r0 : r0 + plain.patch[0], c0 : c0 + plain.patch[1]].sum())
-    print(f"fault {args.fault} from {onset_s:g} s on {int(mask.sum())} electrode(s) ({in_patch} in the decoded "
+    print(f"fault {args.fault} from {onset / fs:.3f} s on {int(mask.sum())} electrode(s) ({in_patch} in the decoded "
           f"patch; {int(faulted.affected.sum())} channels affected); monitor fitted on {train.n_segments} raw "
           f"training segments (mains {monitor.mains_hz_:g} Hz, window {monitor.window_samples} samples, "
           f"{len(monitor.bad_at_fit_)} bad at fit)")

@@ -378,7 +378,9 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
             total[tuple(dst)] += xl[tuple(src)]
             count[tuple(dst)] += live[tuple(src)]
     # Where no neighbour is live, nothing was added: the total is already the 0 wanted.
-    mean = np.divide(total, np.maximum(count, 1), out=total, where=count > 0)
+    # (The division runs in float64, as the int64 count makes it, and rounds to the total's type:
+    # what a masked ``np.divide(..., out=total, where=count > 0)`` computed, without its slow loop.)
+    mean = (total / np.maximum(count, 1)).astype(total.dtype, copy=False)
     return mean, np.broadcast_to(count, shape)
 
 
