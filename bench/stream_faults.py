@@ -90,19 +90,23 @@ def latency(trials: int, seed: int) -> None:
             x[:, :, onset:] = faulted[:, :, onset:]
             sq = StreamingQuality(monitor)
             first = np.full(mask.shape, -1)
+            at_onset = np.zeros(mask.shape, dtype=bool)
             for a in range(0, x.shape[2] - 19, 20):
                 sq.push(x[0, :, a : a + 20])
-                first[(first < 0) & sq.bad] = a + 20
+                if a < onset <= a + 20:
+                    at_onset = sq.bad.copy()  # already flagged when the fault starts (a false alarm)
+                if a + 20 > onset:
+                    first[(first < 0) & sq.bad & ~at_onset] = a + 20
             got = first[mask]
             ok = (got > onset) & (got <= onset + FS)
-            early += int(((got > 0) & (got <= onset)).sum())  # flagged before the fault (a false alarm)
-            missed += int((~ok).sum()) - int(((got > 0) & (got <= onset)).sum())
+            early += int(at_onset[mask].sum())
+            missed += int((~ok).sum()) - int(at_onset[mask].sum())
             lat += list(1e3 * (got[ok] - onset) / FS)
         n = trials * int(mask.sum())
         med = np.median(lat) if lat else float("nan")
         verdict = "meets" if med <= TARGET_MS[fault] else "misses"
         print(f"  {fault:12s} median {med:6.1f} ms  (p90 {np.percentile(lat, 90) if lat else float('nan'):6.1f})  "
-              f"{missed}/{n} not flagged within 1 s, {early} already before  target <= {TARGET_MS[fault]} ms: {verdict}  "
+              f"{missed}/{n} not flagged within 1 s, {early} flagged at the onset already  target <= {TARGET_MS[fault]} ms: {verdict}  "
               f"[{time.perf_counter() - t0:.0f} s]")
 
 
@@ -128,6 +132,18 @@ def step_cost(steps: int, threads: int, seed: int) -> None:
             p50, p99 = np.percentile(t, [50, 99])
             print(f"  {name:9s} {label:7s} quality: p50 {p50:5.2f}  p99 {p99:5.2f}  mean {t.mean():5.2f} ms"
                   f"  (p99 < 9.77 ms: {'yes' if p99 < 9.77 else 'NO'})")
+        # The monitor alone on the same chunks: on a loaded machine the decoder's own spread hides
+        # a difference of the two decoders' times.
+        sq = StreamingQuality(monitor)
+        alone = []
+        for a in range(0, signal.shape[1] - 19, 20):
+            t0 = time.perf_counter()
+            sq.push(signal[:, a : a + 20])
+            alone.append(time.perf_counter() - t0)
+        alone = 1e3 * np.asarray(alone[-steps:])
+        p50, p99 = np.percentile(alone, [50, 99])
+        print(f"  {name:9s} the monitor alone (StreamingQuality.push): p50 {p50:5.2f}  p99 {p99:5.2f}  "
+              f"mean {alone.mean():5.2f} ms a step (a window ends every {102 / 20:.1f} steps)")
         added = out["with"].mean() - out["without"].mean()
         print(f"  {name:9s} monitor adds {added:5.2f} ms a step on average, "
               f"{np.percentile(out['with'], 50) - np.percentile(out['without'], 50):5.2f} at p50, "

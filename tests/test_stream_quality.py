@@ -284,3 +284,58 @@ def test_stream_command_with_a_fault_mid_stream(tmp_path, capsys):
     assert cli.main([*argv, "--fault-at", "0.3"]) == cli.EXIT_USAGE
     assert cli.main([*argv, "--fault", "flat", "--fault-electrodes", "0:9:0"]) == cli.EXIT_USAGE
     assert "expected grid < 2, row < 8, col < 8" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # reads the real recordings, fits an LDA on them
+def test_a_model_trained_on_flexemg_streams_a_real_trial_with_a_fault_mid_trial(tmp_path):
+    import yaml
+
+    from flexemg_helpers import real_flexemg_folder
+    from robustemg.core.paths import repo_root
+    from robustemg.experiment.config import load_run_config
+    from robustemg.experiment.run import load_run_data, make_banks, make_model, train_model
+    from robustemg.sources import get_source
+
+    settings = yaml.safe_load((repo_root() / "params" / "flexemg.yaml").read_text())
+    settings["data"]["folder"] = str(real_flexemg_folder())
+    settings["data"]["flexemg"]["trim_s"] = 2.0  # 1 s of each 5 s span: the plumbing is the same
+    settings["augment"] = {"n_train_masks": 2, "n_test_masks": 2, "mask_seed": 0}
+    settings["faults"]["enabled"] = False
+    params = tmp_path / "flexemg.yaml"
+    params.write_text(yaml.safe_dump(settings, sort_keys=False))
+    cfg = load_run_config(params, model="lda", augmentation="combined", subject=1, session=1)
+    run = load_run_data(cfg, keep_segments=True)
+    model = make_model(cfg, run)
+    train_model(cfg, run, model, make_banks(cfg, run.n_grids), progress=False)
+    pre, fs = cfg["preprocess"], run.segments.fs
+    train_reps, _ = get_source("flexemg").splits(cfg["data"], 1, pre)
+    monitor = QualityMonitor(fs, QualityThresholds.from_dict(cfg["faults"]["detector"])).fit(
+        run.segments.select_repetitions(train_reps).emg)
+    test = run.segments.select(np.flatnonzero(np.isin(run.segments.repetition, pre["test_repetitions"])))
+    trial = test.emg[:1].astype(np.float64)  # (1, 1, T, 16, 4)
+    common = dict(fs=fs, mean=run.prepared.mean, std=run.prepared.std, low_hz=pre["low_hz"], high_hz=pre["high_hz"],
+                  order=pre["order"], window_samples=run.window_samples, step_samples=run.step_samples)
+    dec = StreamingDecoder(model, **common, quality=monitor)
+    plain = StreamingDecoder(model, **common)
+    r0, c0 = dec.offset
+    p, q = dec.patch
+    mask = np.zeros(monitor.shape, dtype=bool)
+    mask[0, r0 + 2 : r0 + 4, c0 + 1] = True  # two electrodes of the decoded patch
+    onset = trial.shape[2] // 2
+    emg = with_fault(trial, "powerline", mask, onset, fs=fs)[0]
+    per_sample = stream_monitor(StreamingQuality(monitor), emg, run.step_samples)
+    step, window = run.step_samples, run.window_samples
+    compared = 0
+    for a in range(0, emg.shape[1] - step + 1, step):
+        scores, _ = dec.push(emg[:, a : a + step]), plain.push(emg[:, a : a + step])
+        if scores is None:
+            continue
+        end = a + step
+        zeroed = per_sample[end - window : end, :, r0 : r0 + p, c0 : c0 + q].transpose(1, 0, 2, 3)
+        frames = np.where(zeroed, 0.0, plain.window()).astype(np.float32)
+        expected = model.forward_windows(torch.from_numpy(frames)[None], window, step)[0, -1]
+        np.testing.assert_allclose(scores, np.asarray(expected, dtype=np.float32), rtol=1e-5, atol=1e-5)
+        compared += 1
+    assert compared >= 10
+    assert dec.quality.bad[mask].all()  # flagged after the onset, still flagged at the trial's end
+    assert not per_sample[:onset][:, mask].any()
