@@ -544,8 +544,16 @@ class QualityMonitor:
             return disagree, None, level
         own = rms(band) + 1e-12
         nearest = np.full(own.shape, np.inf)
-        for nb, ok in _neighbour_views(band):
-            nearest = np.where(ok, np.minimum(nearest, rms(band - nb) / own), nearest)
+        # Each direction on the channels that have that neighbour only (slices, not zero-padded
+        # copies of the whole window: the same numbers at those channels, a stream's cost halved).
+        for axis in (-2, -1):
+            for shift in (1, -1):
+                dst = [slice(None)] * band.ndim
+                src = [slice(None)] * band.ndim
+                dst[axis], src[axis] = (slice(1, None), slice(0, -1)) if shift == 1 else (slice(0, -1), slice(1, None))
+                here = tuple(dst[:3] + dst[4:])  # the same channels without the window's time axis
+                diff = rms(band[tuple(dst)] - band[tuple(src)]) / own[here]
+                nearest[here] = np.minimum(nearest[here], diff)
         return disagree, nearest, level
 
     # -- the array's statistics
