@@ -202,7 +202,8 @@ def test_interpolate_replaces_a_flagged_electrode_by_its_live_neighbours():
     assert checked > 20 and dec.quality.bad[0, 3, 3]
 
 
-def test_a_nan_chunk_is_flagged_nonfinite_and_reset_gives_a_fresh_decoder():
+def test_a_nan_chunk_is_flagged_nonfinite_and_reset_gives_a_fresh_decoder(caplog):
+    caplog.set_level("INFO", logger="robustemg.realtime.quality")
     monitor = monitor_1024()
     emg = emg_like(1, 2048, seed=7)[0]
     bad = emg.copy()
@@ -221,6 +222,7 @@ def test_a_nan_chunk_is_flagged_nonfinite_and_reset_gives_a_fresh_decoder():
     assert {(e.grid, e.row, e.col, e.criterion) for e in events if e.bad} == {(0, 3, 3, "nonfinite"),
                                                                                (1, 4, 2, "nonfinite")}
     assert any(not e.bad for e in events)  # cleared after m clean windows
+    assert "electrode grid 0 row 3 col 3: bad (nonfinite) at 0." in caplog.text  # the log line of the change
     dec.reset()
     fresh = make_decoder(monitor)
     assert not dec.quality.bad.any() and dec.quality.n_windows == 0

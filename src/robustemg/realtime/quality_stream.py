@@ -111,7 +111,12 @@ class StreamingQuality:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the stream: the next chunk starts a new recording (filters, running sums, flags)."""
+        """Forget the stream: the next chunk starts a new recording (filters, running sums, flags).
+
+        What follows is scored as ``monitor.score`` scores that recording alone: a contact bad
+        at fit is held from its first window again (``score(..., sequential=True)`` over several
+        segments instead carries the latches from one segment to the next).
+        """
         g, r, c = self.shape
         self._zi: list[np.ndarray] | None = None  # per filter (sections, 1, G, R, C, 2)
         self._pending = np.zeros((1, g, r, c, 0))  # raw samples of the window in progress
