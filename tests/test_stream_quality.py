@@ -276,7 +276,7 @@ def test_stream_command_with_a_fault_mid_stream(tmp_path, capsys):
     assert cli.main([*argv, "--fault", "powerline", "--fault-at", "0.3", "--fault-electrodes", "0:3:3,1:2:4",
                      "--mitigation", "interpolate"]) == 0
     out = capsys.readouterr().out
-    assert "fault powerline from 0.3 s on 2 electrode(s)" in out
+    assert "fault powerline from 0.300 s on 2 electrode(s)" in out
     assert "detection latency per electrode" in out and "grid 0 row 3 col 3: flagged in" in out
     for name in ("monitor + interpolate", "no monitor", "zero dropout (true electrodes)"):
         assert out.count(name) == 2  # a decisions line and a step-time line
