@@ -514,13 +514,14 @@ class QualityMonitor:
         # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
         low_mean = low.mean(axis=3)
         step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None])
-        jump = np.sqrt(low_c.var(axis=3) + step**2)
+        low_var = low_c.var(axis=3)
+        jump = np.sqrt(low_var + step**2)
         feats["jump"] = jump / (np.median(jump, axis=(-2, -1), keepdims=True) + 1e-12)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
         # What the array criteria's running statistics are made of (per window).
         feats["_raw_mean"] = raw.mean(axis=3)
         feats["_low_mean"] = low.mean(axis=3)
-        feats["_low_var"] = low_c.var(axis=3)
+        feats["_low_var"] = low_var
         feats["_hum_power"] = hum_power
         feats["_band_power"] = total
         feats["_clean_power"] = np.mean(clean**2, axis=3)
@@ -576,15 +577,20 @@ class QualityMonitor:
         n_win = raw_mean.shape[1]
         if trail is None:
             trail = _Trail(n_win if span is None else max(1, int(span)))
+        # The nine running means in one call, stacked on a last axis (each is elementwise: the
+        # same numbers as nine calls, a ninth of NumPy's per-call cost for a stream's window).
+        parts = [f["raw_std"] ** 2, raw_mean**2, raw_mean, low_var, low_mean**2, low_mean, clean, hum, total]
+        raw_sq, mean_sq, mean, low_v, low_sq, low_m, clean_m, hum_m, total_m = np.moveaxis(
+            trail("all", np.stack(parts, axis=-1)), -1, 0)
         # Variance over the span = mean within-window variance + variance of the window means.
-        raw_var = trail("raw_sq", f["raw_std"] ** 2) + trail("mean_sq", raw_mean**2) - trail("mean", raw_mean) ** 2
-        low_var_span = trail("low_var", low_var) + trail("low_sq", low_mean**2) - trail("low", low_mean) ** 2
+        raw_var = raw_sq + mean_sq - mean**2
+        low_var_span = low_v + low_sq - low_m**2
         raw_var = np.maximum(raw_var, 0.0)
         out = {
             "raw_rms": np.sqrt(raw_var),
             "low_share": np.clip(low_var_span, 0.0, None) / (raw_var + 1e-30),
-            "band_rms": np.sqrt(trail("clean", clean)),
-            "mains_share": trail("hum", hum) / (trail("total", total) + 1e-30),
+            "band_rms": np.sqrt(clean_m),
+            "mains_share": hum_m / (total_m + 1e-30),
         }
         trail.advance(n_win)
         if span is None:
@@ -1054,13 +1060,15 @@ def find_mains(emg: np.ndarray, fs: float, *, default: float = 50.0, prominence:
 
 def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     """Length of the longest run of True along ``axis``."""
-    a = np.moveaxis(a, axis, -1)
-    if a.shape[-1] == 0:
-        return np.zeros(a.shape[:-1], dtype=np.int64)
-    # Each sample's distance to the last False at or before it is the run it ends (0 at a False).
-    index = np.arange(a.shape[-1])
-    last_false = np.maximum.accumulate(np.where(a, -1, index), axis=-1)
-    return (index - last_false).max(axis=-1).astype(np.int64)
+    n = a.shape[axis]
+    out_shape = a.shape[:axis] + a.shape[axis + 1 :]
+    if n == 0:
+        return np.zeros(out_shape, dtype=np.int64)
+    # Each sample's distance to the last False at or before it is the run it ends (0 at a False);
+    # accumulated along the axis in place (no moved copy: the inner axes stay contiguous).
+    index = np.arange(n).reshape((n,) + (1,) * (a.ndim - axis % a.ndim - 1))
+    last_false = np.maximum.accumulate(np.where(a, -1, index), axis=axis)
+    return (index - last_false).max(axis=axis).astype(np.int64)
 
 
 def hold_nonfinite(x: np.ndarray, *, axis: int, hold: np.ndarray | None = None) -> np.ndarray:
