@@ -119,8 +119,11 @@ class StreamingQuality:
         """
         g, r, c = self.shape
         self._zi: list[np.ndarray] | None = None  # per filter (sections, 1, G, R, C, 2)
-        self._pending = np.zeros((1, g, r, c, 0))  # raw samples of the window in progress
-        self._pending_nonfinite = np.zeros((1, g, r, c, 0), dtype=bool)
+        # The window in progress: its raw samples and their three filtered versions, a list of
+        # pieces each (1, G, R, C, n), and which samples were non-finite.
+        self._pending: list[list[np.ndarray]] = [[] for _ in range(1 + len(self._sos))]
+        self._pending_n = 0
+        self._pending_nonfinite = np.zeros((1, g, r, c), dtype=bool)
         self._hold = np.zeros((1, g, r, c))  # last finite sample of each channel
         self._prev_low_mean: np.ndarray | None = None
         self._state = self.monitor.score_state(1)
@@ -162,38 +165,39 @@ class StreamingQuality:
             self._hold = x_t[..., -1]
         done = 0
         w = self.window_samples
+        if n and self._zi is None:
+            # Started at the stream's first sample, as QualityMonitor._causal starts a segment's.
+            self._zi = [scipy.signal.sosfilt_zi(sos)[:, None, None, None, None, :] * x_t[None, ..., :1]
+                        for sos in self._sos]
         while done < n:
-            take = min(n - done, w - self._pending.shape[-1])
-            self._pending = np.concatenate([self._pending, x_t[..., done : done + take]], axis=-1)
-            self._pending_nonfinite = np.concatenate(
-                [self._pending_nonfinite, nonfinite[..., done : done + take]], axis=-1)
+            take = min(n - done, w - self._pending_n)
+            piece = x_t[..., done : done + take]
+            # Filtered as the samples arrive (the state carried: the same numbers as one pass over
+            # the recording), so a window's end pays for its features and decision only.
+            self._pending[0].append(piece)
+            for i, sos in enumerate(self._sos):
+                y, self._zi[i] = scipy.signal.sosfilt(sos, piece, axis=-1, zi=self._zi[i])
+                self._pending[i + 1].append(y)
+            self._pending_nonfinite |= nonfinite[..., done : done + take].any(axis=-1)
+            self._pending_n += take
             masks[done : done + take] = self.bad  # the last decision holds until a window ends
             done += take
             self.n_received += take
-            if self._pending.shape[-1] == w:
+            if self._pending_n == w:
                 self._decide()
         return masks
 
     def _decide(self) -> None:
         """Score the complete window in ``_pending`` and update the flags."""
         monitor = self.monitor
-        raw_t = self._pending  # (1, G, R, C, W)
-        if self._zi is None:
-            # Started at the stream's first sample, as QualityMonitor._causal starts a segment's.
-            self._zi = [scipy.signal.sosfilt_zi(sos)[:, None, None, None, None, :] * raw_t[None, ..., :1]
-                        for sos in self._sos]
-        filtered = []
-        for i, sos in enumerate(self._sos):
-            y, self._zi[i] = scipy.signal.sosfilt(sos, raw_t, axis=-1, zi=self._zi[i])
-            filtered.append(monitor._windows(np.moveaxis(y, -1, 2)))  # (1, 1, G, W, R, C)
-        raw = monitor._windows(np.moveaxis(raw_t, -1, 2))
+        raw, *filtered = (monitor._windows(np.moveaxis(np.concatenate(parts, axis=-1), -1, 2))
+                          for parts in self._pending)  # each (1, 1, G, W, R, C)
         f = monitor._window_features(raw, *filtered, prev_low_mean=self._prev_low_mean)
         self._prev_low_mean = f["_low_mean"][:, -1]
-        nonfinite = np.moveaxis(self._pending_nonfinite, -1, 2).any(axis=2)[:, None]  # (1, 1, G, R, C)
-        report = monitor.decide(f, nonfinite, self._state)
-        g, r, c = self.shape
-        self._pending = np.zeros((1, g, r, c, 0))
-        self._pending_nonfinite = np.zeros((1, g, r, c, 0), dtype=bool)
+        report = monitor.decide(f, self._pending_nonfinite[:, None], self._state)  # (1, 1, G, R, C) flags
+        self._pending = [[] for _ in self._pending]
+        self._pending_n = 0
+        self._pending_nonfinite = np.zeros_like(self._pending_nonfinite)
         bad = report.bad[0, 0]
         criterion = report.criterion[0, 0]
         changed = bad != self.bad
