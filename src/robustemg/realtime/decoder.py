@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 import torch
@@ -39,6 +39,9 @@ from .head import check_head_dtype, head_weight_bytes, reduce_head
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
 from .quality_stream import QualityEvent, StreamingQuality
 from .ring import Ring
+
+if TYPE_CHECKING:
+    from ..faults.quality import QualityMonitor
 
 __all__ = ["ELEMENTWISE_MODULES", "MITIGATIONS", "StreamingDecoder"]
 
@@ -206,7 +209,7 @@ class StreamingDecoder:
         use_fft: bool | None = None,
         max_abs_z: float = DEFAULT_MAX_ABS_Z,
         head_dtype: str | None = None,
-        quality=None,
+        quality: QualityMonitor | None = None,
         mitigation: str | None = "zero",
         on_quality_change: Callable[[QualityEvent], None] | None = None,
     ):
@@ -322,7 +325,8 @@ class StreamingDecoder:
         """
         return self._pre(chunk)
 
-    def _monitor(self, quality, grid: tuple[int, int], on_change) -> StreamingQuality:
+    def _monitor(self, quality: QualityMonitor, grid: tuple[int, int],
+                 on_change: Callable[[QualityEvent], None] | None) -> StreamingQuality:
         """The stream's :class:`StreamingQuality`, or a clear error for a monitor that does not fit it."""
         stream = StreamingQuality(quality, on_change=on_change)  # refuses an unfitted monitor
         want = (self.n_grids, *grid)
