@@ -37,7 +37,7 @@ from ..models.decoder import Decoder
 from .compiler import ELEMENTWISE_MODULES, Stage, compile_trunk
 from .head import check_head_dtype, head_weight_bytes, reduce_head
 from .preprocessor import DEFAULT_MAX_ABS_Z, CausalPreprocessor, check_chunk
-from .quality_stream import QualityEvent, StreamingQuality
+from .quality_stream import MaskSource, QualityEvent, StreamingQuality
 from .ring import Ring
 
 if TYPE_CHECKING:
@@ -246,7 +246,8 @@ class StreamingDecoder:
             patch=self.patch,
             rectified=model.rectified_input,
         )
-        self.quality = None if quality is None else self._monitor(quality, grid, on_quality_change)
+        self.quality: MaskSource | None = None if quality is None else self._monitor(
+            quality, grid, on_quality_change)
         # A trunk the compiler can cache positions of; without one, the whole window.
         self._cached_trunk = isinstance(getattr(model, "features", None), nn.Sequential)
         self._model = copy.deepcopy(model).cpu().eval()
@@ -344,7 +345,7 @@ class StreamingDecoder:
 
     def _mitigated(self, chunk: np.ndarray) -> np.ndarray:
         """The preprocessed patch (G, n, p, q) with the monitor's flagged electrodes mitigated."""
-        mask = self.quality.push(chunk)  # (n, G, rows, cols): the bad mask at each sample
+        mask = cast(MaskSource, self.quality).push(chunk)  # (n, G, rows, cols): the mask at each sample
         r, c = self.offset
         p, q = self.patch
         bad = mask[:, :, r : r + p, c : c + q].transpose(1, 0, 2, 3)  # (G, n, p, q)

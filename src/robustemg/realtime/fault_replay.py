@@ -45,6 +45,10 @@ class OracleMask:
         self.n_received = 0
         self.bad = np.zeros(self.mask.shape, dtype=bool)
 
+    def criteria(self) -> np.ndarray:
+        """``"oracle"`` where :attr:`bad`, ``""`` elsewhere (what :class:`StreamingQuality` names)."""
+        return np.where(self.bad, "oracle", "").astype(object)
+
     def push(self, chunk: np.ndarray) -> np.ndarray:
         n = np.shape(chunk)[1]
         t = self.n_received + np.arange(n)
@@ -143,7 +147,7 @@ def replay_fault(
                 scores = dec.push(faulted[index, :, start : start + step])
                 elapsed = time.perf_counter() - t0
                 end = start + step
-                if name == watched:
+                if name == watched and dec.quality is not None:
                     bad = dec.quality.bad[tuple(electrodes.T)]
                     names = dec.quality.criteria()
                     for i in np.flatnonzero(bad & (flagged_at < 0)):

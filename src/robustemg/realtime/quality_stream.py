@@ -21,13 +21,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import scipy.signal
 
 from ..faults.quality import CRITERIA, QualityMonitor, hold_nonfinite
 
-__all__ = ["QualityEvent", "StreamingQuality"]
+__all__ = ["MaskSource", "QualityEvent", "StreamingQuality"]
 
 log = logging.getLogger("robustemg.realtime.quality")
 
@@ -64,6 +65,21 @@ class QualityEvent:
         what = "bad" if self.bad else "clear"
         return (f"electrode grid {self.grid} row {self.row} col {self.col}: {what} ({self.criterion}) "
                 f"at {self.time_s:.3f} s")
+
+
+class MaskSource(Protocol):
+    """What a :class:`~robustemg.realtime.StreamingDecoder` reads of its monitor (``decoder.quality``):
+    :class:`StreamingQuality`, or :class:`~robustemg.realtime.fault_replay.OracleMask` (the true
+    faulty electrodes)."""
+
+    bad: np.ndarray
+    events: list
+
+    def push(self, chunk: np.ndarray) -> np.ndarray: ...
+
+    def reset(self) -> None: ...
+
+    def criteria(self) -> np.ndarray: ...
 
 
 class StreamingQuality:
