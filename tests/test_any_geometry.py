@@ -395,13 +395,15 @@ def test_smoke_16x4_grid_runs_all_three_models_through_the_notebooks_and_the_sum
     from robustemg.orchestration.summary import run_summary
 
     uri = sqlite_store(tmp_path / "mlflow.db")
-    grid = load_grid(_grid_file(tmp_path))
+    # One run per model, with the combined augmentation (masks and shift patches on the 16x4
+    # array): the notebooks' plumbing for both augmentations is the smoke grid's test.
+    grid = load_grid(_grid_file(tmp_path, grid__augmentation=["combined"]))
     report = run_grid(grid, tracking_uri=uri, output_root=tmp_path / "outputs", progress=False)
-    assert [o.status for o in report.outcomes] == ["FINISHED"] * 6, report.outcomes
+    assert [o.status for o in report.outcomes] == ["FINISHED"] * 3, report.outcomes
     client = MlflowClient(uri)
     experiment = client.get_experiment_by_name(grid.name)
     children = [r for r in client.search_runs([experiment.experiment_id]) if "mlflow.parentRunId" in r.data.tags]
-    assert sorted(r.data.tags["model"] for r in children) == ["capsnet3d"] * 2 + ["cnn3d"] * 2 + ["lda"] * 2
+    assert sorted(r.data.tags["model"] for r in children) == ["capsnet3d", "cnn3d", "lda"]
     for run in children:
         assert run.data.tags["fs"] == "1000"
         for rate in (0, 10, 25, 50, 75):

@@ -26,9 +26,10 @@ def _grid_file(folder: Path, root: Path) -> Path:
                         "session": [1]}
     settings["data"]["folder"] = str(root)
     settings["data"]["flexemg"]["centre_trained_twin"] = ["0"]
-    # 1 s of each 5 s span (2 s trimmed at both ends): the scoring of 3 sessions x 3 shifts
-    # costs in proportion to the segments' length, and the plumbing is the same.
-    settings["data"]["flexemg"]["trim_s"] = 2.0
+    # 0.4 s of each 5 s span (2.3 s trimmed at both ends): the scoring of 3 sessions x 3
+    # shifts costs in proportion to the segments' length (CapsNet3D's took 10 min of a loaded
+    # 2-core machine with 1 s), and the plumbing is the same.
+    settings["data"]["flexemg"]["trim_s"] = 2.3
     settings["windows"] = {"window_s": 0.2, "step_s": 0.2}
     settings["augment"] = {"n_train_masks": 1, "n_test_masks": 2, "mask_seed": 0}
     settings["train"] = {**settings["train"], "epochs": 1, "max_batches_per_epoch": 2}
@@ -65,8 +66,8 @@ def test_each_model_runs_through_the_notebook_on_subject_1_and_the_summary_reads
         # Every test session, every rate, two masks each.
         assert sorted(per_mask["test_session"].unique()) == [1, 2, 3]
         assert per_mask.groupby("test_session").size().tolist() == [5 * 2] * 3
-        # 50 segments of 1 s (5 s spans minus 2 s at both ends): (1.0 - 0.2) / 0.2 + 1 = 5 windows, x 3 shifts
-        assert per_mask["n_windows"].eq(50 * 5 * 3).all()
+        # 50 segments of 0.4 s (5 s spans minus 2.3 s at both ends): (0.4 - 0.2) / 0.2 + 1 = 2 windows, x 3 shifts
+        assert per_mask["n_windows"].eq(50 * 2 * 3).all()
         metrics = run.data.metrics
         assert metrics["acc_0"] == pytest.approx(metrics["acc_0_test1"])
         for s in (1, 2, 3):

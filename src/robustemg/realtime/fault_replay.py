@@ -139,7 +139,8 @@ def replay_fault(
         gesture = int(segments.gesture[index])
         for name, dec in decoders.items():
             dec.reset()
-            before, after = [], []
+            before: list[int] = []
+            after: list[int] = []
             flagged_at = np.full(len(electrodes), -1)
             criterion = [""] * len(electrodes)
             for start in range(0, segments.n_samples - step + 1, step):

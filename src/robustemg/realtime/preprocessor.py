@@ -181,7 +181,6 @@ class CausalPreprocessor:
         TypeError, ValueError
             As :func:`check_chunk`.
         """
-        signed_out = signed
         chunk = check_chunk(chunk, self.n_grids, grid=self.grid)
         n = chunk.shape[1]
         r, c = self.offset
@@ -200,9 +199,9 @@ class CausalPreprocessor:
         # Channels are filtered independently: a bad one cannot spoil the others.
         filtered, zf = scipy.signal.sosfilt(self.sos, flat, axis=0, zi=zi)
         with np.errstate(over="ignore", invalid="ignore"):
-            signed = (filtered - self.mean) / self.std  # (n, G*p*q) float64
-            magnitude = np.abs(signed)
-            z = magnitude if self.rectified and not signed_out else signed
+            z_signed = (filtered - self.mean) / self.std  # (n, G*p*q) float64
+            magnitude = np.abs(z_signed)
+            z = magnitude if self.rectified and not signed else z_signed
             good = np.isfinite(flat).all(axis=0) & (magnitude <= self.max_abs_z).all(axis=0)
         if not good.all():
             bad = ~good

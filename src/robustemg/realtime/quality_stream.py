@@ -192,7 +192,8 @@ class StreamingQuality:
             # the recording), so a window's end pays for its features and decision only.
             self._pending[0].append(piece)
             for i, sos in enumerate(self._sos):
-                y, self._zi[i] = scipy.signal.sosfilt(sos, piece, axis=-1, zi=self._zi[i])
+                y, zf = scipy.signal.sosfilt(sos, piece, axis=-1, zi=self._zi[i])  # type: ignore[index]
+                self._zi[i] = zf  # type: ignore[index]
                 self._pending[i + 1].append(y)
             self._pending_nonfinite |= nonfinite[..., done : done + take].any(axis=-1)
             self._pending_n += take
@@ -206,9 +207,9 @@ class StreamingQuality:
     def _decide(self) -> None:
         """Score the complete window in ``_pending`` and update the flags."""
         monitor = self.monitor
-        raw, *filtered = (monitor._windows(np.moveaxis(np.concatenate(parts, axis=-1), -1, 2))
-                          for parts in self._pending)  # each (1, 1, G, W, R, C)
-        f = monitor._window_features(raw, *filtered, prev_low_mean=self._prev_low_mean)
+        raw, band, low, clean = (monitor._windows(np.moveaxis(np.concatenate(parts, axis=-1), -1, 2))
+                                 for parts in self._pending)  # each (1, 1, G, W, R, C)
+        f = monitor._window_features(raw, band, low, clean, prev_low_mean=self._prev_low_mean)
         self._prev_low_mean = f["_low_mean"][:, -1]
         report = monitor.decide(f, self._pending_nonfinite[:, None], self._state)  # (1, 1, G, R, C) flags
         self._pending = [[] for _ in self._pending]
@@ -226,6 +227,7 @@ class StreamingQuality:
             log.info("%s", event)
             if self.on_change is not None:
                 self.on_change(event)
+        assert report.flagged is not None  # QualityReport.__post_init__ fills it
         self.bad, self.criterion, self.flagged = bad, criterion, report.flagged[0, 0]
         self.n_windows += 1
 
