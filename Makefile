@@ -33,12 +33,11 @@ demo-real: $(STAMP)
 
 ## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included.
 test: $(STAMP)
-	$(PY) -m pytest -n auto
+	$(PY) -m pytest -n auto --dist loadgroup
 
-## The tests not marked slow: the quick check while editing.
 ## The quick tests (not marked slow), spread over every core by pytest-xdist.
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow" -n auto
+	$(PY) -m pytest -m "not slow" -n auto --dist loadgroup
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

@@ -236,3 +236,22 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups (--dist loadgroup)
+def pytest_collection_modifyitems(config, items):
+    """Order and group the tests for ``pytest -n auto --dist loadgroup`` (``make test``).
+
+    - A test using a module-scoped fixture (a grid run through the notebooks, an MLflow
+      server, a Dask cluster) joins its module's ``xdist_group``: the fixture is built once,
+      on one worker, rather than once on each worker that happens to get one of its tests.
+    - The ``slow`` tests first (file order kept within each kind): the end-to-end ones,
+      minutes each on 2 cores, start while the quick ones fill the other workers' gaps,
+      instead of one starting last and running alone.
+    """
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d and d[-1].scope == "module" for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -34,7 +34,7 @@ def _grid_file(folder: Path, root: Path) -> Path:
     settings["augment"] = {"n_train_masks": 1, "n_test_masks": 2, "mask_seed": 0}
     settings["train"] = {**settings["train"], "epochs": 1, "max_batches_per_epoch": 2}
     settings["per_model"] = {"cnn3d": {"train": {"mode": "windows", "batch_size": 32}},
-                             "capsnet3d": {"train": {"mode": "span", "span_windows": 3, "batch_size": 4}}}
+                             "capsnet3d": {"train": {"mode": "span", "span_windows": 2, "batch_size": 4}}}
     settings["faults"] = {"enabled": True, "models": ["lda"], "augmentations": ["0"], "rates": [0.25],
                           "n_masks": 1, "types": ["zero", "flat", "noise"], "handlings": ["none", "detect-zero"]}
     path = folder / "flexemg-smoke.yaml"
