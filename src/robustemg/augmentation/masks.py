@@ -605,12 +605,16 @@ class AugmentationSpec:
         True for "online": every item of every epoch gets a fresh ring mask.
     online_rates : tuple of float
         Rates "online" draws from uniformly (clean included); empty otherwise.
+    faults : bool
+        True for "faults" and "faults+combined": items may read realistic contact
+        faults (:mod:`robustemg.augmentation.faults`, settings ``augment.faults``).
     """
 
     name: str
     mask_rates: tuple[float, ...]
     online: bool = False
     online_rates: tuple[float, ...] = ()
+    faults: bool = False
 
     @property
     def bank_rates(self) -> tuple[float, ...]:
@@ -623,7 +627,8 @@ def _rate_name(rate: float) -> str:
 
 
 def parse_augmentation(spec: str | float) -> AugmentationSpec:
-    """Parse ``"0"``, ``"0.1"``, ``"0.25"``, ``"0.5"``, ``"0.75"``, ``"combined"``, ``"online"``.
+    """Parse ``"0"``, ``"0.1"``, ``"0.25"``, ``"0.5"``, ``"0.75"``, ``"combined"``, ``"online"``,
+    ``"faults"``, ``"faults+combined"``.
 
     Numbers (``0.5``, ``"0.50"``, ``0``) are accepted for the single-rate specs.
 
@@ -634,6 +639,10 @@ def parse_augmentation(spec: str | float) -> AugmentationSpec:
     - "online": one clean-or-masked copy whose mask is drawn afresh per item
       and epoch, at a rate drawn uniformly from :data:`TEST_RATES` (0 included,
       so about a fifth of the items are clean).
+    - "faults": the clean copy, each item faulted with a probability by realistic
+      contact faults (:mod:`robustemg.augmentation.faults`).
+    - "faults+combined": combined's 25 copies, each item faulted likewise (a
+      faulted item reads its faulted copy without its copy's zero mask).
 
     Raises
     ------
@@ -647,6 +656,10 @@ def parse_augmentation(spec: str | float) -> AugmentationSpec:
             return AugmentationSpec("combined", TRAIN_RATES)
         if text == "online":
             return AugmentationSpec("online", (), online=True, online_rates=TEST_RATES)
+        if text == "faults":
+            return AugmentationSpec("faults", (), faults=True)
+        if text == "faults+combined":
+            return AugmentationSpec("faults+combined", TRAIN_RATES, faults=True)
     elif isinstance(spec, bool) or not isinstance(spec, int | float | np.integer | np.floating):
         raise ValueError(f"augmentation spec must be a string or a number, got {spec!r}; {valid}")
     try:

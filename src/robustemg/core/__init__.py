@@ -11,6 +11,7 @@ from .lazy import lazy_exports
 #: Public name -> the module that defines it (imported on first access).
 _EXPORTS: dict[str, str] = {
     "AUGMENTATIONS": "robustemg.core.names",
+    "FAULT_AUGMENTATIONS": "robustemg.core.names",
     "LDA": "robustemg.core.names",
     "MODEL_NAMES": "robustemg.core.names",
     "NETWORK_NAMES": "robustemg.core.names",

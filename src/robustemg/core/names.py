@@ -7,7 +7,7 @@ to their classes.
 
 from __future__ import annotations
 
-__all__ = ["AUGMENTATIONS", "LDA", "MODEL_NAMES", "NETWORK_NAMES"]
+__all__ = ["AUGMENTATIONS", "FAULT_AUGMENTATIONS", "LDA", "MODEL_NAMES", "NETWORK_NAMES"]
 
 #: The networks' names, the keys of :data:`robustemg.models.MODELS`.
 NETWORK_NAMES = ("cnn3d", "capsnet3d")
@@ -16,5 +16,9 @@ LDA = "lda"
 #: Model names accepted by the ``model`` grid axis: the networks and the baseline.
 MODEL_NAMES = (*NETWORK_NAMES, LDA)
 #: Canonical augmentation specs (``grid.augmentation``): the paper's five rates, the
-#: combined and the online augmentation (:func:`robustemg.augmentation.masks.parse_augmentation`).
-AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online")
+#: combined and the online augmentation, and the realistic contact faults alone or with the
+#: combined zeros (:func:`robustemg.augmentation.masks.parse_augmentation`,
+#: :mod:`robustemg.augmentation.faults`).
+AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online", "faults", "faults+combined")
+#: The augmentations that train on realistic contact faults (they read ``augment.faults``).
+FAULT_AUGMENTATIONS = ("faults", "faults+combined")

@@ -31,6 +31,7 @@ import torch
 from numpy.lib.stride_tricks import as_strided
 from torch.utils.data import Dataset
 
+from ..augmentation.faults import FaultPool
 from ..augmentation.masks import (
     PATCH_SIZE,
     OnlineMasks,
@@ -84,6 +85,7 @@ class _PatchDataset(Dataset):
         offsets: str | Sequence[tuple[int, int]],
         online: OnlineMasks | None,
         patch_size: Size,
+        faults: FaultPool | None = None,
     ) -> None:
         if not isinstance(segments, Segments):
             raise ValueError(
@@ -135,6 +137,15 @@ class _PatchDataset(Dataset):
         masks.setflags(write=False)
         self.masks = masks
         self.online = online
+        if faults is not None:
+            if not isinstance(faults, FaultPool):
+                raise ValueError(f"faults: expected a FaultPool or None, got {type(faults).__name__}")
+            if faults.n_segments != segments.n_segments or faults.emg.shape[1:] != segments.emg.shape[1:]:
+                raise ValueError(
+                    f"faults: a pool of {faults.n_segments} segments {faults.emg.shape[1:]} for "
+                    f"{segments.n_segments} segments {segments.emg.shape[1:]}; build it from these segments"
+                )
+        self.faults = faults
         # The batch is only multiplied by a mask when one of its copies drops something.
         self._copy_dropped = masks.reshape(masks.shape[0], -1).any(
             axis=1
@@ -241,6 +252,18 @@ class _PatchDataset(Dataset):
         where = self.decode(idx)
         x = self._gather(where)  # a new C-contiguous array, safe to mask in place
         masks = self._batch_masks(idx, where.copy, epoch)
+        if self.faults is not None:
+            slot = self.faults.draw(epoch, idx)  # (B,), -1 = clean
+            hit = np.flatnonzero(slot >= 0)
+            if hit.size:
+                # A faulted item reads its segment's faulted copy; its copy's zero mask does not
+                # apply (each item carries one kind of failure).
+                sub = ItemIndex(*(c[hit] for c in where))
+                entry = self.faults.entry(slot[hit], sub.segment)
+                x[hit] = self._gather(sub._replace(segment=entry), self._fault_view)
+                if masks is not None:
+                    masks = masks.copy()
+                    masks[hit] = False
         if masks is not None:
             keep = ~masks[:, :, None]  # (B, G, s, s) -> (B, G, 1, s, s): the whole window
             np.multiply(x, keep, out=x)
@@ -284,6 +307,11 @@ class WindowDataset(_PatchDataset):
         ``masks`` must be None or one clean copy).
     patch_size : int or (int, int)
         The patch ``(p, q)``: rows and columns (an int: square; the paper's 6).
+    faults : FaultPool, optional
+        Faulted prepared copies of ``segments``
+        (:func:`robustemg.augmentation.faults.build_fault_pool`): each item of each
+        epoch is read from one of them with the pool's probability (its copy's mask
+        then does not apply); items drawn clean are the unfaulted ones bit for bit.
 
     Notes
     -----
@@ -303,6 +331,7 @@ class WindowDataset(_PatchDataset):
         offsets: str | Sequence[tuple[int, int]] = "all",
         online: OnlineMasks | None = None,
         patch_size: Size = PATCH_SIZE,
+        faults: FaultPool | None = None,
     ) -> None:
         super().__init__(
             segments,
@@ -312,19 +341,24 @@ class WindowDataset(_PatchDataset):
             offsets=offsets,
             online=online,
             patch_size=patch_size,
+            faults=faults,
         )
         self._radix = (self.n_copies, self.n_segments, self.n_offsets, self.n_windows)
-        emg = segments.emg
+        self._view = self._strided(segments.emg)
+        self._fault_view = None if faults is None else self._strided(faults.emg)
+
+    def _strided(self, emg: np.ndarray) -> np.ndarray:
+        """The read-only strided view of ``emg`` (S', G, T, rows, cols) whose axes are item coordinates."""
         s_seg, s_grid, s_time, s_row, s_col = emg.strides
         p, q = self.patch
         # view[segment, window, row0, col0, grid, t, i, j]
         #   = emg[segment, grid, window * step + t, row0 + i, col0 + j]
         # Overlapping windows and patches share memory; read-only so that no
         # write can reach the prepared array through it.
-        self._view = as_strided(
+        return as_strided(
             emg,
             shape=(
-                self.n_segments,
+                emg.shape[0],
                 self.n_windows,
                 *self._span,
                 self.n_grids,
@@ -336,9 +370,10 @@ class WindowDataset(_PatchDataset):
             writeable=False,
         )
 
-    def _gather(self, where: ItemIndex) -> np.ndarray:
+    def _gather(self, where: ItemIndex, view: np.ndarray | None = None) -> np.ndarray:
         row, col = self._offset_row[where.offset], self._offset_col[where.offset]
-        return self._view[where.segment, where.window, row, col]  # (B, G, W, s, s)
+        view = self._view if view is None else view
+        return view[where.segment, where.window, row, col]  # (B, G, W, s, s)
 
     def _labels(self, where: ItemIndex) -> np.ndarray:
         return self.segments.gesture[where.segment].astype(np.int64)  # (B,)
@@ -367,6 +402,7 @@ class SegmentDataset(_PatchDataset):
         offsets: str | Sequence[tuple[int, int]] = "all",
         online: OnlineMasks | None = None,
         patch_size: Size = PATCH_SIZE,
+        faults: FaultPool | None = None,
     ) -> None:
         super().__init__(
             segments,
@@ -376,22 +412,28 @@ class SegmentDataset(_PatchDataset):
             offsets=offsets,
             online=online,
             patch_size=patch_size,
+            faults=faults,
         )
         self._radix = (self.n_copies, self.n_segments, self.n_offsets)
-        emg = segments.emg
+        self._view = self._strided(segments.emg)
+        self._fault_view = None if faults is None else self._strided(faults.emg)
+
+    def _strided(self, emg: np.ndarray) -> np.ndarray:
+        """The read-only strided view of ``emg`` (S', G, T, rows, cols) whose axes are item coordinates."""
         s_seg, s_grid, s_time, s_row, s_col = emg.strides
         p, q = self.patch
         # view[segment, row0, col0, grid, t, i, j] = emg[segment, grid, t, row0 + i, col0 + j]
-        self._view = as_strided(
+        return as_strided(
             emg,
-            shape=(self.n_segments, *self._span, self.n_grids, segments.n_samples, p, q),
+            shape=(emg.shape[0], *self._span, self.n_grids, emg.shape[2], p, q),
             strides=(s_seg, s_row, s_col, s_grid, s_time, s_row, s_col),
             writeable=False,
         )
 
-    def _gather(self, where: ItemIndex) -> np.ndarray:
+    def _gather(self, where: ItemIndex, view: np.ndarray | None = None) -> np.ndarray:
         row, col = self._offset_row[where.offset], self._offset_col[where.offset]
-        return self._view[where.segment, row, col]  # (B, G, T, s, s)
+        view = self._view if view is None else view
+        return view[where.segment, row, col]  # (B, G, T, s, s)
 
     def _labels(self, where: ItemIndex) -> np.ndarray:
         gesture = self.segments.gesture[where.segment].astype(np.int64)  # (B,)
@@ -437,7 +479,7 @@ class SpanDataset(_PatchDataset):
     span_windows : int
         Windows per span, 1..n_windows; spans tile each segment as
         :func:`span_starts` says.
-    masks, offsets, online, patch_size
+    masks, offsets, online, patch_size, faults
         As for :class:`WindowDataset`.
 
     Notes
@@ -459,6 +501,7 @@ class SpanDataset(_PatchDataset):
         offsets: str | Sequence[tuple[int, int]] = "all",
         online: OnlineMasks | None = None,
         patch_size: Size = PATCH_SIZE,
+        faults: FaultPool | None = None,
     ) -> None:
         super().__init__(
             segments,
@@ -468,6 +511,7 @@ class SpanDataset(_PatchDataset):
             offsets=offsets,
             online=online,
             patch_size=patch_size,
+            faults=faults,
         )
         self.starts = span_starts(self.n_windows, span_windows)  # (n_spans,) first windows
         self.span_windows = int(span_windows)
@@ -476,16 +520,20 @@ class SpanDataset(_PatchDataset):
         else:
             self.span_samples = (self.span_windows - 1) * self.step_samples + self.window_samples
         self._radix = (self.n_copies, self.n_segments, self.n_offsets, self.n_spans)
-        emg = segments.emg
+        self._view = self._strided(segments.emg)
+        self._fault_view = None if faults is None else self._strided(faults.emg)
+
+    def _strided(self, emg: np.ndarray) -> np.ndarray:
+        """The read-only strided view of ``emg`` (S', G, T, rows, cols) whose axes are item coordinates."""
         s_seg, s_grid, s_time, s_row, s_col = emg.strides
         p, q = self.patch
         n_positions = self.n_windows - self.span_windows + 1  # possible first windows
         # view[segment, first, row0, col0, grid, t, i, j]
         #   = emg[segment, grid, first * step + t, row0 + i, col0 + j]
-        self._view = as_strided(
+        return as_strided(
             emg,
             shape=(
-                self.n_segments,
+                emg.shape[0],
                 n_positions,
                 *self._span,
                 self.n_grids,
@@ -502,10 +550,11 @@ class SpanDataset(_PatchDataset):
         """Spans per (copy, segment, offset)."""
         return len(self.starts)
 
-    def _gather(self, where: ItemIndex) -> np.ndarray:
+    def _gather(self, where: ItemIndex, view: np.ndarray | None = None) -> np.ndarray:
         row, col = self._offset_row[where.offset], self._offset_col[where.offset]
         first = self.starts[where.window]  # the span number's first window
-        return self._view[where.segment, first, row, col]  # (B, G, span_samples, s, s)
+        view = self._view if view is None else view
+        return view[where.segment, first, row, col]  # (B, G, span_samples, s, s)
 
     def _labels(self, where: ItemIndex) -> np.ndarray:
         gesture = self.segments.gesture[where.segment].astype(np.int64)  # (B,)
