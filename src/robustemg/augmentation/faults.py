@@ -297,6 +297,20 @@ def _grid_mask(rng: np.random.Generator, rate: float, n_grids: int, shape: tuple
     return ring_masks(rate, n_grids, rng, shape)
 
 
+def _stratified(rng: np.random.Generator, probs: np.ndarray, n: int) -> np.ndarray:
+    """``n`` draws of ``range(len(probs))`` in the proportions ``probs``, shuffled: int64 ``(n,)``.
+
+    Each value gets ``floor(p * n)`` draws and the largest remainders one more, so
+    a small pool (the demo has 24 training segments) still holds every type and
+    rate in proportion, where i.i.d. draws would leave some out.
+    """
+    share = np.asarray(probs, dtype=np.float64) * n
+    counts = np.floor(share).astype(np.int64)
+    order = np.argsort(-(share - counts), kind="stable")
+    counts[order[: n - counts.sum()]] += 1
+    return rng.permutation(np.repeat(np.arange(len(probs)), counts))
+
+
 def build_fault_pool(
     raw: Any,
     clean: np.ndarray,
@@ -339,9 +353,10 @@ def build_fault_pool(
 
     Notes
     -----
-    Entry (slot, segment) is drawn from ``SeedSequence([seed, slot, segment])``:
-    its rate, contacts, type, then the fault's own seed, so an entry does not
-    depend on the other segments or on ``pool``.
+    The entries' types and rates are stratified (:func:`_stratified`: every type
+    in proportion to its weight, every rate equally often), shuffled over the
+    entries by ``SeedSequence([seed])``; entry (slot, segment) then draws its
+    contacts and its fault's seed from ``SeedSequence([seed, slot, segment])``.
     """
     from ..preprocessing.prepare import apply_zscore, bandpass
 
@@ -362,12 +377,16 @@ def build_fault_pool(
     seeds = np.zeros((n_slots, n_seg), dtype=np.uint64)
     params: list[list[dict]] = [[{} for _ in range(n_seg)] for _ in range(n_slots)]
     ctx = raw.context_samples
+    plan = np.random.default_rng(np.random.SeedSequence([settings.seed]))
+    type_of = _stratified(plan, probs, n_slots * n_seg).reshape(n_slots, n_seg)
+    n_rates = len(settings.rates)
+    rate_of = _stratified(plan, np.full(n_rates, 1.0 / n_rates), n_slots * n_seg).reshape(n_slots, n_seg)
     for k in range(n_slots):
         for s in range(n_seg):
             rng = np.random.default_rng(np.random.SeedSequence([settings.seed, k, s]))
-            r = float(settings.rates[rng.integers(len(settings.rates))])
+            r = float(settings.rates[rate_of[k, s]])
             mask = _grid_mask(rng, r, n_grids, (rows, cols), mask_grids)
-            name = types[int(rng.choice(len(types), p=probs))]
+            name = types[type_of[k, s]]
             seed = int(rng.integers(2**63))
             faulted = inject_fault(
                 raw.emg[s : s + 1], name, mask, fs=raw.fs, seed=seed, ranges=settings.ranges,

@@ -222,6 +222,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
             (list,), None, "the [row, col] offsets of the patch that 'all' means (null: the centred patch "
             "and +/-1 electrode along each axis with room: the paper's nine of 8x8)", _shifts, nullable=True,
         ),
+        # Only runs of a fault augmentation carry it (Grid.run_config): adding it left every other
+        # run's config, and hence its hash, as it was.
+        "faults": Field(
+            (dict,), None, "realistic contact faults of the 'faults' and 'faults+combined' augmentations: "
+            "types, weights, probability, rates, held_out, ranges, pool, seed "
+            "(robustemg.augmentation.faults; null: the defaults)", nullable=True,
+        ),
     },
     "model_options": {
         "cnn3d": Field((dict,), {}, "keyword arguments of CNN3D"),
@@ -380,6 +387,13 @@ def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
     if train["mode"] == "span" and train["span_windows"] is None:
         raise ConfigError(f"{where}'train.mode' is 'span' but 'train.span_windows' is not set")
     _check_faults(cfg.get("faults"), cfg, where)
+    if cfg["augment"].get("faults") is not None:
+        from ..augmentation.faults import FaultAugmentSettings
+
+        try:
+            FaultAugmentSettings.from_config(cfg["augment"]["faults"])
+        except ValidationError as err:
+            raise ConfigError(f"{where}{err}") from None
     problem = get_source(cfg["data"]["source"]).check_settings(cfg["data"])
     if problem:
         raise ConfigError(f"{where}{problem}")
@@ -432,6 +446,8 @@ def _normalise(cfg: dict) -> dict:
     """Canonical numeric types, so equal settings hash equally (1 and 1.0)."""
     for section, fields in SCHEMA.items():
         for key, field in fields.items():
+            if key not in cfg[section]:  # augment.faults: only in the runs of a fault augmentation
+                continue
             v = cfg[section][key]
             if field.types == _NUM and isinstance(v, int) and not isinstance(v, bool):
                 cfg[section][key] = float(v)
@@ -599,6 +615,7 @@ class Grid:
         """The fully resolved, JSON-able config of one run (``per_model`` settings applied)."""
         cfg = copy.deepcopy(self.per_model.get(key.model, self.settings))
         cfg.update(model=key.model, augmentation=key.augmentation, subject=key.subject)
+        _fault_settings_for(cfg)
         if key.session is not None:  # absent otherwise: configs and hashes of session-less grids unchanged
             cfg["session"] = key.session
         cfg["grid"] = self.name
@@ -606,6 +623,22 @@ class Grid:
 
     def __len__(self) -> int:
         return len(self.runs)
+
+
+def _fault_settings_for(cfg: dict) -> dict:
+    """``augment.faults`` as the run uses it: resolved (defaults filled in) for a fault augmentation, else absent.
+
+    A run that does not train on faults never reads the section, so it is left out of its
+    config: its hash (and every finished run's) does not change when a grid file gains
+    fault settings or the schema gains the key.
+    """
+    from ..augmentation.faults import resolve_fault_settings
+    from ..core.names import FAULT_AUGMENTATIONS
+
+    section = cfg["augment"].pop("faults", None)
+    if cfg.get("augmentation") in FAULT_AUGMENTATIONS:
+        cfg["augment"]["faults"] = resolve_fault_settings(section)
+    return cfg
 
 
 def _read_yaml(path: Path) -> dict:

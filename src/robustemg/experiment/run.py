@@ -45,6 +45,7 @@ __all__ = [
     "make_banks",
     "make_model",
     "build_loaders",
+    "fault_pool",
     "train_model",
     "evaluate_model",
     "run_experiment",
@@ -303,18 +304,19 @@ def build_loaders(
     else:
         masks = augment.training_masks(spec, banks)
         online = None
+    pool = fault_pool(cfg, run, fit) if spec.faults else None
     offsets = run_offsets(cfg, cfg["augment"]["train_offsets"])
     geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples, "patch_size": run.patch}
     train_ds: datasets.SegmentDataset | datasets.SpanDataset | datasets.WindowDataset
     if train_cfg["mode"] == "sequence":
-        train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
+        train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, faults=pool, **geometry)
     elif train_cfg["mode"] == "span":
         train_ds = datasets.SpanDataset(
-            fit, masks=masks, offsets=offsets, online=online,
+            fit, masks=masks, offsets=offsets, online=online, faults=pool,
             span_windows=train_cfg["span_windows"], **geometry,
         )
     else:
-        train_ds = datasets.WindowDataset(fit, masks=masks, offsets=offsets, online=online, **geometry)
+        train_ds = datasets.WindowDataset(fit, masks=masks, offsets=offsets, online=online, faults=pool, **geometry)
     train_loader = datasets.BatchLoader(
         train_ds,
         train_cfg["batch_size"],
@@ -330,6 +332,47 @@ def build_loaders(
         )
         val_loader = datasets.BatchLoader(val_ds, cfg["evaluate"]["batch_size"], shuffle=False)
     return train_loader, val_loader
+
+
+def fault_pool(cfg: dict[str, Any], run: RunData, fit: Segments) -> Any:
+    """The pool of faulted, prepared copies of the training segments ``fit`` (``augment.faults``).
+
+    The raw segments (with context) are loaded again from the run's file, the
+    training repetitions (less the validation ones) selected in the order of
+    ``fit``, faulted where the fault protocol faults them (the simulator's contacts
+    where a differential subject has them, else through the derivation,
+    ``faults.derivation``) and prepared with the run's band and z-score. The raw
+    segments are dropped on return: the run keeps the pool, ``augment.faults.pool``
+    prepared copies of ``fit``.
+
+    Returns
+    -------
+    robustemg.augmentation.faults.FaultPool
+    """
+    from ..augmentation.faults import FaultAugmentSettings, build_fault_pool
+    from ..faults.protocol import raw_test_contacts, recording_derivation
+
+    settings = FaultAugmentSettings.from_config(cfg["augment"].get("faults"))
+    data = cfg["data"]
+    source = get_source(data["source"])
+    segments = source.load_segments(run.path, data, cfg.get("subject"), train_session=cfg.get("session"))
+    train_reps, _ = source.splits(data, int(cfg["subject"]), cfg["preprocess"])
+    val_reps = cfg["train"]["validation_repetitions"]
+    raw = segments.select_repetitions([r for r in train_reps if r not in val_reps])
+    del segments
+    if raw.n_segments != fit.n_segments or not np.array_equal(raw.gesture, fit.gesture):
+        raise ValueError(
+            f"{run.path}: {raw.n_segments} raw training segments do not match the {fit.n_segments} "
+            "prepared ones (expected the same segments in the same order)"
+        )
+    derivation = recording_derivation(cfg)
+    contacts = raw_test_contacts(cfg, run.path, raw) if derivation is not None else None
+    return build_fault_pool(
+        raw, fit.emg, settings, mean=run.prepared.mean, std=run.prepared.std,
+        filter_kwargs=run.prepared.filter_kwargs,
+        rectified=bool(models.DECODERS[cfg["model"]].rectified_input), mask_grids=cfg["augment"]["mask_grids"],
+        derivation=derivation, contacts=contacts,
+    )
 
 
 def train_model(
@@ -393,10 +436,19 @@ def _fit_closed_form(
     fit, _ = _split_validation(cfg, run.prepared.train)
     if fit.context_samples != 0:
         raise ValueError(f"segments.context_samples={fit.context_samples}: fit on prepared segments")
+    emg, gesture = fit.emg, fit.gesture
+    if spec.faults:
+        # A closed-form fit has no epochs to draw items in: it fits once on the clean segments
+        # plus the pool entries one fixed draw keeps (each with the pool's probability), every
+        # one of them under every copy's mask.
+        pool = fault_pool(cfg, run, fit)
+        kept = pool.fixed_selection()
+        emg = np.concatenate([fit.emg, pool.emg[kept]])
+        gesture = np.concatenate([fit.gesture, fit.gesture[kept % fit.n_segments]])
     model = cast(ClosedFormDecoder, model)  # closed_form: it has fit and history_
     model.fit(
-        fit.emg,
-        fit.gesture,
+        emg,
+        gesture,
         masks=augment.training_masks(spec, banks),
         offsets=run_offsets(cfg, cfg["augment"]["train_offsets"]),
         window_samples=run.window_samples,
