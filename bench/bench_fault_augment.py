@@ -2,8 +2,8 @@
 
 For each network of a grid file (default params/demo.yaml, its synthetic subject
 through the real load and prepare path), the run's own loaders and Trainer train
-``--epochs`` epochs with ``combined`` and with ``faults+combined``, with one torch
-thread; CPU time is ``time.process_time`` (this process, all threads). The fault
+``--epochs`` epochs with ``combined`` and with ``faults+combined``, alternately for
+``--rounds`` rounds (the fastest of each kept), with one torch thread; CPU time is ``time.process_time`` (this process, all threads). The fault
 augmentation's cost per epoch is its epoch time plus the pool's build (raw
 segments loaded again, faulted, filtered; once per run) spread over the run's
 ``train.epochs``. Memory is the pool's bytes against the prepared arrays.
@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--params", default="params/demo.yaml")
     parser.add_argument("--models", default="cnn3d,capsnet3d")
     parser.add_argument("--epochs", type=int, default=2, help="epochs timed per augmentation")
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds (the fastest is kept)")
     parser.add_argument("--data-folder", default=None, help="data.folder override (the synthetic cache)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -60,7 +61,11 @@ def main(argv: list[str] | None = None) -> None:
                 for aug in ("combined", "faults+combined")}
         run = R.load_run_data(cfgs["combined"])
         banks = R.make_banks(cfgs["combined"], run.n_grids)
-        times = {aug: epoch_seconds(cfg, run, banks, args.epochs) for aug, cfg in cfgs.items()}
+        # Alternate the two for --rounds rounds and keep each one's fastest: on a shared
+        # machine the load moves between runs, and the minimum is the least disturbed.
+        rounds = [{aug: epoch_seconds(cfg, run, banks, args.epochs) for aug, cfg in cfgs.items()}
+                  for _ in range(args.rounds)]
+        times = {aug: tuple(min(r[aug][i] for r in rounds) for i in (0, 1)) for aug in cfgs}
         run_epochs = cfgs["combined"]["train"]["epochs"]
         (b_c, e_c), (b_f, e_f) = times["combined"], times["faults+combined"]
         pool_s = b_f - b_c

@@ -26,11 +26,18 @@
 #   a span (0.64 after 35 CPU s; sequence 0.38; windows 0.28), at about sequence mode's
 #   cost per step: it trains on 16 spans of 13 windows a step (208 windows, as the 8
 #   segments of 26 windows a sequence-mode step held).
+# - faults+combined (issue 28, robustemg.faults.augment): combined's copies where half
+#   the training items (augment.faults defaults) read a copy of their segment with
+#   realistic contact faults (7 types, 10-75 % of contacts) instead of their zero mask.
+#   The grid is a product, so all three models gain the row: 3 of 21 runs, about a sixth
+#   more training time; its pool is built once a run (CPU time per epoch 1.0-1.4x
+#   combined's, memory 1.6x the prepared arrays: bench/bench_fault_augment.py); the fault
+#   protocol runs on CNN3D's 0, combined and faults+combined.
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
   model: [cnn3d, capsnet3d, lda]
-  augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
+  augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined, faults+combined]
   subject: [1]
 data:
   source: synthetic
@@ -51,13 +58,13 @@ per_model:
     train: {mode: windows, batch_size: 128}
   capsnet3d:
     train: {mode: span, span_windows: 13, batch_size: 16}
-# Contact faults (robustemg.faults.protocol) for the 0% and combined CNN3D: 8 fault types x
+# Contact faults (robustemg.faults.protocol) for the 0%, combined and faults+combined CNN3D: 8 fault types x
 # 25/50% x the first test mask x 5 handlings at the centre patch. Measured with 2 masks: the
 # fault protocol took 4.0x the run's dropout protocol (121 masks) on a loaded machine, so one
 # mask keeps it near 2x that (docs/faults.md).
 faults:
   enabled: true
   models: [cnn3d]
-  augmentations: ["0", combined]
+  augmentations: ["0", combined, faults+combined]
   rates: [0.25, 0.5]
   n_masks: 1

@@ -11,11 +11,14 @@
 #   +1 to +3 points across sessions (bench/flexemg_notch.py, docs/flexemg.md);
 # - 200 ms windows every 50 ms; the sizing below is NOT yet measured against the 15-minute
 #   budget (the models' patch wiring for 16x4 arrays was not merged when this was written).
+# - faults+combined (issue 28): combined's copies with half the training items faulted by
+#   realistic contact faults; the array is monopolar, so a fault replaces its channel's own
+#   signal; the fault protocol compares CNN3D's 0, combined and faults+combined.
 name: flexemg
 description: Paper grid on FlexEMG subject 1 (real 16x4 recordings), both training sessions.
 grid:
   model: [cnn3d, capsnet3d, lda]
-  augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined]
+  augmentation: ["0", "0.1", "0.25", "0.5", "0.75", combined, faults+combined]
   subject: [1]
   session: [1, 3]
 data:
@@ -40,6 +43,6 @@ per_model:
 faults:
   enabled: true
   models: [cnn3d]
-  augmentations: ["0", combined]
+  augmentations: ["0", combined, faults+combined]
   rates: [0.25, 0.5]
   n_masks: 1

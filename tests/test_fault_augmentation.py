@@ -9,7 +9,7 @@ import pytest
 import torch
 import yaml
 
-from robustemg.augmentation.faults import FaultAugmentSettings, build_fault_pool
+from robustemg.faults.augment import FaultAugmentSettings, build_fault_pool
 from robustemg.augmentation.masks import ring_counts
 from robustemg.core.validation import ValidationError
 from robustemg.experiment import run as R
@@ -229,3 +229,28 @@ def test_build_fault_pool_refuses_mismatched_inputs(smoke):
     with pytest.raises(ValueError, match="clean"):
         build_fault_pool(raw, run.prepared.train.emg[:, :1], settings, mean=run.prepared.mean,
                          std=run.prepared.std, filter_kwargs=run.prepared.filter_kwargs, rectified=True)
+
+
+def test_fault_comparison_sets_the_augmentations_side_by_side():
+    import pandas as pd
+
+    from robustemg.report.faults import fault_comparison
+
+    rows = []
+    for aug, base in (("combined", 0.5), ("0", 0.2), ("faults+combined", 0.8), ("0.5", 0.4)):
+        for fault in ("noise", "zero"):
+            for rate in (0.25, 0.5):
+                for handling in ("none", "detect-zero"):
+                    for mask in range(2):
+                        rows.append({"model": "cnn3d", "augmentation": aug, "subject": "s1", "fault": fault,
+                                     "rate": rate, "handling": handling, "mask": mask,
+                                     "accuracy": base + 0.1 * mask + (0.05 if fault == "zero" else 0)})
+    per_mask = pd.DataFrame(rows)
+    table = fault_comparison(per_mask, "cnn3d")
+    assert list(table.index) == ["zero", "noise"]
+    assert list(table.columns)[:3] == [(0.25, "none", "0"), (0.25, "none", "combined"),
+                                       (0.25, "none", "faults+combined")]
+    assert set(table.columns.get_level_values("augmentation")) == {"0", "combined", "faults+combined"}
+    assert table.loc["noise", (0.5, "detect-zero", "faults+combined")] == pytest.approx(0.85)
+    assert table.loc["zero", (0.25, "none", "0")] == pytest.approx(0.3)
+    assert fault_comparison(per_mask, "capsnet3d").empty

@@ -1,7 +1,7 @@
 """Electrode dropout masks (ring-stratified banks, online masks) and shift patches:
 pure functions of rates, seeds and offsets; and the pool of faulted training copies.
 
-Modules: ``masks``, ``faults`` (training on realistic contact faults).
+Modules: ``masks``, ``faults`` (the pool of faulted training copies; :mod:`robustemg.faults.augment` builds it).
 
 The public names of its modules are exported here lazily (PEP 562): importing one
 module of this package does not load its neighbours (grid checks stay free of torch).
@@ -34,11 +34,7 @@ _EXPORTS: dict[str, str] = {
     "parse_augmentation": "robustemg.augmentation.masks",
     "training_masks": "robustemg.augmentation.masks",
     "OnlineMasks": "robustemg.augmentation.masks",
-    "FAULT_AUGMENT_DEFAULTS": "robustemg.augmentation.faults",
-    "FaultAugmentSettings": "robustemg.augmentation.faults",
     "FaultPool": "robustemg.augmentation.faults",
-    "build_fault_pool": "robustemg.augmentation.faults",
-    "resolve_fault_settings": "robustemg.augmentation.faults",
 }
 
 __all__ = list(_EXPORTS)

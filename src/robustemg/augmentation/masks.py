@@ -607,7 +607,7 @@ class AugmentationSpec:
         Rates "online" draws from uniformly (clean included); empty otherwise.
     faults : bool
         True for "faults" and "faults+combined": items may read realistic contact
-        faults (:mod:`robustemg.augmentation.faults`, settings ``augment.faults``).
+        faults (:mod:`robustemg.faults.augment`, settings ``augment.faults``).
     """
 
     name: str
@@ -640,7 +640,7 @@ def parse_augmentation(spec: str | float) -> AugmentationSpec:
       and epoch, at a rate drawn uniformly from :data:`TEST_RATES` (0 included,
       so about a fifth of the items are clean).
     - "faults": the clean copy, each item faulted with a probability by realistic
-      contact faults (:mod:`robustemg.augmentation.faults`).
+      contact faults (:mod:`robustemg.faults.augment`).
     - "faults+combined": combined's 25 copies, each item faulted likewise (a
       faulted item reads its faulted copy without its copy's zero mask).
 

@@ -18,7 +18,7 @@ MODEL_NAMES = (*NETWORK_NAMES, LDA)
 #: Canonical augmentation specs (``grid.augmentation``): the paper's five rates, the
 #: combined and the online augmentation, and the realistic contact faults alone or with the
 #: combined zeros (:func:`robustemg.augmentation.masks.parse_augmentation`,
-#: :mod:`robustemg.augmentation.faults`).
+#: :mod:`robustemg.faults.augment`).
 AUGMENTATIONS = ("0", "0.1", "0.25", "0.5", "0.75", "combined", "online", "faults", "faults+combined")
 #: The augmentations that train on realistic contact faults (they read ``augment.faults``).
 FAULT_AUGMENTATIONS = ("faults", "faults+combined")

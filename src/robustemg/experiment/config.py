@@ -227,7 +227,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "faults": Field(
             (dict,), None, "realistic contact faults of the 'faults' and 'faults+combined' augmentations: "
             "types, weights, probability, rates, held_out, ranges, pool, seed "
-            "(robustemg.augmentation.faults; null: the defaults)", nullable=True,
+            "(robustemg.faults.augment; null: the defaults)", nullable=True,
         ),
     },
     "model_options": {
@@ -388,7 +388,7 @@ def _check_cross_fields(cfg: Mapping[str, Any], where: str) -> None:
         raise ConfigError(f"{where}'train.mode' is 'span' but 'train.span_windows' is not set")
     _check_faults(cfg.get("faults"), cfg, where)
     if cfg["augment"].get("faults") is not None:
-        from ..augmentation.faults import FaultAugmentSettings
+        from ..faults.augment import FaultAugmentSettings
 
         try:
             FaultAugmentSettings.from_config(cfg["augment"]["faults"])
@@ -632,7 +632,7 @@ def _fault_settings_for(cfg: dict) -> dict:
     config: its hash (and every finished run's) does not change when a grid file gains
     fault settings or the schema gains the key.
     """
-    from ..augmentation.faults import resolve_fault_settings
+    from ..faults.augment import resolve_fault_settings
     from ..core.names import FAULT_AUGMENTATIONS
 
     section = cfg["augment"].pop("faults", None)

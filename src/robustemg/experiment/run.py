@@ -349,7 +349,7 @@ def fault_pool(cfg: dict[str, Any], run: RunData, fit: Segments) -> Any:
     -------
     robustemg.augmentation.faults.FaultPool
     """
-    from ..augmentation.faults import FaultAugmentSettings, build_fault_pool
+    from ..faults.augment import FaultAugmentSettings, build_fault_pool
     from ..faults.protocol import raw_test_contacts, recording_derivation
 
     settings = FaultAugmentSettings.from_config(cfg["augment"].get("faults"))

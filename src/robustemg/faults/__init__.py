@@ -1,7 +1,7 @@
 """When contacts really fail: fault models injected into raw signals, the channel-quality
 monitor, mitigation (drop or interpolate) and the fault protocol.
 
-Modules: ``injection``, ``mitigation``, ``protocol``, ``quality``.
+Modules: ``augment`` (training on faults), ``injection``, ``mitigation``, ``protocol``, ``quality``.
 
 The public names of its modules are exported here lazily (PEP 562): importing one
 module of this package does not load its neighbours (grid checks stay free of torch).
@@ -24,6 +24,10 @@ _EXPORTS: dict[str, str] = {
     "affected_channels": "robustemg.faults.injection",
     "check_fault_type": "robustemg.faults.injection",
     "inject_fault": "robustemg.faults.injection",
+    "FAULT_AUGMENT_DEFAULTS": "robustemg.faults.augment",
+    "FaultAugmentSettings": "robustemg.faults.augment",
+    "build_fault_pool": "robustemg.faults.augment",
+    "resolve_fault_settings": "robustemg.faults.augment",
     "HANDLINGS": "robustemg.faults.mitigation",
     "MITIGATIONS": "robustemg.faults.mitigation",
     "mitigate": "robustemg.faults.mitigation",

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import pandas as pd
 
-__all__ = ["fault_table", "detector_table", "plot_fault_accuracy"]
+__all__ = ["fault_table", "fault_comparison", "detector_table", "plot_fault_accuracy"]
+
+#: Fault types in table order: the paper's dropout first.
+FAULT_ORDER = ("zero", "flat", "powerline", "saturation", "motion", "noise", "intermittent", "bridge")
+#: The augmentations :func:`fault_comparison` sets side by side (those present, in this order).
+COMPARED_AUGMENTATIONS = ("0", "combined", "faults+combined")
 
 
 def fault_table(per_mask: pd.DataFrame, model: str, augmentation: str, rates=None) -> pd.DataFrame:
@@ -14,9 +19,45 @@ def fault_table(per_mask: pd.DataFrame, model: str, augmentation: str, rates=Non
         sel = sel[sel["rate"].isin([float(r) for r in rates])]
     by_subject = sel.groupby(["fault", "rate", "handling", "subject"], sort=False)["accuracy"].mean()
     table = by_subject.groupby(["fault", "rate", "handling"], sort=False).mean().unstack(["rate", "handling"])
-    order = [f for f in ("zero", "flat", "powerline", "saturation", "motion", "noise", "intermittent", "bridge")
-             if f in table.index]
+    order = [f for f in FAULT_ORDER if f in table.index]
     return table.loc[order].sort_index(axis=1, level=0, sort_remaining=False)
+
+
+def fault_comparison(per_mask: pd.DataFrame, model: str, augmentations=COMPARED_AUGMENTATIONS,
+                     rates=None) -> pd.DataFrame:
+    """One model's augmentations side by side under every fault type, rate and handling.
+
+    Parameters
+    ----------
+    per_mask : DataFrame
+        The logged ``faults/per_mask.csv`` rows of a grid (columns model, augmentation,
+        subject, fault, rate, handling, accuracy, ...).
+    model : str
+    augmentations : sequence of str
+        The augmentations compared, in column order; those without fault results are left
+        out (default: ``0``, ``combined``, ``faults+combined``).
+    rates : sequence of float, optional
+        Only these rates.
+
+    Returns
+    -------
+    DataFrame
+        Rows fault type (``zero`` first), columns (rate, handling, augmentation); accuracy
+        as :func:`fault_table` (mean over masks, then subjects). Empty when none of
+        ``augmentations`` has results for ``model``.
+    """
+    present = set(per_mask.loc[per_mask["model"] == model, "augmentation"].astype(str))
+    augs = [str(a) for a in augmentations if str(a) in present]
+    if not augs:
+        return pd.DataFrame()
+    parts = {a: fault_table(per_mask, model, a, rates) for a in augs}
+    table = pd.concat(parts, axis=1, names=["augmentation"])  # columns (augmentation, rate, handling)
+    table = table.reorder_levels([1, 2, 0], axis=1)
+    rate_order = sorted(set(table.columns.get_level_values(0)))
+    handling_order = list(dict.fromkeys(table.columns.get_level_values(1)))
+    columns = [(r, h, a) for r in rate_order for h in handling_order for a in augs if (r, h, a) in table.columns]
+    order = [f for f in FAULT_ORDER if f in table.index] + [f for f in table.index if f not in FAULT_ORDER]
+    return table.loc[order, columns]
 
 
 def detector_table(detection: pd.DataFrame) -> pd.DataFrame:

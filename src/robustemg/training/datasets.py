@@ -309,7 +309,7 @@ class WindowDataset(_PatchDataset):
         The patch ``(p, q)``: rows and columns (an int: square; the paper's 6).
     faults : FaultPool, optional
         Faulted prepared copies of ``segments``
-        (:func:`robustemg.augmentation.faults.build_fault_pool`): each item of each
+        (:func:`robustemg.faults.augment.build_fault_pool`): each item of each
         epoch is read from one of them with the pool's probability (its copy's mask
         then does not apply); items drawn clean are the unfaulted ones bit for bit.
 
