@@ -30,7 +30,7 @@
 #   the training items (augment.faults defaults) read a copy of their segment with
 #   realistic contact faults (7 types, 10-75 % of contacts) instead of their zero mask.
 #   The grid is a product, so all three models gain the row: 3 of 21 runs, about a sixth
-#   more training time; its pool is built once a run (CPU time per epoch 1.0-1.4x
+#   more training time; its pool is built once a run (CPU time per epoch 1.0-1.1x
 #   combined's, memory 1.6x the prepared arrays: bench/bench_fault_augment.py); the fault
 #   protocol runs on CNN3D's 0, combined and faults+combined.
 name: demo

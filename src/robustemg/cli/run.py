@@ -51,7 +51,7 @@ def add_run(subparsers: Any) -> None:
         + LOGGING_RULE,
     )
     p.add_argument("--model", required=True, help="cnn3d, capsnet3d or lda")
-    p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined or online")
+    p.add_argument("--augmentation", required=True, help="0, 0.1, 0.25, 0.5, 0.75, combined, online, faults or faults+combined")
     p.add_argument("--subject", required=True, type=_subject_number, help="subject number (1-based: s1.mat)")
     p.add_argument("--session", type=_subject_number, help="training session, for a grid with grid.session "
                    "(default: its only one)")
