@@ -254,3 +254,18 @@ def test_fault_comparison_sets_the_augmentations_side_by_side():
     assert table.loc["noise", (0.5, "detect-zero", "faults+combined")] == pytest.approx(0.85)
     assert table.loc["zero", (0.25, "none", "0")] == pytest.approx(0.3)
     assert fault_comparison(per_mask, "capsnet3d").empty
+
+
+def test_faults_alone_is_the_clean_copy_with_faulted_items(smoke):
+    path, _, run, banks = smoke
+    cfg = load_run_config(path, model="cnn3d", augmentation="faults", subject=1)
+    loader, _ = R.build_loaders(cfg, run, banks)
+    ds = loader.dataset
+    assert ds.n_copies == 1 and not ds.masks.any() and ds.faults is not None
+    idx = np.arange(min(len(ds), 300))
+    x, _ = ds.get_batch(idx, epoch=0)
+    clean = ds.faults.draw(0, idx) < 0
+    assert 0 < clean.sum() < idx.size
+    x0, _ = type(ds)(run.prepared.train, window_samples=run.window_samples, step_samples=run.step_samples,
+                     patch_size=run.patch).get_batch(idx)
+    assert torch.equal(x[clean], x0[clean]) and not torch.equal(x[~clean], x0[~clean])
