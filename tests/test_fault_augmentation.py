@@ -269,3 +269,24 @@ def test_faults_alone_is_the_clean_copy_with_faulted_items(smoke):
     x0, _ = type(ds)(run.prepared.train, window_samples=run.window_samples, step_samples=run.step_samples,
                      patch_size=run.patch).get_batch(idx)
     assert torch.equal(x[clean], x0[clean]) and not torch.equal(x[~clean], x0[~clean])
+
+
+def test_the_papers_tables_take_the_new_row_without_changes():
+    import pandas as pd
+
+    from robustemg.report import significance, tables
+
+    rng = np.random.default_rng(0)
+    rows = [{"model": "cnn3d", "augmentation": aug, "subject": "s1", "rate": rate, "mask": m,
+             "accuracy": float(np.clip(0.8 - rate * (0.9 if aug == "0" else 0.4) + 0.02 * rng.standard_normal(), 0, 1)),
+             "n_windows": 100}
+            for aug in ("0", "combined", "faults+combined") for rate in (0.0, 0.1, 0.25, 0.5, 0.75)
+            for m in range(6)]
+    per_mask = pd.DataFrame(rows)
+    acc = tables.accuracy_table(per_mask, "cnn3d")
+    assert list(acc.index) == ["0% Augmentation", "Combined", "Faults+combined"]
+    cmp = tables.paper_comparison(acc, "cnn3d")
+    assert np.isnan(cmp.loc["Faults+combined", ("0%", "paper")])
+    assert cmp.loc["Combined", ("0%", "paper")] == pytest.approx(0.747)
+    report = significance.significance_report(per_mask, "cnn3d", unit="mask", test="mann-whitney")
+    assert "Faults+combined" in report.table.index
