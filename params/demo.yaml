@@ -32,7 +32,9 @@
 #   The grid is a product, so all three models gain the row: 3 of 21 runs, about a sixth
 #   more training time; its pool is built once a run (CPU time per epoch 1.0-1.1x
 #   combined's, memory 1.6x the prepared arrays: bench/bench_fault_augment.py); the fault
-#   protocol runs on CNN3D's 0, combined and faults+combined.
+#   protocol runs on CNN3D's 0, combined and faults+combined. First result (docs/faults.md):
+#   at this step budget the faulted CNN3D underfits (0.56 clean against combined's 0.82)
+#   and is not yet more robust to hum or motion; the settings are not tuned.
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
