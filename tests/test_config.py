@@ -130,7 +130,7 @@ def test_hash_is_stable_and_sensitive(tmp_path):
 def test_shipped_grid_files_validate(monkeypatch, tmp_path):
     monkeypatch.setenv("ROBUSTEMG_DATA", str(tmp_path))
     sizes = {p.stem: len(load_grid(p)) for p in sorted((REPO / "params").glob("*.yaml"))}
-    assert sizes["demo"] == 3 * 6  # cnn3d, capsnet3d, lda x 6 augmentations
+    assert sizes["demo"] == 3 * 7  # cnn3d, capsnet3d, lda x the paper's 6 augmentations and faults+combined
     assert sizes["paper"] == 19 * 3 * 6
     assert 5 not in load_grid(REPO / "params" / "paper.yaml").axes["subject"]
     assert sizes["smoke"] >= 2
