@@ -26,6 +26,9 @@
 #   a span (0.64 after 35 CPU s; sequence 0.38; windows 0.28), at about sequence mode's
 #   cost per step: it trains on 16 spans of 13 windows a step (208 windows, as the 8
 #   segments of 26 windows a sequence-mode step held).
+# - faults+combined (realistic contact faults in training, docs/faults.md) is not on the
+#   axis: at this step budget it underfits (CNN3D 0.56 clean against combined's 0.82) and
+#   is not yet more robust; three more runs would cost about 3 minutes of the demo.
 name: demo
 description: Paper grid on a synthetic subject, sized for a 2-core CPU.
 grid:
