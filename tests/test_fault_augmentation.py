@@ -9,11 +9,11 @@ import pytest
 import torch
 import yaml
 
-from robustemg.faults.augment import FaultAugmentSettings, build_fault_pool
 from robustemg.augmentation.masks import ring_counts
 from robustemg.core.validation import ValidationError
 from robustemg.experiment import run as R
 from robustemg.experiment.config import ConfigError, load_grid, load_run_config
+from robustemg.faults.augment import FaultAugmentSettings, build_fault_pool
 from robustemg.faults.injection import FaultRanges, affected_channels
 from robustemg.faults.protocol import recording_derivation
 

@@ -632,8 +632,8 @@ def _fault_settings_for(cfg: dict) -> dict:
     config: its hash (and every finished run's) does not change when a grid file gains
     fault settings or the schema gains the key.
     """
-    from ..faults.augment import resolve_fault_settings
     from ..core.names import FAULT_AUGMENTATIONS
+    from ..faults.augment import resolve_fault_settings
 
     section = cfg["augment"].pop("faults", None)
     if cfg.get("augmentation") in FAULT_AUGMENTATIONS:
