@@ -9,8 +9,15 @@
 # - band-pass 10-450 Hz (500 Hz is the Nyquist frequency at 1 kHz); no mains notch: on
 #   these recordings it moved an RMS+LDA decoder by 0.0 points within session and
 #   +1 to +3 points across sessions (bench/flexemg_notch.py, docs/flexemg.md);
-# - 200 ms windows every 50 ms; the sizing below is NOT yet measured against the 15-minute
-#   budget (the models' patch wiring for 16x4 arrays was not merged when this was written).
+# - 200 ms windows every 50 ms. NOT sized for a CPU yet: scoring costs in proportion to the
+#   test data x masks x shifts, not to the window step (the trunk runs densely over each
+#   segment). Measured 2026-12-22 on a 2-core AMD EPYC VM (load ~2), CNN3D as below: one test
+#   session (10 trials, 200 s) at one mask and the centre patch takes 2.6 s, at a 50 or a
+#   200 ms step alike; so one run's protocol (121 masks x 3 sessions x 3 shifts) is about
+#   46 minutes, and the grid (36 runs, CapsNet3D's slower) hours: a GPU grid as it stands.
+#   A CPU grid needs less test data (data.flexemg.trim_s), fewer masks or the centre patch
+#   at test (evaluate.offsets: center; the cross-session table's clean per-shift scores are
+#   computed apart), and fewer augmentations.
 name: flexemg
 description: Paper grid on FlexEMG subject 1 (real 16x4 recordings), both training sessions.
 grid:
