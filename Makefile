@@ -23,13 +23,14 @@ demo: $(STAMP)
 	$(PY) -m robustemg grid params/demo.yaml
 	$(PY) -m robustemg summary params/demo.yaml
 
-## The same grid on real recordings: FlexEMG subject 1 (fetched into data/flexemg, or
-## $ROBUSTEMG_FLEXEMG, when missing; the fetch checks every file and does nothing when all
-## are in place), then the summary.
+## Real recordings: FlexEMG subject 1 (fetched into data/flexemg, or $ROBUSTEMG_FLEXEMG,
+## when missing; the fetch checks every file and does nothing when all are in place), the
+## CPU-sized grid params/flexemg_cpu.yaml (15 minutes on 2 cores; params/flexemg.yaml is the
+## whole grid, hours on a CPU), then the summary.
 demo-real: $(STAMP)
 	$(PY) -m robustemg data fetch flexemg --subject 1
-	$(PY) -m robustemg grid params/flexemg.yaml
-	$(PY) -m robustemg summary params/flexemg.yaml
+	$(PY) -m robustemg grid params/flexemg_cpu.yaml
+	$(PY) -m robustemg summary params/flexemg_cpu.yaml
 
 ## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included.
 test: $(STAMP)
