@@ -247,9 +247,6 @@ def test_server_password_is_masked_and_kept_off_the_child_command_lines(tmp_path
     import os
     import subprocess
     import sys
-    import time
-
-    import psutil
 
     uri = "postgresql://alice:S3cretPW@127.0.0.1:1/db"
     proc = subprocess.Popen(
@@ -260,22 +257,12 @@ def test_server_password_is_masked_and_kept_off_the_child_command_lines(tmp_path
     )
     seen: dict[int, list[str]] = {}
     try:
-        deadline = time.monotonic() + 240
-        while proc.poll() is None and time.monotonic() < deadline:
-            try:
-                for child in psutil.Process(proc.pid).children(recursive=True):
-                    try:
-                        seen[child.pid] = child.cmdline()
-                    except psutil.Error:
-                        pass
-            except psutil.NoSuchProcess:
-                break
-            time.sleep(0.05)
+        _watch_command_lines(proc, seen, 240)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
-    commands = [" ".join(c) for c in seen.values()]
+    commands = _new_command_lines(seen, proc.args)
     assert any("mlflow" in c and "server" in c for c in commands), commands  # the guard and mlflow were seen
     assert not [c for c in commands if "S3cretPW" in c], commands
     assert proc.returncode == 1
@@ -353,6 +340,15 @@ logger.log_dataframe(pd.DataFrame({"rate": [0.0], "mask": [0], "accuracy": [0.5]
 """
 
 
+def _new_command_lines(seen: dict[int, list[str]], typed: list[str]) -> list[str]:
+    """The descendants' command lines, less those equal to the command the test typed.
+
+    A child caught between fork and exec still shows its parent's command line, the one the
+    user typed (with the URI, since this test put it there): not a new place for the password.
+    """
+    return [" ".join(c) for c in seen.values() if c[1:] != list(typed)[1:]]
+
+
 def _watch_command_lines(proc, seen: dict[int, list[str]], timeout_s: float) -> None:
     """Record the command line of every descendant of ``proc`` until it exits."""
     import time
@@ -403,9 +399,7 @@ def test_a_tracking_uri_password_stays_out_of_the_notebook_and_off_command_lines
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
     assert proc.returncode == 0, err
-    # A child caught between fork and exec still shows the grid's own command line (the one
-    # the user typed): not a new place for the password, so it is left out.
-    commands = [" ".join(c) for c in seen.values() if c[1:] != grid_command[1:]]
+    commands = _new_command_lines(seen, grid_command)
     assert any("ipykernel" in c for c in commands), commands  # the kernel was seen
     assert not [c for c in commands if secret in c], commands
     assert secret not in out + err and f"alice:***@127.0.0.1:{tracking_server.port}" in err + out
@@ -479,7 +473,7 @@ def test_ui_keeps_the_store_password_off_mlflow_uis_command_line(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
-    commands = [" ".join(c) for c in seen.values()]
+    commands = _new_command_lines(seen, proc.args)
     assert any("mlflow" in c and " ui " in f"{c} " for c in commands), commands  # mlflow ui was seen
     assert not [c for c in commands if "S3cretPW" in c], commands
     assert proc.returncode == 1 and "S3cretPW" not in out + err, err
