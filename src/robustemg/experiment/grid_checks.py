@@ -212,8 +212,8 @@ def _walk_numbers(node: Any, dotted: str):
         yield dotted, node
 
 
-def _check_options(options: Any, accepted: set[str] | None, key: str, what: str) -> None:
-    if accepted is None or not isinstance(options, Mapping):
+def _check_options(options: Any, accepted: set[str], key: str, what: str) -> None:
+    if not isinstance(options, Mapping):
         return
     unknown = sorted(set(options) - accepted)
     if unknown:
