@@ -245,6 +245,9 @@ class FCCaps(nn.Module):
                 f"d_in={self.d_in})"
             )
         batch = u.shape[0]
+        # The primary capsules arrive as a permuted view (capsule dimension strided by n_in);
+        # bmm reads a contiguous copy faster, with the same bits.
+        u = u.contiguous()
         if (
             fast_paths_enabled()
             and u.device.type == "cpu"
@@ -297,10 +300,13 @@ class FCCaps(nn.Module):
         torch.Tensor, shape (batch, n_out, d_out)
         """
         out = u.new_empty(u.shape[0], self.n_out, self.d_out)
+        # One contiguous (i, batch, d_in) copy: the primary capsules arrive with the capsule
+        # dimension strided by n_in (a permuted trunk output), and bmm over such a view
+        # was 8x slower at the demo's size than over the copy (same bits).
+        u_t = u.transpose(0, 1).contiguous()  # (i, batch, d_in)
         for b0 in range(0, u.shape[0], self.INFERENCE_CHUNK):
-            chunk = u[b0 : b0 + self.INFERENCE_CHUNK]
-            u_hat = torch.bmm(chunk.transpose(0, 1), weight)  # (i, n, k * z)
-            out[b0 : b0 + chunk.shape[0]] = self._route_predictions(u_hat)
+            u_hat = torch.bmm(u_t[:, b0 : b0 + self.INFERENCE_CHUNK], weight)  # (i, n, k * z)
+            out[b0 : b0 + u_hat.shape[1]] = self._route_predictions(u_hat)
         return out
 
     def _route_predictions(self, u_hat: torch.Tensor) -> torch.Tensor:
