@@ -222,3 +222,19 @@ def test_search_runs_frame_matches_mlflow_search_runs(store, monkeypatch):
     assert list(ours.columns[:6]) == list(theirs.columns[:6])
     assert set(ours.columns) == set(theirs.columns)
     pd.testing.assert_frame_equal(ours, theirs[list(ours.columns)], check_dtype=False)
+
+
+@pytest.mark.parametrize("preset, expected", [(None, "true"), ("false", "false")])
+def test_importing_robustemg_turns_mlflow_telemetry_off_unless_the_user_set_it(preset, expected):
+    """Off by default (its thread's os.environ edits broke HTTP store requests); a user's setting stands."""
+    import os
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_DISABLE_TELEMETRY"}
+    if preset is not None:
+        env["MLFLOW_DISABLE_TELEMETRY"] = preset
+    code = ("import os, robustemg.experiment.tracking; "
+            "from mlflow.environment_variables import MLFLOW_DISABLE_TELEMETRY; "
+            "print(os.environ['MLFLOW_DISABLE_TELEMETRY'], MLFLOW_DISABLE_TELEMETRY.get())")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [expected, str(expected == "true")]

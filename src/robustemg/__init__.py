@@ -12,7 +12,18 @@ first use, so ``import robustemg`` stays cheap (no torch) and a stage's own
 imports never pass through here.
 """
 
+import os as _os
+
 __version__ = "0.1.0"
+
+# MLflow's usage telemetry stays off unless the user turns it on (MLFLOW_DISABLE_TELEMETRY=false).
+# Besides sending usage data from a research machine, its client thread, where the
+# telemetry endpoint cannot be reached (an offline lab machine, a cluster node), removes
+# its session variable from os.environ while the tracking client reads the environment
+# for proxies: an HTTP store request then fails with KeyError('_MLFLOW_TELEMETRY_SESSION_ID')
+# and the run with it (seen on a demo grid on --workers). Set here, before any robustemg
+# module imports mlflow, and inherited by the grid's kernels, workers and server.
+_os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 #: Public name -> the module that defines it (imported on first access).
 _EXPORTS: dict[str, str] = {
