@@ -400,6 +400,23 @@ def test_notebook_html_renders_cells(tmp_path, write_stub_notebook):
     assert page.lstrip().lower().startswith("<!doctype html") and "hello from the cell" in page
 
 
+def test_notebook_html_hides_the_code_of_plumbing_cells_and_keeps_their_output(tmp_path):
+    import nbformat
+
+    from robustemg.orchestration.notebook_html import notebook_to_html
+
+    nb = nbformat.v4.new_notebook()
+    plumbing = nbformat.v4.new_code_cell("opened_the_run = open_it()", metadata={"tags": ["plumbing"]})
+    plumbing.outputs = [nbformat.v4.new_output("stream", name="stdout", text="MLflow run abc\n")]
+    shown = nbformat.v4.new_code_cell("sections.paper_tables(summary)")
+    nb.cells = [nbformat.v4.new_code_cell("params_file = 'x'", metadata={"tags": ["parameters"]}), plumbing, shown]
+    path = tmp_path / "n.ipynb"
+    nbformat.write(nb, path)
+    page = notebook_to_html(path, tmp_path / "n.html").read_text()
+    assert "MLflow run abc" in page and "paper_tables" in page
+    assert "opened_the_run" not in page and "params_file" not in page
+
+
 # --------------------------------------------------------------------------- items 1 and 5 with real kernels
 
 _FAIL_BODY = 'raise RuntimeError(f"/data/s{subject}.mat: file not found")\n'

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from mlflow import MlflowClient
 
-__all__ = ["notebook_to_html", "log_notebook_html"]
+__all__ = ["HIDDEN_INPUT_TAGS", "notebook_to_html", "log_notebook_html"]
 
 # nbconvert's classic page with its <head> scripts dropped: jQuery, require.js, mermaid and MathJax
 # load from CDNs (offline the page waits for each to time out) and these notebooks use none of them
@@ -19,6 +19,11 @@ _NO_CDN = """{%- extends 'index.html.j2' -%}
 {%- block html_head_js -%}{%- endblock html_head_js -%}
 {%- block html_head_js_mathjax -%}{%- endblock html_head_js_mathjax -%}
 """
+
+
+#: Cell tags whose code the HTML page leaves out (their outputs stay): papermill's parameter
+#: cells and the notebooks' own ``plumbing`` cells.
+HIDDEN_INPUT_TAGS = ("parameters", "injected-parameters", "plumbing")
 
 
 def notebook_to_html(notebook: str | Path, html_path: str | Path) -> Path:
@@ -39,10 +44,14 @@ def notebook_to_html(notebook: str | Path, html_path: str | Path) -> Path:
     import nbformat
     from jinja2 import DictLoader
     from nbconvert import HTMLExporter
+    from nbconvert.preprocessors import TagRemovePreprocessor
 
     nb = nbformat.read(Path(notebook), as_version=4)
     exporter = HTMLExporter(template_name="classic", extra_loaders=[DictLoader({_TEMPLATE: _NO_CDN})],
                             template_file=_TEMPLATE)
+    # The page leads with the tables and plots: the plumbing cells (parameters, opening and
+    # closing the run) show their output but not their code, which the .ipynb beside it keeps.
+    exporter.register_preprocessor(TagRemovePreprocessor(remove_input_tags=set(HIDDEN_INPUT_TAGS)), enabled=True)
     body, _ = exporter.from_notebook_node(nb)
     html_path = Path(html_path)
     html_path.write_text(body, encoding="utf-8")

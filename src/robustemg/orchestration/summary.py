@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from ..experiment.config import ConfigError, Grid, RunKey, config_hash
+from ..experiment.config import ConfigError, Grid, RunKey, config_hash, load_grid
 from ..experiment.tracking import (
     get_or_create_experiment,
     git_tags,
@@ -54,6 +54,8 @@ __all__ = [
     "summary_run_tags",
     "summary_output_dir",
     "open_summary_run",
+    "open_summary",
+    "finish_summary",
     "log_headline",
     "FAULT_ARTIFACTS",
     "load_fault_results",
@@ -319,6 +321,61 @@ def open_summary_run(grid: Grid, *, tracking_uri: str | None = None, run_id: str
     out = Path(output_dir) if output_dir else summary_output_dir(grid, logger.run_id)
     out.mkdir(parents=True, exist_ok=True)
     return logger, out
+
+
+def open_summary(params_file: str | Path, *, tracking_uri: str | None = None, run_id: str | None = None,
+                 output_dir: str | Path | None = None):
+    """The summary notebook's first step: read the grid's finished runs and open the summary run.
+
+    Prints how many of the grid's runs are finished and which are missing. Run by hand
+    (JupyterLab, nbconvert) it creates the run the ``summary`` command would
+    (:func:`open_summary_run`); the statistical unit is logged as the parameter ``stats.unit``.
+
+    Returns
+    -------
+    robustemg.report.summary_sections.SummaryInputs
+        What the notebook's sections read (``results`` is the :class:`GridResults`).
+
+    Raises
+    ------
+    RuntimeError
+        If no run of the grid is finished (checked before a summary run is opened, so
+        nothing is left RUNNING); the message says which command runs the grid.
+    """
+    from ..report.summary_sections import summary_inputs
+    from .standalone import resolve_params_file
+
+    grid = load_grid(resolve_params_file(params_file))
+    results = load_grid_results(grid, tracking_uri=tracking_uri)
+    per_mask = results.per_mask
+    print(f"{len(results.runs)} finished runs of {len(grid.runs)} in the grid '{grid.name}'")
+    if len(results.missing):
+        print("missing (not run, failed, or run with other settings):", *[k.name for k in results.missing], sep="\n  ")
+    if per_mask.empty:
+        raise RuntimeError(f"no finished run of grid '{grid.name}' to summarise: run "
+                           f"`python -m robustemg grid {grid.path}` first, then rerun this notebook")
+    logger, out = open_summary_run(grid, tracking_uri=tracking_uri, run_id=run_id, output_dir=output_dir)
+    print(f"MLflow run {logger.run_id} (experiment '{grid.name}'); tables and plots in {out}")
+    logger.log_params({"stats.unit": grid.stats.unit})
+    return summary_inputs(grid, per_mask, out=out, logger=logger, results=results,
+                          load_offsets=lambda: load_offset_results(results),
+                          load_faults=lambda: load_fault_results(results))
+
+
+def finish_summary(inputs: Any) -> str:
+    """The summary notebook's last step: write ``per_mask.csv``; run by hand, log the outputs and end the run.
+
+    Under the ``summary`` command the command logs the output folder itself. Returns the
+    line the notebook prints.
+    """
+    out, logger = inputs.out, inputs.logger
+    inputs.per_mask.to_csv(out / "per_mask.csv", index=False)
+    if logger.owns_run:
+        for path in sorted(out.rglob("*")):
+            if path.is_file():
+                logger.log_artifact(str(path), "summary")
+        logger.close()
+    return f"tables and plots in {out} (MLflow run {logger.run_id})"
 
 
 def log_headline(logger: Any, grid: Grid, per_mask: pd.DataFrame) -> str:
