@@ -699,3 +699,26 @@ def test_mask_and_shift_figures_take_rectangular_patches():
     fig = plots.plot_shift_patches((16, 4), (14, 4))  # rows shift by +/-1, the 4 columns do not
     assert [a.get_title() for a in fig.axes] == ["offset (0, 0)", "offset (1, 0)", "offset (2, 0)"]
     assert plots.plot_rms_heatmaps(np.ones((2, 1, 16, 4))).axes[0].get_title() == "gesture 1, grid 1"
+
+
+def test_a_summary_section_shows_its_items_in_order_and_closes_each_figure(monkeypatch, capsys):
+    import IPython.display
+    import matplotlib.pyplot as plt
+
+    from robustemg.report.summary_sections import Shown
+
+    shown_items = []
+    monkeypatch.setattr(IPython.display, "display", lambda value: shown_items.append(value))
+    fig = plt.figure()
+    frame = pd.DataFrame({"a": [1]})
+    shown = Shown()
+    shown.markdown("### heading")
+    shown.text("printed line")
+    shown.table(frame)
+    shown.figure(fig)
+    shown._ipython_display_()
+    assert [type(v).__name__ for v in shown_items] == ["Markdown", "DataFrame", "Figure"]
+    assert shown_items[0].data == "### heading" and shown_items[2] is fig
+    assert capsys.readouterr().out == "printed line\n"
+    assert fig.number not in plt.get_fignums()  # closed: the inline backend will not show it again
+    assert "### heading" in str(shown) and "printed line" in str(shown)
