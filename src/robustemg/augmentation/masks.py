@@ -88,7 +88,7 @@ Size = int | tuple[int, int]
 
 
 def _positive(value: object) -> bool:
-    return isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= 1
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and bool(value >= 1)
 
 
 def _check_size(size: Size, name: str = "size") -> Size:

@@ -17,12 +17,13 @@ file's first bytes, not from its extension.
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 import h5py
 import numpy as np
@@ -134,6 +135,19 @@ class _Source:
 
     def close(self) -> None:  # pragma: no cover - overridden
         pass
+
+    # What each format implements (_Hdf5Source, _V5Source).
+    def names(self) -> list[str]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def emg_samples(self, name: str) -> int:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def vector(self, name: str) -> np.ndarray:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def read(self, name: str, start: int, stop: int) -> np.ndarray:  # pragma: no cover - overridden
+        raise NotImplementedError
 
     def __enter__(self) -> _Source:
         return self
@@ -593,7 +607,7 @@ def _segment_table(
 
 
 def open_subject(
-    path: str | Path,
+    path: str | os.PathLike[str],
     *,
     duration_s: float = 1.2,
     context_s: float = 0.0,
@@ -642,7 +656,7 @@ def open_subject(
 
 
 def load_subject(
-    path: str | Path,
+    path: str | os.PathLike[str],
     *,
     duration_s: float = 1.2,
     context_s: float = 0.0,
@@ -665,7 +679,7 @@ def load_subject(
 
     Parameters
     ----------
-    path : str or Path
+    path : str or path-like
         ``sN.mat``, MATLAB v7.3 (HDF5) or v5; the format is read from the file.
     duration_s : float
         Labelled length of each segment (the paper's 1.2 s transient window).
@@ -740,12 +754,22 @@ def subject_files(folder: str | Path) -> dict[int, Path]:
     return dict(sorted(found.items()))
 
 
+class _LoadKwargs(TypedDict, total=False):
+    """The keyword arguments :func:`load_database` passes on to :func:`load_subject`."""
+
+    duration_s: float
+    context_s: float
+    labels: Literal["adjusted", "cue"]
+    fs: float | None
+    geometry: ArrayGeometry | None
+
+
 def load_database(
     folder: str | Path,
     *,
     subjects: Iterable[int] | None = None,
     exclude: Iterable[int] = (5,),
-    **load_kwargs: object,
+    **load_kwargs: Unpack[_LoadKwargs],
 ) -> dict[int, Segments]:
     """Load several subjects of the database.
 

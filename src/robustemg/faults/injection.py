@@ -93,6 +93,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import cached_property
+from typing import Any, overload
 
 import numpy as np
 import scipy.signal
@@ -254,7 +255,9 @@ class FaultRanges:
         unknown = sorted(set(values) - valid)
         if unknown:
             raise ValueError(f"{name}: unknown key(s) {unknown}; valid keys: {', '.join(sorted(valid))}")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()})
+        # Any: the values come from a user's file; __post_init__ checks each one.
+        kwargs: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
+        return cls(**kwargs)
 
 
 @dataclass
@@ -290,6 +293,12 @@ def _check_mask(mask: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     return mask
 
 
+@overload
+def _check_derivation(derivation: None, n: int) -> None: ...
+@overload
+def _check_derivation(derivation: np.ndarray, n: int) -> np.ndarray: ...
+@overload
+def _check_derivation(derivation: np.ndarray | None, n: int) -> np.ndarray | None: ...
 def _check_derivation(derivation: np.ndarray | None, n: int) -> np.ndarray | None:
     if derivation is None:
         return None

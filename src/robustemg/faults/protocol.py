@@ -700,7 +700,11 @@ def run_fault_protocol(cfg: dict, run, model: Decoder, banks: MaskBanks, *, logg
     if groups is not None:
         # A source with test sessions: the fault table is the run's own session (its acc_<rate>),
         # raw and prepared test segments selected alike (both in file order).
-        index = groups[source.primary_group(data, int(cfg["subject"]), train_session=cfg.get("session"))]
+        primary = source.primary_group(data, int(cfg["subject"]), train_session=cfg.get("session"))
+        if primary is None:
+            raise ValueError(f"source {data['source']!r}: test_groups gave groups {sorted(groups)} "
+                             "but primary_group gave None; expected the group whose scores are the run's")
+        index = groups[primary]
         prepared = replace(prepared, test=prepared.test.select(index))
         raw_test = raw_test.select(index)
     derivation = recording_derivation(cfg)

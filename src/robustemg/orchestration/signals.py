@@ -45,7 +45,7 @@ def terminate_as_interrupt() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    raised = []
+    raised: list[int] = []
 
     def handler(signum: int, frame: object) -> None:
         if raised:

@@ -22,7 +22,7 @@ import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypedDict, Unpack
 
 import numpy as np
 import scipy.signal
@@ -52,6 +52,16 @@ _FLAT_STD = 1e-12
 #: the per-read overhead is amortised (larger chunks buy little speed for
 #: their memory; bench/bench_memory.py measures it).
 DEFAULT_CHUNK_SEGMENTS = 16
+
+
+class FilterKwargs(TypedDict):
+    """The filter's keyword arguments of :func:`bandpass` (:attr:`PreparedSubject.filter_kwargs`)."""
+
+    low_hz: float
+    high_hz: float
+    order: int
+    notch_hz: float | None
+    notch_q: float
 
 
 def bandpass_sos(
@@ -344,7 +354,7 @@ class PreparedSubject:
     notch_q: float = 30.0
 
     @property
-    def filter_kwargs(self) -> dict[str, float | int | None]:
+    def filter_kwargs(self) -> FilterKwargs:
         """The filter's keyword arguments of :func:`bandpass`, to filter more data the same way."""
         return {"low_hz": self.low_hz, "high_hz": self.high_hz, "order": self.order,
                 "notch_hz": self.notch_hz, "notch_q": self.notch_q}
@@ -397,7 +407,7 @@ def _normalise_in_place(
     return mean, std
 
 
-def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: float) -> np.ndarray:
+def _filtered(segments: Segments, index: np.ndarray, fs: float, **band: Unpack[FilterKwargs]) -> np.ndarray:
     """Band-passed, context-cropped emg of ``segments[index]``, a block of segments at a time."""
     n_out = segments.labelled_samples
     grid = segments.emg.shape[-2:]
@@ -505,8 +515,8 @@ def load_prepared_subject(
     ):
         raise ValueError(f"chunk_segments={chunk_segments}: expected a positive integer")
     chunk_segments = int(chunk_segments)
-    band = {"low_hz": low_hz, "high_hz": high_hz, "order": order,
-            "notch_hz": notch_hz, "notch_q": notch_q}
+    band: FilterKwargs = {"low_hz": low_hz, "high_hz": high_hz, "order": order,
+                          "notch_hz": notch_hz, "notch_q": notch_q}
     path = Path(path)
     with (opener or open_subject)(
         path, duration_s=duration_s, context_s=context_s, labels=labels, fs=fs, subject=subject

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterable
 
 import numpy as np
 import pandas as pd
@@ -115,7 +116,7 @@ def augmentation_label(value: object) -> str:
     return key.capitalize()
 
 
-def augmentation_order(values: object) -> list[str]:
+def augmentation_order(values: Iterable[object]) -> list[str]:
     """Canonical keys in table order: rates ascending, then ``"combined"``, then the rest sorted."""
     keys = {augmentation_key(v) for v in values}
     rates = sorted((k for k in keys if _numeric(k) is not None), key=float)

@@ -795,7 +795,9 @@ def simulate_recording(
 def _collect(s: _Settings) -> dict[str, np.ndarray]:
     n_total = _n_total(s)
     variables = emg_variables(settings_geometry(s.seed, **_kwargs(s)))
-    out = {name: np.empty((s.cols, s.rows, n_total), dtype=np.float32) for name in variables}
+    out: dict[str, np.ndarray] = {
+        name: np.empty((s.cols, s.rows, n_total), dtype=np.float32) for name in variables
+    }
     label_names = ("class", "repetition", "adjusted_class", "adjusted_repetition")
     out.update({name: np.zeros((1, n_total)) for name in label_names})
     out["force"] = np.empty((N_FORCE, n_total))
@@ -1006,12 +1008,12 @@ def written_by_simulator(path: str | Path) -> bool:
     return isinstance(meta, dict) and meta.get("generator") == __name__
 
 
-def file_contacts(path: str | Path, first: Sequence[int] | np.ndarray, n_samples: int) -> np.ndarray | None:
+def file_contacts(path: str | os.PathLike[str], first: Sequence[int] | np.ndarray, n_samples: int) -> np.ndarray | None:
     """The contacts behind segments of a subject file this simulator wrote, from the settings it stores.
 
     Parameters
     ----------
-    path : str or Path
+    path : str or path-like
         A subject file.
     first, n_samples
         The segments, as :class:`robustemg.data.SegmentTable` gives them

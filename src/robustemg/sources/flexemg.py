@@ -25,7 +25,7 @@ import os
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
@@ -76,6 +76,10 @@ def check_run_subject(subject: Any, train_session: Any) -> tuple[int, int]:
     return int(subject), int(train_session)
 
 
+@overload
+def test_repetition(session: int, trial: int) -> int: ...
+@overload
+def test_repetition(session: int, trial: np.ndarray) -> np.ndarray: ...
 def test_repetition(session: int, trial: np.ndarray | int) -> np.ndarray | int:
     """The ``repetition`` of a test trial in the prepared segments: ``100 * session + trial``."""
     return 100 * session + trial
@@ -98,17 +102,21 @@ class FlexEMGReader:
                  include_rest: bool, test_sessions: tuple[int, ...], subject_name: str | None) -> None:
         subject, train_session = check_run_subject(subject, train_session)
         self.path = Path(root)
-        parts = [(fx.read_session(root, subject, train_session, "train", trim_s=trim_s,
-                                  context_s=context_s, include_rest=include_rest), None)]
+        # (a session's trials, its test session number; None for the training session)
+        parts: list[tuple[fx.FlexSession, int | None]] = [
+            (fx.read_session(root, subject, train_session, "train", trim_s=trim_s,
+                             context_s=context_s, include_rest=include_rest), None)
+        ]
         for session in test_sessions:
             parts.append((fx.read_session(root, subject, session, "test", trim_s=trim_s,
                                           context_s=context_s, include_rest=include_rest), session))
         self.sessions = [p for p, _ in parts]
-        self._emg = np.concatenate([p.emg for p, _ in parts])[:, None]  # (n, 1 grid, n_samples, 16, 4)
+        emg = np.concatenate([p.emg for p, _ in parts])[:, None]  # (n, 1 grid, n_samples, 16, 4)
+        self._emg: np.ndarray | None = emg  # None once closed
         repetition = np.concatenate(
             [p.trial if s is None else test_repetition(s, p.trial) for p, s in parts]
         )
-        n_samples = self._emg.shape[2]
+        n_samples = emg.shape[2]
         context = parts[0][0].context_samples
         self.table = SegmentTable(
             gesture=np.concatenate([p.gesture for p, _ in parts]),
@@ -136,6 +144,8 @@ class FlexEMGReader:
         index = np.asarray(index, dtype=np.int64).reshape(-1)
         if index.size and not (0 <= index.min() and index.max() < self.table.n_segments):
             raise ValueError(f"index: expected positions in 0..{self.table.n_segments - 1}")
+        if self._emg is None:
+            raise ValueError(f"{self.path}: read after close(); expected an open reader")
         if out is None:
             return self._emg[index].copy()
         out[...] = self._emg[index]

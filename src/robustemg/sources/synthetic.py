@@ -132,8 +132,8 @@ class SyntheticSource(Source):
         contacts = file_contacts(path, table.first[index], table.n_samples)
         if contacts is None:
             return None
-        order = geometry.channel_order or "column-major"
-        order = order if isinstance(order, str) else np.asarray(order)
+        channel_order = geometry.channel_order or "column-major"
+        order = channel_order if isinstance(channel_order, str) else np.asarray(channel_order)
         if contacts.shape != raw_test.emg.shape or not np.array_equal(
             differentiate(contacts, channel_order=order), raw_test.emg
         ):

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -74,6 +74,11 @@ class _PatchDataset(Dataset):
     Subclasses define ``_radix`` (the mixed-radix shape of the item space),
     ``_gather`` and ``_labels``.
     """
+
+    # Set by each subclass's __init__: the item space's mixed-radix shape, and the
+    # strided view of the fault pool's segments (None without a pool).
+    _radix: tuple[int, ...]
+    _fault_view: np.ndarray | None
 
     def __init__(
         self,
@@ -147,9 +152,10 @@ class _PatchDataset(Dataset):
                 )
         self.faults = faults
         # The batch is only multiplied by a mask when one of its copies drops something.
-        self._copy_dropped = masks.reshape(masks.shape[0], -1).any(
+        # cast: any(axis=1) of a 2-D array is an array (numpy's stubs allow a scalar).
+        self._copy_dropped = cast(np.ndarray, masks.reshape(masks.shape[0], -1).any(
             axis=1
-        )  # (n_copies, G*s*s) -> (n_copies,)
+        ))  # (n_copies, G*s*s) -> (n_copies,)
         self.epoch = 0
 
     # ------------------------------------------------------------------ sizes
@@ -221,6 +227,14 @@ class _PatchDataset(Dataset):
         return idx
 
     # ------------------------------------------------------------------ batches
+
+    def _gather(self, where: ItemIndex, view: np.ndarray | None = None) -> np.ndarray:
+        """The patches of items ``where`` (from ``view``, default the segments' strided view)."""
+        raise NotImplementedError  # pragma: no cover - each subclass has its own
+
+    def _labels(self, where: ItemIndex) -> np.ndarray:
+        """The gesture labels of items ``where``."""
+        raise NotImplementedError  # pragma: no cover - each subclass has its own
 
     def _batch_masks(self, idx: np.ndarray, copy: np.ndarray, epoch: int) -> np.ndarray | None:
         """Masks of the batch, bool (B, n_grids, s, s), or None if nothing is dropped."""

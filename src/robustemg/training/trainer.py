@@ -31,12 +31,14 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 import torch
-from torch import nn
+
+if TYPE_CHECKING:
+    from ..models.base import WindowModel
 
 __all__ = ["TrainConfig", "Trainer", "resolve_device", "EpochMetrics"]
 
@@ -153,7 +155,7 @@ class Trainer:
 
     Parameters
     ----------
-    model : nn.Module
+    model : WindowModel
         A model with ``forward``, ``forward_windows`` and ``loss`` (cross-entropy
         for :class:`~robustemg.models.CNN3D`, margin loss for
         :class:`~robustemg.models.CapsNet3D`).
@@ -173,7 +175,7 @@ class Trainer:
 
     def __init__(
         self,
-        model: nn.Module,
+        model: WindowModel,
         config: TrainConfig,
         *,
         window_samples: int,

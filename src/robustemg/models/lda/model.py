@@ -38,7 +38,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import pandas as pd
@@ -423,8 +423,10 @@ class LDADecoder(ClosedFormDecoder):
             zc_threshold=float(arrays["zc_threshold"]),
             ssc_threshold=float(arrays["ssc_threshold"]),
             shrinkage=None if np.isnan(shrinkage) else shrinkage,
-            # Files written before the patch was a setting hold the paper's 6x6.
-            patch=tuple(int(n) for n in arrays["patch"]) if "patch" in arrays else PATCH_SIZE,
+            # Files written before the patch was a setting hold the paper's 6x6. cast: the
+            # (rows, cols) pair save_npz wrote; __init__'s patch_shape checks it is one.
+            patch=cast(tuple[int, int], tuple(int(n) for n in arrays["patch"]))
+            if "patch" in arrays else PATCH_SIZE,
         )
         model.set_fitted(arrays["coef"], arrays["intercept"], arrays["feature_scale"])
         return model
