@@ -613,7 +613,8 @@ class Grid:
 
     def run_config(self, key: RunKey) -> dict[str, Any]:
         """The fully resolved, JSON-able config of one run (``per_model`` settings applied)."""
-        cfg = copy.deepcopy(self.per_model.get(key.model, self.settings))
+        # The sections, then the run's own keys (model, augmentation, subject, ...) beside them.
+        cfg: dict[str, Any] = copy.deepcopy(self.per_model.get(key.model, self.settings))
         cfg.update(model=key.model, augmentation=key.augmentation, subject=key.subject)
         _fault_settings_for(cfg)
         if key.session is not None:  # absent otherwise: configs and hashes of session-less grids unchanged

@@ -166,7 +166,9 @@ def mask_credentials(text: str, secrets: Iterable[str] = ()) -> str:
 
 def has_credentials(uri: str | None) -> bool:
     """Whether ``uri`` holds a password (user info or a ``password=`` query), i.e. is secret."""
-    return bool(uri) and mask_credentials(uri) != uri
+    if not uri:
+        return False
+    return mask_credentials(uri) != uri
 
 
 def uri_password(uri: str) -> str | None:
@@ -251,8 +253,8 @@ def _file_lock(path: Path) -> Iterator[None]:
 def _root_cause(err: BaseException) -> str:
     """The innermost error's message, first line, cut to a readable length."""
     seen = err
-    while seen.__cause__ is not None or seen.__context__ is not None:
-        seen = seen.__cause__ or seen.__context__
+    while (inner := seen.__cause__ or seen.__context__) is not None:
+        seen = inner
     if type(seen).__module__.startswith("sqlalchemy"):  # "(sqlite3.OperationalError) msg [SQL: ...]"
         seen = getattr(seen, "orig", None) or seen
     text = str(seen).strip().splitlines()[0] if str(seen).strip() else type(seen).__name__

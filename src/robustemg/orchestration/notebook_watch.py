@@ -72,6 +72,7 @@ def finish_run(run_id: str, tracking_uri: str, notebook: Path | None) -> str:
     client = make_client(tracking_uri)
     nb = wait_for_final_notebook(notebook) if notebook is not None else None
     if nb is not None:
+        assert notebook is not None  # nb was read from it (None without one), just above
         # Named after the input notebook, as a grid run's copy is (train_evaluate.ipynb).
         name = Path(nb.metadata.get("papermill", {}).get("input_path") or notebook).name
         with tempfile.TemporaryDirectory(prefix="robustemg-watch-") as tmp:

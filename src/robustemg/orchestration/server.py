@@ -441,7 +441,7 @@ def _launch(
         uri, host=host, port=port, artifacts_destination=destination, workers=workers, extra_args=extra_args
     )
     temporary = log_path is None
-    if temporary:
+    if log_path is None:
         handle, name = tempfile.mkstemp(prefix=f"mlflow-server-{port}-", suffix=".log")
         os.close(handle)
         path = Path(name)

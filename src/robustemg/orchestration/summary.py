@@ -145,6 +145,14 @@ def _empty_per_mask() -> pd.DataFrame:
     )})
 
 
+def _key_session(grid: Grid, key: RunKey) -> int:
+    """The training session of a run of a grid with a session axis."""
+    if key.session is None:
+        raise ValueError(f"{grid.path}: run {key.name} has no session; expected one in a grid with a "
+                         "'session' axis")
+    return int(key.session)
+
+
 def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridResults:
     """Collect the finished runs of ``grid`` and their per-mask accuracies.
 
@@ -176,7 +184,8 @@ def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridRes
                     client, [experiment.experiment_id], "tags.kind = 'run' and attributes.status = 'FINISHED'"
                 )
     # Newest first, so the first match per (key, hash) is the latest run.
-    latest: dict[tuple[str, str, str, str], Run] = {}
+    # (model, augmentation, subject, session, param_hash) tags -> run; a tag may be missing
+    latest: dict[tuple[str | None, str | None, str | None, str, str | None], Run] = {}
     for run in runs:
         tags = run.data.tags
         ident = (tags.get("model"), tags.get("augmentation"), tags.get("subject"), tags.get("session", ""),
@@ -198,9 +207,10 @@ def load_grid_results(grid: Grid, *, tracking_uri: str | None = None) -> GridRes
     frame.insert(2, "subject", pd.Series([int(k.subject) for k, _ in chosen], dtype="int64"))
     frame.insert(3, "run_key", [k.name for k, _ in chosen])
     if "session" in grid.axes:
-        frame.insert(3, "train_session", pd.Series([int(k.session) for k, _ in chosen], dtype="int64"))
+        frame.insert(3, "train_session", pd.Series([_key_session(grid, k) for k, _ in chosen], dtype="int64"))
 
     if chosen:
+        assert client is not None  # runs (hence chosen) stay empty when no store was opened
         with tempfile.TemporaryDirectory() as tmp:
             parts = []
             for i, (key, run) in enumerate(chosen):

@@ -12,6 +12,7 @@ figure. Without ``ax`` a new pyplot figure is made, so that notebooks show it wi
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -61,7 +62,9 @@ def _single_ax(ax: Axes | None, figsize: tuple[float, float]) -> tuple[Figure, A
     if ax is None:
         fig = plt.figure(figsize=figsize, layout="constrained")
         return fig, fig.add_subplot()
-    return ax.figure, ax
+    # cast: the caller's Axes' figure, a Figure unless the caller drew the Axes on a
+    # SubFigure (then that is returned as it is, as _axes_grid does; not a pyplot figure).
+    return cast(Figure, ax.figure), ax
 
 
 def _axes_grid(
@@ -191,7 +194,7 @@ def plot_rate_boxes(
     for position, rate in zip(positions, rates, strict=True):
         if rate in comparisons.index:
             top = float(np.max(samples[rate]))
-            ax.text(position, top + 0.02, comparisons.loc[rate, "marker"], ha="center", va="bottom")
+            ax.text(float(position), top + 0.02, comparisons.loc[rate, "marker"], ha="center", va="bottom")
     ax.set_xticks(positions, [rate_label(r) for r in rates])
     ax.set_xlabel("test dropout rate")
     if unit == UNIT_SUBJECT:
@@ -425,6 +428,8 @@ def plot_rms_heatmaps(
             panel.set_title(f"gesture {g + 1}, {grid_names[k]}", fontsize="small")
             panel.set_xticks([])
             panel.set_yticks([])
+    # Drawn: shown is non-empty (checked above) and a grid of no column fails in _axes_grid.
+    assert image is not None
     fig.colorbar(image, ax=list(axes.ravel()), label="RMS", shrink=0.8)
     return fig
 
