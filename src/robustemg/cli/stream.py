@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from robustemg.cli.common import (
     EXIT_OK,
@@ -189,25 +189,28 @@ def _stream(args: argparse.Namespace) -> int:
     from ..realtime import StreamingDecoder, replay
 
     cfg, build_model, source = _stream_model(args)
-    offset = args.offset if args.offset in ("center", "centre") else tuple(
+    # cast: a (row, col) pair as the help says; StreamingDecoder's resolve_offsets checks it is one.
+    offset = args.offset if args.offset in ("center", "centre") else cast(tuple[int, int], tuple(
         int(v) for v in args.offset.split(",")
-    )
+    ))
     torch.set_num_threads(args.threads)
     name = cfg["model"]
     run = load_run_data(cfg, keep_segments=True)  # the raw test segments are replayed
+    segments = run.segments
+    assert segments is not None  # keep_segments=True loads them
     model = build_model(run)
     pre = cfg["preprocess"]
     decoder = StreamingDecoder(
-        model, fs=run.segments.fs, mean=run.prepared.mean, std=run.prepared.std, offset=offset,
+        model, fs=segments.fs, mean=run.prepared.mean, std=run.prepared.std, offset=offset,
         low_hz=pre["low_hz"], high_hz=pre["high_hz"], order=pre["order"],
         window_samples=run.window_samples, step_samples=run.step_samples,
     )
-    test = run.segments.select(np.flatnonzero(np.isin(run.segments.repetition, pre["test_repetitions"])))
+    test = segments.select(np.flatnonzero(np.isin(segments.repetition, pre["test_repetitions"])))
     if args.segments:
         test = test.select(np.arange(min(args.segments, test.n_segments)))
-    period_ms = 1e3 * run.step_samples / run.segments.fs
+    period_ms = 1e3 * run.step_samples / segments.fs
     print(f"{name} from {source}; subject {cfg['subject']}: {test.n_segments} raw test "
-          f"segments of {test.n_samples} samples at {run.segments.fs:g} Hz; window "
+          f"segments of {test.n_samples} samples at {segments.fs:g} Hz; window "
           f"{run.window_samples}, step {run.step_samples} ({period_ms:.2f} ms); speed {args.speed:g}")
     if args.fault is not None:
         return _stream_fault(args, cfg, run, model, decoder, test)

@@ -13,7 +13,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, TypedDict, cast
 
 import numpy as np
 import pandas as pd
@@ -215,9 +215,11 @@ def load_run_data(cfg: dict[str, Any], *, keep_segments: bool = False) -> RunDat
         seconds["load"] = time.perf_counter() - t1
     fs = prepared.train.fs
     declared = run_geometry(cfg)
-    if prepared.train.geometry.grid_shape != declared.grid_shape:
+    held = prepared.train.geometry
+    assert held is not None  # Segments.__post_init__ infers one when none is given
+    if held.grid_shape != declared.grid_shape:
         raise ValueError(
-            f"{path}: holds {prepared.train.geometry.describe()} but data source "
+            f"{path}: holds {held.describe()} but data source "
             f"{data['source']!r} declares {declared.describe()}"
         )
     window_samples, step_samples = window_params(
@@ -284,6 +286,14 @@ def _split_validation(cfg: dict[str, Any], train: Segments) -> tuple[Segments, S
     return train.select_repetitions(fit_reps), train.select_repetitions(val_reps)
 
 
+class _DatasetGeometry(TypedDict):
+    """The window and patch keywords every dataset of a run takes."""
+
+    window_samples: int
+    step_samples: int
+    patch_size: tuple[int, int]
+
+
 def build_loaders(
     cfg: dict[str, Any], run: RunData, banks: augment.MaskBanks
 ) -> tuple[datasets.BatchLoader, datasets.BatchLoader | None]:
@@ -306,7 +316,9 @@ def build_loaders(
         online = None
     pool = fault_pool(cfg, run, fit) if spec.faults else None
     offsets = run_offsets(cfg, cfg["augment"]["train_offsets"])
-    geometry = {"window_samples": run.window_samples, "step_samples": run.step_samples, "patch_size": run.patch}
+    geometry: _DatasetGeometry = {
+        "window_samples": run.window_samples, "step_samples": run.step_samples, "patch_size": run.patch,
+    }
     train_ds: datasets.SegmentDataset | datasets.SpanDataset | datasets.WindowDataset
     if train_cfg["mode"] == "sequence":
         train_ds = datasets.SegmentDataset(fit, masks=masks, offsets=offsets, online=online, faults=pool, **geometry)
@@ -518,14 +530,14 @@ def clean_offset_table(
     grid = run.prepared.test.emg.shape[-2:]
     offsets = augment.resolve_offsets(run_offsets(cfg, "all"), grid, run.patch)
     centre = tuple(augment.resolve_offsets("center", grid, run.patch)[0])
-    protocol = {"window_samples": run.window_samples, "step_samples": run.step_samples,
-                "rates": [0.0], "progress": False}
     rows = []
     for name, index in groups.items():
         test = run.prepared.test.select(index)
         for r, c in offsets:
             one = evaluate_dropout(model, test, banks, offsets=[(r, c)],
-                                   batch_size=cfg["evaluate"]["batch_size"], **protocol)
+                                   batch_size=cfg["evaluate"]["batch_size"],
+                                   window_samples=run.window_samples, step_samples=run.step_samples,
+                                   rates=[0.0], progress=False)
             rows.append({"test_session": int(name), "row": int(r), "col": int(c),
                          "centre": (int(r), int(c)) == centre,
                          "accuracy": float(one.per_mask["accuracy"].iloc[0]),
@@ -560,6 +572,9 @@ def score_centre_trained_twin(
     twin = make_model(twin_cfg, run)
     train_model(twin_cfg, run, twin, banks, progress=progress)
     groups = source.test_groups(cfg["data"], int(cfg["subject"]), run.prepared.test)
+    if groups is None:
+        raise ValueError(f"source {cfg['data']['source']!r}: test_groups gave None for a run scored by "
+                         "test group; expected the groups the protocol was scored on")
     rows = clean_offset_table(twin_cfg, run, twin, banks, groups)
     protocol.per_offset = pd.concat([protocol.per_offset, rows], ignore_index=True)
     return rows
@@ -592,6 +607,9 @@ class GroupedProtocolResult(ProtocolResult):
 
     @property
     def accuracy_by_rate(self) -> dict[float, float]:
+        if self.primary is None:
+            raise ValueError("GroupedProtocolResult.primary is None; expected the primary group "
+                             "(GroupedProtocolResult.combine sets it)")
         return self.accuracy_by_group[self.primary]
 
     @property
@@ -632,7 +650,7 @@ def log_run(
     per_mask = per_mask[["model", "augmentation", "subject", *(["test_session"] if grouped else []),
                          "rate", "mask", "accuracy", "n_windows"]]
     logger.log_metrics({rate_metric_name(r): a for r, a in protocol.accuracy_by_rate.items()})
-    if grouped:  # e.g. acc_10_test3: each test session's mean at each rate
+    if isinstance(protocol, GroupedProtocolResult):  # e.g. acc_10_test3: each test session's mean at each rate
         logger.log_metrics({f"{rate_metric_name(r)}_test{g}": a
                             for g, by_rate in protocol.accuracy_by_group.items() for r, a in by_rate.items()})
     logger.log_metrics(
@@ -643,7 +661,7 @@ def log_run(
         }
     )
     logger.log_dataframe(per_mask, "results/per_mask.csv")
-    if grouped and protocol.per_offset is not None:
+    if isinstance(protocol, GroupedProtocolResult) and protocol.per_offset is not None:
         logger.log_dataframe(protocol.per_offset.assign(model=cfg["model"], augmentation=cfg["augmentation"]),
                              "results/per_offset.csv")
     logger.log_dataframe(history, "results/history.csv")

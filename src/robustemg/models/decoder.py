@@ -98,6 +98,9 @@ class Decoder(nn.Module):
     forward_windows(x_seq, window_samples, step_samples) -> scores
         Every sliding window of whole segments: ``x_seq`` (batch, n_grids, n_samples, p, q)
         -> (batch, n_windows, n_outputs).
+    loss(scores, target) -> loss
+        The training loss of scores (..., n_outputs) against class indices (...), for a
+        decoder trained by gradient descent (``closed_form`` False).
     predict(scores) -> classes
         (..., n_outputs) -> (...) int64, the argmax.
     check_window_geometry(window_samples, step_samples)
@@ -123,6 +126,9 @@ class Decoder(nn.Module):
     def forward_windows(
         self, x_seq: torch.Tensor, window_samples: int, step_samples: int
     ) -> torch.Tensor:
+        raise NotImplementedError
+
+    def loss(self, scores: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
     @staticmethod

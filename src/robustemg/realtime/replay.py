@@ -36,7 +36,7 @@ class ReplayReport:
 
     step_ms: np.ndarray
     late_steps: int
-    segments: object  # pandas.DataFrame
+    segments: pd.DataFrame
 
     def percentiles(self) -> dict[str, float]:
         """``p50, p90, p99, max`` of the step times in ms."""

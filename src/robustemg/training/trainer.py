@@ -38,7 +38,7 @@ import pandas as pd
 import torch
 
 if TYPE_CHECKING:
-    from ..models.base import WindowModel
+    from ..models.decoder import Decoder
 
 __all__ = ["TrainConfig", "Trainer", "resolve_device", "EpochMetrics"]
 
@@ -155,7 +155,7 @@ class Trainer:
 
     Parameters
     ----------
-    model : WindowModel
+    model : Decoder
         A model with ``forward``, ``forward_windows`` and ``loss`` (cross-entropy
         for :class:`~robustemg.models.CNN3D`, margin loss for
         :class:`~robustemg.models.CapsNet3D`).
@@ -175,7 +175,7 @@ class Trainer:
 
     def __init__(
         self,
-        model: WindowModel,
+        model: Decoder,
         config: TrainConfig,
         *,
         window_samples: int,
