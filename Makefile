@@ -32,9 +32,10 @@ demo-real: $(STAMP)
 	$(PY) -m robustemg grid params/flexemg_cpu.yaml
 	$(PY) -m robustemg summary params/flexemg_cpu.yaml
 
-## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included.
+## Every test, the end-to-end ones (notebooks, grids, clusters, servers) included; ends with
+## the 30 slowest (the suite's budget is watched from these lines in CI's log).
 test: $(STAMP)
-	$(PY) -m pytest -n auto --dist loadgroup
+	$(PY) -m pytest -n auto --dist loadgroup --durations=30
 
 ## The quick tests (not marked slow), spread over every core by pytest-xdist.
 test-fast: $(STAMP)
