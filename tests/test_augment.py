@@ -322,3 +322,17 @@ def test_online_masks_validate():
         OnlineMasks(seed=-1)
     with pytest.raises(ValueError, match="epoch"):
         OnlineMasks().masks(-1, [0], 2)
+
+
+def test_counter_hash_is_splitmix64_and_keys_nest_seed_epoch_item():
+    from robustemg.augmentation.counter_hash import item_keys, mix64, unit_uniform
+
+    # splitmix64's published first outputs from state 0 (state advanced by the golden increment).
+    state = np.array([0, 0x9E3779B97F4A7C15, 2 * 0x9E3779B97F4A7C15 % 2**64], dtype=np.uint64)
+    assert [hex(int(v)) for v in mix64(state)] == ["0xe220a8397b1dcdaf", "0x6e789e6aa1b965f4", "0x6c45d188009454f"]
+    items = np.array([0, 1, 5], dtype=np.int64)
+    by_hand = mix64(mix64(mix64(np.full(1, 7 ^ 3, dtype=np.uint64)) ^ np.uint64(2)) ^ items.astype(np.uint64))
+    assert np.array_equal(item_keys(7, 2, items, salt=3), by_hand)
+    assert not np.array_equal(item_keys(7, 2, items), item_keys(7, 2, items, salt=3))
+    u = unit_uniform(np.array([0, 2**64 - 1], dtype=np.uint64))
+    assert u[0] == 0.0 and u[1] == 1.0 - 2.0**-53

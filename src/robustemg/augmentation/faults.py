@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .masks import _mix64, _uniform
+from .counter_hash import item_keys, mix64, unit_uniform
 
 __all__ = ["FaultPool"]
 
@@ -82,11 +82,9 @@ class FaultPool:
         """
         items = np.asarray(items, dtype=np.int64)
         # Salted apart from the online masks' stream, so the two are never the same draw.
-        key = _mix64(np.full(1, self.seed, dtype=np.uint64) ^ np.uint64(0xFA017A06))
-        key = _mix64(key ^ np.uint64(epoch))
-        keys = _mix64(key ^ items.astype(np.uint64))  # (n_items,)
-        hit = _uniform(keys) < self.probability
-        slot = np.minimum((_uniform(_mix64(keys ^ np.uint64(1))) * self.n_slots).astype(np.int64),
+        keys = item_keys(self.seed, epoch, items, salt=0xFA017A06)  # (n_items,)
+        hit = unit_uniform(keys) < self.probability
+        slot = np.minimum((unit_uniform(mix64(keys ^ np.uint64(1))) * self.n_slots).astype(np.int64),
                           self.n_slots - 1)
         return np.where(hit, slot, -1)
 

@@ -32,6 +32,7 @@ from fractions import Fraction
 import numpy as np
 
 from ..core.names import AUGMENTATIONS
+from .counter_hash import GOLDEN, item_keys, mix64, unit_uniform
 
 __all__ = [
     "TEST_RATES",
@@ -701,22 +702,6 @@ def training_masks(spec: str | float | AugmentationSpec, banks: MaskBanks) -> np
 
 # ----------------------------------------------------------------------------- online
 
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-
-
-def _mix64(z: np.ndarray) -> np.ndarray:
-    """splitmix64 finaliser: a bijective avalanche hash of uint64 values."""
-    z = z + _GOLDEN
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-def _uniform(bits: np.ndarray) -> np.ndarray:
-    """Top 53 bits of uint64 hashes as floats in [0, 1)."""
-    return (bits >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
-
-
 @dataclass(frozen=True)
 class OnlineMasks:
     """A fresh ring mask for every item of every epoch, as a pure function of (seed, epoch, item).
@@ -766,14 +751,12 @@ class OnlineMasks:
         items = np.asarray(items, dtype=np.int64)
         if items.size and items.min() < 0:
             raise ValueError(f"items must be non-negative item indices, got min {items.min()}")
-        key = _mix64(np.full(1, self.seed, dtype=np.uint64))
-        key = _mix64(key ^ np.uint64(epoch))
-        return _mix64(key ^ items.astype(np.uint64))  # (n_items,)
+        return item_keys(self.seed, epoch, items)  # (n_items,)
 
     def rate_index(self, epoch: int, items: np.ndarray) -> np.ndarray:
         """Index into ``rates`` of each item's rate, int64 ``(n_items,)``."""
         keys = self._item_keys(epoch, items)
-        picks = np.floor(_uniform(keys) * len(self.rates)).astype(np.int64)
+        picks = np.floor(unit_uniform(keys) * len(self.rates)).astype(np.int64)
         return np.minimum(picks, len(self.rates) - 1)
 
     def masks(self, epoch: int, items: np.ndarray, n_grids: int) -> np.ndarray:
@@ -798,8 +781,8 @@ class OnlineMasks:
         n_cells = self.shape[0] * self.shape[1]
         # Lane 0 picked the rate; lanes 1.. give one key per (grid, electrode).
         lanes = np.arange(1, 1 + n_draw_grids * n_cells, dtype=np.uint64)
-        bits = _mix64(keys[:, None] ^ (lanes * _GOLDEN))  # (n, n_draw_grids * n_cells)
-        cell_keys = _uniform(bits).reshape(-1, n_draw_grids, n_cells)  # (n, G', rows*cols)
+        bits = mix64(keys[:, None] ^ (lanes * GOLDEN))  # (n, n_draw_grids * n_cells)
+        cell_keys = unit_uniform(bits).reshape(-1, n_draw_grids, n_cells)  # (n, G', rows*cols)
         drawn = _masks_from_keys(cell_keys, counts[:, None, :], self.size)  # (n, G', rows, cols)
         return np.ascontiguousarray(
             np.broadcast_to(drawn, (drawn.shape[0], n_grids, *drawn.shape[2:]))
