@@ -32,6 +32,35 @@ __all__ = ["MaskSource", "QualityEvent", "StreamingQuality"]
 
 log = logging.getLogger("robustemg.realtime.quality")
 
+try:  # The kernel behind scipy.signal.sosfilt: on a 20-sample chunk its argument checks and axis
+    # moves cost three times the filtering (private; sosfilt itself is the fallback).
+    from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel
+except ImportError:  # pragma: no cover - another scipy layout
+    _sosfilt_kernel = None
+
+
+def _sosfilt_inplace(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> None:
+    """Filter each row of ``x`` in place, its state ``zi`` carried in place.
+
+    Parameters
+    ----------
+    sos : ndarray, shape (n_sections, 6)
+        C-contiguous float64.
+    x : ndarray of float64, shape (n_signals, n_samples)
+        C-contiguous; overwritten by the filtered signal.
+    zi : ndarray of float64, shape (n_signals, n_sections, 2)
+        C-contiguous; the state before ``x``, overwritten by the state after it.
+
+    The same numbers as ``scipy.signal.sosfilt(sos, x, axis=-1, zi=...)`` (which calls the
+    kernel on these very layouts).
+    """
+    if _sosfilt_kernel is not None:
+        _sosfilt_kernel(sos, x, zi)
+        return
+    y, zf = scipy.signal.sosfilt(sos, x, axis=-1, zi=np.moveaxis(zi, 1, 0))
+    x[...] = y
+    zi[...] = np.moveaxis(zf, 0, 1)
+
 
 @dataclass(frozen=True)
 class QualityEvent:
@@ -122,8 +151,10 @@ class StreamingQuality:
         self.shape = tuple(monitor.shape)
         self.window_samples = monitor.window_samples
         self.on_change = on_change
-        # The monitor's causal filters, in the order of QualityMonitor.features.
-        self._sos = (monitor._band, monitor._low, monitor._clean)
+        # The monitor's causal filters, in the order of QualityMonitor.features (the kernel
+        # wants them C-contiguous float64).
+        self._sos = tuple(np.ascontiguousarray(sos, dtype=np.float64)
+                          for sos in (monitor._band, monitor._low, monitor._clean))
         self.reset()
 
     def reset(self) -> None:
@@ -134,13 +165,18 @@ class StreamingQuality:
         segments instead carries the latches from one segment to the next).
         """
         g, r, c = self.shape
-        self._zi: list[np.ndarray] | None = None  # per filter (sections, 1, G, R, C, 2)
-        # The window in progress: its raw samples and their three filtered versions, a list of
-        # pieces each (1, G, R, C, n), and which samples were non-finite.
-        self._pending: list[list[np.ndarray]] = [[] for _ in range(1 + len(self._sos))]
+        n_ch, w = g * r * c, self.window_samples
+        # Each filter's state, (channels, sections, 2): the layout of scipy's kernel, kept from
+        # chunk to chunk (None until the first sample starts it).
+        self._zi: list[np.ndarray] | None = None
+        # The window in progress: its raw samples and their three filtered versions, time last,
+        # (4, G, R, C, W) -- the layout np.concatenate of (G, R, C, n) pieces along time gives, so
+        # the window's reductions add in the same order as before -- filled up to _pending_n.
+        self._window = np.empty((1 + len(self._sos), g, r, c, w))
         self._pending_n = 0
         self._pending_nonfinite = np.zeros((1, g, r, c), dtype=bool)
-        self._hold = np.zeros((1, g, r, c))  # last finite sample of each channel
+        self._hold = np.zeros((g, r, c))  # last finite sample of each channel
+        self._n_ch = n_ch
         self._prev_low_mean: np.ndarray | None = None
         self._state = self.monitor.score_state(1)
         self.bad = np.zeros(self.shape, dtype=bool)
@@ -172,30 +208,28 @@ class StreamingQuality:
         n = x.shape[1]
         self.events = []
         masks = np.empty((n, *self.shape), dtype=bool)
-        x_t = np.moveaxis(x, 1, -1)[None]  # (1, G, R, C, n): time last, as QualityMonitor._causal
+        if n == 0:
+            return masks
+        x_t = np.moveaxis(x, 1, -1)  # (G, R, C, n): time last, as QualityMonitor._causal
         nonfinite = ~np.isfinite(x_t)
-        if nonfinite.any():
+        any_nonfinite = bool(nonfinite.any())
+        if any_nonfinite:
             x_t = hold_nonfinite(x_t, axis=-1, hold=self._hold)
         x_t = x_t.astype(np.float64, copy=False)
-        if n:
-            self._hold = x_t[..., -1]
+        self._hold = x_t[..., -1].copy()  # a copy: the caller may reuse its chunk's buffer
+        if self._zi is None:
+            # Started at the stream's first sample, as QualityMonitor._causal starts a segment's.
+            first = x_t[..., 0].reshape(-1, 1, 1)
+            self._zi = [scipy.signal.sosfilt_zi(sos)[None] * first for sos in self._sos]
         done = 0
         w = self.window_samples
-        if n and self._zi is None:
-            # Started at the stream's first sample, as QualityMonitor._causal starts a segment's.
-            self._zi = [scipy.signal.sosfilt_zi(sos)[:, None, None, None, None, :] * x_t[None, ..., :1]
-                        for sos in self._sos]
         while done < n:
             take = min(n - done, w - self._pending_n)
-            piece = x_t[..., done : done + take]
             # Filtered as the samples arrive (the state carried: the same numbers as one pass over
             # the recording), so a window's end pays for its features and decision only.
-            self._pending[0].append(piece)
-            for i, sos in enumerate(self._sos):
-                y, zf = scipy.signal.sosfilt(sos, piece, axis=-1, zi=self._zi[i])  # type: ignore[index]
-                self._zi[i] = zf  # type: ignore[index]
-                self._pending[i + 1].append(y)
-            self._pending_nonfinite |= nonfinite[..., done : done + take].any(axis=-1)
+            self._filter(x_t[..., done : done + take])
+            if any_nonfinite:
+                self._pending_nonfinite |= nonfinite[..., done : done + take].any(axis=-1)
             self._pending_n += take
             masks[done : done + take] = self.bad  # the last decision holds until a window ends
             done += take
@@ -204,16 +238,30 @@ class StreamingQuality:
                 self._decide()
         return masks
 
+    def _filter(self, piece: np.ndarray) -> None:
+        """Write ``piece`` (G, R, C, n) and its three filtered versions into the window in progress.
+
+        One scratch array holds the four (a broadcast copy), the filters run in place on its rows
+        (scipy's kernel wants each signal's samples contiguous), and one assignment stores it:
+        six NumPy calls a chunk where ``scipy.signal.sosfilt`` made about forty.
+        """
+        g, r, c, take = piece.shape
+        at = self._pending_n
+        scratch = np.empty((len(self._sos) + 1, self._n_ch, take))
+        scratch.reshape(-1, g, r, c, take)[:] = piece
+        for i, (sos, zi) in enumerate(zip(self._sos, self._zi, strict=True)):  # type: ignore[arg-type]
+            _sosfilt_inplace(sos, scratch[i + 1], zi)
+        self._window[..., at : at + take] = scratch.reshape(-1, g, r, c, take)
+
     def _decide(self) -> None:
         """Score the complete window in ``_pending`` and update the flags."""
         monitor = self.monitor
-        raw, band, low, clean = (monitor._windows(np.moveaxis(np.concatenate(parts, axis=-1), -1, 2))
-                                 for parts in self._pending)  # each (1, 1, G, W, R, C)
+        raw, band, low, clean = (monitor._windows(np.moveaxis(part[None], -1, 2))
+                                 for part in self._window)  # each (1, 1, G, W, R, C), views
         f = monitor._window_features(raw, band, low, clean, prev_low_mean=self._prev_low_mean)
         self._prev_low_mean = f["_low_mean"][:, -1]
         report = monitor.decide(f, self._pending_nonfinite[:, None], self._state)  # (1, 1, G, R, C) flags
-        self._pending = [[] for _ in self._pending]
-        self._pending_n = 0
+        self._pending_n = 0  # (the features are copies: the window's buffer is free again)
         self._pending_nonfinite = np.zeros_like(self._pending_nonfinite)
         bad = report.bad[0, 0]
         criterion = report.criterion[0, 0]
