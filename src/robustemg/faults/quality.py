@@ -378,9 +378,10 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
             total[tuple(dst)] += xl[tuple(src)]
             count[tuple(dst)] += live[tuple(src)]
     # Where no neighbour is live, nothing was added: the total is already the 0 wanted.
-    # (The division runs in float64, as the int64 count makes it, and rounds to the total's type:
-    # what a masked ``np.divide(..., out=total, where=count > 0)`` computed, without its slow loop.)
-    mean = (total / np.maximum(count, 1)).astype(total.dtype, copy=False)
+    # (The division runs in the total's type: for float32, the float64 quotient an int64 count
+    # made, rounded to float32, is the float32 quotient -- a double rounding is exact for a
+    # division when 53 >= 2 * 24 + 2 bits -- without a float64 copy of the window.)
+    mean = total / np.maximum(count, 1).astype(total.dtype)
     return mean, np.broadcast_to(count, shape)
 
 
@@ -444,6 +445,7 @@ class QualityMonitor:
         self._fit_bad: np.ndarray | None = None
         self._fit_masked: np.ndarray | None = None
         self._fit_code: np.ndarray | None = None
+        self._spectral_cache: dict[tuple[int, float], tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
 
     # -- features
     def _causal(self, sos: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -482,12 +484,13 @@ class QualityMonitor:
         before the first (a stream's last window; None: the first window has none, its step is 0).
         A window's features depend on nothing else, so a stream scoring one window at a time
         (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers."""
-        th = self.thresholds
-        centred = raw - raw.mean(axis=3, keepdims=True)
+        raw_mean = raw.mean(axis=3, keepdims=True)  # each mean once: the same numbers as each use's own
+        centred = raw - raw_mean
         feats = {"raw_std": centred.std(axis=3)}
         band_rms = np.sqrt(np.mean(band**2, axis=3))
         feats["band_rms"] = band_rms
-        low_c = low - low.mean(axis=3, keepdims=True)
+        low_mean = low.mean(axis=3, keepdims=True)
+        low_c = low - low_mean
         # Drift and motion within the window: the low-passed signal's change, not its level.
         feats["low_freq"] = np.sqrt(np.mean(low_c**2, axis=3)) / (band_rms + 1e-12)
         # Longest run at the window's extreme value.
@@ -496,37 +499,59 @@ class QualityMonitor:
         at = ((raw == ext) | (raw == mn)) & (ext > mn)
         feats["clip_run"] = _longest_run(at, axis=3) / self.fs
         # Spectrum of the window (Hann), shares of the band's power.
-        spec = np.abs(np.fft.rfft(centred * np.hanning(raw.shape[3])[:, None, None], axis=3)) ** 2
-        freqs = np.fft.rfftfreq(raw.shape[3], 1.0 / self.fs)
-        in_band = (freqs >= th.low_hz) & (freqs <= th.high_hz)
-        hum = np.zeros_like(freqs, dtype=bool)
-        for h in (1, 3, 5):
-            hum |= np.abs(freqs - h * self.mains_hz_) <= max(th.mains_width_hz, self.fs / raw.shape[3])
-        total = np.tensordot(spec, in_band.astype(float), axes=([3], [0]))
-        hum_power = np.tensordot(spec, (hum & in_band).astype(float), axes=([3], [0]))
+        hann, in_band, hum_band, norm = self._spectral_weights(raw.shape[3])
+        spec = np.abs(np.fft.rfft(centred * hann, axis=3)) ** 2
+        total = np.tensordot(spec, in_band, axes=([3], [0]))
+        hum_power = np.tensordot(spec, hum_band, axes=([3], [0]))
         # Hum RMS in mV (Parseval with the Hann window's power), judged against the
         # channel's own training hum, which an attached contact keeps small.
-        norm = (np.hanning(raw.shape[3]) ** 2).sum() * raw.shape[3] / 2
         feats["powerline"] = np.sqrt(hum_power / norm)
         feats["powerline_share"] = hum_power / (total + 1e-30)
         # A jump of the low-passed signal (within the window and from the last window's mean), against
         # the grid's median jump in the same window: a motion burst moves one contact by mV while the
         # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
-        low_mean = low.mean(axis=3)
+        low_mean = low_mean[:, :, :, 0]
         step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None])
         low_var = low_c.var(axis=3)
         jump = np.sqrt(low_var + step**2)
-        feats["jump"] = jump / (np.median(jump, axis=(-2, -1), keepdims=True) + 1e-12)
+        feats["jump"] = jump / (_grid_median_plain(jump) + 1e-12)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
         # What the array criteria's running statistics are made of (per window).
-        feats["_raw_mean"] = raw.mean(axis=3)
-        feats["_low_mean"] = low.mean(axis=3)
+        feats["_raw_mean"] = raw_mean[:, :, :, 0]
+        feats["_low_mean"] = low_mean
         feats["_low_var"] = low_var
         feats["_hum_power"] = hum_power
         feats["_band_power"] = total
         feats["_clean_power"] = np.mean(clean**2, axis=3)
         feats["_clean"] = clean.astype(np.float32)
         return feats
+
+    def _spectral_weights(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """What a window of ``n`` samples' spectral features weigh it by, computed once per ``n``.
+
+        Returns
+        -------
+        hann : ndarray, shape (n, 1, 1)
+            The Hann window, to multiply the (..., n, R, C) window by.
+        in_band, hum_band : ndarray of float, shape (n // 2 + 1,)
+            1 on the rfft bins of the band (``low_hz`` to ``high_hz``), and of the hum bands
+            within it (``mains_width_hz``, or a bin, around the mains and its 3rd and 5th
+            harmonics), else 0.
+        norm : float
+            The Hann window's power times ``n / 2`` (Parseval: the hum's power to its RMS).
+        """
+        cache = self._spectral_cache
+        key = (n, self.mains_hz_)  # the mains is found at fit: a refit may change it
+        if key not in cache:
+            th = self.thresholds
+            freqs = np.fft.rfftfreq(n, 1.0 / self.fs)
+            in_band = (freqs >= th.low_hz) & (freqs <= th.high_hz)
+            hum = np.zeros_like(freqs, dtype=bool)
+            for h in (1, 3, 5):
+                hum |= np.abs(freqs - h * self.mains_hz_) <= max(th.mains_width_hz, self.fs / n)
+            norm = float((np.hanning(n) ** 2).sum() * n / 2)
+            cache[key] = (np.hanning(n)[:, None, None], in_band.astype(float), (hum & in_band).astype(float), norm)
+        return cache[key]
 
     def _neighbour_scores(
         self, band: np.ndarray, live: np.ndarray, *, closest: bool = True
@@ -547,14 +572,16 @@ class QualityMonitor:
         nearest = np.full(own.shape, np.inf)
         # Each direction on the channels that have that neighbour only (slices, not zero-padded
         # copies of the whole window: the same numbers at those channels, a stream's cost halved).
+        # A pair's RMS difference is the same either way round (x - y squares to (y - x)**2 exactly):
+        # one per axis, divided by each end's own RMS.
         for axis in (-2, -1):
-            for shift in (1, -1):
-                dst = [slice(None)] * band.ndim
-                src = [slice(None)] * band.ndim
-                dst[axis], src[axis] = (slice(1, None), slice(0, -1)) if shift == 1 else (slice(0, -1), slice(1, None))
+            hi = [slice(None)] * band.ndim
+            lo = [slice(None)] * band.ndim
+            hi[axis], lo[axis] = slice(1, None), slice(0, -1)
+            pair = rms(band[tuple(hi)] - band[tuple(lo)])
+            for dst in (hi, lo):  # the channel below (right of) its neighbour, then above (left of) it
                 here = tuple(dst[:3] + dst[4:])  # the same channels without the window's time axis
-                diff = rms(band[tuple(dst)] - band[tuple(src)]) / own[here]
-                nearest[here] = np.minimum(nearest[here], diff)
+                nearest[here] = np.minimum(nearest[here], pair / own[here])
         return disagree, nearest, level
 
     # -- the array's statistics
@@ -994,16 +1021,25 @@ def _grid_nanmedian(a: np.ndarray) -> np.ndarray:
     All-NaN slices give NaN (without nanmedian's warning).
     """
     a = np.asarray(a)
+    flat = np.sort(a.reshape(-1, a.shape[-2] * a.shape[-1]), axis=-1)  # NaN sort last
+    count = flat.shape[-1] - np.isnan(flat).sum(axis=-1)
+    # The two middle values of the count finite ones (the same one where the count is odd); with
+    # none finite, index -1 picks a NaN (the last), so the median is NaN without a test.
+    rows = np.arange(flat.shape[0])
+    med = (flat[rows, (count - 1) // 2] + flat[rows, count // 2]) / 2.0
+    return med.reshape(*a.shape[:-2], 1, 1)
+
+
+def _grid_median_plain(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=(-2, -1), keepdims=True)``, the same numbers with a tenth of its calls.
+
+    The sorted values of each grid, the two middle ones summed and halved (as ``np.median``
+    averages them); NaN where the grid has one (``np.median`` propagates NaN).
+    """
     flat = np.sort(a.reshape(*a.shape[:-2], -1), axis=-1)  # NaN sort last
-    count = (~np.isnan(flat)).sum(axis=-1, keepdims=True)
-    high = count // 2
-    low = np.where(count % 2 == 1, high, high - 1)
-    last = flat.shape[-1] - 1
-    rows = flat.reshape(-1, flat.shape[-1])
-    at = np.arange(rows.shape[0])
-    pick = lambda i: rows[at, np.clip(i, 0, last).ravel()].reshape(count.shape)  # noqa: E731
-    med = (pick(low) + pick(high)) / 2.0
-    med = np.where(count > 0, med, np.nan)
+    n = flat.shape[-1]
+    med = (flat[..., (n - 1) // 2] + flat[..., n // 2]) / 2.0 if n % 2 == 0 else flat[..., n // 2] * 1.0
+    med = np.where(np.isnan(flat[..., -1]), np.nan, med)
     return med.reshape(*a.shape[:-2], 1, 1)
 
 
