@@ -363,25 +363,36 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
     shape = np.broadcast_shapes(np.shape(live), np.shape(x))
     live = np.asarray(live, dtype=bool)
     live = live.reshape((1,) * (len(shape) - live.ndim) + live.shape)
-    xl = np.where(live, x, 0.0)
-    total = np.zeros(xl.shape, dtype=np.result_type(xl.dtype, np.float32))
+    x = np.asarray(x)
+    rows, cols = shape[-2:]
+    # Each grid row padded with a zero column, the grid flattened: the 4 neighbours are then the
+    # flat signal shifted by +-(cols + 1) and +-1 (a shift across a row's end reads the pad),
+    # four long contiguous additions where shifted slices of (R, C) made inner loops of C.
+    # Summed in the same order as before (above, below, left, right, from 0): an added pad
+    # (+0) changes no sum (a sum started at +0 is never -0), so the totals are the same bits.
+    dtype = np.result_type(x.dtype, np.float32)
+    padded = np.zeros((*shape[:-1], cols + 1), dtype=dtype)
+    np.copyto(padded[..., :cols], x, where=live, casting="unsafe")  # the dead and the pads stay 0
+    flat = padded.reshape(*shape[:-2], rows * (cols + 1))
+    total_p = np.zeros(padded.shape, dtype=dtype)
+    tf = total_p.reshape(flat.shape)
+    k = cols + 1
+    tf[..., k:] += flat[..., :-k]
+    tf[..., :-k] += flat[..., k:]
+    tf[..., 1:] += flat[..., :-1]
+    tf[..., :-1] += flat[..., 1:]
+    total = total_p[..., :cols]
     # Counted on the mask's own shape: a mask without a time axis is not summed once per sample.
     count = np.zeros(live.shape, dtype=np.int64)
-    for axis in (-2, -1):
-        for shift in (1, -1):
-            src = [slice(None)] * xl.ndim
-            dst = [slice(None)] * xl.ndim
-            if shift == 1:
-                src[axis], dst[axis] = slice(0, -1), slice(1, None)
-            else:
-                src[axis], dst[axis] = slice(1, None), slice(0, -1)
-            total[tuple(dst)] += xl[tuple(src)]
-            count[tuple(dst)] += live[tuple(src)]
+    count[..., 1:, :] += live[..., :-1, :]
+    count[..., :-1, :] += live[..., 1:, :]
+    count[..., :, 1:] += live[..., :, :-1]
+    count[..., :, :-1] += live[..., :, 1:]
     # Where no neighbour is live, nothing was added: the total is already the 0 wanted.
     # (The division runs in the total's type: for float32, the float64 quotient an int64 count
     # made, rounded to float32, is the float32 quotient -- a double rounding is exact for a
     # division when 53 >= 2 * 24 + 2 bits -- without a float64 copy of the window.)
-    mean = total / np.maximum(count, 1).astype(total.dtype)
+    mean = total / np.maximum(count, 1).astype(dtype)
     return mean, np.broadcast_to(count, shape)
 
 
@@ -478,12 +489,14 @@ class QualityMonitor:
         )
 
     def _window_features(self, raw: np.ndarray, band: np.ndarray, low: np.ndarray, clean: np.ndarray,
-                         prev_low_mean: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                         prev_low_mean: np.ndarray | None = None, *, keep_clean: bool = True) -> dict[str, np.ndarray]:
         """The features of whole windows, each (S, N, G, W, R, C): raw, band-passed, low-passed and
         the array criteria's band. ``prev_low_mean`` (S, G, R, C): the low-passed mean of the window
         before the first (a stream's last window; None: the first window has none, its step is 0).
         A window's features depend on nothing else, so a stream scoring one window at a time
-        (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers."""
+        (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers.
+        ``keep_clean`` False: no ``_clean`` (the array criteria's band-passed windows in float32,
+        which only :meth:`fit` reads)."""
         raw_mean = raw.mean(axis=3, keepdims=True)  # each mean once: the same numbers as each use's own
         centred = raw - raw_mean
         feats = {"raw_std": centred.std(axis=3)}
@@ -523,7 +536,8 @@ class QualityMonitor:
         feats["_hum_power"] = hum_power
         feats["_band_power"] = total
         feats["_clean_power"] = np.mean(clean**2, axis=3)
-        feats["_clean"] = clean.astype(np.float32)
+        if keep_clean:
+            feats["_clean"] = clean.astype(np.float32)
         return feats
 
     def _spectral_weights(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -554,18 +568,24 @@ class QualityMonitor:
         return cache[key]
 
     def _neighbour_scores(
-        self, band: np.ndarray, live: np.ndarray, *, closest: bool = True
+        self, band: np.ndarray, live: np.ndarray, *, closest: bool = True, band_c: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
         """Disagreement with the live-neighbour mean, the closest neighbour's relative difference,
         and the interpolation's RMS (the activity level the disagreement is judged at).
 
-        band : (S, N, G, W, R, C); live : (S, N, G, R, C).
+        band : (S, N, G, W, R, C); live : (S, N, G, R, C); band_c : ``np.ascontiguousarray(band)``
+        (a caller's second call reuses it).
         """
         live_w = live[:, :, :, None]  # (S, N, G, 1, R, C)
-        interp, count = live_neighbour_mean(band, live_w)
+        # The interpolation in C order (the grid innermost): its shifted sums run along rows, and
+        # its RMS over time adds the windows' samples in the order it always did (the order of a
+        # reduction follows the memory layout: a C-order array's is sequential in time).
+        if band_c is None:
+            band_c = np.ascontiguousarray(band)
+        interp, count = live_neighbour_mean(band_c, live_w)
         rms = lambda a: np.sqrt(np.mean(a**2, axis=3))  # noqa: E731
         level = rms(interp)
-        disagree = np.where(count[:, :, :, 0] > 0, rms(band - interp) / (level + 1e-12), np.nan)
+        disagree = np.where(count[:, :, :, 0] > 0, rms(band_c - interp) / (level + 1e-12), np.nan)
         if not closest:
             return disagree, None, level
         own = rms(band) + 1e-12
@@ -947,7 +967,8 @@ class QualityMonitor:
         first = np.where(nonfinite, nonfinite_code, first)
         # Drifting channels and the channels held bad from the fit are no one's interpolation.
         live = (first == 0) & ~drifting & ~excl
-        disagree, closest, level = self._neighbour_scores(band, live)
+        band_c = np.ascontiguousarray(band)  # both passes' interpolation (see _neighbour_scores)
+        disagree, closest, level = self._neighbour_scores(band, live, band_c=band_c)
         which = (level[None] > self._level_edges[:, None, None]).sum(axis=0)  # (S, N, G, R, C)
         limit = np.choose(which, self._neighbour_by_level)  # the reference at each window's level
         neighbour = live & (disagree > th.neighbour_ratio * limit)
@@ -963,7 +984,7 @@ class QualityMonitor:
             loudest_nb = np.zeros_like(ratio1)
             for nb, ok in _neighbour_views(ratio1):
                 loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
-            disagree2, _, _ = self._neighbour_scores(band, live2, closest=False)
+            disagree2, _, _ = self._neighbour_scores(band, live2, closest=False, band_c=band_c)
             first_stands = neighbour & (ratio1 > loudest_nb)
         else:
             # No suspect: the second pass's interpolation is the first's (the same numbers; a
@@ -1100,6 +1121,13 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     out_shape = a.shape[:axis] + a.shape[axis + 1 :]
     if n == 0:
         return np.zeros(out_shape, dtype=np.int64)
+    # No two Trues in a row anywhere (a window's extreme is usually one sample): every run is 1
+    # long, and the longest is whether there is one.
+    ahead = [slice(None)] * a.ndim
+    behind = [slice(None)] * a.ndim
+    ahead[axis], behind[axis] = slice(1, None), slice(0, -1)
+    if not (a[tuple(ahead)] & a[tuple(behind)]).any():
+        return a.any(axis=axis).astype(np.int64)
     # Each sample's distance to the last False at or before it is the run it ends (0 at a False);
     # accumulated along the axis in place (no moved copy: the inner axes stay contiguous).
     index = np.arange(n).reshape((n,) + (1,) * (a.ndim - axis % a.ndim - 1))
@@ -1144,15 +1172,21 @@ class _Trail:
     def __init__(self, span: int):
         self.span = int(span)
         self.seen = 0  # windows before the current call
-        self._carry: dict[str, np.ndarray] = {}  # each sum's last value, (S, ...)
-        self._history: dict[str, np.ndarray] = {}  # each sum's last `span` values, (S, <=span, ...)
+        self._carry: dict[str, np.ndarray] = {}  # each sum's last value, (S, 1, ...)
+        # Each sum's last `span` values, (S, <=span, ...), in order; or, once a call of one window
+        # has come (a stream's), a ring (S, span, ...) with window w's value in slot w % span, so
+        # a window costs one slot's write and not a copy of the whole history.
+        self._history: dict[str, np.ndarray] = {}
+        self._ring: set[str] = set()
 
     def __call__(self, key: str, a: np.ndarray) -> np.ndarray:
         """Means over windows (w - span, w] of ``a`` (S, N, ...), fewer at the start: causal."""
+        if a.shape[1] == 1:
+            return self._one(key, a)
         n, L = a.shape[1], self.span
         carry = self._carry.get(key, np.zeros_like(a[:, :1]))
         cs = np.cumsum(np.concatenate([carry, a], axis=1), axis=1)[:, 1:]  # 0 + a0 == a0: exact
-        past = self._history.get(key, cs[:, :0])
+        past = self._ordered(key, cs[:, :0])
         full = np.concatenate([past, cs], axis=1)
         h = past.shape[1]
         out = cs.copy()
@@ -1163,6 +1197,34 @@ class _Trail:
         self._history[key] = full[:, -L:]
         count = np.minimum(np.arange(self.seen + 1, self.seen + n + 1), L)
         return out / count.reshape(1, -1, *([1] * (a.ndim - 2)))
+
+    def _ordered(self, key: str, empty: np.ndarray) -> np.ndarray:
+        """The history of ``key`` in window order (``empty`` where there is none yet)."""
+        past = self._history.get(key, empty)
+        if key in self._ring:
+            self._ring.discard(key)
+            h = min(self.seen, self.span)
+            past = past[:, np.arange(self.seen - h, self.seen) % self.span]
+        return past
+
+    def _one(self, key: str, a: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` of one window (S, 1, ...): the same numbers, the history a ring."""
+        L, w = self.span, self.seen
+        carry = self._carry.get(key)
+        cs = (0.0 + a) if carry is None else carry + a  # np.cumsum's second value of [carry (0 at first), a]
+        if key not in self._ring:
+            past = self._ordered(key, cs[:, :0])
+            ring = np.zeros((a.shape[0], L, *a.shape[2:]), dtype=cs.dtype)
+            h = past.shape[1]
+            ring[:, np.arange(w - h, w) % L] = past
+            self._history[key] = ring
+            self._ring.add(key)
+        ring = self._history[key]
+        slot = w % L
+        out = cs - ring[:, slot : slot + 1] if w >= L else cs  # window w - span's sum is in the slot
+        ring[:, slot] = cs[:, 0]
+        self._carry[key] = cs
+        return out / min(w + 1, L)
 
     def advance(self, n: int) -> None:
         """The call's ``n`` windows are done (every sum of them has been taken)."""

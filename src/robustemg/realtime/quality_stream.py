@@ -258,7 +258,7 @@ class StreamingQuality:
         monitor = self.monitor
         raw, band, low, clean = (monitor._windows(np.moveaxis(part[None], -1, 2))
                                  for part in self._window)  # each (1, 1, G, W, R, C), views
-        f = monitor._window_features(raw, band, low, clean, prev_low_mean=self._prev_low_mean)
+        f = monitor._window_features(raw, band, low, clean, prev_low_mean=self._prev_low_mean, keep_clean=False)
         self._prev_low_mean = f["_low_mean"][:, -1]
         report = monitor.decide(f, self._pending_nonfinite[:, None], self._state)  # (1, 1, G, R, C) flags
         self._pending_n = 0  # (the features are copies: the window's buffer is free again)
