@@ -125,6 +125,7 @@ bins) unless set; :attr:`QualityMonitor.mains_hz_` holds it.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import asdict, dataclass, fields
 
@@ -396,22 +397,86 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
     return mean, np.broadcast_to(count, shape)
 
 
-def _neighbour_views(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """For each of the 4 directions: (neighbour value, neighbour exists) arrays of x's shape."""
+def _loudest_neighbour(x: np.ndarray) -> np.ndarray:
+    """The largest of each channel's 4-neighbours' values on its grid (0 where larger), x (..., R, C) >= 0."""
+    out = np.zeros_like(x)
+    for dst, src in (((slice(1, None), slice(None)), (slice(0, -1), slice(None))),
+                     ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),
+                     ((slice(None), slice(1, None)), (slice(None), slice(0, -1))),
+                     ((slice(None), slice(0, -1)), (slice(None), slice(1, None)))):
+        here = out[(Ellipsis, *dst)]
+        np.maximum(here, x[(Ellipsis, *src)], out=here)
+    return out
+
+
+def _beside(changed: np.ndarray) -> np.ndarray:
+    """The channels (..., R, C) with a 4-neighbour in ``changed``."""
+    out = np.zeros_like(changed)
+    out[..., 1:, :] |= changed[..., :-1, :]
+    out[..., :-1, :] |= changed[..., 1:, :]
+    out[..., :, 1:] |= changed[..., :, :-1]
+    out[..., :, :-1] |= changed[..., :, 1:]
+    return out
+
+
+@functools.cache
+def _neighbour_table(rows: int, cols: int) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]:
+    """For each 4-neighbour, in the order live_neighbour_mean adds them (above, below, left,
+    right): its row and column of each channel (R, C) (clipped to the grid), and whether it is
+    on the grid."""
+    r, c = np.indices((rows, cols))
     out = []
-    for axis in (-2, -1):
-        for shift in (1, -1):
-            nb = np.zeros_like(x)
-            ok = np.zeros(x.shape[-2:], dtype=bool)
-            src = [slice(None)] * x.ndim
-            dst = [slice(None)] * x.ndim
-            if shift == 1:
-                src[axis], dst[axis] = slice(0, -1), slice(1, None)
-            else:
-                src[axis], dst[axis] = slice(1, None), slice(0, -1)
-            nb[tuple(dst)] = x[tuple(src)]
-            ok[tuple(dst[-2:])] = True
-            out.append((nb, ok))
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        rr, cc = r + dr, c + dc
+        inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+        out.append((np.clip(rr, 0, rows - 1), np.clip(cc, 0, cols - 1), inside))
+    return tuple(out)
+
+
+def _redo_disagreement(band_c: np.ndarray, live2: np.ndarray, changed: np.ndarray,
+                       disagree: np.ndarray) -> np.ndarray:
+    """The disagreement of :meth:`QualityMonitor._neighbour_scores` with ``live2``, from one
+    with ``live2 | changed``: recomputed at the channels beside a ``changed`` one, kept elsewhere
+    (their live neighbours, hence their numbers, are the same).
+
+    Parameters
+    ----------
+    band_c : ndarray of float32, shape (S, N, G, W, R, C), C order
+        The band-passed windows.
+    live2, changed : ndarray of bool, shape (S, N, G, R, C)
+        The second pass's live channels, and the first pass's live channels it dropped.
+    disagree : ndarray, shape (S, N, G, R, C)
+        The first pass's disagreement.
+
+    Returns
+    -------
+    ndarray, shape (S, N, G, R, C)
+        The same numbers as the whole second pass: each redone channel's interpolation summed
+        in live_neighbour_mean's order, its RMS over time in the window's order (a (W, k)
+        C-order array's sum over time adds in time order, as the (..., W, R, C) window's does;
+        k >= 2, as a single column's would be summed pairwise).
+    """
+    redo = _beside(changed)
+    if not redo.any():
+        return disagree
+    w_len, rows, cols = band_c.shape[-3:]
+    at = np.nonzero(redo)
+    if at[0].size == 1:
+        at = tuple(np.repeat(i, 2) for i in at)
+    *head, r, c = at
+    total = np.zeros((r.size, w_len), dtype=band_c.dtype)
+    count = np.zeros(r.size, dtype=np.int64)
+    for nb_r, nb_c, inside in _neighbour_table(rows, cols):
+        rr, cc = nb_r[r, c], nb_c[r, c]
+        ok = inside[r, c] & live2[(*head, rr, cc)]
+        total += np.where(ok[:, None], band_c[(*head, slice(None), rr, cc)], 0.0)
+        count += ok
+    interp = np.ascontiguousarray((total / np.maximum(count, 1).astype(band_c.dtype)[:, None]).T)  # (W, k)
+    own = np.ascontiguousarray(band_c[(*head, slice(None), r, c)].T)
+    rms = lambda a: np.sqrt(_mean(a**2, 0))  # noqa: E731
+    level = rms(interp)
+    out = disagree.copy()
+    out[at] = np.where(count > 0, rms(own - interp) / (level + 1e-12), np.nan)
     return out
 
 
@@ -497,25 +562,31 @@ class QualityMonitor:
         (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers.
         ``keep_clean`` False: no ``_clean`` (the array criteria's band-passed windows in float32,
         which only :meth:`fit` reads)."""
-        raw_mean = raw.mean(axis=3, keepdims=True)  # each mean once: the same numbers as each use's own
+        # Each mean once (the same numbers as each use's own), by _mean and _var: np.mean's and
+        # np.var's arithmetic without their Python wrappers (a stream's window pays per call).
+        raw_mean = _mean(raw, 3, keepdims=True)
         centred = raw - raw_mean
-        feats = {"raw_std": centred.std(axis=3)}
-        band_rms = np.sqrt(np.mean(band**2, axis=3))
+        feats = {"raw_std": np.sqrt(_var(centred, 3))}
+        band_rms = np.sqrt(_mean(band**2, 3))
         feats["band_rms"] = band_rms
-        low_mean = low.mean(axis=3, keepdims=True)
+        low_mean = _mean(low, 3, keepdims=True)
         low_c = low - low_mean
         # Drift and motion within the window: the low-passed signal's change, not its level.
-        feats["low_freq"] = np.sqrt(np.mean(low_c**2, axis=3)) / (band_rms + 1e-12)
+        feats["low_freq"] = np.sqrt(_mean(low_c**2, 3)) / (band_rms + 1e-12)
         # Longest run at the window's extreme value.
-        ext = raw.max(axis=3, keepdims=True)
-        mn = raw.min(axis=3, keepdims=True)
+        ext = np.maximum.reduce(raw, axis=3, keepdims=True)
+        mn = np.minimum.reduce(raw, axis=3, keepdims=True)
         at = ((raw == ext) | (raw == mn)) & (ext > mn)
         feats["clip_run"] = _longest_run(at, axis=3) / self.fs
         # Spectrum of the window (Hann), shares of the band's power.
         hann, in_band, hum_band, norm = self._spectral_weights(raw.shape[3])
         spec = np.abs(np.fft.rfft(centred * hann, axis=3)) ** 2
-        total = np.tensordot(spec, in_band, axes=([3], [0]))
-        hum_power = np.tensordot(spec, hum_band, axes=([3], [0]))
+        # np.tensordot(spec, weights, axes=([3], [0])) for both weights: its frequency-last
+        # matrix (the same copy) made once, then its two dot products.
+        lead = spec.shape[:3] + spec.shape[4:]
+        by_freq = spec.transpose(0, 1, 2, 4, 5, 3).reshape(-1, spec.shape[3])
+        total = np.dot(by_freq, in_band).reshape(lead)
+        hum_power = np.dot(by_freq, hum_band).reshape(lead)
         # Hum RMS in mV (Parseval with the Hann window's power), judged against the
         # channel's own training hum, which an attached contact keeps small.
         feats["powerline"] = np.sqrt(hum_power / norm)
@@ -525,7 +596,7 @@ class QualityMonitor:
         # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
         low_mean = low_mean[:, :, :, 0]
         step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None])
-        low_var = low_c.var(axis=3)
+        low_var = _var(low_c, 3)
         jump = np.sqrt(low_var + step**2)
         feats["jump"] = jump / (_grid_median_plain(jump) + 1e-12)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
@@ -535,7 +606,7 @@ class QualityMonitor:
         feats["_low_var"] = low_var
         feats["_hum_power"] = hum_power
         feats["_band_power"] = total
-        feats["_clean_power"] = np.mean(clean**2, axis=3)
+        feats["_clean_power"] = _mean(clean**2, 3)
         if keep_clean:
             feats["_clean"] = clean.astype(np.float32)
         return feats
@@ -547,7 +618,7 @@ class QualityMonitor:
         -------
         hann : ndarray, shape (n, 1, 1)
             The Hann window, to multiply the (..., n, R, C) window by.
-        in_band, hum_band : ndarray of float, shape (n // 2 + 1,)
+        in_band, hum_band : ndarray of float, shape (n // 2 + 1, 1)
             1 on the rfft bins of the band (``low_hz`` to ``high_hz``), and of the hum bands
             within it (``mains_width_hz``, or a bin, around the mains and its 3rd and 5th
             harmonics), else 0.
@@ -564,7 +635,8 @@ class QualityMonitor:
             for h in (1, 3, 5):
                 hum |= np.abs(freqs - h * self.mains_hz_) <= max(th.mains_width_hz, self.fs / n)
             norm = float((np.hanning(n) ** 2).sum() * n / 2)
-            cache[key] = (np.hanning(n)[:, None, None], in_band.astype(float), (hum & in_band).astype(float), norm)
+            cache[key] = (np.hanning(n)[:, None, None], in_band.astype(float)[:, None],
+                          (hum & in_band).astype(float)[:, None], norm)
         return cache[key]
 
     def _neighbour_scores(
@@ -583,7 +655,7 @@ class QualityMonitor:
         if band_c is None:
             band_c = np.ascontiguousarray(band)
         interp, count = live_neighbour_mean(band_c, live_w)
-        rms = lambda a: np.sqrt(np.mean(a**2, axis=3))  # noqa: E731
+        rms = lambda a: np.sqrt(_mean(a**2, 3))  # noqa: E731
         level = rms(interp)
         disagree = np.where(count[:, :, :, 0] > 0, rms(band_c - interp) / (level + 1e-12), np.nan)
         if not closest:
@@ -981,11 +1053,10 @@ class QualityMonitor:
         live2 = live & ~neighbour
         if neighbour.any():
             ratio1 = np.where(neighbour, disagree / (th.neighbour_ratio * limit), 0.0)
-            loudest_nb = np.zeros_like(ratio1)
-            for nb, ok in _neighbour_views(ratio1):
-                loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
-            disagree2, _, _ = self._neighbour_scores(band, live2, closest=False, band_c=band_c)
-            first_stands = neighbour & (ratio1 > loudest_nb)
+            # The second pass's interpolation differs from the first's only beside a suspect:
+            # recomputed there (what _neighbour_scores(band, live2, closest=False) gives).
+            disagree2 = _redo_disagreement(band_c, live2, neighbour, disagree)
+            first_stands = neighbour & (ratio1 > _loudest_neighbour(ratio1))
         else:
             # No suspect: the second pass's interpolation is the first's (the same numbers; a
             # stream's usual window skips half the neighbour work).
@@ -1031,6 +1102,25 @@ class QualityMonitor:
         criterion = np.where(flagged & ~bad, np.where(excl, self._fit_code, drift_code), criterion)
         return QualityReport(bad=bad, fired=fired | drifting | excl, criterion=criterion.astype(np.int8),
                              window_samples=self.window_samples, flagged=flagged)
+
+
+def _mean(a: np.ndarray, axis: int, *, keepdims: bool = False) -> np.ndarray:
+    """``np.mean(a, axis=axis, keepdims=keepdims)`` of a float array: the calls it makes (the sum,
+    then the division by the count as an intp, in place), without its Python wrapper."""
+    total = np.add.reduce(a, axis=axis, keepdims=keepdims)
+    return np.true_divide(total, np.intp(a.shape[axis]), out=total, casting="unsafe")
+
+
+def _var(a: np.ndarray, axis: int) -> np.ndarray:
+    """``np.var(a, axis=axis)`` of a float array: the calls it makes (the mean, the squared
+    deviations in place, their mean), without its Python wrapper."""
+    count = np.intp(a.shape[axis])
+    mean = np.add.reduce(a, axis=axis, keepdims=True)
+    np.true_divide(mean, count, out=mean, casting="unsafe")
+    dev = np.subtract(a, mean)
+    np.square(dev, out=dev)
+    total = np.add.reduce(dev, axis=axis)
+    return np.true_divide(total, count, out=total, casting="unsafe")
 
 
 def _grid_nanmedian(a: np.ndarray) -> np.ndarray:
