@@ -126,7 +126,6 @@ bins) unless set; :attr:`QualityMonitor.mains_hz_` holds it.
 from __future__ import annotations
 
 import functools
-import warnings
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -362,9 +361,14 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
         Live neighbours used.
     """
     shape = np.broadcast_shapes(np.shape(live), np.shape(x))
-    live = np.asarray(live, dtype=bool)
+    mean, count = _neighbour_mean(np.asarray(x), np.asarray(live, dtype=bool), shape)
+    return np.ascontiguousarray(mean), np.broadcast_to(count, shape)
+
+
+def _neighbour_mean(x: np.ndarray, live: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`live_neighbour_mean` of ``x`` and ``live`` broadcast to ``shape``: the mean as a view
+    (C order, each grid row one element longer in memory), the count on ``live``'s own shape."""
     live = live.reshape((1,) * (len(shape) - live.ndim) + live.shape)
-    x = np.asarray(x)
     rows, cols = shape[-2:]
     # Each grid row padded with a zero column, the grid flattened: the 4 neighbours are then the
     # flat signal shifted by +-(cols + 1) and +-1 (a shift across a row's end reads the pad),
@@ -375,14 +379,13 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
     padded = np.zeros((*shape[:-1], cols + 1), dtype=dtype)
     np.copyto(padded[..., :cols], x, where=live, casting="unsafe")  # the dead and the pads stay 0
     flat = padded.reshape(*shape[:-2], rows * (cols + 1))
-    total_p = np.zeros(padded.shape, dtype=dtype)
-    tf = total_p.reshape(flat.shape)
+    total = np.zeros(padded.shape, dtype=dtype)
+    tf = total.reshape(flat.shape)
     k = cols + 1
     tf[..., k:] += flat[..., :-k]
     tf[..., :-k] += flat[..., k:]
     tf[..., 1:] += flat[..., :-1]
     tf[..., :-1] += flat[..., 1:]
-    total = total_p[..., :cols]
     # Counted on the mask's own shape: a mask without a time axis is not summed once per sample.
     count = np.zeros(live.shape, dtype=np.int64)
     count[..., 1:, :] += live[..., :-1, :]
@@ -392,9 +395,11 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
     # Where no neighbour is live, nothing was added: the total is already the 0 wanted.
     # (The division runs in the total's type: for float32, the float64 quotient an int64 count
     # made, rounded to float32, is the float32 quotient -- a double rounding is exact for a
-    # division when 53 >= 2 * 24 + 2 bits -- without a float64 copy of the window.)
-    mean = total / np.maximum(count, 1).astype(dtype)
-    return mean, np.broadcast_to(count, shape)
+    # division when 53 >= 2 * 24 + 2 bits -- without a float64 copy of the window. It runs on
+    # the padded rows, the pads over 1: contiguous.)
+    divisor = np.ones((*live.shape[:-1], cols + 1), dtype=dtype)
+    np.maximum(count, 1, out=divisor[..., :cols], casting="unsafe")
+    return (total / divisor)[..., :cols], count
 
 
 def _loudest_neighbour(x: np.ndarray) -> np.ndarray:
@@ -654,7 +659,7 @@ class QualityMonitor:
         # reduction follows the memory layout: a C-order array's is sequential in time).
         if band_c is None:
             band_c = np.ascontiguousarray(band)
-        interp, count = live_neighbour_mean(band_c, live_w)
+        interp, count = _neighbour_mean(band_c, live_w, band_c.shape)
         rms = lambda a: np.sqrt(_mean(a**2, 3))  # noqa: E731
         level = rms(interp)
         disagree = np.where(count[:, :, :, 0] > 0, rms(band_c - interp) / (level + 1e-12), np.nan)
@@ -781,22 +786,22 @@ class QualityMonitor:
         trial's first 5 s of rest, 10-60x in movement).
         """
         th = self.thresholds
-        code = self._fit_code if self._fit_code is not None else np.zeros(raw_ratio.shape[2:], dtype=np.int8)
         level = med["band_rms"]  # (S, N, G, 1, 1)
         active = level >= th.active_ratio * state.quietest(level)
-        active = np.broadcast_to(active, raw_ratio.shape)
-        band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
         ok = raw_ratio < np.sqrt(th.drift_rms)
-        gate = active
-        for name, fine, gated in (
-            ("flat", raw_ratio > np.sqrt(th.array_flat), active),
-            ("powerline", span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"],
-             np.ones(raw_ratio.shape, dtype=bool)),
-            ("neighbour", (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band)), active),
-        ):
-            here = code == CRITERIA.index(name) + 1
-            ok = np.where(here, fine, ok)
-            gate = np.where(here, gated, gate)
+        gate = np.broadcast_to(active, raw_ratio.shape)
+        # The channels held by another fit criterion than drift (the codes are disjoint; a
+        # criterion no channel has is skipped: where it would change nothing).
+        here = state.fixed.fit_here
+        if "flat" in here:
+            ok = np.where(here["flat"], raw_ratio > np.sqrt(th.array_flat), ok)
+        if "powerline" in here:  # judged at rest too
+            ok = np.where(here["powerline"], span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"], ok)
+            gate = gate | here["powerline"]
+        if "neighbour" in here:
+            band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
+            ok = np.where(here["neighbour"],
+                          (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band)), ok)
         return gate & ok, gate & ~ok
 
     # -- fitting and scoring
@@ -962,6 +967,30 @@ class QualityMonitor:
             held=_Latch(self._fit_bad, n_release(release), n_segments, sequential),
             drifting=_Latch(none, n_release(th.drift_release_s), n_segments, sequential),
             hysteresis=_Hysteresis(th.k, th.n, th.m, (n_segments, *self._fit_bad.shape)),
+            fixed=self._fixed(fit_drift),
+        )
+
+    def _fixed(self, fit_drift: np.ndarray) -> _Fixed:
+        """The per-monitor constants of :meth:`decide` (see :class:`_Fixed`)."""
+        th, ref = self.thresholds, self.reference
+        assert ref is not None and self._fit_code is not None
+        q01 = {k: v[0] for k, v in ref.items()}
+        q99 = {k: v[2] for k, v in ref.items()}
+        here = {name: self._fit_code == CRITERIA.index(name) + 1 for name in ("flat", "powerline", "neighbour")}
+        windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
+        return _Fixed(
+            fit_drift=fit_drift,
+            fit_here={k: v for k, v in here.items() if v.any()},
+            limits={
+                "flat": th.flat_ratio * q01["raw_std"],
+                "powerline": th.powerline_ratio * q99["powerline"],
+                "rms_high": th.rms_high * q99["band_rms"],
+                "rms_low": th.rms_low * q01["band_rms"],
+                "low_freq": th.lf_ratio * q99["low_freq"],
+                "motion": th.motion_ratio * q99["jump"],
+            },
+            low_freq_windows=max(th.m, windows(th.low_freq_hold_s)),
+            motion_windows=windows(th.motion_hold_s),
         )
 
     def decide(self, f: dict[str, np.ndarray], nonfinite: np.ndarray, state: _ScoreState) -> QualityReport:
@@ -981,7 +1010,7 @@ class QualityMonitor:
         QualityReport
             Of these N windows.
         """
-        th, ref = self.thresholds, self.reference
+        th, fixed = self.thresholds, state.fixed
         band = f.pop("_band")
         span = self._span_stats(f, state.trail.span, trail=state.trail)
         excl = self._fit_bad
@@ -994,7 +1023,7 @@ class QualityMonitor:
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
         healthy, against = self._health_evidence(raw_ratio, span, med, state)
         drift_code = np.int8(CRITERIA.index("drift") + 1)
-        fit_drift = self._fit_bad & (self._fit_code == drift_code)
+        fit_drift = fixed.fit_drift
         # Bad at fit: held from the first window until clear evidence of health (release_s of
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
@@ -1011,24 +1040,23 @@ class QualityMonitor:
         hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
             span["mains_share"] >= th.powerline_share)
         band_high = span["band_rms"] >= th.drift_band * med["band_rms"]
-        q01 = {k: v[0] for k, v in ref.items()}
-        q99 = {k: v[2] for k, v in ref.items()}
+        limit_of = fixed.limits
         # The per-channel flat and hum tests also against the grid in the same window: the
         # references are the training session's, and a quieter wearing or a hum on the whole array
         # (another session's mains) is no contact's fault.
         grid_raw, grid_hum = self._grid_median(np.stack([f["raw_std"], f["powerline"]]), excl)
         tests = [
-            ((f["raw_std"] < th.flat_ratio * q01["raw_std"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
+            ((f["raw_std"] < limit_of["flat"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
             f["clip_run"] >= th.clip_run_s,
-            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share)
+            ((f["powerline"] > limit_of["powerline"]) & (f["powerline_share"] > th.powerline_share)
              & (f["powerline"] >= th.powerline_grid * grid_hum))
             | hum_a,
-            f["band_rms"] > th.rms_high * q99["band_rms"],
-            f["band_rms"] < th.rms_low * q01["band_rms"],
+            f["band_rms"] > limit_of["rms_high"],
+            f["band_rms"] < limit_of["rms_low"],
             # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
-            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
+            (f["low_freq"] > limit_of["low_freq"]) & ~drifting,
         ]
-        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~drifting
+        motion = (f["jump"] > th.motion_jump) & (f["jump"] > limit_of["motion"]) & ~drifting
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
@@ -1066,8 +1094,7 @@ class QualityMonitor:
         # session's; after the array is put on again a contact's disagreement shifts by its own
         # impedance (session 1 -> 2 and 3: 1.7% of the channel-windows, median 2x the grid's),
         # while a noisy or humming contact stands 3-30x above the grid's.
-        with warnings.catch_warnings():  # a window whose grid has no live channel left: NaN, no flag
-            warnings.simplefilter("ignore", RuntimeWarning)
+        with np.errstate(all="ignore"):  # a window whose grid has no live channel left: NaN, no flag
             grid1, grid2 = self._grid_median(
                 np.stack([np.where(live, disagree, np.nan), np.where(live2, disagree2, np.nan)]), None)
         neighbour = live & np.where(
@@ -1086,13 +1113,12 @@ class QualityMonitor:
         first = np.where(motion & (first == 0), np.int8(CRITERIA.index("motion") + 1), first)
         first = np.where(nonfinite, nonfinite_code, first)  # (a bridge or motion may have named it)
         fired = first > 0
-        windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
         # Clean windows each fired window asks for before the flag clears: the longest hold of
         # the criteria that fired in it, not only of the one that names it (a motion burst
         # also fires rms_high or neighbour, which come first in the order).
         need = np.full(fired.shape, th.m, dtype=np.int64)
-        need = np.where(tests[5] | (first == drift_code), max(th.m, windows(th.low_freq_hold_s)), need)
-        need = np.where(motion, np.maximum(need, windows(th.motion_hold_s)), need)
+        need = np.where(tests[5] | (first == drift_code), fixed.low_freq_windows, need)
+        need = np.where(motion, np.maximum(need, fixed.motion_windows), need)
         bad, criterion = state.hysteresis(fired, first, need)
         drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
@@ -1386,6 +1412,18 @@ class _Hysteresis:
         return bad, crit
 
 
+@dataclass(frozen=True)
+class _Fixed:
+    """What :meth:`QualityMonitor.decide` reads of the fitted monitor, each window the same:
+    computed once a scoring (:meth:`QualityMonitor.score_state`), by the same operations."""
+
+    fit_drift: np.ndarray  # (G, R, C): bad at fit by drift
+    fit_here: dict[str, np.ndarray]  # (G, R, C): bad at fit by flat, powerline, neighbour (those some channel is)
+    limits: dict[str, np.ndarray]  # each per-channel test's threshold times its reference, (G, R, C)
+    low_freq_windows: int  # clean windows a low_freq or drift flag asks for
+    motion_windows: int  # and a motion flag
+
+
 @dataclass
 class _ScoreState:
     """What :meth:`QualityMonitor.decide` carries from window to window of a segment."""
@@ -1394,6 +1432,7 @@ class _ScoreState:
     held: _Latch
     drifting: _Latch
     hysteresis: _Hysteresis
+    fixed: _Fixed
     quiet: np.ndarray | None = None  # the grid's quietest running band-passed RMS so far, (S, 1, G, 1, 1)
 
     def quietest(self, level: np.ndarray) -> np.ndarray:
