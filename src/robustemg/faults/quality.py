@@ -600,7 +600,11 @@ class QualityMonitor:
         # the grid's median jump in the same window: a motion burst moves one contact by mV while the
         # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
         low_mean = low_mean[:, :, :, 0]
-        step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None])
+        # np.diff(low_mean, axis=1, prepend=the mean before): the same subtractions, no concatenation.
+        step = np.empty_like(low_mean)
+        np.subtract(low_mean[:, :1], low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None],
+                    out=step[:, :1])
+        np.subtract(low_mean[:, 1:], low_mean[:, :-1], out=step[:, 1:])
         low_var = _var(low_c, 3)
         jump = np.sqrt(low_var + step**2)
         feats["jump"] = jump / (_grid_median_plain(jump) + 1e-12)
@@ -704,8 +708,11 @@ class QualityMonitor:
         # The nine running means in one call, stacked on a last axis (each is elementwise: the
         # same numbers as nine calls, a ninth of NumPy's per-call cost for a stream's window).
         parts = [f["raw_std"] ** 2, raw_mean**2, raw_mean, low_var, low_mean**2, low_mean, clean, hum, total]
-        raw_sq, mean_sq, mean, low_v, low_sq, low_m, clean_m, hum_m, total_m = np.moveaxis(
-            trail("all", np.stack(parts, axis=-1)), -1, 0)
+        stacked = np.empty((*parts[0].shape, len(parts)))
+        for i, part in enumerate(parts):
+            stacked[..., i] = part
+        means = trail("all", stacked)
+        raw_sq, mean_sq, mean, low_v, low_sq, low_m, clean_m, hum_m, total_m = (means[..., i] for i in range(len(parts)))
         # Variance over the span = mean within-window variance + variance of the window means.
         raw_var = raw_sq + mean_sq - mean**2
         low_var_span = low_v + low_sq - low_m**2
@@ -1363,7 +1370,8 @@ class _Latch:
     def __call__(self, trigger: np.ndarray, healthy: np.ndarray, against: np.ndarray) -> np.ndarray:
         n_seg, n_win = trigger.shape[:2]
         out = np.zeros(trigger.shape, dtype=bool)
-        groups = [np.array([s]) for s in range(n_seg)] if self.sequential else [np.arange(n_seg)]
+        # Rows as slices (views; a stream's one row costs no fancy indexing).
+        groups = [slice(s, s + 1) for s in range(n_seg)] if self.sequential else [slice(None)]
         state, run = self.state, self.run
         for idx in groups:
             for w in range(n_win):

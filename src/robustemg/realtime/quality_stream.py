@@ -173,6 +173,9 @@ class StreamingQuality:
         # (4, G, R, C, W) -- the layout np.concatenate of (G, R, C, n) pieces along time gives, so
         # the window's reductions add in the same order as before -- filled up to _pending_n.
         self._window = np.empty((1 + len(self._sos), g, r, c, w))
+        # Its four parts as the monitor's windows, (1, 1, G, W, R, C) views (what
+        # QualityMonitor._windows makes of a (1, G, W, R, C) segment), made once.
+        self._window_views = tuple(part.transpose(0, 3, 1, 2)[None, None] for part in self._window)
         self._pending_n = 0
         self._pending_nonfinite = np.zeros((1, g, r, c), dtype=bool)
         self._hold = np.zeros((g, r, c))  # last finite sample of each channel
@@ -210,7 +213,7 @@ class StreamingQuality:
         masks = np.empty((n, *self.shape), dtype=bool)
         if n == 0:
             return masks
-        x_t = np.moveaxis(x, 1, -1)  # (G, R, C, n): time last, as QualityMonitor._causal
+        x_t = x.transpose(0, 2, 3, 1)  # (G, R, C, n): time last, as QualityMonitor._causal
         nonfinite = ~np.isfinite(x_t)
         any_nonfinite = bool(nonfinite.any())
         if any_nonfinite:
@@ -256,8 +259,7 @@ class StreamingQuality:
     def _decide(self) -> None:
         """Score the complete window in ``_pending`` and update the flags."""
         monitor = self.monitor
-        raw, band, low, clean = (monitor._windows(np.moveaxis(part[None], -1, 2))
-                                 for part in self._window)  # each (1, 1, G, W, R, C), views
+        raw, band, low, clean = self._window_views  # each (1, 1, G, W, R, C)
         f = monitor._window_features(raw, band, low, clean, prev_low_mean=self._prev_low_mean, keep_clean=False)
         self._prev_low_mean = f["_low_mean"][:, -1]
         report = monitor.decide(f, self._pending_nonfinite[:, None], self._state)  # (1, 1, G, R, C) flags
