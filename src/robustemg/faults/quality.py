@@ -987,6 +987,7 @@ class QualityMonitor:
         windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
         return _Fixed(
             fit_drift=fit_drift,
+            channels=np.arange(fit_drift.size),
             fit_here={k: v for k, v in here.items() if v.any()},
             limits={
                 "flat": th.flat_ratio * q01["raw_std"],
@@ -1076,8 +1077,11 @@ class QualityMonitor:
         live = (first == 0) & ~drifting & ~excl
         band_c = np.ascontiguousarray(band)  # both passes' interpolation (see _neighbour_scores)
         disagree, closest, level = self._neighbour_scores(band, live, band_c=band_c)
-        which = (level[None] > self._level_edges[:, None, None]).sum(axis=0)  # (S, N, G, R, C)
-        limit = np.choose(which, self._neighbour_by_level)  # the reference at each window's level
+        which = np.add.reduce(level[None] > self._level_edges[:, None, None], axis=0)  # (S, N, G, R, C)
+        # The reference at each window's level: np.choose(which, self._neighbour_by_level), picked
+        # by one fancy index (np.choose broadcasts all six levels).
+        by_level = self._neighbour_by_level.reshape(len(self._neighbour_by_level), -1)  # (B, G * R * C)
+        limit = by_level[which.reshape(-1, by_level.shape[1]), fixed.channels].reshape(which.shape)
         neighbour = live & (disagree > th.neighbour_ratio * limit)
         # Second pass without the first pass's suspects: a healthy channel beside a bad
         # one disagrees only through that neighbour, and is cleared here. A channel whose
@@ -1166,7 +1170,7 @@ def _grid_nanmedian(a: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a)
     flat = np.sort(a.reshape(-1, a.shape[-2] * a.shape[-1]), axis=-1)  # NaN sort last
-    count = flat.shape[-1] - np.isnan(flat).sum(axis=-1)
+    count = flat.shape[-1] - np.add.reduce(np.isnan(flat), axis=-1)
     # The two middle values of the count finite ones (the same one where the count is odd); with
     # none finite, index -1 picks a NaN (the last), so the median is NaN without a test.
     rows = np.arange(flat.shape[0])
@@ -1407,9 +1411,9 @@ class _Hysteresis:
         state, reason, clean_run, hold = self.state, self.reason, self.clean_run, self.hold
         for w in range(fired.shape[1]):
             lo, hi = max(0, h + w - n + 1), h + w + 1
-            recent = all_fired[:, lo:hi].sum(axis=1)
+            recent = np.add.reduce(all_fired[:, lo:hi], axis=1)
             clean_run = np.where(fired[:, w], 0, clean_run + 1)
-            hold = np.where(state, np.maximum(hold, need_w[:, w]), all_need[:, lo:hi].max(axis=1))
+            hold = np.where(state, np.maximum(hold, need_w[:, w]), np.maximum.reduce(all_need[:, lo:hi], axis=1))
             state = np.where(state, clean_run < hold, recent >= k)
             reason = np.where(fired[:, w], first[:, w], reason)
             bad[:, w] = state
@@ -1426,6 +1430,7 @@ class _Fixed:
     computed once a scoring (:meth:`QualityMonitor.score_state`), by the same operations."""
 
     fit_drift: np.ndarray  # (G, R, C): bad at fit by drift
+    channels: np.ndarray  # np.arange(G * R * C)
     fit_here: dict[str, np.ndarray]  # (G, R, C): bad at fit by flat, powerline, neighbour (those some channel is)
     limits: dict[str, np.ndarray]  # each per-channel test's threshold times its reference, (G, R, C)
     low_freq_windows: int  # clean windows a low_freq or drift flag asks for
