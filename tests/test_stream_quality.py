@@ -11,7 +11,7 @@ import torch
 
 from model_helpers import randomise_
 from robustemg.core.validation import ValidationError
-from robustemg.faults.injection import inject_fault
+from robustemg.faults.injection import CONTACT_FAULTS, inject_fault
 from robustemg.faults.mitigation import mitigate
 from robustemg.faults.quality import CRITERIA, QualityMonitor, QualityThresholds
 from robustemg.models import CNN3D, fast_paths
@@ -105,6 +105,49 @@ def test_streaming_monitor_flags_equal_score_on_the_same_recording(fault):
     if fault == "nan":
         nonfinite = CRITERIA.index("nonfinite") + 1
         assert (report.criterion[0][:, 0, 2:5, 3:6] == nonfinite).any(axis=0).all()
+
+
+@functools.cache
+def monitor_paper() -> QualityMonitor:
+    return QualityMonitor(2048.0).fit(emg_like(2, 4096, seed=20, fs=2048.0))
+
+
+@pytest.mark.parametrize("fault", [*CONTACT_FAULTS, "zero", "nan"])
+def test_streaming_monitor_at_paper_size_equals_score_with_every_fault(fault):
+    """2 grids of 8 x 8 at 2048 Hz (the stream's fast paths at the size they were made for), a
+    fault on electrodes of both grids from mid-recording, the samples time-major in memory and
+    grid-major (the offline features' reductions follow the layout; the stream's are fixed)."""
+    monitor = monitor_paper()
+    clean = emg_like(1, 6144, seed=21, fs=2048.0)
+    mask = np.zeros((2, 8, 8), dtype=bool)
+    mask[0, 2:5, 3:6] = True
+    mask[1, 0, 0:2] = True  # on the border too
+    mask[1, 6, 4] = True
+    onset = 3000
+    if fault == "nan":
+        seg = clean.copy()
+        seg[0, :, onset : onset + 150][:, :, mask[0]] = np.nan
+        seg[0, 1, onset + 700, 7, 7] = -np.inf
+    else:
+        seg = with_fault(clean, fault, mask, onset, fs=2048.0, seed=2)
+    w = monitor.window_samples
+    for layout in ("time-major", "grid-major"):
+        x = np.ascontiguousarray(seg) if layout == "time-major" else np.moveaxis(
+            np.ascontiguousarray(np.moveaxis(seg, 2, -1)), -1, 2)
+        report = monitor.score(x)
+        want = np.moveaxis(report.sample_mask(x.shape[2])[0], 1, 0)
+        for step in (20, 37):
+            assert np.array_equal(stream_monitor(StreamingQuality(monitor), x[0], step), want), (layout, step)
+        sq = StreamingQuality(monitor)
+        crit, flagged = [], []
+        for a in range(0, report.bad.shape[1] * w, w):
+            sq.push(x[0, :, a : a + w])
+            crit.append(sq.criterion)
+            flagged.append(sq.flagged)
+        assert np.array_equal(np.stack(crit), report.criterion[0]), layout
+        assert np.array_equal(np.stack(flagged), report.flagged[0]), layout
+    # The fault is seen (the comparison is not between empty masks).
+    assert report.bad[0, onset // w + 3 :][:, mask].any()
 
 
 @pytest.mark.slow  # reads a real recording
