@@ -30,6 +30,7 @@ SCRIPTS: list[tuple[str, list[str], int]] = [
     ("bench_latency", [], 200),
     ("bench_head_precision", ["--segments", "2"], 200),
     ("stream_faults", ["--quick"], 300),
+    ("stream_monitor_cost", ["--steps", "100"], 300),
     ("bench_conv", [], 200),
     ("bench_models", ["--repeats", "1"], 300),
     ("bench_batch", [], 300),

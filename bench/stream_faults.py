@@ -19,6 +19,8 @@ Three measurements (issue 27's targets, reported, not asserted):
    step (a monitor window of 102 samples ends every 5.1 steps, where the whole
    window's features and decision are computed). Targets: the monitor adds <= 0.5 ms
    a step; p99 < 9.77 ms (the signal's 20 samples).
+   ``bench/stream_monitor_cost.py`` times the same with the CPU time beside the wall
+   time, and against an older revision's monitor on the same chunks.
 3. Accuracy under ``powerline`` on 25% of the patch, from the middle of each test
    segment's labelled part: the majority decisions at the end of the labelled part
    with the monitor and ``zero`` (and ``interpolate``), without a monitor, and with
