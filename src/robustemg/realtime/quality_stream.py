@@ -32,11 +32,33 @@ __all__ = ["MaskSource", "QualityEvent", "StreamingQuality"]
 
 log = logging.getLogger("robustemg.realtime.quality")
 
-try:  # The kernel behind scipy.signal.sosfilt: on a 20-sample chunk its argument checks and axis
-    # moves cost three times the filtering (private; sosfilt itself is the fallback).
-    from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel
-except ImportError:  # pragma: no cover - another scipy layout
-    _sosfilt_kernel = None
+
+def _checked_kernel() -> Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None:
+    """The kernel behind ``scipy.signal.sosfilt`` if it filters in place as sosfilt does, else None.
+
+    On a 20-sample chunk sosfilt's argument checks and axis moves cost three times the
+    filtering. The kernel is private: it is used only if it imports and gives sosfilt's numbers
+    on a small case (another scipy may move or change it; sosfilt is then the fallback).
+    """
+    try:
+        from scipy.signal._sosfilt import _sosfilt as kernel
+    except ImportError:  # pragma: no cover - another scipy layout
+        return None
+    sos = scipy.signal.butter(2, [0.1, 0.4], btype="band", output="sos")
+    x = np.sin(np.arange(24.0)).reshape(3, 8)
+    zi = np.linspace(-1, 1, 3 * sos.shape[0] * 2).reshape(3, sos.shape[0], 2)
+    want, want_zf = scipy.signal.sosfilt(sos, x, axis=-1, zi=np.moveaxis(zi, 1, 0))
+    y, z = x.copy(), zi.copy()
+    try:
+        kernel(np.ascontiguousarray(sos), y, z)
+    except (TypeError, ValueError):  # pragma: no cover - another signature
+        return None
+    if not (np.array_equal(y, want) and np.array_equal(z, np.moveaxis(want_zf, 0, 1))):
+        return None  # pragma: no cover
+    return kernel
+
+
+_sosfilt_kernel = _checked_kernel()
 
 
 def _sosfilt_inplace(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> None:
