@@ -125,7 +125,7 @@ bins) unless set; :attr:`QualityMonitor.mains_hz_` holds it.
 
 from __future__ import annotations
 
-import warnings
+import functools
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -361,45 +361,127 @@ def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np
         Live neighbours used.
     """
     shape = np.broadcast_shapes(np.shape(live), np.shape(x))
-    live = np.asarray(live, dtype=bool)
+    mean, count = _neighbour_mean(np.asarray(x), np.asarray(live, dtype=bool), shape)
+    return np.ascontiguousarray(mean), np.broadcast_to(count, shape)
+
+
+def _neighbour_mean(x: np.ndarray, live: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`live_neighbour_mean` of ``x`` and ``live`` broadcast to ``shape``: the mean as a view
+    (C order, each grid row one element longer in memory), the count on ``live``'s own shape."""
     live = live.reshape((1,) * (len(shape) - live.ndim) + live.shape)
-    xl = np.where(live, x, 0.0)
-    total = np.zeros(xl.shape, dtype=np.result_type(xl.dtype, np.float32))
+    rows, cols = shape[-2:]
+    # Each grid row padded with a zero column, the grid flattened: the 4 neighbours are then the
+    # flat signal shifted by +-(cols + 1) and +-1 (a shift across a row's end reads the pad),
+    # four long contiguous additions where shifted slices of (R, C) made inner loops of C.
+    # Summed in the same order as before (above, below, left, right, from 0): an added pad
+    # (+0) changes no sum (a sum started at +0 is never -0), so the totals are the same bits.
+    dtype = np.result_type(x.dtype, np.float32)
+    padded = np.zeros((*shape[:-1], cols + 1), dtype=dtype)
+    np.copyto(padded[..., :cols], x, where=live, casting="unsafe")  # the dead and the pads stay 0
+    flat = padded.reshape(*shape[:-2], rows * (cols + 1))
+    total = np.zeros(padded.shape, dtype=dtype)
+    tf = total.reshape(flat.shape)
+    k = cols + 1
+    tf[..., k:] += flat[..., :-k]
+    tf[..., :-k] += flat[..., k:]
+    tf[..., 1:] += flat[..., :-1]
+    tf[..., :-1] += flat[..., 1:]
     # Counted on the mask's own shape: a mask without a time axis is not summed once per sample.
     count = np.zeros(live.shape, dtype=np.int64)
-    for axis in (-2, -1):
-        for shift in (1, -1):
-            src = [slice(None)] * xl.ndim
-            dst = [slice(None)] * xl.ndim
-            if shift == 1:
-                src[axis], dst[axis] = slice(0, -1), slice(1, None)
-            else:
-                src[axis], dst[axis] = slice(1, None), slice(0, -1)
-            total[tuple(dst)] += xl[tuple(src)]
-            count[tuple(dst)] += live[tuple(src)]
+    count[..., 1:, :] += live[..., :-1, :]
+    count[..., :-1, :] += live[..., 1:, :]
+    count[..., :, 1:] += live[..., :, :-1]
+    count[..., :, :-1] += live[..., :, 1:]
     # Where no neighbour is live, nothing was added: the total is already the 0 wanted.
-    # (The division runs in float64, as the int64 count makes it, and rounds to the total's type:
-    # what a masked ``np.divide(..., out=total, where=count > 0)`` computed, without its slow loop.)
-    mean = (total / np.maximum(count, 1)).astype(total.dtype, copy=False)
-    return mean, np.broadcast_to(count, shape)
+    # (The division runs in the total's type: for float32, the float64 quotient an int64 count
+    # made, rounded to float32, is the float32 quotient -- a double rounding is exact for a
+    # division when 53 >= 2 * 24 + 2 bits -- without a float64 copy of the window. It runs on
+    # the padded rows, the pads over 1: contiguous.)
+    divisor = np.ones((*live.shape[:-1], cols + 1), dtype=dtype)
+    np.maximum(count, 1, out=divisor[..., :cols], casting="unsafe")
+    return (total / divisor)[..., :cols], count
 
 
-def _neighbour_views(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """For each of the 4 directions: (neighbour value, neighbour exists) arrays of x's shape."""
+def _loudest_neighbour(x: np.ndarray) -> np.ndarray:
+    """The largest of each channel's 4-neighbours' values on its grid (0 where larger), x (..., R, C) >= 0."""
+    out = np.zeros_like(x)
+    for dst, src in (((slice(1, None), slice(None)), (slice(0, -1), slice(None))),
+                     ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),
+                     ((slice(None), slice(1, None)), (slice(None), slice(0, -1))),
+                     ((slice(None), slice(0, -1)), (slice(None), slice(1, None)))):
+        here = out[(Ellipsis, *dst)]
+        np.maximum(here, x[(Ellipsis, *src)], out=here)
+    return out
+
+
+def _beside(changed: np.ndarray) -> np.ndarray:
+    """The channels (..., R, C) with a 4-neighbour in ``changed``."""
+    out = np.zeros_like(changed)
+    out[..., 1:, :] |= changed[..., :-1, :]
+    out[..., :-1, :] |= changed[..., 1:, :]
+    out[..., :, 1:] |= changed[..., :, :-1]
+    out[..., :, :-1] |= changed[..., :, 1:]
+    return out
+
+
+@functools.cache
+def _neighbour_table(rows: int, cols: int) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]:
+    """For each 4-neighbour, in the order live_neighbour_mean adds them (above, below, left,
+    right): its row and column of each channel (R, C) (clipped to the grid), and whether it is
+    on the grid."""
+    r, c = np.indices((rows, cols))
     out = []
-    for axis in (-2, -1):
-        for shift in (1, -1):
-            nb = np.zeros_like(x)
-            ok = np.zeros(x.shape[-2:], dtype=bool)
-            src = [slice(None)] * x.ndim
-            dst = [slice(None)] * x.ndim
-            if shift == 1:
-                src[axis], dst[axis] = slice(0, -1), slice(1, None)
-            else:
-                src[axis], dst[axis] = slice(1, None), slice(0, -1)
-            nb[tuple(dst)] = x[tuple(src)]
-            ok[tuple(dst[-2:])] = True
-            out.append((nb, ok))
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        rr, cc = r + dr, c + dc
+        inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+        out.append((np.clip(rr, 0, rows - 1), np.clip(cc, 0, cols - 1), inside))
+    return tuple(out)
+
+
+def _redo_disagreement(band_c: np.ndarray, live2: np.ndarray, changed: np.ndarray,
+                       disagree: np.ndarray) -> np.ndarray:
+    """The disagreement of :meth:`QualityMonitor._neighbour_scores` with ``live2``, from one
+    with ``live2 | changed``: recomputed at the channels beside a ``changed`` one, kept elsewhere
+    (their live neighbours, hence their numbers, are the same).
+
+    Parameters
+    ----------
+    band_c : ndarray of float32, shape (S, N, G, W, R, C), C order
+        The band-passed windows.
+    live2, changed : ndarray of bool, shape (S, N, G, R, C)
+        The second pass's live channels, and the first pass's live channels it dropped.
+    disagree : ndarray, shape (S, N, G, R, C)
+        The first pass's disagreement.
+
+    Returns
+    -------
+    ndarray, shape (S, N, G, R, C)
+        The same numbers as the whole second pass: each redone channel's interpolation summed
+        in live_neighbour_mean's order, its RMS over time in the window's order (a (W, k)
+        C-order array's sum over time adds in time order, as the (..., W, R, C) window's does;
+        k >= 2, as a single column's would be summed pairwise).
+    """
+    redo = _beside(changed)
+    if not redo.any():
+        return disagree
+    w_len, rows, cols = band_c.shape[-3:]
+    at = np.nonzero(redo)
+    if at[0].size == 1:
+        at = tuple(np.repeat(i, 2) for i in at)
+    *head, r, c = at
+    total = np.zeros((r.size, w_len), dtype=band_c.dtype)
+    count = np.zeros(r.size, dtype=np.int64)
+    for nb_r, nb_c, inside in _neighbour_table(rows, cols):
+        rr, cc = nb_r[r, c], nb_c[r, c]
+        ok = inside[r, c] & live2[(*head, rr, cc)]
+        total += np.where(ok[:, None], band_c[(*head, slice(None), rr, cc)], 0.0)
+        count += ok
+    interp = np.ascontiguousarray((total / np.maximum(count, 1).astype(band_c.dtype)[:, None]).T)  # (W, k)
+    own = np.ascontiguousarray(band_c[(*head, slice(None), r, c)].T)
+    rms = lambda a: np.sqrt(_mean(a**2, 0))  # noqa: E731
+    level = rms(interp)
+    out = disagree.copy()
+    out[at] = np.where(count > 0, rms(own - interp) / (level + 1e-12), np.nan)
     return out
 
 
@@ -444,6 +526,7 @@ class QualityMonitor:
         self._fit_bad: np.ndarray | None = None
         self._fit_masked: np.ndarray | None = None
         self._fit_code: np.ndarray | None = None
+        self._spectral_cache: dict[tuple[int, float], tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
 
     # -- features
     def _causal(self, sos: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -476,85 +559,130 @@ class QualityMonitor:
         )
 
     def _window_features(self, raw: np.ndarray, band: np.ndarray, low: np.ndarray, clean: np.ndarray,
-                         prev_low_mean: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                         prev_low_mean: np.ndarray | None = None, *, keep_clean: bool = True) -> dict[str, np.ndarray]:
         """The features of whole windows, each (S, N, G, W, R, C): raw, band-passed, low-passed and
         the array criteria's band. ``prev_low_mean`` (S, G, R, C): the low-passed mean of the window
         before the first (a stream's last window; None: the first window has none, its step is 0).
         A window's features depend on nothing else, so a stream scoring one window at a time
-        (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers."""
-        th = self.thresholds
-        centred = raw - raw.mean(axis=3, keepdims=True)
-        feats = {"raw_std": centred.std(axis=3)}
-        band_rms = np.sqrt(np.mean(band**2, axis=3))
+        (:class:`robustemg.realtime.quality_stream.StreamingQuality`) computes the same numbers.
+        ``keep_clean`` False: no ``_clean`` (the array criteria's band-passed windows in float32,
+        which only :meth:`fit` reads)."""
+        # Each mean once (the same numbers as each use's own), by _mean and _var: np.mean's and
+        # np.var's arithmetic without their Python wrappers (a stream's window pays per call).
+        raw_mean = _mean(raw, 3, keepdims=True)
+        centred = raw - raw_mean
+        feats = {"raw_std": np.sqrt(_var(centred, 3))}
+        band_rms = np.sqrt(_mean(band**2, 3))
         feats["band_rms"] = band_rms
-        low_c = low - low.mean(axis=3, keepdims=True)
+        low_mean = _mean(low, 3, keepdims=True)
+        low_c = low - low_mean
         # Drift and motion within the window: the low-passed signal's change, not its level.
-        feats["low_freq"] = np.sqrt(np.mean(low_c**2, axis=3)) / (band_rms + 1e-12)
+        feats["low_freq"] = np.sqrt(_mean(low_c**2, 3)) / (band_rms + 1e-12)
         # Longest run at the window's extreme value.
-        ext = raw.max(axis=3, keepdims=True)
-        mn = raw.min(axis=3, keepdims=True)
+        ext = np.maximum.reduce(raw, axis=3, keepdims=True)
+        mn = np.minimum.reduce(raw, axis=3, keepdims=True)
         at = ((raw == ext) | (raw == mn)) & (ext > mn)
         feats["clip_run"] = _longest_run(at, axis=3) / self.fs
         # Spectrum of the window (Hann), shares of the band's power.
-        spec = np.abs(np.fft.rfft(centred * np.hanning(raw.shape[3])[:, None, None], axis=3)) ** 2
-        freqs = np.fft.rfftfreq(raw.shape[3], 1.0 / self.fs)
-        in_band = (freqs >= th.low_hz) & (freqs <= th.high_hz)
-        hum = np.zeros_like(freqs, dtype=bool)
-        for h in (1, 3, 5):
-            hum |= np.abs(freqs - h * self.mains_hz_) <= max(th.mains_width_hz, self.fs / raw.shape[3])
-        total = np.tensordot(spec, in_band.astype(float), axes=([3], [0]))
-        hum_power = np.tensordot(spec, (hum & in_band).astype(float), axes=([3], [0]))
+        hann, in_band, hum_band, norm = self._spectral_weights(raw.shape[3])
+        spec = np.abs(np.fft.rfft(centred * hann, axis=3)) ** 2
+        # np.tensordot(spec, weights, axes=([3], [0])) for both weights: its frequency-last
+        # matrix (the same copy) made once, then its two dot products.
+        lead = spec.shape[:3] + spec.shape[4:]
+        by_freq = spec.transpose(0, 1, 2, 4, 5, 3).reshape(-1, spec.shape[3])
+        total = np.dot(by_freq, in_band).reshape(lead)
+        hum_power = np.dot(by_freq, hum_band).reshape(lead)
         # Hum RMS in mV (Parseval with the Hann window's power), judged against the
         # channel's own training hum, which an attached contact keeps small.
-        norm = (np.hanning(raw.shape[3]) ** 2).sum() * raw.shape[3] / 2
         feats["powerline"] = np.sqrt(hum_power / norm)
         feats["powerline_share"] = hum_power / (total + 1e-30)
         # A jump of the low-passed signal (within the window and from the last window's mean), against
         # the grid's median jump in the same window: a motion burst moves one contact by mV while the
         # grid's slow signal moves by uV (a movement that shifts the whole array moves the median too).
-        low_mean = low.mean(axis=3)
-        step = np.diff(low_mean, axis=1, prepend=low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None])
-        low_var = low_c.var(axis=3)
+        low_mean = low_mean[:, :, :, 0]
+        # np.diff(low_mean, axis=1, prepend=the mean before): the same subtractions, no concatenation.
+        step = np.empty_like(low_mean)
+        np.subtract(low_mean[:, :1], low_mean[:, :1] if prev_low_mean is None else prev_low_mean[:, None],
+                    out=step[:, :1])
+        np.subtract(low_mean[:, 1:], low_mean[:, :-1], out=step[:, 1:])
+        low_var = _var(low_c, 3)
         jump = np.sqrt(low_var + step**2)
-        feats["jump"] = jump / (np.median(jump, axis=(-2, -1), keepdims=True) + 1e-12)
+        feats["jump"] = jump / (_grid_median_plain(jump) + 1e-12)
         feats["_band"] = band.astype(np.float32)  # the neighbour criteria's bulk work in float32
         # What the array criteria's running statistics are made of (per window).
-        feats["_raw_mean"] = raw.mean(axis=3)
-        feats["_low_mean"] = low.mean(axis=3)
+        feats["_raw_mean"] = raw_mean[:, :, :, 0]
+        feats["_low_mean"] = low_mean
         feats["_low_var"] = low_var
         feats["_hum_power"] = hum_power
         feats["_band_power"] = total
-        feats["_clean_power"] = np.mean(clean**2, axis=3)
-        feats["_clean"] = clean.astype(np.float32)
+        feats["_clean_power"] = _mean(clean**2, 3)
+        if keep_clean:
+            feats["_clean"] = clean.astype(np.float32)
         return feats
 
+    def _spectral_weights(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """What a window of ``n`` samples' spectral features weigh it by, computed once per ``n``.
+
+        Returns
+        -------
+        hann : ndarray, shape (n, 1, 1)
+            The Hann window, to multiply the (..., n, R, C) window by.
+        in_band, hum_band : ndarray of float, shape (n // 2 + 1, 1)
+            1 on the rfft bins of the band (``low_hz`` to ``high_hz``), and of the hum bands
+            within it (``mains_width_hz``, or a bin, around the mains and its 3rd and 5th
+            harmonics), else 0.
+        norm : float
+            The Hann window's power times ``n / 2`` (Parseval: the hum's power to its RMS).
+        """
+        cache = self._spectral_cache
+        key = (n, self.mains_hz_)  # the mains is found at fit: a refit may change it
+        if key not in cache:
+            th = self.thresholds
+            freqs = np.fft.rfftfreq(n, 1.0 / self.fs)
+            in_band = (freqs >= th.low_hz) & (freqs <= th.high_hz)
+            hum = np.zeros_like(freqs, dtype=bool)
+            for h in (1, 3, 5):
+                hum |= np.abs(freqs - h * self.mains_hz_) <= max(th.mains_width_hz, self.fs / n)
+            norm = float((np.hanning(n) ** 2).sum() * n / 2)
+            cache[key] = (np.hanning(n)[:, None, None], in_band.astype(float)[:, None],
+                          (hum & in_band).astype(float)[:, None], norm)
+        return cache[key]
+
     def _neighbour_scores(
-        self, band: np.ndarray, live: np.ndarray, *, closest: bool = True
+        self, band: np.ndarray, live: np.ndarray, *, closest: bool = True, band_c: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
         """Disagreement with the live-neighbour mean, the closest neighbour's relative difference,
         and the interpolation's RMS (the activity level the disagreement is judged at).
 
-        band : (S, N, G, W, R, C); live : (S, N, G, R, C).
+        band : (S, N, G, W, R, C); live : (S, N, G, R, C); band_c : ``np.ascontiguousarray(band)``
+        (a caller's second call reuses it).
         """
         live_w = live[:, :, :, None]  # (S, N, G, 1, R, C)
-        interp, count = live_neighbour_mean(band, live_w)
-        rms = lambda a: np.sqrt(np.mean(a**2, axis=3))  # noqa: E731
+        # The interpolation in C order (the grid innermost): its shifted sums run along rows, and
+        # its RMS over time adds the windows' samples in the order it always did (the order of a
+        # reduction follows the memory layout: a C-order array's is sequential in time).
+        if band_c is None:
+            band_c = np.ascontiguousarray(band)
+        interp, count = _neighbour_mean(band_c, live_w, band_c.shape)
+        rms = lambda a: np.sqrt(_mean(a**2, 3))  # noqa: E731
         level = rms(interp)
-        disagree = np.where(count[:, :, :, 0] > 0, rms(band - interp) / (level + 1e-12), np.nan)
+        disagree = np.where(count[:, :, :, 0] > 0, rms(band_c - interp) / (level + 1e-12), np.nan)
         if not closest:
             return disagree, None, level
         own = rms(band) + 1e-12
         nearest = np.full(own.shape, np.inf)
         # Each direction on the channels that have that neighbour only (slices, not zero-padded
         # copies of the whole window: the same numbers at those channels, a stream's cost halved).
+        # A pair's RMS difference is the same either way round (x - y squares to (y - x)**2 exactly):
+        # one per axis, divided by each end's own RMS.
         for axis in (-2, -1):
-            for shift in (1, -1):
-                dst = [slice(None)] * band.ndim
-                src = [slice(None)] * band.ndim
-                dst[axis], src[axis] = (slice(1, None), slice(0, -1)) if shift == 1 else (slice(0, -1), slice(1, None))
+            hi = [slice(None)] * band.ndim
+            lo = [slice(None)] * band.ndim
+            hi[axis], lo[axis] = slice(1, None), slice(0, -1)
+            pair = rms(band[tuple(hi)] - band[tuple(lo)])
+            for dst in (hi, lo):  # the channel below (right of) its neighbour, then above (left of) it
                 here = tuple(dst[:3] + dst[4:])  # the same channels without the window's time axis
-                diff = rms(band[tuple(dst)] - band[tuple(src)]) / own[here]
-                nearest[here] = np.minimum(nearest[here], diff)
+                nearest[here] = np.minimum(nearest[here], pair / own[here])
         return disagree, nearest, level
 
     # -- the array's statistics
@@ -580,8 +708,11 @@ class QualityMonitor:
         # The nine running means in one call, stacked on a last axis (each is elementwise: the
         # same numbers as nine calls, a ninth of NumPy's per-call cost for a stream's window).
         parts = [f["raw_std"] ** 2, raw_mean**2, raw_mean, low_var, low_mean**2, low_mean, clean, hum, total]
-        raw_sq, mean_sq, mean, low_v, low_sq, low_m, clean_m, hum_m, total_m = np.moveaxis(
-            trail("all", np.stack(parts, axis=-1)), -1, 0)
+        stacked = np.empty((*parts[0].shape, len(parts)))
+        for i, part in enumerate(parts):
+            stacked[..., i] = part
+        means = trail("all", stacked)
+        raw_sq, mean_sq, mean, low_v, low_sq, low_m, clean_m, hum_m, total_m = (means[..., i] for i in range(len(parts)))
         # Variance over the span = mean within-window variance + variance of the window means.
         raw_var = raw_sq + mean_sq - mean**2
         low_var_span = low_v + low_sq - low_m**2
@@ -662,22 +793,22 @@ class QualityMonitor:
         trial's first 5 s of rest, 10-60x in movement).
         """
         th = self.thresholds
-        code = self._fit_code if self._fit_code is not None else np.zeros(raw_ratio.shape[2:], dtype=np.int8)
         level = med["band_rms"]  # (S, N, G, 1, 1)
         active = level >= th.active_ratio * state.quietest(level)
-        active = np.broadcast_to(active, raw_ratio.shape)
-        band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
         ok = raw_ratio < np.sqrt(th.drift_rms)
-        gate = active
-        for name, fine, gated in (
-            ("flat", raw_ratio > np.sqrt(th.array_flat), active),
-            ("powerline", span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"],
-             np.ones(raw_ratio.shape, dtype=bool)),
-            ("neighbour", (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band)), active),
-        ):
-            here = code == CRITERIA.index(name) + 1
-            ok = np.where(here, fine, ok)
-            gate = np.where(here, gated, gate)
+        gate = np.broadcast_to(active, raw_ratio.shape)
+        # The channels held by another fit criterion than drift (the codes are disjoint; a
+        # criterion no channel has is skipped: where it would change nothing).
+        here = state.fixed.fit_here
+        if "flat" in here:
+            ok = np.where(here["flat"], raw_ratio > np.sqrt(th.array_flat), ok)
+        if "powerline" in here:  # judged at rest too
+            ok = np.where(here["powerline"], span["mains_share"] < np.sqrt(th.array_mains) * med["mains_share"], ok)
+            gate = gate | here["powerline"]
+        if "neighbour" in here:
+            band_ratio = span["band_rms"] / (med["band_rms"] + 1e-30)
+            ok = np.where(here["neighbour"],
+                          (band_ratio < np.sqrt(th.drift_band)) & (band_ratio > 1 / np.sqrt(th.drift_band)), ok)
         return gate & ok, gate & ~ok
 
     # -- fitting and scoring
@@ -843,6 +974,31 @@ class QualityMonitor:
             held=_Latch(self._fit_bad, n_release(release), n_segments, sequential),
             drifting=_Latch(none, n_release(th.drift_release_s), n_segments, sequential),
             hysteresis=_Hysteresis(th.k, th.n, th.m, (n_segments, *self._fit_bad.shape)),
+            fixed=self._fixed(fit_drift),
+        )
+
+    def _fixed(self, fit_drift: np.ndarray) -> _Fixed:
+        """The per-monitor constants of :meth:`decide` (see :class:`_Fixed`)."""
+        th, ref = self.thresholds, self.reference
+        assert ref is not None and self._fit_code is not None
+        q01 = {k: v[0] for k, v in ref.items()}
+        q99 = {k: v[2] for k, v in ref.items()}
+        here = {name: self._fit_code == CRITERIA.index(name) + 1 for name in ("flat", "powerline", "neighbour")}
+        windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
+        return _Fixed(
+            fit_drift=fit_drift,
+            channels=np.arange(fit_drift.size),
+            fit_here={k: v for k, v in here.items() if v.any()},
+            limits={
+                "flat": th.flat_ratio * q01["raw_std"],
+                "powerline": th.powerline_ratio * q99["powerline"],
+                "rms_high": th.rms_high * q99["band_rms"],
+                "rms_low": th.rms_low * q01["band_rms"],
+                "low_freq": th.lf_ratio * q99["low_freq"],
+                "motion": th.motion_ratio * q99["jump"],
+            },
+            low_freq_windows=max(th.m, windows(th.low_freq_hold_s)),
+            motion_windows=windows(th.motion_hold_s),
         )
 
     def decide(self, f: dict[str, np.ndarray], nonfinite: np.ndarray, state: _ScoreState) -> QualityReport:
@@ -862,7 +1018,7 @@ class QualityMonitor:
         QualityReport
             Of these N windows.
         """
-        th, ref = self.thresholds, self.reference
+        th, fixed = self.thresholds, state.fixed
         band = f.pop("_band")
         span = self._span_stats(f, state.trail.span, trail=state.trail)
         excl = self._fit_bad
@@ -875,7 +1031,7 @@ class QualityMonitor:
         drift_a = (raw_ratio >= th.drift_rms) & (span["low_share"] >= th.drift_low_share)
         healthy, against = self._health_evidence(raw_ratio, span, med, state)
         drift_code = np.int8(CRITERIA.index("drift") + 1)
-        fit_drift = self._fit_bad & (self._fit_code == drift_code)
+        fit_drift = fixed.fit_drift
         # Bad at fit: held from the first window until clear evidence of health (release_s of
         # windows in a row, the grid active). A drift found at score is held the same way: the
         # contact drifts with movement and reads like its grid between movements.
@@ -892,24 +1048,23 @@ class QualityMonitor:
         hum_a = (span["mains_share"] >= th.array_mains * med["mains_share"]) & (
             span["mains_share"] >= th.powerline_share)
         band_high = span["band_rms"] >= th.drift_band * med["band_rms"]
-        q01 = {k: v[0] for k, v in ref.items()}
-        q99 = {k: v[2] for k, v in ref.items()}
+        limit_of = fixed.limits
         # The per-channel flat and hum tests also against the grid in the same window: the
         # references are the training session's, and a quieter wearing or a hum on the whole array
         # (another session's mains) is no contact's fault.
         grid_raw, grid_hum = self._grid_median(np.stack([f["raw_std"], f["powerline"]]), excl)
         tests = [
-            ((f["raw_std"] < th.flat_ratio * q01["raw_std"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
+            ((f["raw_std"] < limit_of["flat"]) & (f["raw_std"] <= th.flat_grid * grid_raw)) | flat_a,
             f["clip_run"] >= th.clip_run_s,
-            ((f["powerline"] > th.powerline_ratio * q99["powerline"]) & (f["powerline_share"] > th.powerline_share)
+            ((f["powerline"] > limit_of["powerline"]) & (f["powerline_share"] > th.powerline_share)
              & (f["powerline"] >= th.powerline_grid * grid_hum))
             | hum_a,
-            f["band_rms"] > th.rms_high * q99["band_rms"],
-            f["band_rms"] < th.rms_low * q01["band_rms"],
+            f["band_rms"] > limit_of["rms_high"],
+            f["band_rms"] < limit_of["rms_low"],
             # The drift itself does not mask a drifting channel (the decoder's band-pass removes it).
-            (f["low_freq"] > th.lf_ratio * q99["low_freq"]) & ~drifting,
+            (f["low_freq"] > limit_of["low_freq"]) & ~drifting,
         ]
-        motion = (f["jump"] > th.motion_jump) & (f["jump"] > th.motion_ratio * q99["jump"]) & ~drifting
+        motion = (f["jump"] > th.motion_jump) & (f["jump"] > limit_of["motion"]) & ~drifting
         first = np.zeros(f["raw_std"].shape, dtype=np.int8)
         for i in range(len(tests) - 1, -1, -1):
             first = np.where(tests[i], np.int8(i + 1), first)
@@ -920,9 +1075,13 @@ class QualityMonitor:
         first = np.where(nonfinite, nonfinite_code, first)
         # Drifting channels and the channels held bad from the fit are no one's interpolation.
         live = (first == 0) & ~drifting & ~excl
-        disagree, closest, level = self._neighbour_scores(band, live)
-        which = (level[None] > self._level_edges[:, None, None]).sum(axis=0)  # (S, N, G, R, C)
-        limit = np.choose(which, self._neighbour_by_level)  # the reference at each window's level
+        band_c = np.ascontiguousarray(band)  # both passes' interpolation (see _neighbour_scores)
+        disagree, closest, level = self._neighbour_scores(band, live, band_c=band_c)
+        which = np.add.reduce(level[None] > self._level_edges[:, None, None], axis=0)  # (S, N, G, R, C)
+        # The reference at each window's level: np.choose(which, self._neighbour_by_level), picked
+        # by one fancy index (np.choose broadcasts all six levels).
+        by_level = self._neighbour_by_level.reshape(len(self._neighbour_by_level), -1)  # (B, G * R * C)
+        limit = by_level[which.reshape(-1, by_level.shape[1]), fixed.channels].reshape(which.shape)
         neighbour = live & (disagree > th.neighbour_ratio * limit)
         # Second pass without the first pass's suspects: a healthy channel beside a bad
         # one disagrees only through that neighbour, and is cleared here. A channel whose
@@ -933,11 +1092,10 @@ class QualityMonitor:
         live2 = live & ~neighbour
         if neighbour.any():
             ratio1 = np.where(neighbour, disagree / (th.neighbour_ratio * limit), 0.0)
-            loudest_nb = np.zeros_like(ratio1)
-            for nb, ok in _neighbour_views(ratio1):
-                loudest_nb = np.where(ok, np.maximum(loudest_nb, nb), loudest_nb)
-            disagree2, _, _ = self._neighbour_scores(band, live2, closest=False)
-            first_stands = neighbour & (ratio1 > loudest_nb)
+            # The second pass's interpolation differs from the first's only beside a suspect:
+            # recomputed there (what _neighbour_scores(band, live2, closest=False) gives).
+            disagree2 = _redo_disagreement(band_c, live2, neighbour, disagree)
+            first_stands = neighbour & (ratio1 > _loudest_neighbour(ratio1))
         else:
             # No suspect: the second pass's interpolation is the first's (the same numbers; a
             # stream's usual window skips half the neighbour work).
@@ -947,8 +1105,7 @@ class QualityMonitor:
         # session's; after the array is put on again a contact's disagreement shifts by its own
         # impedance (session 1 -> 2 and 3: 1.7% of the channel-windows, median 2x the grid's),
         # while a noisy or humming contact stands 3-30x above the grid's.
-        with warnings.catch_warnings():  # a window whose grid has no live channel left: NaN, no flag
-            warnings.simplefilter("ignore", RuntimeWarning)
+        with np.errstate(all="ignore"):  # a window whose grid has no live channel left: NaN, no flag
             grid1, grid2 = self._grid_median(
                 np.stack([np.where(live, disagree, np.nan), np.where(live2, disagree2, np.nan)]), None)
         neighbour = live & np.where(
@@ -967,13 +1124,12 @@ class QualityMonitor:
         first = np.where(motion & (first == 0), np.int8(CRITERIA.index("motion") + 1), first)
         first = np.where(nonfinite, nonfinite_code, first)  # (a bridge or motion may have named it)
         fired = first > 0
-        windows = lambda s: max(th.m, int(np.ceil(s * self.fs / self.window_samples)))  # noqa: E731
         # Clean windows each fired window asks for before the flag clears: the longest hold of
         # the criteria that fired in it, not only of the one that names it (a motion burst
         # also fires rms_high or neighbour, which come first in the order).
         need = np.full(fired.shape, th.m, dtype=np.int64)
-        need = np.where(tests[5] | (first == drift_code), max(th.m, windows(th.low_freq_hold_s)), need)
-        need = np.where(motion, np.maximum(need, windows(th.motion_hold_s)), need)
+        need = np.where(tests[5] | (first == drift_code), fixed.low_freq_windows, need)
+        need = np.where(motion, np.maximum(need, fixed.motion_windows), need)
         bad, criterion = state.hysteresis(fired, first, need)
         drift_flag = drifting  # the latch is its hold
         # Bad at fit: flagged (and masked, but a drifting one) from the first window on.
@@ -985,6 +1141,25 @@ class QualityMonitor:
                              window_samples=self.window_samples, flagged=flagged)
 
 
+def _mean(a: np.ndarray, axis: int, *, keepdims: bool = False) -> np.ndarray:
+    """``np.mean(a, axis=axis, keepdims=keepdims)`` of a float array: the calls it makes (the sum,
+    then the division by the count as an intp, in place), without its Python wrapper."""
+    total = np.add.reduce(a, axis=axis, keepdims=keepdims)
+    return np.true_divide(total, np.intp(a.shape[axis]), out=total, casting="unsafe")
+
+
+def _var(a: np.ndarray, axis: int) -> np.ndarray:
+    """``np.var(a, axis=axis)`` of a float array: the calls it makes (the mean, the squared
+    deviations in place, their mean), without its Python wrapper."""
+    count = np.intp(a.shape[axis])
+    mean = np.add.reduce(a, axis=axis, keepdims=True)
+    np.true_divide(mean, count, out=mean, casting="unsafe")
+    dev = np.subtract(a, mean)
+    np.square(dev, out=dev)
+    total = np.add.reduce(dev, axis=axis)
+    return np.true_divide(total, count, out=total, casting="unsafe")
+
+
 def _grid_nanmedian(a: np.ndarray) -> np.ndarray:
     """``np.nanmedian(a, axis=(-2, -1), keepdims=True)``, the same numbers at a fraction of the cost.
 
@@ -994,16 +1169,25 @@ def _grid_nanmedian(a: np.ndarray) -> np.ndarray:
     All-NaN slices give NaN (without nanmedian's warning).
     """
     a = np.asarray(a)
+    flat = np.sort(a.reshape(-1, a.shape[-2] * a.shape[-1]), axis=-1)  # NaN sort last
+    count = flat.shape[-1] - np.add.reduce(np.isnan(flat), axis=-1)
+    # The two middle values of the count finite ones (the same one where the count is odd); with
+    # none finite, index -1 picks a NaN (the last), so the median is NaN without a test.
+    rows = np.arange(flat.shape[0])
+    med = (flat[rows, (count - 1) // 2] + flat[rows, count // 2]) / 2.0
+    return med.reshape(*a.shape[:-2], 1, 1)
+
+
+def _grid_median_plain(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=(-2, -1), keepdims=True)``, the same numbers with a tenth of its calls.
+
+    The sorted values of each grid, the two middle ones summed and halved (as ``np.median``
+    averages them); NaN where the grid has one (``np.median`` propagates NaN).
+    """
     flat = np.sort(a.reshape(*a.shape[:-2], -1), axis=-1)  # NaN sort last
-    count = (~np.isnan(flat)).sum(axis=-1, keepdims=True)
-    high = count // 2
-    low = np.where(count % 2 == 1, high, high - 1)
-    last = flat.shape[-1] - 1
-    rows = flat.reshape(-1, flat.shape[-1])
-    at = np.arange(rows.shape[0])
-    pick = lambda i: rows[at, np.clip(i, 0, last).ravel()].reshape(count.shape)  # noqa: E731
-    med = (pick(low) + pick(high)) / 2.0
-    med = np.where(count > 0, med, np.nan)
+    n = flat.shape[-1]
+    med = (flat[..., (n - 1) // 2] + flat[..., n // 2]) / 2.0 if n % 2 == 0 else flat[..., n // 2] * 1.0
+    med = np.where(np.isnan(flat[..., -1]), np.nan, med)
     return med.reshape(*a.shape[:-2], 1, 1)
 
 
@@ -1064,6 +1248,13 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     out_shape = a.shape[:axis] + a.shape[axis + 1 :]
     if n == 0:
         return np.zeros(out_shape, dtype=np.int64)
+    # No two Trues in a row anywhere (a window's extreme is usually one sample): every run is 1
+    # long, and the longest is whether there is one.
+    ahead = [slice(None)] * a.ndim
+    behind = [slice(None)] * a.ndim
+    ahead[axis], behind[axis] = slice(1, None), slice(0, -1)
+    if not (a[tuple(ahead)] & a[tuple(behind)]).any():
+        return a.any(axis=axis).astype(np.int64)
     # Each sample's distance to the last False at or before it is the run it ends (0 at a False);
     # accumulated along the axis in place (no moved copy: the inner axes stay contiguous).
     index = np.arange(n).reshape((n,) + (1,) * (a.ndim - axis % a.ndim - 1))
@@ -1108,15 +1299,21 @@ class _Trail:
     def __init__(self, span: int):
         self.span = int(span)
         self.seen = 0  # windows before the current call
-        self._carry: dict[str, np.ndarray] = {}  # each sum's last value, (S, ...)
-        self._history: dict[str, np.ndarray] = {}  # each sum's last `span` values, (S, <=span, ...)
+        self._carry: dict[str, np.ndarray] = {}  # each sum's last value, (S, 1, ...)
+        # Each sum's last `span` values, (S, <=span, ...), in order; or, once a call of one window
+        # has come (a stream's), a ring (S, span, ...) with window w's value in slot w % span, so
+        # a window costs one slot's write and not a copy of the whole history.
+        self._history: dict[str, np.ndarray] = {}
+        self._ring: set[str] = set()
 
     def __call__(self, key: str, a: np.ndarray) -> np.ndarray:
         """Means over windows (w - span, w] of ``a`` (S, N, ...), fewer at the start: causal."""
+        if a.shape[1] == 1:
+            return self._one(key, a)
         n, L = a.shape[1], self.span
         carry = self._carry.get(key, np.zeros_like(a[:, :1]))
         cs = np.cumsum(np.concatenate([carry, a], axis=1), axis=1)[:, 1:]  # 0 + a0 == a0: exact
-        past = self._history.get(key, cs[:, :0])
+        past = self._ordered(key, cs[:, :0])
         full = np.concatenate([past, cs], axis=1)
         h = past.shape[1]
         out = cs.copy()
@@ -1127,6 +1324,34 @@ class _Trail:
         self._history[key] = full[:, -L:]
         count = np.minimum(np.arange(self.seen + 1, self.seen + n + 1), L)
         return out / count.reshape(1, -1, *([1] * (a.ndim - 2)))
+
+    def _ordered(self, key: str, empty: np.ndarray) -> np.ndarray:
+        """The history of ``key`` in window order (``empty`` where there is none yet)."""
+        past = self._history.get(key, empty)
+        if key in self._ring:
+            self._ring.discard(key)
+            h = min(self.seen, self.span)
+            past = past[:, np.arange(self.seen - h, self.seen) % self.span]
+        return past
+
+    def _one(self, key: str, a: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` of one window (S, 1, ...): the same numbers, the history a ring."""
+        L, w = self.span, self.seen
+        carry = self._carry.get(key)
+        cs = (0.0 + a) if carry is None else carry + a  # np.cumsum's second value of [carry (0 at first), a]
+        if key not in self._ring:
+            past = self._ordered(key, cs[:, :0])
+            ring = np.zeros((a.shape[0], L, *a.shape[2:]), dtype=cs.dtype)
+            h = past.shape[1]
+            ring[:, np.arange(w - h, w) % L] = past
+            self._history[key] = ring
+            self._ring.add(key)
+        ring = self._history[key]
+        slot = w % L
+        out = cs - ring[:, slot : slot + 1] if w >= L else cs  # window w - span's sum is in the slot
+        ring[:, slot] = cs[:, 0]
+        self._carry[key] = cs
+        return out / min(w + 1, L)
 
     def advance(self, n: int) -> None:
         """The call's ``n`` windows are done (every sum of them has been taken)."""
@@ -1149,7 +1374,8 @@ class _Latch:
     def __call__(self, trigger: np.ndarray, healthy: np.ndarray, against: np.ndarray) -> np.ndarray:
         n_seg, n_win = trigger.shape[:2]
         out = np.zeros(trigger.shape, dtype=bool)
-        groups = [np.array([s]) for s in range(n_seg)] if self.sequential else [np.arange(n_seg)]
+        # Rows as slices (views; a stream's one row costs no fancy indexing).
+        groups = [slice(s, s + 1) for s in range(n_seg)] if self.sequential else [slice(None)]
         state, run = self.state, self.run
         for idx in groups:
             for w in range(n_win):
@@ -1185,9 +1411,9 @@ class _Hysteresis:
         state, reason, clean_run, hold = self.state, self.reason, self.clean_run, self.hold
         for w in range(fired.shape[1]):
             lo, hi = max(0, h + w - n + 1), h + w + 1
-            recent = all_fired[:, lo:hi].sum(axis=1)
+            recent = np.add.reduce(all_fired[:, lo:hi], axis=1)
             clean_run = np.where(fired[:, w], 0, clean_run + 1)
-            hold = np.where(state, np.maximum(hold, need_w[:, w]), all_need[:, lo:hi].max(axis=1))
+            hold = np.where(state, np.maximum(hold, need_w[:, w]), np.maximum.reduce(all_need[:, lo:hi], axis=1))
             state = np.where(state, clean_run < hold, recent >= k)
             reason = np.where(fired[:, w], first[:, w], reason)
             bad[:, w] = state
@@ -1198,6 +1424,19 @@ class _Hysteresis:
         return bad, crit
 
 
+@dataclass(frozen=True)
+class _Fixed:
+    """What :meth:`QualityMonitor.decide` reads of the fitted monitor, each window the same:
+    computed once a scoring (:meth:`QualityMonitor.score_state`), by the same operations."""
+
+    fit_drift: np.ndarray  # (G, R, C): bad at fit by drift
+    channels: np.ndarray  # np.arange(G * R * C)
+    fit_here: dict[str, np.ndarray]  # (G, R, C): bad at fit by flat, powerline, neighbour (those some channel is)
+    limits: dict[str, np.ndarray]  # each per-channel test's threshold times its reference, (G, R, C)
+    low_freq_windows: int  # clean windows a low_freq or drift flag asks for
+    motion_windows: int  # and a motion flag
+
+
 @dataclass
 class _ScoreState:
     """What :meth:`QualityMonitor.decide` carries from window to window of a segment."""
@@ -1206,6 +1445,7 @@ class _ScoreState:
     held: _Latch
     drifting: _Latch
     hysteresis: _Hysteresis
+    fixed: _Fixed
     quiet: np.ndarray | None = None  # the grid's quietest running band-passed RMS so far, (S, 1, G, 1, 1)
 
     def quietest(self, level: np.ndarray) -> np.ndarray:
