@@ -135,6 +135,19 @@ def test_worker_threads_divide_the_workers_threads_among_concurrent_runs():
         worker_threads(worker(0))
 
 
+def test_a_runs_kernel_does_not_inherit_the_nannys_malloc_trim_threshold():
+    import dask
+
+    from robustemg.orchestration.cluster import MALLOC_TRIM_VAR, drop_nanny_malloc_trim
+
+    nanny = str(dask.config.get("distributed.nanny.pre-spawn-environ")[MALLOC_TRIM_VAR])
+    env = {MALLOC_TRIM_VAR: nanny, "OMP_NUM_THREADS": "1"}
+    assert drop_nanny_malloc_trim(env) and env == {"OMP_NUM_THREADS": "1"}
+    assert not drop_nanny_malloc_trim(env)  # absent: nothing to do
+    mine = {MALLOC_TRIM_VAR: "1048576"}  # a user's own setting is kept
+    assert not drop_nanny_malloc_trim(mine) and mine == {MALLOC_TRIM_VAR: "1048576"}
+
+
 def test_claim_attempt_follows_the_mlflow_state_rule(tmp_path, smoke_grid, sqlite_store):
     uri = sqlite_store(tmp_path / "mlflow.db")
     grid = load_grid(smoke_grid(tmp_path, "t-claim"))

@@ -70,7 +70,7 @@ import socket
 import sys
 import time
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, MutableMapping
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -140,6 +140,8 @@ TASK_TAG = "task_id"
 DEFAULT_RETRIES = 2
 #: How a task's outcome says that the store failed under it (the driver then stops the grid).
 STORE_ERROR_PREFIX = "StoreError: "
+#: glibc's heap-trim threshold, which a Dask nanny sets for its worker (see drop_nanny_malloc_trim).
+MALLOC_TRIM_VAR = "MALLOC_TRIM_THRESHOLD_"
 #: Thread-count variables the kernel inherits (torch's OpenMP pool and BLAS).
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 # Tags that describe one attempt, not the key: not copied to a retry's run.
@@ -418,6 +420,7 @@ def run_task(task: DistributedTask) -> RunOutcome:
     # task of this worker computes the same count, so concurrent tasks agree.
     for name in THREAD_ENV_VARS:
         os.environ[name] = str(threads)
+    drop_nanny_malloc_trim()
     run = dataclasses.replace(
         task.run,
         run_id=attempt.run_id,
@@ -427,6 +430,44 @@ def run_task(task: DistributedTask) -> RunOutcome:
         overrides={**task.run.overrides, "train.num_threads": threads},
     )
     return execute_run(run)
+
+
+def drop_nanny_malloc_trim(environ: MutableMapping[str, str] | None = None) -> bool:
+    """Remove the nanny's ``MALLOC_TRIM_THRESHOLD_`` from the environment a run's kernel inherits.
+
+    A Dask nanny starts its worker with ``MALLOC_TRIM_THRESHOLD_=65536``
+    (``distributed.nanny.pre-spawn-environ``), so that the worker hands freed memory back to
+    the OS. A kernel that inherits it does the same after every large free: torch's
+    temporaries of each layer are then faulted in afresh at every allocation. Measured on a
+    demo CNN3D run (2 epochs, one thread): 30.7 s wall, 17.8 s of it system time, 6.0 M page
+    faults, against 13.3 s, 0.9 s and 0.28 M without it; the demo grid on ``--workers 2`` took
+    2.3x longer than it should. The variable is dropped only where it holds the nanny's
+    value (the ``distributed`` config's), so one a user set to something else is kept.
+
+    Parameters
+    ----------
+    environ : mutable mapping, optional
+        The environment to edit; ``os.environ`` by default.
+
+    Returns
+    -------
+    bool
+        Whether it was removed.
+    """
+    environ = os.environ if environ is None else environ
+    value = environ.get(MALLOC_TRIM_VAR)
+    if value is None:
+        return False
+    try:
+        import dask
+
+        nanny_value = (dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {}).get(MALLOC_TRIM_VAR)
+    except ImportError:  # no dask: no nanny set it
+        return False
+    if nanny_value is None or str(nanny_value) != value:
+        return False
+    del environ[MALLOC_TRIM_VAR]
+    return True
 
 
 # --------------------------------------------------------------------------- driver side
