@@ -137,6 +137,7 @@ def test_worker_threads_divide_the_workers_threads_among_concurrent_runs():
 
 def test_a_runs_kernel_does_not_inherit_the_nannys_malloc_trim_threshold():
     import dask
+    import distributed  # noqa: F401  (its config)
 
     from robustemg.orchestration.cluster import MALLOC_TRIM_VAR, drop_nanny_malloc_trim
 

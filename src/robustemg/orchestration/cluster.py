@@ -460,6 +460,7 @@ def drop_nanny_malloc_trim(environ: MutableMapping[str, str] | None = None) -> b
         return False
     try:
         import dask
+        import distributed  # noqa: F401  (registers the distributed.* config the nanny reads)
 
         nanny_value = (dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {}).get(MALLOC_TRIM_VAR)
     except ImportError:  # no dask: no nanny set it
