@@ -18,15 +18,11 @@ $(STAMP): requirements.txt pyproject.toml
 
 install: $(STAMP)
 
-## The main job: the demo grid on synthetic data, then the summary notebook. Two runs at a
-## time, one torch thread each (--workers: a local Dask cluster logging through an MLflow
-## server on the SQLite store): on 2 cores about 1.3-1.6x the throughput of one two-threaded
-## run at a time (torch's second thread gives these narrow models 1.3-1.6x), the runs'
-## start-up and logging overlap, and the numbers do not depend on the machine's core count.
-## DEMO_WORKERS=1 runs one at a time.
-DEMO_WORKERS ?= 2
+## The main job: the demo grid on synthetic data, then the summary notebook. One run at a
+## time with torch's default threads: on a 2-core machine `--workers 2` (two one-thread runs
+## at once) took as long (the runs contend for memory bandwidth), so the simple driver stays.
 demo: $(STAMP)
-	$(PY) -m robustemg grid params/demo.yaml --workers $(DEMO_WORKERS)
+	$(PY) -m robustemg grid params/demo.yaml
 	$(PY) -m robustemg summary params/demo.yaml
 
 ## Real recordings: FlexEMG subject 1 (fetched into data/flexemg, or $ROBUSTEMG_FLEXEMG,
