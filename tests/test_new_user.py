@@ -370,7 +370,8 @@ def test_summary_notebook_opens_clean_in_jupyterlab():
     assert ours.pop("version").split(".")[:2] == theirs.pop("version").split(".")[:2]
     assert ours == theirs
     source = "".join("".join(c["source"]) for c in raw["cells"])
-    assert "open_summary_run(" in source and "tempfile" not in source and "log_headline(" in source
+    # open_summary opens the summary run as the CLI names and tags it (open_summary_run)
+    assert "open_summary(" in source and "tempfile" not in source and "log_headline(" in source
 
 
 def test_an_interrupt_kills_the_notebooks_kernel_before_raising(tmp_path):
