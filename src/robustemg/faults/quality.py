@@ -127,6 +127,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal, cast, overload
 
 import numpy as np
 import scipy.signal
@@ -340,7 +341,8 @@ class QualityReport:
 
     def electrode_flags(self) -> np.ndarray:
         """Electrodes flagged in any window of each segment, shape (n_segments, n_grids, R, C)."""
-        return self.bad.any(axis=1)
+        # bad is (S, N, G, R, C): any over one axis is an array (numpy's stubs allow a np.bool).
+        return cast(np.ndarray, self.bad.any(axis=1))
 
 
 def live_neighbour_mean(x: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -471,13 +473,18 @@ def _redo_disagreement(band_c: np.ndarray, live2: np.ndarray, changed: np.ndarra
     *head, r, c = at
     total = np.zeros((r.size, w_len), dtype=band_c.dtype)
     count = np.zeros(r.size, dtype=np.int64)
+    # The window indices are named with a type: mypy checks a tuple display inside [] against
+    # numpy's all-array index overload, and a slice among the arrays fails it.
+    nb_windows: tuple[Any, ...]
     for nb_r, nb_c, inside in _neighbour_table(rows, cols):
         rr, cc = nb_r[r, c], nb_c[r, c]
         ok = inside[r, c] & live2[(*head, rr, cc)]
-        total += np.where(ok[:, None], band_c[(*head, slice(None), rr, cc)], 0.0)
+        nb_windows = (*head, slice(None), rr, cc)
+        total += np.where(ok[:, None], band_c[nb_windows], 0.0)
         count += ok
     interp = np.ascontiguousarray((total / np.maximum(count, 1).astype(band_c.dtype)[:, None]).T)  # (W, k)
-    own = np.ascontiguousarray(band_c[(*head, slice(None), r, c)].T)
+    own_windows: tuple[Any, ...] = (*head, slice(None), r, c)
+    own = np.ascontiguousarray(band_c[own_windows].T)
     rms = lambda a: np.sqrt(_mean(a**2, 0))  # noqa: E731
     level = rms(interp)
     out = disagree.copy()
@@ -648,6 +655,16 @@ class QualityMonitor:
                           (hum & in_band).astype(float)[:, None], norm)
         return cache[key]
 
+    @overload
+    def _neighbour_scores(
+        self, band: np.ndarray, live: np.ndarray, *, closest: Literal[True] = ..., band_c: np.ndarray | None = ...
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    @overload
+    def _neighbour_scores(
+        self, band: np.ndarray, live: np.ndarray, *, closest: Literal[False], band_c: np.ndarray | None = ...
+    ) -> tuple[np.ndarray, None, np.ndarray]: ...
+
     def _neighbour_scores(
         self, band: np.ndarray, live: np.ndarray, *, closest: bool = True, band_c: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
@@ -760,7 +777,8 @@ class QualityMonitor:
         err = np.sqrt(np.mean((band - interp) ** 2, axis=(1, 3)))
         level = np.sqrt(np.mean(interp**2, axis=(1, 3)))
         disagree = np.where(count[:, 0, :, 0] > 0, err / (level + 1e-12), np.nan)
-        ratio["neighbour"] = disagree / (self._grid_median(disagree, suspect[:1].all(axis=0)) + 1e-12)
+        # suspect is (S, G, R, C): all over axis 0 is an array (numpy's stubs allow a np.bool).
+        ratio["neighbour"] = disagree / (self._grid_median(disagree, cast(np.ndarray, suspect[:1].all(axis=0))) + 1e-12)
         neighbour = ~suspect & (ratio["neighbour"] >= th.fit_neighbour)
         code = np.zeros(flat.shape, dtype=np.int8)
         for name, hit in (("neighbour", neighbour), ("drift", drift), ("powerline", hum), ("flat", flat)):
@@ -842,7 +860,8 @@ class QualityMonitor:
         if th.mains_hz is None:
             self.mains_hz_ = find_mains(x, self.fs)
         # 1. The array: each training segment's channels against their grid.
-        codes, ratios = [], {}
+        codes: list[np.ndarray] = []
+        ratio_parts: dict[str, list[np.ndarray]] = {}
         for s0 in range(0, x.shape[0], chunk_segments):
             f = self.features(x[s0 : s0 + chunk_segments])
             f.pop("_band")
@@ -852,9 +871,9 @@ class QualityMonitor:
             code, ratio = self._fit_criteria(stats, clean)
             codes.append(code)
             for k, v in ratio.items():
-                ratios.setdefault(k, []).append(v)
+                ratio_parts.setdefault(k, []).append(v)
         code = np.concatenate(codes)  # (S, G, R, C)
-        ratios = {k: np.concatenate(v) for k, v in ratios.items()}
+        ratios = {k: np.concatenate(v) for k, v in ratio_parts.items()}
         n_seg = code.shape[0]
         fit_code = np.zeros(code.shape[1:], dtype=np.int8)
         for name in ("neighbour", "drift", "powerline", "flat"):  # the last set wins: flat first
@@ -940,7 +959,7 @@ class QualityMonitor:
         in its window, and the filters see the channel's last finite sample
         in its place (0 before the first), so it spoils no later window.
         """
-        if self.reference is None:
+        if self.reference is None or self.shape is None:
             raise ValueError("QualityMonitor.score: fit the monitor on training data first")
         x = np.asarray(emg)
         if x.ndim != 5 or tuple(x.shape[i] for i in (1, 3, 4)) != self.shape:
@@ -952,13 +971,15 @@ class QualityMonitor:
         if nonfinite.any():
             x = hold_nonfinite(x, axis=2)
         state = self.score_state(x.shape[0], sequential=sequential)
-        nonfinite_w = self._windows(nonfinite).any(axis=3)  # (S, N, G, R, C)
+        # (S, N, G, R, C); any over one axis of the (S, N, G, W, R, C) windows is an array
+        # (numpy's stubs allow a np.bool).
+        nonfinite_w = cast(np.ndarray, self._windows(nonfinite).any(axis=3))
         return self.decide(self.features(x), nonfinite_w, state)
 
     def score_state(self, n_segments: int, *, sequential: bool = True) -> _ScoreState:
         """The sequential part of :meth:`score` before its first window: the running sums of
         the array criteria, the latches and the hysteresis. :meth:`decide` moves it on."""
-        if self.reference is None:
+        if self.reference is None or self._fit_bad is None or self._fit_code is None:
             raise ValueError("QualityMonitor: fit the monitor on training data first")
         th = self.thresholds
         span = max(1, int(round(th.span_s * self.fs / self.window_samples)))
@@ -1018,6 +1039,8 @@ class QualityMonitor:
         QualityReport
             Of these N windows.
         """
+        # state comes from score_state, which refuses a monitor not fitted (fit sets these).
+        assert self._fit_masked is not None and self._fit_code is not None
         th, fixed = self.thresholds, state.fixed
         band = f.pop("_band")
         span = self._span_stats(f, state.trail.span, trail=state.trail)
@@ -1144,7 +1167,8 @@ class QualityMonitor:
 def _mean(a: np.ndarray, axis: int, *, keepdims: bool = False) -> np.ndarray:
     """``np.mean(a, axis=axis, keepdims=keepdims)`` of a float array: the calls it makes (the sum,
     then the division by the count as an intp, in place), without its Python wrapper."""
-    total = np.add.reduce(a, axis=axis, keepdims=keepdims)
+    # numpy's stubs type keepdims only as Literal[False] or Literal[True], not bool
+    total = np.add.reduce(a, axis=axis, keepdims=keepdims)  # type: ignore[call-overload]
     return np.true_divide(total, np.intp(a.shape[axis]), out=total, casting="unsafe")
 
 
@@ -1225,7 +1249,7 @@ def find_mains(emg: np.ndarray, fs: float, *, default: float = 50.0, prominence:
     nper = min(x.shape[2], int(fs))
     freqs, psd = scipy.signal.welch(x, fs=fs, nperseg=nper, axis=2, detrend="constant")
     spec = np.moveaxis(psd, 2, -1).reshape(-1, freqs.size)  # (segments * channels, F)
-    score = {}
+    score: dict[float, float] = {}
     for f0 in (50.0, 60.0):
         parts = [0.0]
         for h in (1, 3):
@@ -1238,7 +1262,7 @@ def find_mains(emg: np.ndarray, fs: float, *, default: float = 50.0, prominence:
                 continue
             parts.append(float(np.quantile(peak / (np.median(spec[:, side], axis=1) + 1e-30), 0.99)))
         score[f0] = max(parts)
-    best = max(score, key=score.get)
+    best = max(score, key=score.__getitem__)
     return best if score[best] >= prominence else float(default)
 
 
@@ -1254,7 +1278,9 @@ def _longest_run(a: np.ndarray, axis: int) -> np.ndarray:
     behind = [slice(None)] * a.ndim
     ahead[axis], behind[axis] = slice(1, None), slice(0, -1)
     if not (a[tuple(ahead)] & a[tuple(behind)]).any():
-        return a.any(axis=axis).astype(np.int64)
+        # The callers' a is N-d (the windows, N >= 2): any over one axis is an array (numpy's
+        # stubs allow a np.bool; a 1-d a would give an np.int64, as it always did).
+        return cast(np.ndarray, a.any(axis=axis).astype(np.int64))
     # Each sample's distance to the last False at or before it is the run it ends (0 at a False);
     # accumulated along the axis in place (no moved copy: the inner axes stay contiguous).
     index = np.arange(n).reshape((n,) + (1,) * (a.ndim - axis % a.ndim - 1))
