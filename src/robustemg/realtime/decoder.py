@@ -230,8 +230,11 @@ class StreamingDecoder:
         grid = np.shape(mean)[-2:]
         if len(grid) != 2:
             raise ValueError(f"mean has shape {np.shape(mean)}; expected (n_grids={self.n_grids}, rows, cols)")
+        if isinstance(offset, str) and offset not in ("center", "centre"):
+            # (as [offset], resolve_offsets would have unpacked the string's characters)
+            raise ValueError(f"offset={offset!r}: expected 'center' or a (row, col) tuple")
         self.offset = resolve_offsets(
-            "center" if offset in ("center", "centre") else [offset], grid, self.patch
+            "center" if isinstance(offset, str) else [offset], grid, self.patch
         )[0]
         self._pre = CausalPreprocessor(
             n_grids=self.n_grids,
@@ -288,6 +291,7 @@ class StreamingDecoder:
             use_fft=use_fft,
         )
         first = self._stages[0]
+        assert first.source is not None  # compile_trunk gives every stage its input ring
         if first.source.data.shape[1:] == (*self.patch, self.n_grids):
             self._input = first.source  # the first layer reads plain frames: share the ring
         else:
@@ -467,6 +471,7 @@ class StreamingDecoder:
             self._features.write(start, frames)
             return
         stage = self._stages[index]
+        assert stage.source is not None  # compile_trunk gives every stage its input ring
         if stage.taps is not None and stage.kh * stage.kw > 1:
             frames = torch.cat(
                 [
@@ -480,6 +485,10 @@ class StreamingDecoder:
 
     @staticmethod
     def _gemm_outputs(stage: Stage, q0: int, q1: int) -> torch.Tensor:
+        # _compute sends the GEMM path's stages here (no spectrum): compile_trunk gave them taps,
+        # and every stage its input ring.
+        assert stage.source is not None and stage.taps is not None
+        out: torch.Tensor | None
         n, s, d = q1 - q0, stage.stride, stage.dilation
         if stage.kernel > _PER_TAP_MAX:
             # Long kernel: one GEMM over the im2col of the new outputs' taps.
@@ -503,10 +512,14 @@ class StreamingDecoder:
                 out = torch.addmm(stage.bias, rows, stage.taps[j])  # (n*h_out*w_out, c_out)
             else:
                 out.addmm_(rows, stage.taps[j])
+        assert out is not None  # a conv has at least one tap: the loop ran
         return StreamingDecoder._finish(stage, out)
 
     @staticmethod
     def _fft_outputs(stage: Stage, q0: int, q1: int) -> torch.Tensor:
+        # _compute sends the FFT path's stages here (a spectrum): compile_trunk gave them the
+        # partial inverse FFT with it, and every stage its input ring.
+        assert stage.source is not None and stage.spectrum is not None and stage.inverse is not None
         n, positions = q1 - q0, stage.h_out * stage.w_out
         block = stage.source.read(q0, n + stage.kernel - 1)  # (n + k - 1, h, w, c_in)
         spec = torch.fft.rfft(block, n=stage.n_fft, dim=0)  # (bins, h, w, c_in)
@@ -585,4 +598,5 @@ class StreamingDecoder:
             self._features.clear()
         for stage in self._stages:
             stage.done = 0
+            assert stage.source is not None  # compile_trunk gives every stage its input ring
             stage.source.clear()
