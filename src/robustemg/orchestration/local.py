@@ -106,15 +106,15 @@ def run_grid(
     if dry_run:
         return report
 
-    start_grid(report, kernel_name)
+    experiment_id = start_grid(report, kernel_name)
     n_to_run = sum(p.action == "run" for p in plan)
     if n_to_run == 0:
         return all_skipped(report)
     streak = FailureStreak(stop_after)
     with store_operation(uri, "create the parent run"):
         client = make_client(uri)
-        report.parent_run_id = create_parent_run(
-            client, report.experiment_id, grid, force=force, n_to_run=n_to_run
+        report.parent_run_id = parent_run_id = create_parent_run(
+            client, experiment_id, grid, force=force, n_to_run=n_to_run
         )
     since_ms = int(time.time() * 1000)
     root = output_root_path(output_root)
@@ -132,7 +132,7 @@ def run_grid(
         """Run one claimed key (or reuse the run another driver finished meanwhile)."""
         bar.set_postfix_str(planned.key.name)
         with store_operation(uri, f"create the child run of {planned.key.name}"):
-            done = finished_run(client, report.experiment_id, planned, since_ms=since_ms if force else None)
+            done = finished_run(client, experiment_id, planned, since_ms=since_ms if force else None)
             if done is not None:
                 outcomes[planned.key] = RunOutcome(planned.key, "SKIPPED", done.info.run_id)
                 tqdm.write(f"{planned.key.name}: finished meanwhile by another driver (run "
@@ -140,8 +140,8 @@ def run_grid(
                 return
             running[:] = [planned, None, time.monotonic()]
             running[1] = create_child_run(
-                client, report.experiment_id, grid, planned.key,
-                parent_run_id=report.parent_run_id, param_hash=planned.param_hash,
+                client, experiment_id, grid, planned.key,
+                parent_run_id=parent_run_id, param_hash=planned.param_hash,
             )
         task = make_run_task(
             grid, planned.key, running[1], uri, output_root=root,
@@ -165,7 +165,7 @@ def run_grid(
             report.stopped = streak.message()
 
     try:
-        with KeyClaims(uri, report.experiment_id) as claims:
+        with KeyClaims(uri, experiment_id) as claims:
             deferred = []
             for planned in plan:
                 if report.stopped:

@@ -14,6 +14,7 @@ with the outcome table. A failing run never stops the grid.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -620,7 +621,7 @@ def check_store_statuses(report: GridReport) -> None:
         report.parent_store_status = parent
 
 
-def output_root_path(output_root: str | Path | None) -> Path:
+def output_root_path(output_root: str | os.PathLike[str] | None) -> Path:
     """The scratch root: ``output_root`` made absolute, default ``<repo>/outputs``."""
     return Path(output_root).resolve() if output_root is not None else repo_root() / "outputs"
 
@@ -631,7 +632,7 @@ def make_run_task(
     run_id: str,
     tracking_uri: str,
     *,
-    output_root: str | Path | None = None,
+    output_root: str | os.PathLike[str] | None = None,
     overrides: Mapping[str, Any] | None = None,
     **options: Any,
 ) -> RunTask:
@@ -732,12 +733,12 @@ def open_grid(
     return report
 
 
-def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
+def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> str:
     """Register the kernel and create (or find) the grid's experiment on the store itself.
 
     Created on the store, not through a tracking server, so a SQLite store keeps
     its file artifact root whichever driver runs the grid. Sets
-    ``report.experiment_id``.
+    ``report.experiment_id`` and returns it.
 
     Raises
     ------
@@ -747,6 +748,7 @@ def start_grid(report: GridReport, kernel_name: str = KERNEL_NAME) -> None:
     ensure_kernel(kernel_name)  # once here: concurrent runs would race to register it
     with store_operation(report.tracking_uri, f"create the experiment {report.grid_name!r}"):
         report.experiment_id = get_or_create_experiment(report.grid_name, report.tracking_uri)
+    return report.experiment_id
 
 
 def all_skipped(report: GridReport) -> GridReport:
