@@ -608,7 +608,8 @@ def close_local_cluster(client: Client, cluster: LocalCluster, *, cancel: Iterab
 
     if getattr(cluster, "_robustemg_closed", False):
         return
-    cluster._robustemg_closed = True
+    # Our own marker on distributed's LocalCluster, which declares no such attribute.
+    cluster._robustemg_closed = True  # type: ignore[attr-defined]
     kernels = []
     for process in psutil.Process().children(recursive=True):
         try:
@@ -811,8 +812,8 @@ def run_grid_on_cluster(
             "server (python -m robustemg server --host 0.0.0.0) for remote workers",
             stacklevel=2,
         )
-    start_grid(report, kernel_name)  # once here: local workers would race to register the kernel
-    claims = KeyClaims(uri, report.experiment_id)
+    experiment_id = start_grid(report, kernel_name)  # once here: local workers would race to register the kernel
+    claims = KeyClaims(uri, experiment_id)
     try:
         to_run = _claim_keys(report, claims, since_ms=int(time.time() * 1000) if force else None)
         if not to_run:
@@ -835,6 +836,7 @@ def _claim_keys(report: GridReport, claims: KeyClaims, *, since_ms: int | None) 
 
     A key the other driver finished meanwhile becomes a skip in ``report.plan``.
     """
+    assert report.experiment_id is not None  # run_grid_on_cluster called start_grid first
     to_run = []
     client = None
     for i, planned in enumerate(report.plan):
@@ -859,6 +861,7 @@ def _run_on_cluster(report: GridReport, grid: Grid, to_run: list[PlannedRun], *,
                     workers: int | None, force: bool, server_host: str, server_log: str | os.PathLike | None,
                     submission: dict[str, Any]) -> None:
     """Start the server and the cluster, create the parent, run the tasks, stop everything."""
+    assert report.experiment_id is not None  # run_grid_on_cluster called start_grid first
     uri = report.tracking_uri
 
     # The server and the cluster start in parallel (each takes seconds); the
@@ -976,6 +979,9 @@ def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futur
     from distributed import TimeoutError as DaskTimeoutError
     from distributed import as_completed
 
+    # run_grid_on_cluster called start_grid, and _run_on_cluster created the parent, before this.
+    assert report.experiment_id is not None and report.parent_run_id is not None
+
     try:
         for planned in job.to_run:
             with store_operation(job.task_uri, f"create the child run of {planned.key.name}", store=job.store_uri):
@@ -1045,6 +1051,7 @@ def _submit_and_collect(report: GridReport, job: _Submission, tasks: dict, futur
 def _end_unfinished(report: GridReport, job: _Submission, tasks: dict, futures: dict,
                     outcomes: dict, why: str) -> None:
     """Cancel the tasks without an outcome and end their runs KILLED with ``why`` (fills ``outcomes``)."""
+    assert report.experiment_id is not None  # run_grid_on_cluster called start_grid first
     if job.cluster is not None:
         # Its workers and their kernels exit, quietly, and leave no kernel folders.
         close_local_cluster(job.dask_client, job.cluster, cancel=[f for k, f in futures.items() if k not in outcomes])
