@@ -14,7 +14,7 @@ tracking store.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -175,6 +175,14 @@ def view_tag(train_s: Any, test_s: Any) -> tuple[str, str]:
     return f"_train{train_s}_test{test_s}", f" — {sessions.session_label(train_s, test_s)}"
 
 
+def _model_views(inputs: SummaryInputs) -> Iterator[tuple[str, str, pd.DataFrame, str]]:
+    """``(file tag, heading, view, model)`` for every view and every model with results, in order."""
+    for train_s, test_s, view in inputs.views:
+        tag, heading = view_tag(train_s, test_s)
+        for name in inputs.models:
+            yield tag, heading, view, name
+
+
 def _save(fig: Any, path: Path) -> None:
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
 
@@ -227,41 +235,35 @@ def paper_tables(inputs: SummaryInputs, *, headline: str) -> Shown:
 def accuracy_lines(inputs: SummaryInputs) -> Shown:
     """Accuracy against the test dropout rate, one line per augmentation, per model and view."""
     shown = Shown()
-    for train_s, test_s, view in inputs.views:
-        tag, _ = view_tag(train_s, test_s)
-        for name in inputs.models:
-            fig = plots.plot_accuracy_lines(view, name, unit=inputs.unit)
-            _save(fig, inputs.out / f"{name}{tag}_lines.png")
-            shown.figure(fig)
+    for tag, _, view, name in _model_views(inputs):
+        fig = plots.plot_accuracy_lines(view, name, unit=inputs.unit)
+        _save(fig, inputs.out / f"{name}{tag}_lines.png")
+        shown.figure(fig)
     return shown
 
 
 def rate_boxes(inputs: SummaryInputs) -> Shown:
     """The combined model's accuracy at each rate, one value per statistical unit, with the tests' markers."""
     shown = Shown()
-    for train_s, test_s, view in inputs.views:
-        tag, _ = view_tag(train_s, test_s)
-        for name in inputs.models:
-            augs = set(view.loc[view["model"] == name, "augmentation"])
-            aug = "combined" if "combined" in augs else sorted(augs)[-1]
-            for test in inputs.tests:
-                fig = plots.plot_rate_boxes(view, name, augmentation=aug, unit=inputs.unit, test=test)
-                suffix = "" if test == "mann-whitney" else "_wilcoxon"
-                _save(fig, inputs.out / f"{name}{tag}_boxes_{aug}{suffix}.png")
-                shown.figure(fig)
+    for tag, _, view, name in _model_views(inputs):
+        augs = set(view.loc[view["model"] == name, "augmentation"])
+        aug = "combined" if "combined" in augs else sorted(augs)[-1]
+        for test in inputs.tests:
+            fig = plots.plot_rate_boxes(view, name, augmentation=aug, unit=inputs.unit, test=test)
+            suffix = "" if test == "mann-whitney" else "_wilcoxon"
+            _save(fig, inputs.out / f"{name}{tag}_boxes_{aug}{suffix}.png")
+            shown.figure(fig)
     return shown
 
 
 def per_subject(inputs: SummaryInputs) -> Shown:
     """Accuracy per subject of the 0% and combined models, per view."""
     shown = Shown()
-    for train_s, test_s, view in inputs.views:
-        _, heading = view_tag(train_s, test_s)
-        for name in inputs.models:
-            augs = set(view.loc[view["model"] == name, "augmentation"])
-            for aug in [a for a in ("0", "combined") if a in augs]:
-                shown.markdown(f"**{name}, augmentation {aug}{heading}**")
-                shown.table(tables.per_subject_table(view, name, aug).round(3))
+    for _, heading, view, name in _model_views(inputs):
+        augs = set(view.loc[view["model"] == name, "augmentation"])
+        for aug in [a for a in ("0", "combined") if a in augs]:
+            shown.markdown(f"**{name}, augmentation {aug}{heading}**")
+            shown.table(tables.per_subject_table(view, name, aug).round(3))
     return shown
 
 
