@@ -245,9 +245,6 @@ class FCCaps(nn.Module):
                 f"d_in={self.d_in})"
             )
         batch = u.shape[0]
-        # The primary capsules arrive as a permuted view (capsule dimension strided by n_in);
-        # bmm reads a contiguous copy faster, with the same bits.
-        u = u.contiguous()
         if (
             fast_paths_enabled()
             and u.device.type == "cpu"
@@ -257,7 +254,9 @@ class FCCaps(nn.Module):
         # Batched over input capsules i: (i, batch, d_in) @ (i, d_in, n_out * d_out). This
         # layout makes every reduction over i a reduction over the leading axis.
         weight = self.W.permute(1, 2, 0, 3).reshape(self.n_in, self.d_in, -1)  # (i, d_in, k * z)
-        u_hat = torch.bmm(u.transpose(0, 1), weight)  # (i, batch, k * z)
+        # The primary capsules arrive as a permuted view (capsule dimension strided by n_in);
+        # bmm reads a contiguous copy faster, with the same bits.
+        u_hat = torch.bmm(u.contiguous().transpose(0, 1), weight)  # (i, batch, k * z)
         u_hat = u_hat.view(self.n_in, batch, self.n_out, self.d_out)  # (i, batch, k, z)
         s = _SelfAttentionRouting.apply(u_hat, self.b[:, :, 0])  # (batch, k, z)
         return squash(s, self.eps)
