@@ -183,6 +183,15 @@ def _model_views(inputs: SummaryInputs) -> Iterator[tuple[str, str, pd.DataFrame
             yield tag, heading, view, name
 
 
+#: The augmentations shown per subject and compared across models: the paper's baseline and its proposal.
+COMPARED = ("0", "combined")
+
+
+def _augmentations(view: pd.DataFrame, name: str) -> set[str]:
+    """The augmentations ``view`` holds results of for model ``name``."""
+    return set(view.loc[view["model"] == name, "augmentation"])
+
+
 def _save(fig: Any, path: Path) -> None:
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
 
@@ -246,7 +255,7 @@ def rate_boxes(inputs: SummaryInputs) -> Shown:
     """The combined model's accuracy at each rate, one value per statistical unit, with the tests' markers."""
     shown = Shown()
     for tag, _, view, name in _model_views(inputs):
-        augs = set(view.loc[view["model"] == name, "augmentation"])
+        augs = _augmentations(view, name)
         aug = "combined" if "combined" in augs else sorted(augs)[-1]
         for test in inputs.tests:
             fig = plots.plot_rate_boxes(view, name, augmentation=aug, unit=inputs.unit, test=test)
@@ -260,8 +269,8 @@ def per_subject(inputs: SummaryInputs) -> Shown:
     """Accuracy per subject of the 0% and combined models, per view."""
     shown = Shown()
     for _, heading, view, name in _model_views(inputs):
-        augs = set(view.loc[view["model"] == name, "augmentation"])
-        for aug in [a for a in ("0", "combined") if a in augs]:
+        augs = _augmentations(view, name)
+        for aug in [a for a in COMPARED if a in augs]:
             shown.markdown(f"**{name}, augmentation {aug}{heading}**")
             shown.table(tables.per_subject_table(view, name, aug).round(3))
     return shown
@@ -272,7 +281,7 @@ def models_side_by_side(inputs: SummaryInputs) -> Shown:
     shown, out = Shown(), inputs.out
     for train_s, test_s, view in inputs.views:
         tag, heading = view_tag(train_s, test_s)
-        for aug in [a for a in ("0", "combined") if a in set(tables.check_per_mask(view)["augmentation"])]:
+        for aug in [a for a in COMPARED if a in set(tables.check_per_mask(view)["augmentation"])]:
             label = tables.augmentation_label(aug)
             acc = tables.model_comparison_table(view, aug)
             sig = tables.model_comparison_table(view, aug, significance=True, unit=inputs.unit)
